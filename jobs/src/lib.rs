@@ -1,0 +1,10 @@
+//! The work x0 does: BOP formats ([`bop`]), synthetic BOP datasets ([`synth`]), the CPU
+//! rasterizer they and the metrics use ([`render`]), and the small geometry and randomness
+//! helpers ([`geom`], [`rng`]). Onboarding, evaluation and metrics land here in later issues.
+
+pub mod bop;
+pub mod fsutil;
+pub mod geom;
+pub mod render;
+pub mod rng;
+pub mod synth;
