@@ -3,6 +3,7 @@
 //! JSON path or line, and what was expected; nothing here panics on bad input.
 
 pub mod detections;
+pub mod gt_results;
 pub mod image;
 pub mod layout;
 pub mod models;

@@ -242,11 +242,15 @@ pub fn read_targets_bop24(path: &Path) -> Result<Vec<TargetBop24>> {
     read_json(path)
 }
 
-/// Either targets file, reduced to the (scene, image) pairs it lists. The kind is recognised
-/// by the presence of `obj_id`.
-pub fn read_target_images(path: &Path) -> Result<std::collections::BTreeSet<(u32, u32)>> {
+/// True if a targets file is the bop19 kind (its entries have `obj_id`), false for bop24.
+pub fn targets_are_bop19(path: &Path) -> Result<bool> {
     let raw: Vec<serde_json::Value> = read_json(path)?;
-    if raw.first().is_some_and(|v| v.get("obj_id").is_some()) {
+    Ok(raw.first().is_some_and(|v| v.get("obj_id").is_some()))
+}
+
+/// Either targets file, reduced to the (scene, image) pairs it lists.
+pub fn read_target_images(path: &Path) -> Result<std::collections::BTreeSet<(u32, u32)>> {
+    if targets_are_bop19(path)? {
         Ok(read_targets_bop19(path)?
             .iter()
             .map(|t| (t.scene_id, t.im_id))

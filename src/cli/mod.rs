@@ -1,0 +1,97 @@
+//! Subcommands. Each returns the process exit code; errors are printed with their cause chain.
+
+mod demo;
+mod gt_results;
+mod synth;
+mod validate;
+
+use clap::{Parser, Subcommand, ValueEnum};
+use std::process::ExitCode;
+
+/// Exit codes, shared by every subcommand.
+pub mod exit {
+    /// Success (for `validate`: the file is valid).
+    pub const OK: u8 = 0;
+    /// The check failed: `validate` found the file invalid, or `--project` refused rows.
+    pub const INVALID: u8 = 1;
+    /// Usage error, unreadable input, or an I/O failure.
+    pub const ERROR: u8 = 2;
+}
+
+const AFTER_HELP: &str = "\
+Exit codes:
+  0  success (validate: the results file is valid)
+  1  the check failed (validate: invalid file, or --project refused rows)
+  2  usage error, unreadable or malformed input, or an I/O error
+
+Logs go to stderr; set RUST_LOG (e.g. RUST_LOG=debug) for more, --log-format json for clusters.";
+
+#[derive(Parser)]
+#[command(name = "x0", version, about = "Model-free 6D object pose estimation at cluster scale (BOP model-free tasks)", after_help = AFTER_HELP)]
+pub struct Cli {
+    /// Log format on stderr.
+    #[arg(long, global = true, value_enum, default_value_t = LogFormat::Text)]
+    log_format: LogFormat,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the embedded demo: generate a synthetic BOP dataset, write a results file from its
+    /// ground truth (with noise) and validate it.
+    Demo(demo::Args),
+    /// Generate a synthetic BOP dataset (models, test scenes, targets, default detections,
+    /// onboarding).
+    Synth(synth::Args),
+    /// Validate a BOP results CSV (strict by default, or as the toolkit does).
+    Validate(validate::Args),
+    /// Write a BOP results CSV from a dataset's ground truth, optionally perturbed.
+    GtResults(gt_results::Args),
+}
+
+fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => builder.with_target(false).init(),
+        LogFormat::Json => builder.json().init(),
+    }
+}
+
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(cli.log_format);
+    let result = match cli.command {
+        Command::Demo(a) => demo::run(a),
+        Command::Synth(a) => synth::run(a),
+        Command::Validate(a) => validate::run(a),
+        Command::GtResults(a) => gt_results::run(a),
+    };
+    match result {
+        Ok(code) => ExitCode::from(code),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(exit::ERROR)
+        }
+    }
+}
+
+/// A progress bar on stderr (hidden when stderr is not a terminal).
+pub fn progress_bar(label: &'static str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(0);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "{label} {{msg:>8}} [{{elapsed_precise}}] {{wide_bar}} {{pos}}/{{len}} (eta {{eta}})"
+        ))
+        .expect("valid template"),
+    );
+    pb
+}
