@@ -58,7 +58,14 @@ fn point_triangle_distance(p: &V3, a: &V3, b: &V3, c: &V3) -> f64 {
 fn distance_to_mesh(p: &V3, m: &Mesh) -> f64 {
     m.faces
         .iter()
-        .map(|f| point_triangle_distance(p, &v3(&m.vertices[f[0] as usize]), &v3(&m.vertices[f[1] as usize]), &v3(&m.vertices[f[2] as usize])))
+        .map(|f| {
+            point_triangle_distance(
+                p,
+                &v3(&m.vertices[f[0] as usize]),
+                &v3(&m.vertices[f[1] as usize]),
+                &v3(&m.vertices[f[2] as usize]),
+            )
+        })
         .fold(f64::INFINITY, f64::min)
 }
 
@@ -75,7 +82,11 @@ fn projected_silhouette(m: &Mesh, pose: &Pose, k: &[f64; 9], w: u32, h: u32) -> 
         })
         .collect();
     for f in &m.faces {
-        let [a, b, c] = [proj[f[0] as usize], proj[f[1] as usize], proj[f[2] as usize]];
+        let [a, b, c] = [
+            proj[f[0] as usize],
+            proj[f[1] as usize],
+            proj[f[2] as usize],
+        ];
         let area = (b.0 - a.0) * (c.1 - a.1) - (c.0 - a.0) * (b.1 - a.1);
         if area.abs() < 1e-12 {
             continue;
@@ -87,7 +98,9 @@ fn projected_silhouette(m: &Mesh, pose: &Pose, k: &[f64; 9], w: u32, h: u32) -> 
         for y in y0..=y1 {
             for x in x0..=x1 {
                 let p = (x as f64 + 0.5, y as f64 + 0.5);
-                let e = |u: (f64, f64), v: (f64, f64)| ((v.0 - u.0) * (p.1 - u.1) - (v.1 - u.1) * (p.0 - u.0)) / area;
+                let e = |u: (f64, f64), v: (f64, f64)| {
+                    ((v.0 - u.0) * (p.1 - u.1) - (v.1 - u.1) * (p.0 - u.0)) / area
+                };
                 if e(a, b) >= 0.0 && e(b, c) >= 0.0 && e(c, a) >= 0.0 {
                     out[(y * w as i64 + x) as usize] = true;
                 }
@@ -108,7 +121,12 @@ fn eval_models(ds: &Path) -> BTreeMap<u32, Mesh> {
     read_models_info(&layout.models_eval_dir().join("models_info.json"))
         .unwrap()
         .keys()
-        .map(|&id| (id, Mesh::read(&DatasetLayout::model_path(&layout.models_eval_dir(), id)).unwrap()))
+        .map(|&id| {
+            (
+                id,
+                Mesh::read(&DatasetLayout::model_path(&layout.models_eval_dir(), id)).unwrap(),
+            )
+        })
         .collect()
 }
 
@@ -120,17 +138,38 @@ fn every_file_loads_with_the_readers() {
     let eval_info = read_models_info(&layout.models_eval_dir().join("models_info.json")).unwrap();
     assert_eq!(info.keys().collect::<Vec<_>>(), vec![&1, &2, &3, &4, &5]);
     for (id, i) in &eval_info {
-        assert!((50.0..=250.0).contains(&i.diameter), "object {id}: diameter {} mm is not object-sized", i.diameter);
-        assert!((i.diameter - info[id].diameter).abs() < 1e-3, "models and models_eval disagree on the diameter");
+        assert!(
+            (50.0..=250.0).contains(&i.diameter),
+            "object {id}: diameter {} mm is not object-sized",
+            i.diameter
+        );
+        assert!(
+            (i.diameter - info[id].diameter).abs() < 1e-3,
+            "models and models_eval disagree on the diameter"
+        );
         let m = Mesh::read(&DatasetLayout::model_path(&layout.models_dir(), *id)).unwrap();
         let tex = m.texture_file.as_ref().expect("textured model");
         RgbImage::read_png(&layout.models_dir().join(tex)).unwrap();
         assert!(m.uvs.is_some() && m.normals.is_some() && m.colors.is_some());
     }
-    let kinds: Vec<bool> = eval_info.values().map(|i| !i.symmetries_discrete.is_empty() || !i.symmetries_continuous.is_empty()).collect();
-    assert!(kinds.contains(&true) && kinds.contains(&false), "some objects symmetric, some not");
-    assert!(eval_info.values().any(|i| !i.symmetries_continuous.is_empty()));
-    assert!(eval_info.values().any(|i| !i.symmetries_discrete.is_empty()));
+    let kinds: Vec<bool> = eval_info
+        .values()
+        .map(|i| !i.symmetries_discrete.is_empty() || !i.symmetries_continuous.is_empty())
+        .collect();
+    assert!(
+        kinds.contains(&true) && kinds.contains(&false),
+        "some objects symmetric, some not"
+    );
+    assert!(
+        eval_info
+            .values()
+            .any(|i| !i.symmetries_continuous.is_empty())
+    );
+    assert!(
+        eval_info
+            .values()
+            .any(|i| !i.symmetries_discrete.is_empty())
+    );
 
     let scenes = layout.scene_ids("test").unwrap();
     assert_eq!(scenes, vec![1, 2]);
@@ -143,7 +182,10 @@ fn every_file_loads_with_the_readers() {
             assert!(cam.cam_r_w2c.is_some() && cam.depth_scale == Some(0.1));
             let rgb = RgbImage::read_png(&sl.find_image("rgb", *im).unwrap()).unwrap();
             let d = Gray16Image::read_png(&sl.depth(*im)).unwrap();
-            assert_eq!((rgb.width, rgb.height, d.width, d.height), (320, 240, 320, 240));
+            assert_eq!(
+                (rgb.width, rgb.height, d.width, d.height),
+                (320, 240, 320, 240)
+            );
             assert!(gts.len() >= 2, "several objects per image");
             for g in 0..gts.len() {
                 Mask::read_png(&sl.mask(*im, g)).unwrap();
@@ -164,7 +206,11 @@ fn every_file_loads_with_the_readers() {
         }
         let d = DynamicOnboarding::load(&layout, *obj).unwrap();
         assert_eq!((d.frames.len(), d.first_frame), (6, 0));
-        assert_eq!(read_scene_gt(&d.dir.join("scene_gt.json")).unwrap().len(), 1, "first frame only");
+        assert_eq!(
+            read_scene_gt(&d.dir.join("scene_gt.json")).unwrap().len(),
+            1,
+            "first frame only"
+        );
     }
 }
 
@@ -197,7 +243,11 @@ fn every_file_type_round_trips() {
     assert_eq!(read_detections(&t("d.json")).unwrap(), dets);
     for id in mi.keys() {
         let m = Mesh::read(&DatasetLayout::model_path(&layout.models_dir(), *id)).unwrap();
-        for fmt in [Format::Ascii, Format::BinaryLittleEndian, Format::BinaryBigEndian] {
+        for fmt in [
+            Format::Ascii,
+            Format::BinaryLittleEndian,
+            Format::BinaryBigEndian,
+        ] {
             m.write(&t("m.ply"), fmt).unwrap();
             assert_eq!(Mesh::read(&t("m.ply")).unwrap(), m, "{fmt:?}");
         }
@@ -209,9 +259,19 @@ fn every_file_type_round_trips() {
     d.write_png(&t("d.png")).unwrap();
     assert_eq!(Gray16Image::read_png(&t("d.png")).unwrap(), d);
     // Results CSV: from the GT, written, read back.
-    let rows = x0_jobs::bop::gt_results::results_from_gt(&ds, "test", &layout.targets_bop19_path(), &Default::default(), 0.5).unwrap();
+    let rows = x0_jobs::bop::gt_results::results_from_gt(
+        &ds,
+        "test",
+        &layout.targets_bop19_path(),
+        &Default::default(),
+        0.5,
+    )
+    .unwrap();
     x0_jobs::bop::results::write_results(&t("m_x-test.csv"), &rows).unwrap();
-    assert_eq!(x0_jobs::bop::results::read_results(&t("m_x-test.csv")).unwrap(), rows);
+    assert_eq!(
+        x0_jobs::bop::results::read_results(&t("m_x-test.csv")).unwrap(),
+        rows
+    );
 }
 
 #[test]
@@ -239,7 +299,10 @@ fn gt_poses_reproject_onto_the_masks() {
                 }
                 if info.visib_fract > 0.999 && info.px_count_visib > 200 {
                     let v = iou(&sil, &visib.data);
-                    assert!(v > 0.95, "scene {s} image {im} gt {g}: unoccluded visible mask IoU {v}");
+                    assert!(
+                        v > 0.95,
+                        "scene {s} image {im} gt {g}: unoccluded visible mask IoU {v}"
+                    );
                     checked_visib += 1;
                 }
                 // The visible mask lies inside the full one.
@@ -247,7 +310,10 @@ fn gt_poses_reproject_onto_the_masks() {
             }
         }
     }
-    assert!(checked_visib >= 5 && checked_full >= 10, "{checked_visib} {checked_full}");
+    assert!(
+        checked_visib >= 5 && checked_full >= 10,
+        "{checked_visib} {checked_full}"
+    );
 }
 
 #[test]
@@ -258,10 +324,16 @@ fn occlusion_happens() {
     for s in layout.scene_ids("test").unwrap() {
         let a = SceneAnnotations::load(&layout.scene_dir("test", s)).unwrap();
         for infos in a.gt_info.unwrap().values() {
-            occluded += infos.iter().filter(|i| i.visib_fract < 0.95 && i.visib_fract > 0.0).count();
+            occluded += infos
+                .iter()
+                .filter(|i| i.visib_fract < 0.95 && i.visib_fract > 0.0)
+                .count();
         }
     }
-    assert!(occluded > 0, "no partly occluded instance in the test scenes");
+    assert!(
+        occluded > 0,
+        "no partly occluded instance in the test scenes"
+    );
 }
 
 #[test]
@@ -279,13 +351,22 @@ fn depth_agrees_with_the_models() {
         for (g, e) in gts.iter().enumerate() {
             let visib = Mask::read_png(&sl.mask_visib(*im, g)).unwrap();
             let model_from_cam = e.pose().inverse();
-            for (i, _) in visib.data.iter().enumerate().filter(|(_, v)| **v).step_by(7) {
+            for (i, _) in visib
+                .data
+                .iter()
+                .enumerate()
+                .filter(|(_, v)| **v)
+                .step_by(7)
+            {
                 let (u, v) = ((i as u32 % 320) as f64 + 0.5, (i as u32 / 320) as f64 + 0.5);
                 let z = depth.data[i] as f64 * scale;
                 assert!(z > 0.0, "visible object pixel without depth");
                 let p_cam = V3::new((u - k[2]) / k[0] * z, (v - k[5]) / k[4] * z, z);
                 let d = distance_to_mesh(&model_from_cam.apply(&p_cam), &models[&e.obj_id]);
-                assert!(d < 0.5, "image {im} gt {g}: back-projected depth is {d} mm off the model");
+                assert!(
+                    d < 0.5,
+                    "image {im} gt {g}: back-projected depth is {d} mm off the model"
+                );
                 n += 1;
             }
         }
@@ -307,8 +388,14 @@ fn declared_symmetries_map_the_models_onto_themselves() {
             let t = Pose::from_row_major_4x4(s);
             for v in &verts {
                 let p = t.apply(v);
-                let nearest = verts.iter().map(|w| (w - p).norm()).fold(f64::INFINITY, f64::min);
-                assert!(nearest < 0.01, "object {id}: a discrete symmetry moves a vertex {nearest} mm off the vertex set");
+                let nearest = verts
+                    .iter()
+                    .map(|w| (w - p).norm())
+                    .fold(f64::INFINITY, f64::min);
+                assert!(
+                    nearest < 0.01,
+                    "object {id}: a discrete symmetry moves a vertex {nearest} mm off the vertex set"
+                );
             }
             n_disc += 1;
         }
@@ -320,12 +407,18 @@ fn declared_symmetries_map_the_models_onto_themselves() {
                 for v in verts.iter().step_by(5) {
                     let p = r * (v - o) + o;
                     let d = distance_to_mesh(&p, m);
-                    assert!(d < 0.3, "object {id}: rotating {deg} deg about the axis moves a vertex {d} mm off the surface");
+                    assert!(
+                        d < 0.3,
+                        "object {id}: rotating {deg} deg about the axis moves a vertex {d} mm off the surface"
+                    );
                 }
             }
             // The test can fail: a quarter turn about x is not a symmetry.
             let r = axis_angle(V3::x(), std::f64::consts::FRAC_PI_2);
-            let worst = verts.iter().map(|v| distance_to_mesh(&(r * v), m)).fold(0.0, f64::max);
+            let worst = verts
+                .iter()
+                .map(|v| distance_to_mesh(&(r * v), m))
+                .fold(0.0, f64::max);
             assert!(worst > 5.0, "object {id}: unexpectedly symmetric about x");
             n_cont += 1;
         }
@@ -342,8 +435,13 @@ fn tree_digest(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
             let p = e.unwrap().path();
             if p.is_dir() {
                 stack.push(p);
-            } else if p.file_name().unwrap() != "x0_synth.json" && p.file_name().unwrap() != "dataset_info.md" {
-                out.insert(p.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&p).unwrap());
+            } else if p.file_name().unwrap() != "x0_synth.json"
+                && p.file_name().unwrap() != "dataset_info.md"
+            {
+                out.insert(
+                    p.strip_prefix(root).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                );
             }
         }
     }
@@ -355,7 +453,23 @@ fn same_seed_same_dataset() {
     let tmp = tempfile::tempdir().unwrap();
     let gen_ = |name: &str, seed: &str| {
         let out = tmp.path().join(name).join("same");
-        let o = run(&["synth", "--out", out.to_str().unwrap(), "--seed", seed, "--objects", "2", "--scenes", "1", "--images", "2", "--onboarding-images", "1", "--size", "96x72"]);
+        let o = run(&[
+            "synth",
+            "--out",
+            out.to_str().unwrap(),
+            "--seed",
+            seed,
+            "--objects",
+            "2",
+            "--scenes",
+            "1",
+            "--images",
+            "2",
+            "--onboarding-images",
+            "1",
+            "--size",
+            "96x72",
+        ]);
         assert!(o.status.success(), "{}", stderr(&o));
         tree_digest(&out)
     };
@@ -364,14 +478,30 @@ fn same_seed_same_dataset() {
     let c = gen_("c", "6");
     assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
     for (k, v) in &a {
-        assert!(v == &b[k], "{} differs between two runs with the same seed", k.display());
+        assert!(
+            v == &b[k],
+            "{} differs between two runs with the same seed",
+            k.display()
+        );
     }
     assert_ne!(a, c, "a different seed gives a different dataset");
 }
 
 #[test]
 fn like_takes_the_registry_names_ids_and_size() {
-    let ds = cached_dataset("liketudl", &["--like", "tudl", "--scenes", "1", "--images", "1", "--onboarding-images", "1"]);
+    let ds = cached_dataset(
+        "liketudl",
+        &[
+            "--like",
+            "tudl",
+            "--scenes",
+            "1",
+            "--images",
+            "1",
+            "--onboarding-images",
+            "1",
+        ],
+    );
     let layout = DatasetLayout::new(&ds);
     assert_eq!(layout.name(), "tudl");
     let info = read_models_info(&layout.models_eval_dir().join("models_info.json")).unwrap();
@@ -380,25 +510,83 @@ fn like_takes_the_registry_names_ids_and_size() {
     let d = Gray16Image::read_png(&SceneLayout::new(layout.scene_dir("test", 1)).depth(0)).unwrap();
     assert_eq!((d.width, d.height), (640, 480));
     let ycbv = tempfile::tempdir().unwrap();
-    let o = run(&["synth", "--out", ycbv.path().join("y").to_str().unwrap(), "--like", "ycbv", "--scenes", "13"]);
+    let o = run(&[
+        "synth",
+        "--out",
+        ycbv.path().join("y").to_str().unwrap(),
+        "--like",
+        "ycbv",
+        "--scenes",
+        "13",
+    ]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("ycbv has 12 test scenes"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("ycbv has 12 test scenes"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
 fn video_scenes_are_smooth_trajectories() {
-    let ds = cached_dataset("video", &["--seed", "3", "--objects", "2", "--scenes", "1", "--images", "6", "--onboarding-images", "1", "--video", "--size", "160x120"]);
+    let ds = cached_dataset(
+        "video",
+        &[
+            "--seed",
+            "3",
+            "--objects",
+            "2",
+            "--scenes",
+            "1",
+            "--images",
+            "6",
+            "--onboarding-images",
+            "1",
+            "--video",
+            "--size",
+            "160x120",
+        ],
+    );
     let a = SceneAnnotations::load(&DatasetLayout::new(&ds).scene_dir("test", 1)).unwrap();
-    let poses: Vec<Pose> = a.camera.values().map(|c| Pose::from_bop(&c.cam_r_w2c.unwrap(), &c.cam_t_w2c.unwrap())).collect();
+    let poses: Vec<Pose> = a
+        .camera
+        .values()
+        .map(|c| Pose::from_bop(&c.cam_r_w2c.unwrap(), &c.cam_t_w2c.unwrap()))
+        .collect();
     for w in poses.windows(2) {
         let ang = x0_jobs::geom::rotation_angle_between(&w[0].r, &w[1].r).to_degrees();
-        assert!(ang > 0.5 && ang < 6.0, "frame-to-frame camera rotation {ang} deg");
+        assert!(
+            ang > 0.5 && ang < 6.0,
+            "frame-to-frame camera rotation {ang} deg"
+        );
     }
 }
 
 #[test]
 fn noise_free_detections_are_the_visible_masks() {
-    let ds = cached_dataset("detclean", &["--seed", "4", "--objects", "3", "--scenes", "1", "--images", "3", "--onboarding-images", "1", "--det-miss", "0", "--det-fp", "0", "--det-score-noise", "0", "--det-mask-noise", "0"]);
+    let ds = cached_dataset(
+        "detclean",
+        &[
+            "--seed",
+            "4",
+            "--objects",
+            "3",
+            "--scenes",
+            "1",
+            "--images",
+            "3",
+            "--onboarding-images",
+            "1",
+            "--det-miss",
+            "0",
+            "--det-fp",
+            "0",
+            "--det-score-noise",
+            "0",
+            "--det-mask-noise",
+            "0",
+        ],
+    );
     let layout = DatasetLayout::new(&ds);
     let dets = read_detections(&x0_jobs::synth::default_detections_path(&ds).unwrap()).unwrap();
     let a = SceneAnnotations::load(&layout.scene_dir("test", 1)).unwrap();
@@ -411,8 +599,14 @@ fn noise_free_detections_are_the_visible_masks() {
             }
             expected += 1;
             let visib = Mask::read_png(&sl.mask_visib(*im, g)).unwrap();
-            let found = dets.iter().filter(|d| d.image_id == *im && d.category_id == e.obj_id).any(|d| d.segmentation.as_ref().unwrap().decode().unwrap() == visib.data);
-            assert!(found, "image {im} gt {g}: no detection with exactly the visible mask");
+            let found = dets
+                .iter()
+                .filter(|d| d.image_id == *im && d.category_id == e.obj_id)
+                .any(|d| d.segmentation.as_ref().unwrap().decode().unwrap() == visib.data);
+            assert!(
+                found,
+                "image {im} gt {g}: no detection with exactly the visible mask"
+            );
         }
     }
     assert_eq!(dets.len(), expected, "no false positives, no misses");
@@ -423,13 +617,33 @@ fn synth_refuses_to_overwrite_and_bad_options() {
     let ds = small_dataset();
     let o = run(&["synth", "--out", ds.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(stderr(&o).contains("already holds a dataset"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("already holds a dataset"),
+        "{}",
+        stderr(&o)
+    );
     let tmp = tempfile::tempdir().unwrap();
-    let o = run(&["synth", "--out", tmp.path().join("bad_name").to_str().unwrap()]);
+    let o = run(&[
+        "synth",
+        "--out",
+        tmp.path().join("bad_name").to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("must not contain"), "{}", stderr(&o));
-    let o = run(&["synth", "--out", tmp.path().join("x").to_str().unwrap(), "--like", "nosuch"]);
+    let o = run(&[
+        "synth",
+        "--out",
+        tmp.path().join("x").to_str().unwrap(),
+        "--like",
+        "nosuch",
+    ]);
     assert!(stderr(&o).contains("registry"), "{}", stderr(&o));
-    let o = run(&["synth", "--out", tmp.path().join("x").to_str().unwrap(), "--size", "12by4"]);
+    let o = run(&[
+        "synth",
+        "--out",
+        tmp.path().join("x").to_str().unwrap(),
+        "--size",
+        "12by4",
+    ]);
     assert_eq!(o.status.code(), Some(2));
 }

@@ -20,7 +20,14 @@ pub struct Camera {
 
 impl Camera {
     pub fn from_k(k: &[f64; 9], width: u32, height: u32) -> Self {
-        Camera { fx: k[0], fy: k[4], cx: k[2], cy: k[5], width, height }
+        Camera {
+            fx: k[0],
+            fy: k[4],
+            cx: k[2],
+            cy: k[5],
+            width,
+            height,
+        }
     }
 
     pub fn k(&self) -> [f64; 9] {
@@ -66,7 +73,8 @@ impl Texture {
         let wrap = |a: f32, n: u32| -> usize { (a as i64).rem_euclid(n as i64) as usize };
         let (xa, xb) = (wrap(x0, self.width), wrap(x0 + 1.0, self.width));
         let (ya, yb) = (wrap(y0, self.height), wrap(y0 + 1.0, self.height));
-        let px = |x: usize, y: usize, c: usize| self.data[(y * self.width as usize + x) * 3 + c] as f32;
+        let px =
+            |x: usize, y: usize, c: usize| self.data[(y * self.width as usize + x) * 3 + c] as f32;
         let mut out = [0f32; 3];
         for (c, o) in out.iter_mut().enumerate() {
             let top = px(xa, ya, c) * (1.0 - fx) + px(xb, ya, c) * fx;
@@ -108,7 +116,12 @@ pub struct RenderOptions {
 
 impl Default for RenderOptions {
     fn default() -> Self {
-        RenderOptions { color: true, background: [0.0; 3], near: 10.0, ambient: 0.5 }
+        RenderOptions {
+            color: true,
+            background: [0.0; 3],
+            near: 10.0,
+            ambient: 0.5,
+        }
     }
 }
 
@@ -123,7 +136,10 @@ fn lerp_vert(a: &ClipVert, b: &ClipVert, s: f64) -> ClipVert {
     let sf = s as f32;
     ClipVert {
         p: a.p + (b.p - a.p) * s,
-        uv: [a.uv[0] + (b.uv[0] - a.uv[0]) * sf, a.uv[1] + (b.uv[1] - a.uv[1]) * sf],
+        uv: [
+            a.uv[0] + (b.uv[0] - a.uv[0]) * sf,
+            a.uv[1] + (b.uv[1] - a.uv[1]) * sf,
+        ],
         rgb: [
             a.rgb[0] + (b.rgb[0] - a.rgb[0]) * sf,
             a.rgb[1] + (b.rgb[1] - a.rgb[1]) * sf,
@@ -168,7 +184,10 @@ pub fn render(cam: &Camera, items: &[DrawItem], opts: &RenderOptions) -> Frame {
         let cam_pts: Vec<Vector3<f64>> = mesh
             .vertices
             .iter()
-            .map(|v| item.cam_from_model.apply(&Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64)))
+            .map(|v| {
+                item.cam_from_model
+                    .apply(&Vector3::new(v[0] as f64, v[1] as f64, v[2] as f64))
+            })
             .collect();
         for (fi, f) in mesh.faces.iter().enumerate() {
             let mk = |k: usize| {
@@ -181,9 +200,19 @@ pub fn render(cam: &Camera, items: &[DrawItem], opts: &RenderOptions) -> Frame {
                 let rgb = mesh
                     .colors
                     .as_ref()
-                    .map(|c| [c[vi][0] as f32 / 255.0, c[vi][1] as f32 / 255.0, c[vi][2] as f32 / 255.0])
+                    .map(|c| {
+                        [
+                            c[vi][0] as f32 / 255.0,
+                            c[vi][1] as f32 / 255.0,
+                            c[vi][2] as f32 / 255.0,
+                        ]
+                    })
                     .unwrap_or([0.7, 0.7, 0.7]);
-                ClipVert { p: cam_pts[vi], uv, rgb }
+                ClipVert {
+                    p: cam_pts[vi],
+                    uv,
+                    rgb,
+                }
             };
             let tri = [mk(0), mk(1), mk(2)];
             if tri.iter().all(|v| v.p.z < opts.near) {
@@ -219,7 +248,13 @@ pub fn render(cam: &Camera, items: &[DrawItem], opts: &RenderOptions) -> Frame {
             *d = 0.0;
         }
     }
-    Frame { width: cam.width, height: cam.height, color, depth, id }
+    Frame {
+        width: cam.width,
+        height: cam.height,
+        color,
+        depth,
+        id,
+    }
 }
 
 fn raster_triangle(
@@ -237,10 +272,30 @@ fn raster_triangle(
         return;
     }
     let (w, h) = (cam.width as i64, cam.height as i64);
-    let minx = s.iter().map(|p| p.0).fold(f64::INFINITY, f64::min).floor().max(0.0) as i64;
-    let maxx = (s.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max).ceil() as i64).min(w - 1);
-    let miny = s.iter().map(|p| p.1).fold(f64::INFINITY, f64::min).floor().max(0.0) as i64;
-    let maxy = (s.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max).ceil() as i64).min(h - 1);
+    let minx = s
+        .iter()
+        .map(|p| p.0)
+        .fold(f64::INFINITY, f64::min)
+        .floor()
+        .max(0.0) as i64;
+    let maxx = (s
+        .iter()
+        .map(|p| p.0)
+        .fold(f64::NEG_INFINITY, f64::max)
+        .ceil() as i64)
+        .min(w - 1);
+    let miny = s
+        .iter()
+        .map(|p| p.1)
+        .fold(f64::INFINITY, f64::min)
+        .floor()
+        .max(0.0) as i64;
+    let maxy = (s
+        .iter()
+        .map(|p| p.1)
+        .fold(f64::NEG_INFINITY, f64::max)
+        .ceil() as i64)
+        .min(h - 1);
     if minx > maxx || miny > maxy {
         return;
     }
@@ -269,14 +324,21 @@ fn raster_triangle(
                 let b = [w0 * iz[0] / inv_z, w1 * iz[1] / inv_z, w2 * iz[2] / inv_z];
                 let base = match item.texture {
                     Some(tex) => {
-                        let u = (b[0] * v[0].uv[0] as f64 + b[1] * v[1].uv[0] as f64 + b[2] * v[2].uv[0] as f64) as f32;
-                        let vv = (b[0] * v[0].uv[1] as f64 + b[1] * v[1].uv[1] as f64 + b[2] * v[2].uv[1] as f64) as f32;
+                        let u = (b[0] * v[0].uv[0] as f64
+                            + b[1] * v[1].uv[0] as f64
+                            + b[2] * v[2].uv[0] as f64) as f32;
+                        let vv = (b[0] * v[0].uv[1] as f64
+                            + b[1] * v[1].uv[1] as f64
+                            + b[2] * v[2].uv[1] as f64) as f32;
                         tex.sample(u, vv)
                     }
                     None => {
                         let mut c = [0f32; 3];
                         for (k, ck) in c.iter_mut().enumerate() {
-                            *ck = (b[0] * v[0].rgb[k] as f64 + b[1] * v[1].rgb[k] as f64 + b[2] * v[2].rgb[k] as f64) as f32;
+                            *ck = (b[0] * v[0].rgb[k] as f64
+                                + b[1] * v[1].rgb[k] as f64
+                                + b[2] * v[2].rgb[k] as f64)
+                                as f32;
                         }
                         c
                     }
@@ -302,14 +364,30 @@ mod tests {
     }
 
     fn cam() -> Camera {
-        Camera { fx: 100.0, fy: 100.0, cx: 32.0, cy: 32.0, width: 64, height: 64 }
+        Camera {
+            fx: 100.0,
+            fy: 100.0,
+            cx: 32.0,
+            cy: 32.0,
+            width: 64,
+            height: 64,
+        }
     }
 
     #[test]
     fn square_covers_expected_pixels_and_depth() {
         let m = square(100.0);
         let pose = Pose::new(nalgebra::Matrix3::identity(), Vector3::new(0.0, 0.0, 500.0));
-        let f = render(&cam(), &[DrawItem { mesh: &m, texture: None, cam_from_model: pose, id: 3 }], &RenderOptions::default());
+        let f = render(
+            &cam(),
+            &[DrawItem {
+                mesh: &m,
+                texture: None,
+                cam_from_model: pose,
+                id: 3,
+            }],
+            &RenderOptions::default(),
+        );
         // 100 mm at 500 mm with f = 100 px: 20 px wide, centred.
         let count = f.id.iter().filter(|&&i| i == 3).count();
         assert_eq!(count, 400);
@@ -323,16 +401,39 @@ mod tests {
         let m = square(100.0);
         let far = Pose::new(nalgebra::Matrix3::identity(), Vector3::new(0.0, 0.0, 500.0));
         let near = Pose::new(nalgebra::Matrix3::identity(), Vector3::new(0.0, 0.0, 400.0));
-        let f = render(&cam(), &[
-            DrawItem { mesh: &m, texture: None, cam_from_model: far, id: 1 },
-            DrawItem { mesh: &m, texture: None, cam_from_model: near, id: 2 },
-        ], &RenderOptions::default());
+        let f = render(
+            &cam(),
+            &[
+                DrawItem {
+                    mesh: &m,
+                    texture: None,
+                    cam_from_model: far,
+                    id: 1,
+                },
+                DrawItem {
+                    mesh: &m,
+                    texture: None,
+                    cam_from_model: near,
+                    id: 2,
+                },
+            ],
+            &RenderOptions::default(),
+        );
         assert_eq!(f.id[(32 * 64 + 32) as usize], 2);
         // A plane crossing the camera (tilted 80°) is clipped, not dropped or inverted.
         let big = square(4000.0);
         let tilt = crate::geom::axis_angle(Vector3::new(1.0, 0.0, 0.0), 80f64.to_radians());
         let p = Pose::new(tilt, Vector3::new(0.0, 100.0, 300.0));
-        let f = render(&cam(), &[DrawItem { mesh: &big, texture: None, cam_from_model: p, id: 0 }], &RenderOptions::default());
+        let f = render(
+            &cam(),
+            &[DrawItem {
+                mesh: &big,
+                texture: None,
+                cam_from_model: p,
+                id: 0,
+            }],
+            &RenderOptions::default(),
+        );
         let covered = f.id.iter().filter(|&&i| i == 0).count();
         assert!(covered > 0 && covered < 64 * 64, "{covered}");
         assert!(f.depth.iter().all(|&d| d == 0.0 || d >= 10.0));
@@ -342,13 +443,33 @@ mod tests {
     fn perspective_correct_texture() {
         // Texture: left half black, right half white. On a plane tilted away, the boundary
         // projects where the 3D midline projects, not at the screen-space midpoint.
-        let tex = Texture { width: 2, height: 1, data: vec![0, 0, 0, 255, 255, 255] };
+        let tex = Texture {
+            width: 2,
+            height: 1,
+            data: vec![0, 0, 0, 255, 255, 255],
+        };
         let m = square(200.0);
         let tilt = crate::geom::axis_angle(Vector3::new(0.0, 1.0, 0.0), 60f64.to_radians());
         let p = Pose::new(tilt, Vector3::new(0.0, 0.0, 500.0));
-        let opts = RenderOptions { ambient: 1.0, ..Default::default() };
-        let cam = Camera { fx: 200.0, fy: 200.0, ..cam() };
-        let f = render(&cam, &[DrawItem { mesh: &m, texture: Some(&tex), cam_from_model: p, id: 0 }], &opts);
+        let opts = RenderOptions {
+            ambient: 1.0,
+            ..Default::default()
+        };
+        let cam = Camera {
+            fx: 200.0,
+            fy: 200.0,
+            ..cam()
+        };
+        let f = render(
+            &cam,
+            &[DrawItem {
+                mesh: &m,
+                texture: Some(&tex),
+                cam_from_model: p,
+                id: 0,
+            }],
+            &opts,
+        );
         let col = f.color.unwrap();
         let row = 32usize;
         let xs: Vec<usize> = (0..64).filter(|&x| f.id[row * 64 + x] == 0).collect();
@@ -356,8 +477,15 @@ mod tests {
         // Colour at the midline's projection is mid-grey (bilinear across the two texels).
         let xm = midline_u.floor() as usize;
         let g = col[row * 64 + xm][0];
-        assert!((0.25..0.75).contains(&g), "grey {g} at {xm}, span {:?}", (xs[0], xs[xs.len() - 1]));
+        assert!(
+            (0.25..0.75).contains(&g),
+            "grey {g} at {xm}, span {:?}",
+            (xs[0], xs[xs.len() - 1])
+        );
         let screen_mid = (xs[0] + xs[xs.len() - 1] + 1) as f64 / 2.0;
-        assert!((screen_mid - midline_u).abs() > 1.0, "tilt too small for the test");
+        assert!(
+            (screen_mid - midline_u).abs() > 1.0,
+            "tilt too small for the test"
+        );
     }
 }

@@ -38,10 +38,24 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<u8> {
     let layout = DatasetLayout::new(&args.dataset);
-    let targets = args.targets.clone().unwrap_or_else(|| layout.targets_bop19_path());
-    let noise = Perturbation { rot_deg: args.rot_noise_deg, trans_mm: args.t_noise_mm, seed: args.seed };
+    let targets = args
+        .targets
+        .clone()
+        .unwrap_or_else(|| layout.targets_bop19_path());
+    let noise = Perturbation {
+        rot_deg: args.rot_noise_deg,
+        trans_mm: args.t_noise_mm,
+        seed: args.seed,
+    };
     let rows = results_from_gt(&args.dataset, &args.split, &targets, &noise, args.time)?;
-    let out = args.out.clone().unwrap_or_else(|| PathBuf::from(ResultFileName::format(&args.method, &layout.name(), &args.split, None)));
+    let out = args.out.clone().unwrap_or_else(|| {
+        PathBuf::from(ResultFileName::format(
+            &args.method,
+            &layout.name(),
+            &args.split,
+            None,
+        ))
+    });
     write_results(&out, &rows).with_context(|| format!("writing {}", out.display()))?;
     println!("wrote {} ({} estimates)", out.display(), rows.len());
     Ok(super::exit::OK)

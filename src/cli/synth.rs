@@ -54,9 +54,15 @@ pub struct Args {
 }
 
 pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
-    let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("{s:?}: expected WxH, e.g. 640x480"))?;
-    let w = w.parse().map_err(|_| format!("{s:?}: width is not a number"))?;
-    let h = h.parse().map_err(|_| format!("{s:?}: height is not a number"))?;
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{s:?}: expected WxH, e.g. 640x480"))?;
+    let w = w
+        .parse()
+        .map_err(|_| format!("{s:?}: width is not a number"))?;
+    let h = h
+        .parse()
+        .map_err(|_| format!("{s:?}: height is not a number"))?;
     Ok((w, h))
 }
 
@@ -85,7 +91,8 @@ impl Args {
 pub fn run(args: Args) -> anyhow::Result<u8> {
     let cfg = args.config();
     let pb = super::progress_bar("synth");
-    let summary = generate_dataset(&cfg, &pb).with_context(|| format!("x0 synth --out {}", cfg.out.display()))?;
+    let summary = generate_dataset(&cfg, &pb)
+        .with_context(|| format!("x0 synth --out {}", cfg.out.display()))?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

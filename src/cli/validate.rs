@@ -41,24 +41,57 @@ pub struct Args {
 }
 
 fn print_report(r: &Report, show: usize) {
-    println!("{} ({}): {} rows parsed, {} data lines", r.file.display(), r.mode, r.rows_parsed, r.lines_with_data);
+    println!(
+        "{} ({}): {} rows parsed, {} data lines",
+        r.file.display(),
+        r.mode,
+        r.rows_parsed,
+        r.lines_with_data
+    );
     if let Some(w) = r.worst_rotation() {
-        let finite: Vec<f64> = r.rotations.iter().map(|x| x.so3_distance).filter(|d| d.is_finite()).collect();
+        let finite: Vec<f64> = r
+            .rotations
+            .iter()
+            .map(|x| x.so3_distance)
+            .filter(|d| d.is_finite())
+            .collect();
         let mean = finite.iter().sum::<f64>() / finite.len().max(1) as f64;
-        println!("  SO(3) projection distance: max {:.3e} (line {}), mean {:.3e}", w.so3_distance, w.line, mean);
+        println!(
+            "  SO(3) projection distance: max {:.3e} (line {}), mean {:.3e}",
+            w.so3_distance, w.line, mean
+        );
     }
     if !r.counts.is_empty() {
         println!("  problems by class:");
         for (class, n) in &r.counts {
-            let sev = r.problems.iter().find(|p| p.class == *class).map(|p| p.severity).unwrap_or(Severity::Error);
-            let class = serde_json::to_value(class).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
-            println!("    {:<8} {:<18} {n}", if sev == Severity::Error { "error" } else { "warning" }, class);
+            let sev = r
+                .problems
+                .iter()
+                .find(|p| p.class == *class)
+                .map(|p| p.severity)
+                .unwrap_or(Severity::Error);
+            let class = serde_json::to_value(class)
+                .ok()
+                .and_then(|v| v.as_str().map(String::from))
+                .unwrap_or_default();
+            println!(
+                "    {:<8} {:<18} {n}",
+                if sev == Severity::Error {
+                    "error"
+                } else {
+                    "warning"
+                },
+                class
+            );
         }
         let mut listed: Vec<_> = r.problems.iter().collect();
         listed.sort_by_key(|p| (std::cmp::Reverse(p.severity), p.line));
         println!("  first {} of {}:", show.min(listed.len()), listed.len());
         for p in listed.iter().take(show) {
-            let at = p.line.map(|l| format!("line {l}")).unwrap_or_else(|| "file".into());
+            let at = p
+                .line
+                .map(|l| format!("line {l}"))
+                .unwrap_or_else(|| "file".into());
             println!("    {at}: {}", p.message);
         }
     }
@@ -81,11 +114,19 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         print_report(&report, args.show);
     }
     let Some(out) = &args.project else {
-        return Ok(if report.valid { super::exit::OK } else { super::exit::INVALID });
+        return Ok(if report.valid {
+            super::exit::OK
+        } else {
+            super::exit::INVALID
+        });
     };
     match project_rows(&report, args.max_projection) {
         Err(refused) => {
-            eprintln!("--project refused: {} rows cannot be projected; {} not written", refused.len(), out.display());
+            eprintln!(
+                "--project refused: {} rows cannot be projected; {} not written",
+                refused.len(),
+                out.display()
+            );
             for r in refused.iter().take(args.show) {
                 eprintln!("  {r}");
             }
@@ -93,9 +134,28 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         }
         Ok(rows) => {
             write_results(out, &rows).with_context(|| format!("writing {}", out.display()))?;
-            let again = validate_file(out, &ValidateOptions { dataset: opts.dataset.clone(), ..opts.clone() })?;
-            eprintln!("projected {} rows onto SO(3) into {}: {}", rows.len(), display(out), if again.valid { "valid" } else { "still invalid" });
-            Ok(if again.valid { super::exit::OK } else { super::exit::INVALID })
+            let again = validate_file(
+                out,
+                &ValidateOptions {
+                    dataset: opts.dataset.clone(),
+                    ..opts.clone()
+                },
+            )?;
+            eprintln!(
+                "projected {} rows onto SO(3) into {}: {}",
+                rows.len(),
+                display(out),
+                if again.valid {
+                    "valid"
+                } else {
+                    "still invalid"
+                }
+            );
+            Ok(if again.valid {
+                super::exit::OK
+            } else {
+                super::exit::INVALID
+            })
         }
     }
 }

@@ -63,7 +63,21 @@ fn dataset_name(key: &str, extra_args: &[&str]) -> String {
 
 /// The small default dataset (seed 11).
 pub fn small_dataset() -> PathBuf {
-    cached_dataset("small11", &["--seed", "11", "--objects", "5", "--scenes", "2", "--images", "4", "--onboarding-images", "3"])
+    cached_dataset(
+        "small11",
+        &[
+            "--seed",
+            "11",
+            "--objects",
+            "5",
+            "--scenes",
+            "2",
+            "--images",
+            "4",
+            "--onboarding-images",
+            "3",
+        ],
+    )
 }
 
 pub fn read(p: &Path) -> String {

@@ -143,7 +143,10 @@ fn decode_coco_string(s: &str) -> std::result::Result<Vec<u64>, String> {
                 return Err("compressed RLE string ends inside a count".into());
             };
             if !(48..48 + 64).contains(&b) {
-                return Err(format!("compressed RLE string has an invalid character {:?}", b as char));
+                return Err(format!(
+                    "compressed RLE string has an invalid character {:?}",
+                    b as char
+                ));
             }
             let c = (b - 48) as i64;
             x |= (c & 0x1f) << (5 * k);
@@ -181,7 +184,11 @@ pub fn read_detections(path: &Path) -> Result<Vec<Detection>> {
     let mut times = std::collections::BTreeMap::new();
     for (i, d) in dets.iter().enumerate() {
         if !d.score.is_finite() {
-            return Err(BopError::json(path, format!("[{i}].score"), "expected a finite score"));
+            return Err(BopError::json(
+                path,
+                format!("[{i}].score"),
+                "expected a finite score",
+            ));
         }
         if let Some(seg) = &d.segmentation {
             seg.decode()
@@ -241,11 +248,20 @@ mod tests {
     #[test]
     fn coco_string_known_value() {
         // 2x2 mask, column-major [0,1,1,0]: counts [1,2,1].
-        let rle = Rle { counts: RleCounts::Uncompressed(vec![1, 2, 1]), size: [2, 2] };
+        let rle = Rle {
+            counts: RleCounts::Uncompressed(vec![1, 2, 1]),
+            size: [2, 2],
+        };
         let c = rle.compressed().unwrap();
         assert_eq!(c.counts, RleCounts::Compressed("121".into()));
-        let big = Rle { counts: RleCounts::Uncompressed(vec![100, 3000, 5, 40000]), size: [1, 43105] };
-        assert_eq!(big.compressed().unwrap().counts().unwrap(), vec![100, 3000, 5, 40000]);
+        let big = Rle {
+            counts: RleCounts::Uncompressed(vec![100, 3000, 5, 40000]),
+            size: [1, 43105],
+        };
+        assert_eq!(
+            big.compressed().unwrap().counts().unwrap(),
+            vec![100, 3000, 5, 40000]
+        );
     }
 
     #[test]
@@ -265,9 +281,15 @@ mod tests {
         write_detections(&p, std::slice::from_ref(&d)).unwrap();
         assert_eq!(read_detections(&p).unwrap(), vec![d.clone()]);
         let mut bad = d;
-        bad.segmentation = Some(Rle { counts: RleCounts::Uncompressed(vec![1, 2]), size: [5, 7] });
+        bad.segmentation = Some(Rle {
+            counts: RleCounts::Uncompressed(vec![1, 2]),
+            size: [5, 7],
+        });
         write_detections(&p, &[bad]).unwrap();
         let msg = read_detections(&p).unwrap_err().to_string();
-        assert!(msg.contains("[0].segmentation") && msg.contains("35"), "{msg}");
+        assert!(
+            msg.contains("[0].segmentation") && msg.contains("35"),
+            "{msg}"
+        );
     }
 }

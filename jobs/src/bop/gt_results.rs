@@ -4,7 +4,7 @@
 
 use super::layout::DatasetLayout;
 use super::results::Estimate;
-use super::scene::{SceneAnnotations, targets_are_bop19, read_targets_bop19, read_targets_bop24};
+use super::scene::{SceneAnnotations, read_targets_bop19, read_targets_bop24, targets_are_bop19};
 use super::{BopError, Result};
 use crate::geom::{Pose, axis_angle};
 use crate::rng::Rng;
@@ -25,14 +25,25 @@ pub struct Perturbation {
 /// One estimate per GT instance the targets ask for: for bop19 targets, the `inst_count`
 /// instances of the object with the highest visibility; for bop24 targets, every instance in
 /// the image. Rows are sorted by scene, image, object; every image gets `time` seconds.
-pub fn results_from_gt(root: &Path, split: &str, targets: &Path, noise: &Perturbation, time: f64) -> Result<Vec<Estimate>> {
+pub fn results_from_gt(
+    root: &Path,
+    split: &str,
+    targets: &Path,
+    noise: &Perturbation,
+    time: f64,
+) -> Result<Vec<Estimate>> {
     let layout = DatasetLayout::new(root);
     let mut rng = Rng::new(noise.seed);
     // (scene, im) -> optional per-object counts (None: all instances).
     let mut wanted: BTreeMap<(u32, u32), Option<BTreeMap<u32, u32>>> = BTreeMap::new();
     if targets_are_bop19(targets)? {
         for t in read_targets_bop19(targets)? {
-            wanted.entry((t.scene_id, t.im_id)).or_insert_with(|| Some(BTreeMap::new())).as_mut().expect("bop19").insert(t.obj_id, t.inst_count);
+            wanted
+                .entry((t.scene_id, t.im_id))
+                .or_insert_with(|| Some(BTreeMap::new()))
+                .as_mut()
+                .expect("bop19")
+                .insert(t.obj_id, t.inst_count);
         }
     } else {
         for t in read_targets_bop24(targets)? {
@@ -42,22 +53,37 @@ pub fn results_from_gt(root: &Path, split: &str, targets: &Path, noise: &Perturb
     let mut scenes: BTreeMap<u32, SceneAnnotations> = BTreeMap::new();
     let mut out = Vec::new();
     for ((scene_id, im_id), objs) in wanted {
-        if !scenes.contains_key(&scene_id) {
-            scenes.insert(scene_id, SceneAnnotations::load(&layout.scene_dir(split, scene_id))?);
-        }
-        let scene = &scenes[&scene_id];
+        let scene = match scenes.entry(scene_id) {
+            std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
+            std::collections::btree_map::Entry::Vacant(e) => {
+                e.insert(SceneAnnotations::load(&layout.scene_dir(split, scene_id))?)
+            }
+        };
+        let scene = &*scene;
         let gts = scene.gt.get(&im_id).ok_or_else(|| {
-            BopError::invalid(targets, format!("target scene {scene_id} image {im_id} is not in that scene's scene_gt.json"))
+            BopError::invalid(
+                targets,
+                format!(
+                    "target scene {scene_id} image {im_id} is not in that scene's scene_gt.json"
+                ),
+            )
         })?;
         let visib = |gt_id: usize| -> f64 {
-            scene.gt_info.as_ref().and_then(|i| i.get(&im_id)).and_then(|v| v.get(gt_id)).map_or(1.0, |g| g.visib_fract)
+            scene
+                .gt_info
+                .as_ref()
+                .and_then(|i| i.get(&im_id))
+                .and_then(|v| v.get(gt_id))
+                .map_or(1.0, |g| g.visib_fract)
         };
         let mut chosen: Vec<usize> = Vec::new();
         match &objs {
             None => chosen.extend((0..gts.len()).filter(|&g| !gts[g].is_placeholder())),
             Some(counts) => {
                 for (&obj_id, &n) in counts {
-                    let mut ids: Vec<usize> = (0..gts.len()).filter(|&g| gts[g].obj_id == obj_id && !gts[g].is_placeholder()).collect();
+                    let mut ids: Vec<usize> = (0..gts.len())
+                        .filter(|&g| gts[g].obj_id == obj_id && !gts[g].is_placeholder())
+                        .collect();
                     ids.sort_by(|&a, &b| visib(b).total_cmp(&visib(a)));
                     chosen.extend(ids.into_iter().take(n as usize));
                 }
@@ -69,7 +95,11 @@ pub fn results_from_gt(root: &Path, split: &str, targets: &Path, noise: &Perturb
             if noise.rot_deg > 0.0 || noise.trans_mm > 0.0 {
                 let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal());
                 let angle = (rng.normal() * noise.rot_deg).to_radians();
-                let dr = if axis.norm() > 1e-12 { axis_angle(axis, angle) } else { nalgebra::Matrix3::identity() };
+                let dr = if axis.norm() > 1e-12 {
+                    axis_angle(axis, angle)
+                } else {
+                    nalgebra::Matrix3::identity()
+                };
                 let dt = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * noise.trans_mm;
                 pose = Pose::new(pose.r * dr, pose.t + dt);
             }

@@ -36,7 +36,14 @@ impl Mask {
     }
 }
 
-fn encode(path: &Path, width: u32, height: u32, color: ColorType, depth: BitDepth, data: &[u8]) -> Result<()> {
+fn encode(
+    path: &Path,
+    width: u32,
+    height: u32,
+    color: ColorType,
+    depth: BitDepth,
+    data: &[u8],
+) -> Result<()> {
     let mut buf = Vec::new();
     {
         let mut enc = png::Encoder::new(&mut buf, width, height);
@@ -63,7 +70,11 @@ struct Decoded {
 fn decode(path: &Path, expand: bool) -> Result<Decoded> {
     let bytes = std::fs::read(path).map_err(|e| BopError::io(path, e))?;
     let mut dec = png::Decoder::new(Cursor::new(bytes));
-    dec.set_transformations(if expand { Transformations::EXPAND } else { Transformations::IDENTITY });
+    dec.set_transformations(if expand {
+        Transformations::EXPAND
+    } else {
+        Transformations::IDENTITY
+    });
     let bad = |e: png::DecodingError| BopError::invalid(path, format!("not a readable PNG: {e}"));
     let mut reader = dec.read_info().map_err(bad)?;
     let size = reader
@@ -83,18 +94,32 @@ fn decode(path: &Path, expand: bool) -> Result<Decoded> {
 
 impl RgbImage {
     pub fn new(width: u32, height: u32) -> Self {
-        RgbImage { width, height, data: vec![0; (width * height * 3) as usize] }
+        RgbImage {
+            width,
+            height,
+            data: vec![0; (width * height * 3) as usize],
+        }
     }
 
     pub fn write_png(&self, path: &Path) -> Result<()> {
-        encode(path, self.width, self.height, ColorType::Rgb, BitDepth::Eight, &self.data)
+        encode(
+            path,
+            self.width,
+            self.height,
+            ColorType::Rgb,
+            BitDepth::Eight,
+            &self.data,
+        )
     }
 
     /// Read any 8-bit PNG (gray, gray+alpha, RGB, RGBA, palette) as RGB.
     pub fn read_png(path: &Path) -> Result<Self> {
         let d = decode(path, true)?;
         if d.depth != BitDepth::Eight {
-            return Err(BopError::invalid(path, format!("expected an 8-bit image, got {:?}", d.depth)));
+            return Err(BopError::invalid(
+                path,
+                format!("expected an 8-bit image, got {:?}", d.depth),
+            ));
         }
         let n = (d.width * d.height) as usize;
         let mut data = Vec::with_capacity(n * 3);
@@ -103,7 +128,9 @@ impl RgbImage {
             ColorType::GrayscaleAlpha => 2,
             ColorType::Rgb => 3,
             ColorType::Rgba => 4,
-            ColorType::Indexed => return Err(BopError::invalid(path, "palette PNG could not be expanded")),
+            ColorType::Indexed => {
+                return Err(BopError::invalid(path, "palette PNG could not be expanded"));
+            }
         };
         for px in d.data.chunks_exact(ch) {
             if ch < 3 {
@@ -112,32 +139,63 @@ impl RgbImage {
                 data.extend_from_slice(&px[..3]);
             }
         }
-        Ok(RgbImage { width: d.width, height: d.height, data })
+        Ok(RgbImage {
+            width: d.width,
+            height: d.height,
+            data,
+        })
     }
 }
 
 impl Gray16Image {
     pub fn write_png(&self, path: &Path) -> Result<()> {
         let bytes: Vec<u8> = self.data.iter().flat_map(|v| v.to_be_bytes()).collect();
-        encode(path, self.width, self.height, ColorType::Grayscale, BitDepth::Sixteen, &bytes)
+        encode(
+            path,
+            self.width,
+            self.height,
+            ColorType::Grayscale,
+            BitDepth::Sixteen,
+            &bytes,
+        )
     }
 
     /// Read a 16-bit single-channel PNG (BOP depth).
     pub fn read_png(path: &Path) -> Result<Self> {
         let d = decode(path, false)?;
         if d.color != ColorType::Grayscale || d.depth != BitDepth::Sixteen {
-            return Err(BopError::invalid(path, format!(
-                "expected a 16-bit grayscale depth PNG, got {:?} {:?}", d.color, d.depth)));
+            return Err(BopError::invalid(
+                path,
+                format!(
+                    "expected a 16-bit grayscale depth PNG, got {:?} {:?}",
+                    d.color, d.depth
+                ),
+            ));
         }
-        let data = d.data.chunks_exact(2).map(|b| u16::from_be_bytes([b[0], b[1]])).collect();
-        Ok(Gray16Image { width: d.width, height: d.height, data })
+        let data = d
+            .data
+            .chunks_exact(2)
+            .map(|b| u16::from_be_bytes([b[0], b[1]]))
+            .collect();
+        Ok(Gray16Image {
+            width: d.width,
+            height: d.height,
+            data,
+        })
     }
 }
 
 impl Mask {
     pub fn write_png(&self, path: &Path) -> Result<()> {
         let bytes: Vec<u8> = self.data.iter().map(|&b| if b { 255 } else { 0 }).collect();
-        encode(path, self.width, self.height, ColorType::Grayscale, BitDepth::Eight, &bytes)
+        encode(
+            path,
+            self.width,
+            self.height,
+            ColorType::Grayscale,
+            BitDepth::Eight,
+            &bytes,
+        )
     }
 
     /// Read a mask PNG; any non-zero pixel is set.
@@ -151,8 +209,16 @@ impl Mask {
             ColorType::Indexed => 1,
         };
         let bps = if d.depth == BitDepth::Sixteen { 2 } else { 1 };
-        let data = d.data.chunks_exact(ch * bps).map(|px| px[..bps].iter().any(|&b| b != 0)).collect();
-        Ok(Mask { width: d.width, height: d.height, data })
+        let data = d
+            .data
+            .chunks_exact(ch * bps)
+            .map(|px| px[..bps].iter().any(|&b| b != 0))
+            .collect();
+        Ok(Mask {
+            width: d.width,
+            height: d.height,
+            data,
+        })
     }
 }
 
@@ -163,18 +229,35 @@ mod tests {
     #[test]
     fn png_round_trips() {
         let dir = tempfile::tempdir().unwrap();
-        let rgb = RgbImage { width: 3, height: 2, data: (0..18).map(|i| i * 13).collect() };
+        let rgb = RgbImage {
+            width: 3,
+            height: 2,
+            data: (0..18).map(|i| i * 13).collect(),
+        };
         let p = dir.path().join("a.png");
         rgb.write_png(&p).unwrap();
         assert_eq!(RgbImage::read_png(&p).unwrap(), rgb);
-        let d = Gray16Image { width: 2, height: 2, data: vec![0, 1, 40000, 65535] };
+        let d = Gray16Image {
+            width: 2,
+            height: 2,
+            data: vec![0, 1, 40000, 65535],
+        };
         d.write_png(&p).unwrap();
         assert_eq!(Gray16Image::read_png(&p).unwrap(), d);
         assert!(RgbImage::read_png(&p).is_err());
-        let m = Mask { width: 2, height: 3, data: vec![true, false, false, true, true, true] };
+        let m = Mask {
+            width: 2,
+            height: 3,
+            data: vec![true, false, false, true, true, true],
+        };
         m.write_png(&p).unwrap();
         assert_eq!(Mask::read_png(&p).unwrap(), m);
         std::fs::write(&p, b"not a png").unwrap();
-        assert!(Mask::read_png(&p).unwrap_err().to_string().contains("a.png"));
+        assert!(
+            Mask::read_png(&p)
+                .unwrap_err()
+                .to_string()
+                .contains("a.png")
+        );
     }
 }

@@ -76,9 +76,7 @@ impl DatasetLayout {
         for entry in rd {
             let entry = entry.map_err(|e| BopError::io(&dir, e))?;
             let name = entry.file_name().to_string_lossy().into_owned();
-            if entry.path().is_dir()
-                && name.len() == 6
-                && name.bytes().all(|b| b.is_ascii_digit())
+            if entry.path().is_dir() && name.len() == 6 && name.bytes().all(|b| b.is_ascii_digit())
             {
                 ids.push(name.parse().expect("six digits"));
             }
@@ -140,7 +138,9 @@ impl SceneLayout {
         self.dir.join("depth").join(format!("{im_id:06}.png"))
     }
     pub fn mask(&self, im_id: u32, gt_id: usize) -> PathBuf {
-        self.dir.join("mask").join(format!("{im_id:06}_{gt_id:06}.png"))
+        self.dir
+            .join("mask")
+            .join(format!("{im_id:06}_{gt_id:06}.png"))
     }
     pub fn mask_visib(&self, im_id: u32, gt_id: usize) -> PathBuf {
         self.dir

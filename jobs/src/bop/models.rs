@@ -48,7 +48,8 @@ pub fn read_models_info(path: &Path) -> Result<ModelsInfo> {
         for (i, s) in m.symmetries_discrete.iter().enumerate() {
             let pose = crate::geom::Pose::from_row_major_4x4(s);
             let ortho = (pose.r.transpose() * pose.r - nalgebra::Matrix3::identity()).norm();
-            let last_row_ok = (s[12].abs() + s[13].abs() + s[14].abs() + (s[15] - 1.0).abs()) < 1e-6;
+            let last_row_ok =
+                (s[12].abs() + s[13].abs() + s[14].abs() + (s[15] - 1.0).abs()) < 1e-6;
             if ortho > 1e-4 || (pose.r.determinant() - 1.0).abs() > 1e-4 || !last_row_ok {
                 return Err(BopError::json(
                     path,
@@ -113,7 +114,11 @@ impl Mesh {
             .element("vertex")
             .ok_or_else(|| BopError::invalid(path, "no `vertex` element"))?;
         let get3 = |a: &str, b: &str, c: &str| -> Result<Option<Vec<[f32; 3]>>> {
-            match (column_f32(path, v, a)?, column_f32(path, v, b)?, column_f32(path, v, c)?) {
+            match (
+                column_f32(path, v, a)?,
+                column_f32(path, v, b)?,
+                column_f32(path, v, c)?,
+            ) {
                 (Some(x), Some(y), Some(z)) => Ok(Some(
                     x.iter()
                         .zip(&y)
@@ -127,16 +132,31 @@ impl Mesh {
         let vertices = get3("x", "y", "z")?.ok_or_else(|| {
             BopError::invalid(path, "vertex element lacks one of the properties x, y, z")
         })?;
-        if let Some(i) = vertices.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
-            return Err(BopError::invalid(path, format!("vertex {i} has a non-finite coordinate")));
+        if let Some(i) = vertices
+            .iter()
+            .position(|p| p.iter().any(|c| !c.is_finite()))
+        {
+            return Err(BopError::invalid(
+                path,
+                format!("vertex {i} has a non-finite coordinate"),
+            ));
         }
         let normals = get3("nx", "ny", "nz")?;
         let colors = get3("red", "green", "blue")?.map(|c| {
             c.iter()
-                .map(|p| [p[0].clamp(0.0, 255.0) as u8, p[1].clamp(0.0, 255.0) as u8, p[2].clamp(0.0, 255.0) as u8])
+                .map(|p| {
+                    [
+                        p[0].clamp(0.0, 255.0) as u8,
+                        p[1].clamp(0.0, 255.0) as u8,
+                        p[2].clamp(0.0, 255.0) as u8,
+                    ]
+                })
                 .collect()
         });
-        let uvs = match (column_f32(path, v, "texture_u")?, column_f32(path, v, "texture_v")?) {
+        let uvs = match (
+            column_f32(path, v, "texture_u")?,
+            column_f32(path, v, "texture_v")?,
+        ) {
             (Some(u), Some(w)) => Some(u.iter().zip(&w).map(|(&u, &w)| [u, w]).collect()),
             _ => None,
         };
@@ -150,7 +170,10 @@ impl Mesh {
                     BopError::invalid(path, "face element has no `vertex_indices` list")
                 })?;
             let Column::List { offsets, values } = &idx.data else {
-                return Err(BopError::invalid(path, "face `vertex_indices` must be a list"));
+                return Err(BopError::invalid(
+                    path,
+                    "face `vertex_indices` must be a list",
+                ));
             };
             faces.reserve(f.count);
             for i in 0..f.count {
@@ -158,7 +181,10 @@ impl Mesh {
                 if vals.len() != 3 {
                     return Err(BopError::invalid(
                         path,
-                        format!("face {i} has {} corners; only triangles are supported", vals.len()),
+                        format!(
+                            "face {i} has {} corners; only triangles are supported",
+                            vals.len()
+                        ),
                     ));
                 }
                 let mut tri = [0u32; 3];
@@ -166,7 +192,10 @@ impl Mesh {
                     if x < 0.0 || x as usize >= vertices.len() {
                         return Err(BopError::invalid(
                             path,
-                            format!("face {i} refers to vertex {x}, but there are {} vertices", vertices.len()),
+                            format!(
+                                "face {i} refers to vertex {x}, but there are {} vertices",
+                                vertices.len()
+                            ),
                         ));
                     }
                     tri[k] = x as u32;
@@ -216,21 +245,37 @@ impl Mesh {
         let n = self.vertices.len();
         let mut v = Element::new("vertex", n);
         for (k, name) in ["x", "y", "z"].iter().enumerate() {
-            v.push_scalar(name, ScalarType::F32, Column::F32(self.vertices.iter().map(|p| p[k]).collect()));
+            v.push_scalar(
+                name,
+                ScalarType::F32,
+                Column::F32(self.vertices.iter().map(|p| p[k]).collect()),
+            );
         }
         if let Some(nm) = &self.normals {
             for (k, name) in ["nx", "ny", "nz"].iter().enumerate() {
-                v.push_scalar(name, ScalarType::F32, Column::F32(nm.iter().map(|p| p[k]).collect()));
+                v.push_scalar(
+                    name,
+                    ScalarType::F32,
+                    Column::F32(nm.iter().map(|p| p[k]).collect()),
+                );
             }
         }
         if let Some(c) = &self.colors {
             for (k, name) in ["red", "green", "blue"].iter().enumerate() {
-                v.push_scalar(name, ScalarType::U8, Column::Int(c.iter().map(|p| p[k] as i64).collect()));
+                v.push_scalar(
+                    name,
+                    ScalarType::U8,
+                    Column::Int(c.iter().map(|p| p[k] as i64).collect()),
+                );
             }
         }
         if let Some(uv) = &self.uvs {
             for (k, name) in ["texture_u", "texture_v"].iter().enumerate() {
-                v.push_scalar(name, ScalarType::F32, Column::F32(uv.iter().map(|p| p[k]).collect()));
+                v.push_scalar(
+                    name,
+                    ScalarType::F32,
+                    Column::F32(uv.iter().map(|p| p[k]).collect()),
+                );
             }
         }
         let mut f = Element::new("face", self.faces.len());
@@ -242,7 +287,10 @@ impl Mesh {
         let refs: Vec<&[f64]> = rows.iter().map(|r| &r[..]).collect();
         f.push_list("vertex_indices", ScalarType::U8, ScalarType::I32, &refs);
         if let Some(fu) = &self.face_uvs {
-            let rows: Vec<Vec<f64>> = fu.iter().map(|r| r.iter().map(|&x| x as f64).collect()).collect();
+            let rows: Vec<Vec<f64>> = fu
+                .iter()
+                .map(|r| r.iter().map(|&x| x as f64).collect())
+                .collect();
             let refs: Vec<&[f64]> = rows.iter().map(|r| &r[..]).collect();
             f.push_list("texcoord", ScalarType::U8, ScalarType::F32, &refs);
         }
@@ -342,10 +390,18 @@ mod tests {
     #[test]
     fn quad_faces_and_bad_indices_are_errors() {
         let text = "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n";
-        let err = Mesh::from_ply(Path::new("q.ply"), &Ply::parse(Path::new("q.ply"), text.as_bytes()).unwrap()).unwrap_err();
+        let err = Mesh::from_ply(
+            Path::new("q.ply"),
+            &Ply::parse(Path::new("q.ply"), text.as_bytes()).unwrap(),
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("only triangles"), "{err}");
         let text = text.replace("4 0 1 2 3", "3 0 1 9");
-        let err = Mesh::from_ply(Path::new("q.ply"), &Ply::parse(Path::new("q.ply"), text.as_bytes()).unwrap()).unwrap_err();
+        let err = Mesh::from_ply(
+            Path::new("q.ply"),
+            &Ply::parse(Path::new("q.ply"), text.as_bytes()).unwrap(),
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("vertex 9"), "{err}");
     }
 
@@ -355,8 +411,12 @@ mod tests {
         let p = dir.path().join("models_info.json");
         let mut info = ModelsInfo::new();
         let mut m = tri_mesh().info();
-        m.symmetries_discrete.push(crate::geom::Pose::identity().to_row_major_4x4());
-        m.symmetries_continuous.push(ContinuousSymmetry { axis: [0.0, 0.0, 1.0], offset: [0.0; 3] });
+        m.symmetries_discrete
+            .push(crate::geom::Pose::identity().to_row_major_4x4());
+        m.symmetries_continuous.push(ContinuousSymmetry {
+            axis: [0.0, 0.0, 1.0],
+            offset: [0.0; 3],
+        });
         info.insert(1, m.clone());
         write_models_info(&p, &info).unwrap();
         assert_eq!(read_models_info(&p).unwrap(), info);

@@ -232,9 +232,10 @@ impl Ply {
                     let name = toks
                         .next()
                         .ok_or_else(|| err("element without a name".into()))?;
-                    let count: usize = toks.next().and_then(|c| c.parse().ok()).ok_or_else(|| {
-                        err(format!("element {name}: expected a non-negative count"))
-                    })?;
+                    let count: usize =
+                        toks.next().and_then(|c| c.parse().ok()).ok_or_else(|| {
+                            err(format!("element {name}: expected a non-negative count"))
+                        })?;
                     elements.push(Element::new(name, count));
                 }
                 Some("property") => {
@@ -245,11 +246,12 @@ impl Ply {
                     let ty = if t == "list" {
                         let c = toks.next().unwrap_or("");
                         let it = toks.next().unwrap_or("");
-                        let count = ScalarType::parse(c).ok_or_else(|| {
-                            err(format!("unknown list count type {c:?}"))
-                        })?;
+                        let count = ScalarType::parse(c)
+                            .ok_or_else(|| err(format!("unknown list count type {c:?}")))?;
                         if count.is_float() {
-                            return Err(err(format!("list count type must be an integer, got {c}")));
+                            return Err(err(format!(
+                                "list count type must be an integer, got {c}"
+                            )));
                         }
                         let item = ScalarType::parse(it)
                             .ok_or_else(|| err(format!("unknown list item type {it:?}")))?;
@@ -288,7 +290,8 @@ impl Ply {
                 }
             }
         }
-        let format = format.ok_or_else(|| BopError::invalid(path, "PLY header has no format line"))?;
+        let format =
+            format.ok_or_else(|| BopError::invalid(path, "PLY header has no format line"))?;
         let body = &bytes[header_end..];
         match format {
             Format::Ascii => read_ascii(path, header.lines().count(), body, &mut elements)?,
@@ -319,7 +322,12 @@ impl Ply {
                 let line = match &p.ty {
                     PropertyType::Scalar(s) => format!("property {} {}\n", s.name(), p.name),
                     PropertyType::List { count, item } => {
-                        format!("property list {} {} {}\n", count.name(), item.name(), p.name)
+                        format!(
+                            "property list {} {} {}\n",
+                            count.name(),
+                            item.name(),
+                            p.name
+                        )
                     }
                 };
                 out.extend_from_slice(line.as_bytes());
@@ -478,7 +486,10 @@ fn read_binary(path: &Path, be: bool, body: &[u8], elements: &mut [Element]) -> 
                             _ => {
                                 return Err(BopError::invalid(
                                     path,
-                                    format!("element `{}` row {row}: negative list length", el.name),
+                                    format!(
+                                        "element `{}` row {row}: negative list length",
+                                        el.name
+                                    ),
                                 ));
                             }
                         };
@@ -543,7 +554,14 @@ struct AsciiTokens<'a> {
 }
 
 impl<'a> AsciiTokens<'a> {
-    fn next(&mut self, path: &Path, element: &str, row: usize, prop: &str, what: &str) -> Result<(usize, &'a str)> {
+    fn next(
+        &mut self,
+        path: &Path,
+        element: &str,
+        row: usize,
+        prop: &str,
+        what: &str,
+    ) -> Result<(usize, &'a str)> {
         match self.iter.next() {
             Some((line, tok)) => {
                 self.last_line = line;
@@ -560,7 +578,14 @@ impl<'a> AsciiTokens<'a> {
     }
 }
 
-fn parse_ascii_value(path: &Path, line: usize, tok: &str, ty: ScalarType, element: &str, prop: &str) -> Result<Value> {
+fn parse_ascii_value(
+    path: &Path,
+    line: usize,
+    tok: &str,
+    ty: ScalarType,
+    element: &str,
+    prop: &str,
+) -> Result<Value> {
     let bad = || BopError::Line {
         path: path.to_path_buf(),
         line,
@@ -576,16 +601,22 @@ fn parse_ascii_value(path: &Path, line: usize, tok: &str, ty: ScalarType, elemen
     }
 }
 
-fn read_ascii(path: &Path, header_lines: usize, body: &[u8], elements: &mut [Element]) -> Result<()> {
+fn read_ascii(
+    path: &Path,
+    header_lines: usize,
+    body: &[u8],
+    elements: &mut [Element],
+) -> Result<()> {
     let text = std::str::from_utf8(body)
         .map_err(|_| BopError::invalid(path, "ASCII PLY body is not valid UTF-8"))?;
     // Tokens with their line numbers (1-based, counting the header).
-    let mut toks = AsciiTokens {
-        iter: Box::new(text.lines().enumerate().flat_map(move |(i, l)| {
-            l.split_whitespace().map(move |t| (i + header_lines + 1, t))
-        })),
-        last_line: header_lines,
-    };
+    let mut toks =
+        AsciiTokens {
+            iter: Box::new(text.lines().enumerate().flat_map(move |(i, l)| {
+                l.split_whitespace().map(move |t| (i + header_lines + 1, t))
+            })),
+            last_line: header_lines,
+        };
     for el in elements.iter_mut() {
         let el_name = el.name.clone();
         for row in 0..el.count {
@@ -597,8 +628,10 @@ fn read_ascii(path: &Path, header_lines: usize, body: &[u8], elements: &mut [Ele
                         push_scalar(&mut p.data, v);
                     }
                     PropertyType::List { count, item } => {
-                        let (line, tok) = toks.next(path, &el_name, row, &p.name, "a list length")?;
-                        let n = match parse_ascii_value(path, line, tok, count, &el_name, &p.name)? {
+                        let (line, tok) =
+                            toks.next(path, &el_name, row, &p.name, "a list length")?;
+                        let n = match parse_ascii_value(path, line, tok, count, &el_name, &p.name)?
+                        {
                             Value::I(n) if n >= 0 => n as usize,
                             _ => {
                                 return Err(BopError::Line {
@@ -610,11 +643,14 @@ fn read_ascii(path: &Path, header_lines: usize, body: &[u8], elements: &mut [Ele
                         };
                         let mut vals = Vec::with_capacity(n);
                         for _ in 0..n {
-                            let (line, tok) = toks.next(path, &el_name, row, &p.name, "a list item")?;
-                            vals.push(match parse_ascii_value(path, line, tok, item, &el_name, &p.name)? {
-                                Value::I(i) => i as f64,
-                                Value::F(f) => f,
-                            });
+                            let (line, tok) =
+                                toks.next(path, &el_name, row, &p.name, "a list item")?;
+                            vals.push(
+                                match parse_ascii_value(path, line, tok, item, &el_name, &p.name)? {
+                                    Value::I(i) => i as f64,
+                                    Value::F(f) => f,
+                                },
+                            );
                         }
                         if let Column::List { offsets, values } = &mut p.data {
                             values.extend(vals);
@@ -654,7 +690,11 @@ mod tests {
 
     #[test]
     fn round_trip_all_formats() {
-        for fmt in [Format::Ascii, Format::BinaryLittleEndian, Format::BinaryBigEndian] {
+        for fmt in [
+            Format::Ascii,
+            Format::BinaryLittleEndian,
+            Format::BinaryBigEndian,
+        ] {
             let ply = sample(fmt);
             let bytes = ply.to_bytes();
             let back = Ply::parse(Path::new("t.ply"), &bytes).unwrap();

@@ -16,8 +16,8 @@ pub struct RegistryEntry {
 
 /// Every dataset name the toolkit accepts.
 pub const DATASET_NAMES: [&str; 19] = [
-    "lm", "lmo", "tless", "tudl", "tyol", "ruapc", "icmi", "icbin", "itodd", "itoddmv", "hb", "hbs",
-    "ycbv", "hope", "hopev2", "hot3d", "handal", "ipd", "xyzibd",
+    "lm", "lmo", "tless", "tudl", "tyol", "ruapc", "icmi", "icbin", "itodd", "itoddmv", "hb",
+    "hbs", "ycbv", "hope", "hopev2", "hot3d", "handal", "ipd", "xyzibd",
 ];
 
 fn r(a: u32, b: u32) -> Vec<u32> {
@@ -71,7 +71,10 @@ mod tests {
         let y = lookup("ycbv").unwrap();
         assert_eq!(y.obj_ids.len(), 21);
         assert_eq!(y.test_scene_ids.first(), Some(&48));
-        assert_eq!(lookup("lmo").unwrap().obj_ids, vec![1, 5, 6, 8, 9, 10, 11, 12]);
+        assert_eq!(
+            lookup("lmo").unwrap().obj_ids,
+            vec![1, 5, 6, 8, 9, 10, 11, 12]
+        );
         assert_eq!(lookup("hopev2").unwrap().im_size, (1920, 1080));
         assert!(lookup("synth").is_none());
         assert!(is_registry_name("hot3d") && !is_registry_name("synth"));

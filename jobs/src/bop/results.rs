@@ -288,7 +288,8 @@ mod tests {
     #[test]
     fn toolkit_tolerances() {
         // CRLF, spaces around fields, a trailing newline, no header.
-        let text = " 1 , 2,3,0.5,1 0 0 0 1 0 0 0 1,0 0 100,-1\r\n1,2,4,nan,1 0 0 0 1 0 0 0 1,0 0 1,-1\r\n";
+        let text =
+            " 1 , 2,3,0.5,1 0 0 0 1 0 0 0 1,0 0 100,-1\r\n1,2,4,nan,1 0 0 0 1 0 0 0 1,0 0 1,-1\r\n";
         let p = parse_results(text);
         assert!(!p.has_header);
         assert!(p.errors.is_empty(), "{:?}", p.errors);
@@ -313,12 +314,18 @@ mod tests {
     #[test]
     fn file_names() {
         let n = ResultFileName::parse("cnos-fastsammegapose_lmo-test_16ab01bd.csv").unwrap();
-        assert_eq!((n.method.as_str(), n.dataset.as_str(), n.split.as_str()), ("cnos-fastsammegapose", "lmo", "test"));
+        assert_eq!(
+            (n.method.as_str(), n.dataset.as_str(), n.split.as_str()),
+            ("cnos-fastsammegapose", "lmo", "test")
+        );
         assert_eq!(n.id.as_deref(), Some("16ab01bd"));
         let n = ResultFileName::parse("m_tless-test-primesense.csv").unwrap();
         assert_eq!(n.split_type.as_deref(), Some("primesense"));
         assert!(ResultFileName::parse("results.csv").is_err());
         assert!(ResultFileName::parse("m_lmo.csv").is_err());
-        assert_eq!(ResultFileName::format("my_method", "ycbv", "test", None), "my-method_ycbv-test.csv");
+        assert_eq!(
+            ResultFileName::format("my_method", "ycbv", "test", None),
+            "my-method_ycbv-test.csv"
+        );
     }
 }

@@ -59,7 +59,10 @@ impl GtEntry {
 
     /// HOT3D writes every R and t value as -1 for an object not visible in a stream.
     pub fn is_placeholder(&self) -> bool {
-        self.cam_r_m2c.iter().chain(&self.cam_t_m2c).all(|&v| v == -1.0)
+        self.cam_r_m2c
+            .iter()
+            .chain(&self.cam_t_m2c)
+            .all(|&v| v == -1.0)
     }
 }
 
@@ -85,7 +88,11 @@ pub type SceneGtInfo = BTreeMap<u32, Vec<GtInfo>>;
 /// Intrinsics of one image, row-major.
 pub fn camera_k(path: &Path, cams: &SceneCamera, im_id: u32) -> Result<[f64; 9]> {
     let cam = cams.get(&im_id).ok_or_else(|| {
-        BopError::json(path, im_id.to_string(), format!("image {im_id} has no camera entry"))
+        BopError::json(
+            path,
+            im_id.to_string(),
+            format!("image {im_id} has no camera entry"),
+        )
     })?;
     cam.cam_k.ok_or_else(|| {
         BopError::json(
@@ -136,7 +143,11 @@ pub fn read_scene_gt(path: &Path) -> Result<SceneGt> {
     let gt: SceneGt = read_json(path)?;
     for (im_id, insts) in &gt {
         for (gt_id, g) in insts.iter().enumerate() {
-            if g.cam_r_m2c.iter().chain(&g.cam_t_m2c).any(|v| !v.is_finite()) {
+            if g.cam_r_m2c
+                .iter()
+                .chain(&g.cam_t_m2c)
+                .any(|v| !v.is_finite())
+            {
                 return Err(BopError::json(
                     path,
                     format!("{im_id}[{gt_id}]"),
@@ -289,7 +300,10 @@ impl StaticOnboarding {
         let dir = layout.onboarding_static_dir(obj_id, side);
         let scene = SceneAnnotations::load(&dir)?;
         for (im_id, insts) in &scene.gt {
-            if !insts.iter().any(|g| g.obj_id == obj_id && !g.is_placeholder()) {
+            if !insts
+                .iter()
+                .any(|g| g.obj_id == obj_id && !g.is_placeholder())
+            {
                 return Err(BopError::json(
                     &SceneLayout::new(&dir).scene_gt(),
                     im_id.to_string(),
@@ -297,7 +311,11 @@ impl StaticOnboarding {
                 ));
             }
         }
-        Ok(StaticOnboarding { obj_id, side, scene })
+        Ok(StaticOnboarding {
+            obj_id,
+            side,
+            scene,
+        })
     }
 }
 
@@ -330,7 +348,9 @@ impl DynamicOnboarding {
             .ok_or_else(|| {
                 BopError::invalid(
                     &l.scene_gt(),
-                    format!("no frame has a pose of object {obj_id}; expected the first frame's GT pose"),
+                    format!(
+                        "no frame has a pose of object {obj_id}; expected the first frame's GT pose"
+                    ),
                 )
             })?;
         if frames.first() != Some(&first_frame) {
@@ -380,16 +400,28 @@ mod tests {
         write_scene_camera(&p, &cams).unwrap();
         assert_eq!(read_scene_camera(&p).unwrap(), cams);
         assert_eq!(camera_k(&p, &cams, 0).unwrap()[0], 500.0);
-        assert!(camera_k(&p, &cams, 5).unwrap_err().to_string().contains("image 5"));
+        assert!(
+            camera_k(&p, &cams, 5)
+                .unwrap_err()
+                .to_string()
+                .contains("image 5")
+        );
     }
 
     #[test]
     fn short_rotation_is_reported_with_its_path() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("scene_gt.json");
-        std::fs::write(&p, r#"{"3": [{"obj_id": 1, "cam_R_m2c": [1,0,0,0,1,0,0,0], "cam_t_m2c": [0,0,1]}]}"#).unwrap();
+        std::fs::write(
+            &p,
+            r#"{"3": [{"obj_id": 1, "cam_R_m2c": [1,0,0,0,1,0,0,0], "cam_t_m2c": [0,0,1]}]}"#,
+        )
+        .unwrap();
         let msg = read_scene_gt(&p).unwrap_err().to_string();
-        assert!(msg.contains("scene_gt.json") && msg.contains("3[0].cam_R_m2c"), "{msg}");
+        assert!(
+            msg.contains("scene_gt.json") && msg.contains("3[0].cam_R_m2c"),
+            "{msg}"
+        );
         assert!(msg.contains("expected an array of length 9"), "{msg}");
     }
 
@@ -397,11 +429,19 @@ mod tests {
     fn targets_round_trip() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("t.json");
-        let t = vec![TargetBop19 { im_id: 3, inst_count: 2, obj_id: 1, scene_id: 48 }];
+        let t = vec![TargetBop19 {
+            im_id: 3,
+            inst_count: 2,
+            obj_id: 1,
+            scene_id: 48,
+        }];
         write_json(&p, &t).unwrap();
         assert_eq!(read_targets_bop19(&p).unwrap(), t);
         assert!(read_target_images(&p).unwrap().contains(&(48, 3)));
-        let t24 = vec![TargetBop24 { im_id: 3, scene_id: 48 }];
+        let t24 = vec![TargetBop24 {
+            im_id: 3,
+            scene_id: 48,
+        }];
         write_json(&p, &t24).unwrap();
         assert_eq!(read_targets_bop24(&p).unwrap(), t24);
         assert!(read_target_images(&p).unwrap().contains(&(48, 3)));

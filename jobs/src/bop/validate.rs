@@ -121,7 +121,9 @@ pub struct Report {
 
 impl Report {
     pub fn errors(&self) -> impl Iterator<Item = &Problem> {
-        self.problems.iter().filter(|p| p.severity == Severity::Error)
+        self.problems
+            .iter()
+            .filter(|p| p.severity == Severity::Error)
     }
 
     pub fn has(&self, class: ProblemClass) -> bool {
@@ -142,7 +144,13 @@ struct Collector {
 }
 
 impl Collector {
-    fn push(&mut self, class: ProblemClass, severity: Severity, line: Option<usize>, message: String) {
+    fn push(
+        &mut self,
+        class: ProblemClass,
+        severity: Severity,
+        line: Option<usize>,
+        message: String,
+    ) {
         self.problems.push(Problem {
             class,
             severity,
@@ -186,27 +194,38 @@ fn load_known_ids(root: &Path, split: &str) -> Result<KnownIds> {
 /// results themselves are in the report.
 pub fn validate_file(path: &Path, opts: &ValidateOptions) -> Result<Report> {
     let bytes = std::fs::read(path).map_err(|e| BopError::io(path, e))?;
-    let text = String::from_utf8(bytes).map_err(|_| {
-        BopError::invalid(path, "not UTF-8 text; expected a CSV file")
-    })?;
+    let text = String::from_utf8(bytes)
+        .map_err(|_| BopError::invalid(path, "not UTF-8 text; expected a CSV file"))?;
     validate_text(path, &text, opts)
 }
 
 pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<Report> {
     let strict = !opts.toolkit_compatible;
     let parsed = parse_results(text);
-    let mut c = Collector { problems: Vec::new() };
+    let mut c = Collector {
+        problems: Vec::new(),
+    };
 
     // File name.
-    let file_name = path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let file_name = path
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let name = ResultFileName::parse(&file_name);
     if strict {
         match &name {
             Err(m) => c.push(ProblemClass::FileName, Severity::Error, None, m.clone()),
             Ok(n) => {
                 if n.extension != "csv" {
-                    c.push(ProblemClass::FileName, Severity::Error, None,
-                        format!("{file_name:?}: expected the extension .csv, got .{}", n.extension));
+                    c.push(
+                        ProblemClass::FileName,
+                        Severity::Error,
+                        None,
+                        format!(
+                            "{file_name:?}: expected the extension .csv, got .{}",
+                            n.extension
+                        ),
+                    );
                 }
                 if !registry::is_registry_name(&n.dataset) {
                     c.push(ProblemClass::DatasetName, Severity::Warning, None, format!(
@@ -223,8 +242,15 @@ pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<
             }
         }
         if !parsed.has_header {
-            c.push(ProblemClass::Header, Severity::Warning, Some(1), format!(
-                "the first line is not the header `{}`; the toolkit then reads it as data", super::results::HEADER));
+            c.push(
+                ProblemClass::Header,
+                Severity::Warning,
+                Some(1),
+                format!(
+                    "the first line is not the header `{}`; the toolkit then reads it as data",
+                    super::results::HEADER
+                ),
+            );
         }
     }
 
@@ -236,7 +262,12 @@ pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<
         c.error(class, e.line, e.message.clone());
     }
     if parsed.rows.is_empty() {
-        c.push(ProblemClass::Empty, Severity::Error, None, "the file has no estimates".into());
+        c.push(
+            ProblemClass::Empty,
+            Severity::Error,
+            None,
+            "the file has no estimates".into(),
+        );
     }
 
     // Rotations: measured for every row; judged in strict mode.
@@ -245,16 +276,33 @@ pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<
         let values_finite = e.r.iter().chain(&e.t).all(|v| v.is_finite());
         if strict {
             let mut bad = Vec::new();
-            if !e.score.is_finite() { bad.push("score"); }
-            if e.r.iter().any(|v| !v.is_finite()) { bad.push("R"); }
-            if e.t.iter().any(|v| !v.is_finite()) { bad.push("t"); }
-            if !e.time.is_finite() { bad.push("time"); }
+            if !e.score.is_finite() {
+                bad.push("score");
+            }
+            if e.r.iter().any(|v| !v.is_finite()) {
+                bad.push("R");
+            }
+            if e.t.iter().any(|v| !v.is_finite()) {
+                bad.push("t");
+            }
+            if !e.time.is_finite() {
+                bad.push("time");
+            }
             if !bad.is_empty() {
-                c.error(ProblemClass::NonFinite, *line, format!("non-finite value in {}", bad.join(", ")));
+                c.error(
+                    ProblemClass::NonFinite,
+                    *line,
+                    format!("non-finite value in {}", bad.join(", ")),
+                );
             }
         }
         if !e.r.iter().all(|v| v.is_finite()) {
-            rotations.push(RowRotation { line: *line, so3_distance: f64::NAN, orthonormality_error: f64::NAN, det: f64::NAN });
+            rotations.push(RowRotation {
+                line: *line,
+                so3_distance: f64::NAN,
+                orthonormality_error: f64::NAN,
+                det: f64::NAN,
+            });
             continue;
         }
         let _ = values_finite;
@@ -262,14 +310,23 @@ pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<
         let (_, dist) = nearest_rotation(&m);
         let ortho = (m.transpose() * m - Matrix3::identity()).norm();
         let det = m.determinant();
-        rotations.push(RowRotation { line: *line, so3_distance: dist, orthonormality_error: ortho, det });
+        rotations.push(RowRotation {
+            line: *line,
+            so3_distance: dist,
+            orthonormality_error: ortho,
+            det,
+        });
         if strict {
             let tol = opts.rotation_tolerance;
             if det < 0.0 {
                 c.error(ProblemClass::Determinant, *line, format!(
                     "det R = {det:.6}: R is a reflection, not a rotation (SO(3) distance {dist:.3e})"));
             } else if (det - 1.0).abs() > tol && ortho <= tol {
-                c.error(ProblemClass::Determinant, *line, format!("det R = {det:.6}, expected +1 (tolerance {tol:e})"));
+                c.error(
+                    ProblemClass::Determinant,
+                    *line,
+                    format!("det R = {det:.6}, expected +1 (tolerance {tol:e})"),
+                );
             } else if ortho > tol || (det - 1.0).abs() > tol {
                 c.error(ProblemClass::NotOrthonormal, *line, format!(
                     "‖RᵀR − I‖ = {ortho:.3e} > {tol:e}, det R = {det:.6}; nearest rotation is {dist:.3e} away (x0 validate --project fixes rows up to --max-projection)"));
@@ -297,9 +354,14 @@ pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<
         }
         let (l0, t0) = *first_time.entry(key).or_insert((*line, e.time));
         if (t0 - e.time).abs() > opts.time_tolerance {
-            c.error(ProblemClass::TimeInconsistent, *line, format!(
-                "scene {} image {}: time {} differs from {t0} on line {l0} by more than {} s",
-                e.scene_id, e.im_id, e.time, opts.time_tolerance));
+            c.error(
+                ProblemClass::TimeInconsistent,
+                *line,
+                format!(
+                    "scene {} image {}: time {} differs from {t0} on line {l0} by more than {} s",
+                    e.scene_id, e.im_id, e.time, opts.time_tolerance
+                ),
+            );
         }
     }
 
@@ -320,22 +382,46 @@ pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<
 
         // Known ids.
         if let Some(root) = &opts.dataset {
-            let split = opts.split.clone()
-                .or_else(|| name.as_ref().ok().map(|n| match &n.split_type {
-                    Some(t) => format!("{}_{t}", n.split),
-                    None => n.split.clone(),
-                }))
+            let split = opts
+                .split
+                .clone()
+                .or_else(|| {
+                    name.as_ref().ok().map(|n| match &n.split_type {
+                        Some(t) => format!("{}_{t}", n.split),
+                        None => n.split.clone(),
+                    })
+                })
                 .unwrap_or_else(|| "test".to_string());
             let known = load_known_ids(root, &split)?;
             for (line, e) in &parsed.rows {
                 if !known.objects.contains(&e.obj_id) {
-                    c.error(ProblemClass::UnknownObject, *line, format!("object {} is not in the dataset's models_info.json", e.obj_id));
+                    c.error(
+                        ProblemClass::UnknownObject,
+                        *line,
+                        format!(
+                            "object {} is not in the dataset's models_info.json",
+                            e.obj_id
+                        ),
+                    );
                 }
                 match known.scenes.get(&e.scene_id) {
-                    None => c.error(ProblemClass::UnknownScene, *line, format!(
-                        "scene {} is not in {}", e.scene_id, known.split_dir.display())),
-                    Some(ims) if !ims.contains(&e.im_id) => c.error(ProblemClass::UnknownImage, *line, format!(
-                        "scene {} has no image {} (not in its scene_camera.json)", e.scene_id, e.im_id)),
+                    None => c.error(
+                        ProblemClass::UnknownScene,
+                        *line,
+                        format!(
+                            "scene {} is not in {}",
+                            e.scene_id,
+                            known.split_dir.display()
+                        ),
+                    ),
+                    Some(ims) if !ims.contains(&e.im_id) => c.error(
+                        ProblemClass::UnknownImage,
+                        *line,
+                        format!(
+                            "scene {} has no image {} (not in its scene_camera.json)",
+                            e.scene_id, e.im_id
+                        ),
+                    ),
                     Some(_) => {}
                 }
             }
@@ -350,17 +436,38 @@ pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<
                 if targets.contains(&key) {
                     covered.insert(key);
                 } else {
-                    c.push(ProblemClass::NotATarget, Severity::Warning, Some(*line), format!(
-                        "scene {} image {} is not listed in {}; the toolkit ignores this row",
-                        e.scene_id, e.im_id, tp.display()));
+                    c.push(
+                        ProblemClass::NotATarget,
+                        Severity::Warning,
+                        Some(*line),
+                        format!(
+                            "scene {} image {} is not listed in {}; the toolkit ignores this row",
+                            e.scene_id,
+                            e.im_id,
+                            tp.display()
+                        ),
+                    );
                 }
             }
             let missing: Vec<_> = targets.difference(&covered).collect();
             if !missing.is_empty() {
-                let shown: Vec<String> = missing.iter().take(5).map(|(s, i)| format!("{s}/{i}")).collect();
-                c.push(ProblemClass::MissingTargets, Severity::Warning, None, format!(
-                    "{} of {} target images have no estimate (scene/image: {}{})",
-                    missing.len(), targets.len(), shown.join(", "), if missing.len() > 5 { ", ..." } else { "" }));
+                let shown: Vec<String> = missing
+                    .iter()
+                    .take(5)
+                    .map(|(s, i)| format!("{s}/{i}"))
+                    .collect();
+                c.push(
+                    ProblemClass::MissingTargets,
+                    Severity::Warning,
+                    None,
+                    format!(
+                        "{} of {} target images have no estimate (scene/image: {}{})",
+                        missing.len(),
+                        targets.len(),
+                        shown.join(", "),
+                        if missing.len() > 5 { ", ..." } else { "" }
+                    ),
+                );
             }
         }
     }
@@ -372,7 +479,11 @@ pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<
     let valid = !c.problems.iter().any(|p| p.severity == Severity::Error);
     Ok(Report {
         file: path.to_path_buf(),
-        mode: if strict { "strict" } else { "toolkit-compatible" },
+        mode: if strict {
+            "strict"
+        } else {
+            "toolkit-compatible"
+        },
         lines_with_data: parsed.rows.len() + parsed.errors.len(),
         rows_parsed: parsed.rows.len(),
         valid,
@@ -386,14 +497,17 @@ pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<
 /// Rows with every R replaced by its nearest rotation. Refuses (returns the offending lines)
 /// when any row is unreadable or farther than `max_distance` from SO(3): nothing is fixed
 /// silently.
-pub fn project_rows(report: &Report, max_distance: f64) -> std::result::Result<Vec<Estimate>, Vec<String>> {
+pub fn project_rows(
+    report: &Report,
+    max_distance: f64,
+) -> std::result::Result<Vec<Estimate>, Vec<String>> {
     let mut refused = Vec::new();
     for e in &report.parsed.errors {
         refused.push(format!("line {}: unreadable ({})", e.line, e.message));
     }
     let mut out = Vec::with_capacity(report.parsed.rows.len());
     for ((line, e), rot) in report.parsed.rows.iter().zip(&report.rotations) {
-        if !(rot.so3_distance <= max_distance) {
+        if rot.so3_distance.is_nan() || rot.so3_distance > max_distance {
             refused.push(format!(
                 "line {line}: R is {:.3e} from the nearest rotation (limit {max_distance:e})",
                 rot.so3_distance
@@ -405,5 +519,9 @@ pub fn project_rows(report: &Report, max_distance: f64) -> std::result::Result<V
         e2.r = crate::geom::Pose::new(r, nalgebra::Vector3::zeros()).r_row_major();
         out.push(e2);
     }
-    if refused.is_empty() { Ok(out) } else { Err(refused) }
+    if refused.is_empty() {
+        Ok(out)
+    } else {
+        Err(refused)
+    }
 }

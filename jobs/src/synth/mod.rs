@@ -126,26 +126,43 @@ fn resolve(cfg: &SynthConfig) -> Result<Plan, SynthError> {
             let mut obj_ids = reg.obj_ids.clone();
             if let Some(n) = cfg.objects {
                 if n == 0 || n > obj_ids.len() {
-                    return Err(SynthError::Config(format!("--objects {n}: {like} has {} objects", obj_ids.len())));
+                    return Err(SynthError::Config(format!(
+                        "--objects {n}: {like} has {} objects",
+                        obj_ids.len()
+                    )));
                 }
                 if n < obj_ids.len() {
-                    tracing::warn!("--objects {n} with --like {like}: the official toolkit needs all {} objects of {like}", obj_ids.len());
+                    tracing::warn!(
+                        "--objects {n} with --like {like}: the official toolkit needs all {} objects of {like}",
+                        obj_ids.len()
+                    );
                 }
                 obj_ids.truncate(n);
             }
             if cfg.scenes == 0 || cfg.scenes > reg.test_scene_ids.len() {
                 return Err(SynthError::Config(format!(
-                    "--scenes {}: {like} has {} test scenes ({:?})", cfg.scenes, reg.test_scene_ids.len(), reg.test_scene_ids)));
+                    "--scenes {}: {like} has {} test scenes ({:?})",
+                    cfg.scenes,
+                    reg.test_scene_ids.len(),
+                    reg.test_scene_ids
+                )));
             }
             let scene_ids = reg.test_scene_ids[..cfg.scenes].to_vec();
             let size = cfg.size.unwrap_or(reg.im_size);
             if size != reg.im_size {
-                tracing::warn!("--size differs from {like}'s registry size {:?}; the toolkit normalises MSPD by the registry width", reg.im_size);
+                tracing::warn!(
+                    "--size differs from {like}'s registry size {:?}; the toolkit normalises MSPD by the registry width",
+                    reg.im_size
+                );
             }
             (like.clone(), obj_ids, scene_ids, size)
         }
         None => {
-            let name = cfg.out.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "synth".into());
+            let name = cfg
+                .out
+                .file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "synth".into());
             let n = cfg.objects.unwrap_or(3);
             if n == 0 {
                 return Err(SynthError::Config("--objects must be at least 1".into()));
@@ -153,30 +170,55 @@ fn resolve(cfg: &SynthConfig) -> Result<Plan, SynthError> {
             if cfg.scenes == 0 {
                 return Err(SynthError::Config("--scenes must be at least 1".into()));
             }
-            ((name), (1..=n as u32).collect(), (1..=cfg.scenes as u32).collect(), cfg.size.unwrap_or((320, 240)))
+            (
+                (name),
+                (1..=n as u32).collect(),
+                (1..=cfg.scenes as u32).collect(),
+                cfg.size.unwrap_or((320, 240)),
+            )
         }
     };
     if name.contains(['_', '-', '.']) {
         return Err(SynthError::Config(format!(
-            "dataset name {name:?} (the --out folder name) must not contain `_`, `-` or `.`: BOP result file names could not name it")));
+            "dataset name {name:?} (the --out folder name) must not contain `_`, `-` or `.`: BOP result file names could not name it"
+        )));
     }
     if cfg.images == 0 {
         return Err(SynthError::Config("--images must be at least 1".into()));
     }
     if size.0 < 32 || size.1 < 32 {
-        return Err(SynthError::Config(format!("--size {}x{}: at least 32x32", size.0, size.1)));
+        return Err(SynthError::Config(format!(
+            "--size {}x{}: at least 32x32",
+            size.0, size.1
+        )));
     }
     let onb_size = cfg.onboarding_size.unwrap_or(if size.0 <= 640 {
         size
     } else {
-        (640, ((size.1 as f64 * 640.0 / size.0 as f64).round() as u32).max(32))
+        (
+            640,
+            ((size.1 as f64 * 640.0 / size.0 as f64).round() as u32).max(32),
+        )
     });
-    Ok(Plan { name, obj_ids, scene_ids, size, onb_size })
+    Ok(Plan {
+        name,
+        obj_ids,
+        scene_ids,
+        size,
+        onb_size,
+    })
 }
 
 fn intrinsics(size: (u32, u32)) -> Camera {
     let f = 0.9 * size.0 as f64;
-    Camera { fx: f, fy: f, cx: size.0 as f64 / 2.0 + 0.37, cy: size.1 as f64 / 2.0 - 0.21, width: size.0, height: size.1 }
+    Camera {
+        fx: f,
+        fy: f,
+        cx: size.0 as f64 / 2.0 + 0.37,
+        cy: size.1 as f64 / 2.0 - 0.21,
+        width: size.0,
+        height: size.1,
+    }
 }
 
 /// The table plane (world z = 0) with a tiled procedural texture.
@@ -190,12 +232,19 @@ fn table(rng: &mut Rng) -> (crate::bop::models::Mesh, Texture) {
     };
     let n = 256u32;
     let seed = rng.next_u64();
-    let base = [rng.range(0.35, 0.6), rng.range(0.3, 0.5), rng.range(0.25, 0.45)];
+    let base = [
+        rng.range(0.35, 0.6),
+        rng.range(0.3, 0.5),
+        rng.range(0.25, 0.45),
+    ];
     let mut data = Vec::with_capacity((n * n * 3) as usize);
     for y in 0..n {
         for x in 0..n {
             // Tileable: noise on a torus.
-            let (a, b) = (x as f64 / n as f64 * std::f64::consts::TAU, y as f64 / n as f64 * std::f64::consts::TAU);
+            let (a, b) = (
+                x as f64 / n as f64 * std::f64::consts::TAU,
+                y as f64 / n as f64 * std::f64::consts::TAU,
+            );
             let p = V3::new(a.cos() * 3.0, a.sin() * 3.0, b.cos() * 3.0 + b.sin() * 7.0);
             let q = V3::new(b.cos() * 9.0, b.sin() * 9.0, a.cos() * 5.0);
             let v = 0.6 * noise01(seed, &p) + 0.4 * noise01(seed ^ 7, &q);
@@ -204,7 +253,14 @@ fn table(rng: &mut Rng) -> (crate::bop::models::Mesh, Texture) {
             }
         }
     }
-    (mesh, Texture { width: n, height: n, data })
+    (
+        mesh,
+        Texture {
+            width: n,
+            height: n,
+            data,
+        },
+    )
 }
 
 fn noise01(seed: u64, p: &V3) -> f64 {
@@ -213,7 +269,7 @@ fn noise01(seed: u64, p: &V3) -> f64 {
     let mut acc = 0.0;
     for _ in 0..6 {
         let d = V3::new(r.normal(), r.normal(), r.normal());
-        acc += (p.dot(&d) + r.f64() * 6.28).sin();
+        acc += (p.dot(&d) + r.f64() * std::f64::consts::TAU).sin();
     }
     (acc / 6.0 * 0.5 + 0.5).clamp(0.0, 1.0)
 }
@@ -250,12 +306,20 @@ struct ViewResult {
 }
 
 fn lowest_z(obj: &SynthObject, r: &Matrix3<f64>) -> f64 {
-    obj.eval.vertices.iter().map(|v| (r * V3::new(v[0] as f64, v[1] as f64, v[2] as f64)).z).fold(f64::INFINITY, f64::min)
+    obj.eval
+        .vertices
+        .iter()
+        .map(|v| (r * V3::new(v[0] as f64, v[1] as f64, v[2] as f64)).z)
+        .fold(f64::INFINITY, f64::min)
 }
 
 fn place_scene(objs: &[SynthObject], rng: &mut Rng) -> Vec<Instance> {
     let n = objs.len();
-    let k = if n <= 2 { n } else { rng.int(2.min(n as i64), n as i64) as usize };
+    let k = if n <= 2 {
+        n
+    } else {
+        rng.int(2.min(n as i64), n as i64) as usize
+    };
     let mut pick: Vec<usize> = (0..n).collect();
     rng.shuffle(&mut pick);
     pick.truncate(k);
@@ -263,7 +327,10 @@ fn place_scene(objs: &[SynthObject], rng: &mut Rng) -> Vec<Instance> {
         let dup = pick[rng.int(0, pick.len() as i64 - 1) as usize];
         pick.push(dup);
     }
-    let radii: Vec<f64> = pick.iter().map(|&o| objs[o].eval_info.diameter / 2.0).collect();
+    let radii: Vec<f64> = pick
+        .iter()
+        .map(|&o| objs[o].eval_info.diameter / 2.0)
+        .collect();
     let mean_r = radii.iter().sum::<f64>() / radii.len() as f64;
     let mut spread = mean_r * (pick.len() as f64).sqrt() * 1.1 + 10.0;
     let mut centres: Vec<(f64, f64)> = Vec::new();
@@ -274,7 +341,10 @@ fn place_scene(objs: &[SynthObject], rng: &mut Rng) -> Vec<Instance> {
             for _ in 0..200 {
                 let (a, rr) = (rng.f64() * std::f64::consts::TAU, spread * rng.f64().sqrt());
                 let c = (rr * a.cos(), rr * a.sin());
-                if centres.iter().enumerate().all(|(j, d)| ((c.0 - d.0).powi(2) + (c.1 - d.1).powi(2)).sqrt() >= 0.95 * (radii[i] + radii[j])) {
+                if centres.iter().enumerate().all(|(j, d)| {
+                    ((c.0 - d.0).powi(2) + (c.1 - d.1).powi(2)).sqrt()
+                        >= 0.95 * (radii[i] + radii[j])
+                }) {
                     centres.push(c);
                     ok = true;
                     break;
@@ -292,7 +362,10 @@ fn place_scene(objs: &[SynthObject], rng: &mut Rng) -> Vec<Instance> {
         .map(|(&o, c)| {
             let r = random_rotation(rng);
             let z = -lowest_z(&objs[o], &r);
-            Instance { obj: o, world_from_model: Pose::new(r, V3::new(c.0, c.1, z)) }
+            Instance {
+                obj: o,
+                world_from_model: Pose::new(r, V3::new(c.0, c.1, z)),
+            }
         })
         .collect()
 }
@@ -311,18 +384,28 @@ fn scene_extent(objs: &[SynthObject], inst: &[Instance]) -> (V3, f64) {
 }
 
 fn camera_on_sphere(target: V3, dist: f64, azimuth: f64, elevation: f64) -> Pose {
-    let eye = target + V3::new(elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin()) * dist;
+    let eye = target
+        + V3::new(
+            elevation.cos() * azimuth.cos(),
+            elevation.cos() * azimuth.sin(),
+            elevation.sin(),
+        ) * dist;
     look_at(eye, target, V3::z())
 }
 
 /// Generate the dataset described by `cfg` into `cfg.out`.
-pub fn generate_dataset(cfg: &SynthConfig, progress: &ProgressBar) -> Result<SynthSummary, SynthError> {
+pub fn generate_dataset(
+    cfg: &SynthConfig,
+    progress: &ProgressBar,
+) -> Result<SynthSummary, SynthError> {
     let start = Instant::now();
     let plan = resolve(cfg)?;
     let layout = DatasetLayout::new(&cfg.out);
     if layout.root.join("test").exists() || layout.models_dir().exists() {
         return Err(SynthError::Config(format!(
-            "{} already holds a dataset; choose a new --out folder (nothing was changed)", layout.root.display())));
+            "{} already holds a dataset; choose a new --out folder (nothing was changed)",
+            layout.root.display()
+        )));
     }
     let base = Rng::new(cfg.seed);
 
@@ -356,9 +439,19 @@ pub fn generate_dataset(cfg: &SynthConfig, progress: &ProgressBar) -> Result<Syn
         for k in 0..cfg.images {
             let (az, el, dist, tgt) = if cfg.video {
                 let t = k as f64;
-                (az0 + t * 2.5f64.to_radians(), (40.0 + 10.0 * (t * 0.15).sin()).to_radians(), dist0 * (1.0 + 0.05 * (t * 0.1).sin()), target + V3::new(5.0 * (t * 0.2).sin(), 5.0 * (t * 0.13).cos(), 0.0))
+                (
+                    az0 + t * 2.5f64.to_radians(),
+                    (40.0 + 10.0 * (t * 0.15).sin()).to_radians(),
+                    dist0 * (1.0 + 0.05 * (t * 0.1).sin()),
+                    target + V3::new(5.0 * (t * 0.2).sin(), 5.0 * (t * 0.13).cos(), 0.0),
+                )
             } else {
-                (rng.f64() * std::f64::consts::TAU, rng.range(25.0, 65.0).to_radians(), dist0 * rng.range(0.9, 1.15), target + V3::new(rng.normal() * 8.0, rng.normal() * 8.0, 0.0))
+                (
+                    rng.f64() * std::f64::consts::TAU,
+                    rng.range(25.0, 65.0).to_radians(),
+                    dist0 * rng.range(0.9, 1.15),
+                    target + V3::new(rng.normal() * 8.0, rng.normal() * 8.0, 0.0),
+                )
             };
             views.push(View {
                 dir: layout.scene_dir("test", scene_id),
@@ -385,14 +478,23 @@ pub fn generate_dataset(cfg: &SynthConfig, progress: &ProgressBar) -> Result<Syn
             let pose = Pose::new(r, V3::new(0.0, 0.0, -lowest_z(obj, &r)));
             let centre = pose.apply(&V3::zeros());
             for k in 0..cfg.onboarding_images {
-                let az = std::f64::consts::TAU * k as f64 / cfg.onboarding_images as f64 + rng.normal() * 0.05;
+                let az = std::f64::consts::TAU * k as f64 / cfg.onboarding_images as f64
+                    + rng.normal() * 0.05;
                 let el = if k % 2 == 0 { 22.0 } else { 52.0 } + rng.normal() * 3.0;
                 views.push(View {
                     dir: layout.onboarding_static_dir(obj.obj_id, side),
                     im_id: k as u32,
                     cam: onb_cam,
-                    cam_from_world: camera_on_sphere(centre, dist * rng.range(0.95, 1.05), az, el.to_radians()),
-                    instances: vec![Instance { obj: oi, world_from_model: pose }],
+                    cam_from_world: camera_on_sphere(
+                        centre,
+                        dist * rng.range(0.95, 1.05),
+                        az,
+                        el.to_radians(),
+                    ),
+                    instances: vec![Instance {
+                        obj: oi,
+                        world_from_model: pose,
+                    }],
                     with_table: true,
                     detections_scene: None,
                     seed: rng.next_u64(),
@@ -405,14 +507,23 @@ pub fn generate_dataset(cfg: &SynthConfig, progress: &ProgressBar) -> Result<Syn
         let axis = V3::new(rng.normal() * 0.3, 1.0, rng.normal() * 0.3).normalize();
         for k in 0..n_dyn {
             let t = k as f64 / n_dyn as f64;
-            let r = axis_angle(axis, t * std::f64::consts::TAU) * axis_angle(V3::x(), 0.5 * (t * std::f64::consts::TAU * 2.0).sin()) * r0;
-            let tr = V3::new(10.0 * (t * 6.0).sin(), 8.0 * (t * 4.0).cos(), dist * (1.0 + 0.03 * (t * 5.0).sin()));
+            let r = axis_angle(axis, t * std::f64::consts::TAU)
+                * axis_angle(V3::x(), 0.5 * (t * std::f64::consts::TAU * 2.0).sin())
+                * r0;
+            let tr = V3::new(
+                10.0 * (t * 6.0).sin(),
+                8.0 * (t * 4.0).cos(),
+                dist * (1.0 + 0.03 * (t * 5.0).sin()),
+            );
             views.push(View {
                 dir: layout.onboarding_dynamic_dir(obj.obj_id),
                 im_id: k as u32,
                 cam: onb_cam,
                 cam_from_world: Pose::identity(),
-                instances: vec![Instance { obj: oi, world_from_model: Pose::new(r, tr) }],
+                instances: vec![Instance {
+                    obj: oi,
+                    world_from_model: Pose::new(r, tr),
+                }],
                 with_table: false,
                 detections_scene: None,
                 seed: rng.next_u64(),
@@ -441,14 +552,20 @@ pub fn generate_dataset(cfg: &SynthConfig, progress: &ProgressBar) -> Result<Syn
     let mut detections = Vec::new();
     for (dir, rs) in &by_dir {
         let sl = SceneLayout::new(dir);
-        let dynamic = dir.parent().is_some_and(|p| p.ends_with("onboarding_dynamic"));
+        let dynamic = dir
+            .parent()
+            .is_some_and(|p| p.ends_with("onboarding_dynamic"));
         let cams: SceneCamera = rs.iter().map(|r| (r.im_id, r.camera.clone())).collect();
         let gt_all: SceneGt = rs.iter().map(|r| (r.im_id, r.gt.clone())).collect();
         let info: SceneGtInfo = rs.iter().map(|r| (r.im_id, r.gt_info.clone())).collect();
         write_scene_camera(&sl.scene_camera(), &cams)?;
         if dynamic {
             // The first frame's pose only, as in BOP-H3; all frames in a side file for checks.
-            let first: SceneGt = gt_all.iter().take(1).map(|(k, v)| (*k, v.clone())).collect();
+            let first: SceneGt = gt_all
+                .iter()
+                .take(1)
+                .map(|(k, v)| (*k, v.clone()))
+                .collect();
             write_scene_gt(&sl.scene_gt(), &first)?;
             write_scene_gt(&dir.join("x0_synth_gt_all_frames.json"), &gt_all)?;
         } else {
@@ -458,9 +575,17 @@ pub fn generate_dataset(cfg: &SynthConfig, progress: &ProgressBar) -> Result<Syn
         for r in rs {
             detections.extend(r.detections.iter().cloned());
         }
-        if let Some(scene_id) = rs.first().and_then(|r| views.iter().find(|v| v.dir == r.dir).and_then(|v| v.detections_scene)) {
+        if let Some(scene_id) = rs.first().and_then(|r| {
+            views
+                .iter()
+                .find(|v| v.dir == r.dir)
+                .and_then(|v| v.detections_scene)
+        }) {
             for r in rs {
-                targets24.push(TargetBop24 { im_id: r.im_id, scene_id });
+                targets24.push(TargetBop24 {
+                    im_id: r.im_id,
+                    scene_id,
+                });
                 let mut per_obj: BTreeMap<u32, u32> = BTreeMap::new();
                 for (g, i) in r.gt.iter().zip(&r.gt_info) {
                     if i.visib_fract >= 0.1 {
@@ -468,7 +593,12 @@ pub fn generate_dataset(cfg: &SynthConfig, progress: &ProgressBar) -> Result<Syn
                     }
                 }
                 for (obj_id, n) in per_obj {
-                    targets19.push(TargetBop19 { im_id: r.im_id, inst_count: n, obj_id, scene_id });
+                    targets19.push(TargetBop19 {
+                        im_id: r.im_id,
+                        inst_count: n,
+                        obj_id,
+                        scene_id,
+                    });
                 }
             }
         }
@@ -477,14 +607,18 @@ pub fn generate_dataset(cfg: &SynthConfig, progress: &ProgressBar) -> Result<Syn
     targets24.sort_by_key(|t| (t.scene_id, t.im_id));
     write_json(&layout.targets_bop19_path(), &targets19)?;
     write_json(&layout.targets_bop24_path(), &targets24)?;
-    let det_name = ResultFileName::format("x0synth-gtnoise", &plan.name, "test", None).replace(".csv", ".json");
+    let det_name = ResultFileName::format("x0synth-gtnoise", &plan.name, "test", None)
+        .replace(".csv", ".json");
     write_detections(&layout.default_detections_dir().join(det_name), &detections)?;
 
     // Dataset-level files.
-    write_json(&layout.root.join("camera.json"), &serde_json::json!({
-        "cx": test_cam.cx, "cy": test_cam.cy, "fx": test_cam.fx, "fy": test_cam.fy,
-        "width": test_cam.width, "height": test_cam.height, "depth_scale": cfg.depth_scale,
-    }))?;
+    write_json(
+        &layout.root.join("camera.json"),
+        &serde_json::json!({
+            "cx": test_cam.cx, "cy": test_cam.cy, "fx": test_cam.fx, "fy": test_cam.fy,
+            "width": test_cam.width, "height": test_cam.height, "depth_scale": cfg.depth_scale,
+        }),
+    )?;
     let summary = SynthSummary {
         root: layout.root.clone(),
         name: plan.name.clone(),
@@ -496,16 +630,38 @@ pub fn generate_dataset(cfg: &SynthConfig, progress: &ProgressBar) -> Result<Syn
         image_size: plan.size,
         seconds: start.elapsed().as_secs_f64(),
     };
-    write_json(&layout.root.join("x0_synth.json"), &serde_json::json!({ "config": cfg, "summary": summary }))?;
+    write_json(
+        &layout.root.join("x0_synth.json"),
+        &serde_json::json!({ "config": cfg, "summary": summary }),
+    )?;
     let info_md = format!(
         "# {name}\n\nSynthetic BOP dataset generated by `x0 synth` (seed {seed}).\n\n- objects: {objs:?} ({kinds})\n- test scenes: {scenes:?}, {imgs} images each, {w}x{h}{video}\n- depth: 16-bit PNG, depth_scale {ds} (mm per unit)\n- onboarding_static: {onb} frames per side (up, down), poses on every frame\n- onboarding_dynamic: {dyn_} frames, pose of the first frame only (all frames in x0_synth_gt_all_frames.json)\n- default detections: default_detections/, from GT visible masks with noise (miss {miss}, false positives {fp}/image)\n",
-        name = plan.name, seed = cfg.seed, objs = plan.obj_ids, kinds = summary.object_kinds.join(", "), scenes = plan.scene_ids,
-        imgs = cfg.images, w = plan.size.0, h = plan.size.1, video = if cfg.video { " (video trajectories)" } else { "" },
-        ds = cfg.depth_scale, onb = cfg.onboarding_images, dyn_ = 2 * cfg.onboarding_images, miss = cfg.det_miss, fp = cfg.det_false_positives,
+        name = plan.name,
+        seed = cfg.seed,
+        objs = plan.obj_ids,
+        kinds = summary.object_kinds.join(", "),
+        scenes = plan.scene_ids,
+        imgs = cfg.images,
+        w = plan.size.0,
+        h = plan.size.1,
+        video = if cfg.video {
+            " (video trajectories)"
+        } else {
+            ""
+        },
+        ds = cfg.depth_scale,
+        onb = cfg.onboarding_images,
+        dyn_ = 2 * cfg.onboarding_images,
+        miss = cfg.det_miss,
+        fp = cfg.det_false_positives,
     );
-    crate::fsutil::atomic_write(&layout.root.join("dataset_info.md"), info_md.as_bytes()).map_err(|e| BopError::io(&layout.root, e))?;
+    crate::fsutil::atomic_write(&layout.root.join("dataset_info.md"), info_md.as_bytes())
+        .map_err(|e| BopError::io(&layout.root, e))?;
     progress.finish_and_clear();
-    Ok(SynthSummary { seconds: start.elapsed().as_secs_f64(), ..summary })
+    Ok(SynthSummary {
+        seconds: start.elapsed().as_secs_f64(),
+        ..summary
+    })
 }
 
 fn write_models(layout: &DatasetLayout, objs: &[SynthObject]) -> Result<(), SynthError> {
@@ -514,10 +670,27 @@ fn write_models(layout: &DatasetLayout, objs: &[SynthObject]) -> Result<(), Synt
     let mut info = ModelsInfo::new();
     let mut eval_info = ModelsInfo::new();
     for o in objs {
-        o.model.write(&DatasetLayout::model_path(&models, o.obj_id), Format::BinaryLittleEndian)?;
-        let tex = RgbImage { width: o.texture.width, height: o.texture.height, data: o.texture.data.clone() };
-        tex.write_png(&models.join(o.model.texture_file.as_deref().expect("synthetic models are textured")))?;
-        o.eval.write(&DatasetLayout::model_path(&models_eval, o.obj_id), Format::BinaryLittleEndian)?;
+        o.model.write(
+            &DatasetLayout::model_path(&models, o.obj_id),
+            Format::BinaryLittleEndian,
+        )?;
+        let tex = RgbImage {
+            width: o.texture.width,
+            height: o.texture.height,
+            data: o.texture.data.clone(),
+        };
+        tex.write_png(
+            &models.join(
+                o.model
+                    .texture_file
+                    .as_deref()
+                    .expect("synthetic models are textured"),
+            ),
+        )?;
+        o.eval.write(
+            &DatasetLayout::model_path(&models_eval, o.obj_id),
+            Format::BinaryLittleEndian,
+        )?;
         info.insert(o.obj_id, o.info.clone());
         eval_info.insert(o.obj_id, o.eval_info.clone());
     }
@@ -544,19 +717,42 @@ fn bbox_no_plus_one(mask: &[bool], width: u32, offset: (i64, i64)) -> [i64; 4] {
     [x0 - offset.0, y0 - offset.1, x1 - x0, y1 - y0]
 }
 
-fn render_view(v: &View, objs: &[SynthObject], table_mesh: &crate::bop::models::Mesh, table_tex: &Texture, cfg: &SynthConfig) -> Result<ViewResult, SynthError> {
+fn render_view(
+    v: &View,
+    objs: &[SynthObject],
+    table_mesh: &crate::bop::models::Mesh,
+    table_tex: &Texture,
+    cfg: &SynthConfig,
+) -> Result<ViewResult, SynthError> {
     let mut rng = Rng::new(v.seed);
     let (w, h) = (v.cam.width, v.cam.height);
     let mut items = Vec::new();
     if v.with_table {
-        items.push(DrawItem { mesh: table_mesh, texture: Some(table_tex), cam_from_model: v.cam_from_world, id: -1 });
+        items.push(DrawItem {
+            mesh: table_mesh,
+            texture: Some(table_tex),
+            cam_from_model: v.cam_from_world,
+            id: -1,
+        });
     }
-    let poses: Vec<Pose> = v.instances.iter().map(|i| v.cam_from_world.compose(&i.world_from_model)).collect();
+    let poses: Vec<Pose> = v
+        .instances
+        .iter()
+        .map(|i| v.cam_from_world.compose(&i.world_from_model))
+        .collect();
     for (gt_id, (inst, pose)) in v.instances.iter().zip(&poses).enumerate() {
         let o = &objs[inst.obj];
-        items.push(DrawItem { mesh: &o.model, texture: Some(&o.texture), cam_from_model: *pose, id: gt_id as i32 });
+        items.push(DrawItem {
+            mesh: &o.model,
+            texture: Some(&o.texture),
+            cam_from_model: *pose,
+            id: gt_id as i32,
+        });
     }
-    let opts = RenderOptions { background: [0.22, 0.23, 0.25], ..Default::default() };
+    let opts = RenderOptions {
+        background: [0.22, 0.23, 0.25],
+        ..Default::default()
+    };
     let frame = render(&v.cam, &items, &opts);
     let sl = SceneLayout::new(&v.dir);
 
@@ -564,18 +760,28 @@ fn render_view(v: &View, objs: &[SynthObject], table_mesh: &crate::bop::models::
     let col = frame.color.as_ref().expect("colour requested");
     let mut rgb = RgbImage::new(w, h);
     for (i, c) in col.iter().enumerate() {
-        for k in 0..3 {
-            rgb.data[i * 3 + k] = (c[k] * 255.0 + rng.normal() as f32 * 1.5).round().clamp(0.0, 255.0) as u8;
+        for (k, ck) in c.iter().enumerate() {
+            rgb.data[i * 3 + k] = (ck * 255.0 + rng.normal() as f32 * 1.5)
+                .round()
+                .clamp(0.0, 255.0) as u8;
         }
     }
     rgb.write_png(&sl.rgb(v.im_id))?;
     let depth = Gray16Image {
         width: w,
         height: h,
-        data: frame.depth.iter().map(|&z| {
-            let raw = (z as f64 / cfg.depth_scale).round();
-            if z > 0.0 && raw <= 65535.0 { raw as u16 } else { 0 }
-        }).collect(),
+        data: frame
+            .depth
+            .iter()
+            .map(|&z| {
+                let raw = (z as f64 / cfg.depth_scale).round();
+                if z > 0.0 && raw <= 65535.0 {
+                    raw as u16
+                } else {
+                    0
+                }
+            })
+            .collect(),
     };
     depth.write_png(&sl.depth(v.im_id))?;
 
@@ -587,7 +793,19 @@ fn render_view(v: &View, objs: &[SynthObject], table_mesh: &crate::bop::models::
     for (gt_id, (inst, pose)) in v.instances.iter().zip(&poses).enumerate() {
         let o = &objs[inst.obj];
         gt.push(GtEntry::new(o.obj_id, pose));
-        let solo = render(&pad_cam, &[DrawItem { mesh: &o.eval, texture: None, cam_from_model: *pose, id: 0 }], &RenderOptions { color: false, ..Default::default() });
+        let solo = render(
+            &pad_cam,
+            &[DrawItem {
+                mesh: &o.eval,
+                texture: None,
+                cam_from_model: *pose,
+                id: 0,
+            }],
+            &RenderOptions {
+                color: false,
+                ..Default::default()
+            },
+        );
         let canvas: Vec<bool> = solo.id.iter().map(|&i| i == 0).collect();
         let px_all = canvas.iter().filter(|&&b| b).count() as u64;
         let mut full = vec![false; (w * h) as usize];
@@ -598,22 +816,70 @@ fn render_view(v: &View, objs: &[SynthObject], table_mesh: &crate::bop::models::
         }
         let visib: Vec<bool> = frame.id.iter().map(|&i| i == gt_id as i32).collect();
         let px_visib = visib.iter().filter(|&&b| b).count() as u64;
-        let px_valid = full.iter().zip(&depth.data).filter(|(m, d)| **m && **d > 0).count() as u64;
+        let px_valid = full
+            .iter()
+            .zip(&depth.data)
+            .filter(|(m, d)| **m && **d > 0)
+            .count() as u64;
         let bbox_visib = bbox_no_plus_one(&visib, w, (0, 0));
-        let bbox_obj = if px_visib == 0 { [-1; 4] } else { bbox_no_plus_one(&canvas, pad_cam.width, (w as i64, h as i64)) };
-        let visib_fract = if px_all == 0 { 0.0 } else { px_visib as f64 / px_all as f64 };
-        gt_info.push(GtInfo { bbox_obj, bbox_visib, px_count_all: px_all, px_count_valid: Some(px_valid), px_count_visib: px_visib, visib_fract });
-        Mask { width: w, height: h, data: full }.write_png(&sl.mask(v.im_id, gt_id))?;
-        Mask { width: w, height: h, data: visib.clone() }.write_png(&sl.mask_visib(v.im_id, gt_id))?;
+        let bbox_obj = if px_visib == 0 {
+            [-1; 4]
+        } else {
+            bbox_no_plus_one(&canvas, pad_cam.width, (w as i64, h as i64))
+        };
+        let visib_fract = if px_all == 0 {
+            0.0
+        } else {
+            px_visib as f64 / px_all as f64
+        };
+        gt_info.push(GtInfo {
+            bbox_obj,
+            bbox_visib,
+            px_count_all: px_all,
+            px_count_valid: Some(px_valid),
+            px_count_visib: px_visib,
+            visib_fract,
+        });
+        Mask {
+            width: w,
+            height: h,
+            data: full,
+        }
+        .write_png(&sl.mask(v.im_id, gt_id))?;
+        Mask {
+            width: w,
+            height: h,
+            data: visib.clone(),
+        }
+        .write_png(&sl.mask_visib(v.im_id, gt_id))?;
 
         if let Some(scene_id) = v.detections_scene
             && visib_fract >= 0.1
             && !rng.chance(cfg.det_miss)
         {
-            let k = if cfg.det_mask_noise_px == 0 { 0 } else { rng.int(-(cfg.det_mask_noise_px as i64), cfg.det_mask_noise_px as i64) };
+            let k = if cfg.det_mask_noise_px == 0 {
+                0
+            } else {
+                rng.int(
+                    -(cfg.det_mask_noise_px as i64),
+                    cfg.det_mask_noise_px as i64,
+                )
+            };
             let m = morph(&visib, w, h, k);
-            let score = (0.55 + 0.4 * visib_fract + cfg.det_score_noise * rng.normal()).clamp(0.01, 1.0);
-            if let Some(d) = detection(scene_id, v.im_id, o.obj_id, score, &m, w, h, det_time) {
+            let score =
+                (0.55 + 0.4 * visib_fract + cfg.det_score_noise * rng.normal()).clamp(0.01, 1.0);
+            if let Some(d) = detection(
+                DetImage {
+                    scene_id,
+                    im_id: v.im_id,
+                    time: det_time,
+                },
+                o.obj_id,
+                score,
+                &m,
+                w,
+                h,
+            ) {
                 dets.push(d);
             }
         }
@@ -630,15 +896,30 @@ fn render_view(v: &View, objs: &[SynthObject], table_mesh: &crate::bop::models::
         }
         for _ in 0..n_fp {
             let o = &objs[rng.int(0, objs.len() as i64 - 1) as usize];
-            let rpx = (o.eval_info.diameter / 2.0 * v.cam.fx / v.cam_from_world.apply(&V3::zeros()).norm().max(1.0)).max(4.0);
+            let rpx = (o.eval_info.diameter / 2.0 * v.cam.fx
+                / v.cam_from_world.apply(&V3::zeros()).norm().max(1.0))
+            .max(4.0);
             let (cx, cy) = (rng.range(0.0, w as f64), rng.range(0.0, h as f64));
             let (ax, ay) = (rpx * rng.range(0.5, 1.0), rpx * rng.range(0.5, 1.0));
-            let m: Vec<bool> = (0..w * h).map(|i| {
-                let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
-                ((x - cx) / ax).powi(2) + ((y - cy) / ay).powi(2) <= 1.0
-            }).collect();
+            let m: Vec<bool> = (0..w * h)
+                .map(|i| {
+                    let (x, y) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+                    ((x - cx) / ax).powi(2) + ((y - cy) / ay).powi(2) <= 1.0
+                })
+                .collect();
             let score = rng.range(0.05, 0.6);
-            if let Some(d) = detection(scene_id, v.im_id, o.obj_id, score, &m, w, h, det_time) {
+            if let Some(d) = detection(
+                DetImage {
+                    scene_id,
+                    im_id: v.im_id,
+                    time: det_time,
+                },
+                o.obj_id,
+                score,
+                &m,
+                w,
+                h,
+            ) {
                 dets.push(d);
             }
         }
@@ -660,7 +941,27 @@ fn render_view(v: &View, objs: &[SynthObject], table_mesh: &crate::bop::models::
     })
 }
 
-fn detection(scene_id: u32, im_id: u32, obj_id: u32, score: f64, mask: &[bool], w: u32, h: u32, time: f64) -> Option<Detection> {
+/// Where a detection belongs: scene, image, time of the image.
+#[derive(Clone, Copy)]
+struct DetImage {
+    scene_id: u32,
+    im_id: u32,
+    time: f64,
+}
+
+fn detection(
+    at: DetImage,
+    obj_id: u32,
+    score: f64,
+    mask: &[bool],
+    w: u32,
+    h: u32,
+) -> Option<Detection> {
+    let DetImage {
+        scene_id,
+        im_id,
+        time,
+    } = at;
     let b = bbox_no_plus_one(mask, w, (0, 0));
     if b[0] < 0 {
         return None;
@@ -671,7 +972,12 @@ fn detection(scene_id: u32, im_id: u32, obj_id: u32, score: f64, mask: &[bool], 
         category_id: obj_id,
         score,
         // COCO boxes add +1 (bop-spec.md §1.8).
-        bbox: [b[0] as f64, b[1] as f64, (b[2] + 1) as f64, (b[3] + 1) as f64],
+        bbox: [
+            b[0] as f64,
+            b[1] as f64,
+            (b[2] + 1) as f64,
+            (b[3] + 1) as f64,
+        ],
         segmentation: Some(Rle::encode(mask, w, h)),
         time: Some(time),
     })
@@ -685,10 +991,24 @@ fn morph(mask: &[bool], w: u32, h: u32, k: i64) -> Vec<bool> {
         for y in 0..h as i64 {
             for x in 0..w as i64 {
                 let get = |xx: i64, yy: i64| -> bool {
-                    if xx < 0 || yy < 0 || xx >= w as i64 || yy >= h as i64 { false } else { src[(yy * w as i64 + xx) as usize] }
+                    if xx < 0 || yy < 0 || xx >= w as i64 || yy >= h as i64 {
+                        false
+                    } else {
+                        src[(yy * w as i64 + xx) as usize]
+                    }
                 };
-                let nb = [get(x - 1, y), get(x + 1, y), get(x, y - 1), get(x, y + 1), get(x, y)];
-                m[(y * w as i64 + x) as usize] = if k > 0 { nb.iter().any(|&b| b) } else { nb.iter().all(|&b| b) };
+                let nb = [
+                    get(x - 1, y),
+                    get(x + 1, y),
+                    get(x, y - 1),
+                    get(x, y + 1),
+                    get(x, y),
+                ];
+                m[(y * w as i64 + x) as usize] = if k > 0 {
+                    nb.iter().any(|&b| b)
+                } else {
+                    nb.iter().all(|&b| b)
+                };
             }
         }
     }
@@ -698,7 +1018,11 @@ fn morph(mask: &[bool], w: u32, h: u32, k: i64) -> Vec<bool> {
 /// The path of the default-detections file `x0 synth` writes for a dataset.
 pub fn default_detections_path(root: &Path) -> Option<PathBuf> {
     let dir = DatasetLayout::new(root).default_detections_dir();
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir).ok()?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e == "json")).collect();
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .collect();
     files.sort();
     files.into_iter().next()
 }

@@ -106,7 +106,11 @@ impl Patch {
 enum PatternSymmetry {
     None,
     /// n-fold about the z axis through (ox, oy).
-    Discrete { n: u32, ox: f64, oy: f64 },
+    Discrete {
+        n: u32,
+        ox: f64,
+        oy: f64,
+    },
     /// Continuous about the z axis through the origin.
     Continuous,
 }
@@ -178,10 +182,8 @@ impl Pattern {
         let n = (n / 0.9375).clamp(0.0, 1.0) * 3.0;
         let i = (n.floor() as usize).min(2);
         let t = (n - i as f64) as f32;
-        let mut c = [0f32; 3];
-        for k in 0..3 {
-            c[k] = self.palette[i][k] * (1.0 - t) + self.palette[i + 1][k] * t;
-        }
+        let (a, b) = (self.palette[i], self.palette[i + 1]);
+        let mut c: [f32; 3] = std::array::from_fn(|k| a[k] * (1.0 - t) + b[k] * t);
         let s = (q.dot(&self.stripe_dir) * self.stripe_freq).sin();
         if s > 0.93 {
             c = [c[0] * 0.35, c[1] * 0.35, c[2] * 0.35];
@@ -189,7 +191,11 @@ impl Pattern {
         for (centre, r, col) in &self.spots {
             let d = (q - centre).norm();
             if d < *r {
-                c = if d > r - 1.2 { [0.05, 0.05, 0.05] } else { *col };
+                c = if d > r - 1.2 {
+                    [0.05, 0.05, 0.05]
+                } else {
+                    *col
+                };
             }
         }
         c
@@ -275,14 +281,27 @@ fn revolved_patches(profile: &[(f64, f64)], segments: usize) -> Vec<Patch> {
     for j in 0..profile.len() - 1 {
         let ((r0, z0), (r1, z1)) = (profile[j], profile[j + 1]);
         for i in 0..segments {
-            out.push(Patch::Quad([at(r0, i, z0), at(r0, i + 1, z0), at(r1, i + 1, z1), at(r1, i, z1)]));
+            out.push(Patch::Quad([
+                at(r0, i, z0),
+                at(r0, i + 1, z0),
+                at(r1, i + 1, z1),
+                at(r1, i, z1),
+            ]));
         }
     }
     let (rb, zb) = profile[0];
     let (rt, zt) = profile[profile.len() - 1];
     for i in 0..segments {
-        out.push(Patch::Tri([V3::new(0.0, 0.0, zb), at(rb, i + 1, zb), at(rb, i, zb)]));
-        out.push(Patch::Tri([V3::new(0.0, 0.0, zt), at(rt, i, zt), at(rt, i + 1, zt)]));
+        out.push(Patch::Tri([
+            V3::new(0.0, 0.0, zb),
+            at(rb, i + 1, zb),
+            at(rb, i, zb),
+        ]));
+        out.push(Patch::Tri([
+            V3::new(0.0, 0.0, zt),
+            at(rt, i, zt),
+            at(rt, i + 1, zt),
+        ]));
     }
     out
 }
@@ -297,7 +316,11 @@ struct Shape {
 fn make_shape(kind: ObjectKind, rng: &mut Rng) -> Shape {
     match kind {
         ObjectKind::Box | ObjectKind::HalfTurnBox => {
-            let mut d = [rng.range(50.0, 150.0), rng.range(50.0, 150.0), rng.range(40.0, 120.0)];
+            let mut d = [
+                rng.range(50.0, 150.0),
+                rng.range(50.0, 150.0),
+                rng.range(40.0, 120.0),
+            ];
             // Keep the sides clearly distinct so the shape has no extra symmetry by accident.
             if (d[0] - d[1]).abs() < 12.0 {
                 d[1] = d[0] + 20.0;
@@ -306,7 +329,11 @@ fn make_shape(kind: ObjectKind, rng: &mut Rng) -> Shape {
             Shape {
                 patches: box_patches(d[0], d[1], d[2]),
                 pattern_sym: if half_turn {
-                    PatternSymmetry::Discrete { n: 2, ox: 0.0, oy: 0.0 }
+                    PatternSymmetry::Discrete {
+                        n: 2,
+                        ox: 0.0,
+                        oy: 0.0,
+                    }
                 } else {
                     PatternSymmetry::None
                 },
@@ -321,14 +348,28 @@ fn make_shape(kind: ObjectKind, rng: &mut Rng) -> Shape {
         ObjectKind::Revolved => {
             let h = rng.range(90.0, 190.0);
             let r = rng.range(28.0, 48.0);
-            let shape = [1.0, 1.0, rng.range(0.85, 1.05), rng.range(0.7, 0.9), rng.range(0.4, 0.5), rng.range(0.38, 0.46)];
+            let shape = [
+                1.0,
+                1.0,
+                rng.range(0.85, 1.05),
+                rng.range(0.7, 0.9),
+                rng.range(0.4, 0.5),
+                rng.range(0.38, 0.46),
+            ];
             let zs = [0.0, 0.06, 0.45, 0.68, 0.82, 1.0];
-            let profile: Vec<(f64, f64)> = zs.iter().zip(&shape).map(|(z, s)| (r * s, (z - 0.5) * h)).collect();
+            let profile: Vec<(f64, f64)> = zs
+                .iter()
+                .zip(&shape)
+                .map(|(z, s)| (r * s, (z - 0.5) * h))
+                .collect();
             Shape {
                 patches: revolved_patches(&profile, 48),
                 pattern_sym: PatternSymmetry::Continuous,
                 discrete: vec![],
-                continuous: vec![ContinuousSymmetry { axis: [0.0, 0.0, 1.0], offset: [0.0, 0.0, 0.0] }],
+                continuous: vec![ContinuousSymmetry {
+                    axis: [0.0, 0.0, 1.0],
+                    offset: [0.0, 0.0, 0.0],
+                }],
             }
         }
         ObjectKind::LPrism => {
@@ -340,7 +381,12 @@ fn make_shape(kind: ObjectKind, rng: &mut Rng) -> Shape {
                 vec![(0.0, 0.0), (a, 0.0), (a, d), (0.0, d)],
                 vec![(0.0, d), (c, d), (c, b), (0.0, b)],
             ];
-            Shape { patches: prism_patches(&poly, &caps, -e / 2.0, e / 2.0), pattern_sym: PatternSymmetry::None, discrete: vec![], continuous: vec![] }
+            Shape {
+                patches: prism_patches(&poly, &caps, -e / 2.0, e / 2.0),
+                pattern_sym: PatternSymmetry::None,
+                discrete: vec![],
+                continuous: vec![],
+            }
         }
         ObjectKind::NPrism(n) => {
             let r = rng.range(35.0, 65.0);
@@ -354,10 +400,16 @@ fn make_shape(kind: ObjectKind, rng: &mut Rng) -> Shape {
             let caps: Vec<Vec<(f64, f64)>> = (0..n as usize)
                 .map(|i| vec![(0.0, 0.0), poly[i], poly[(i + 1) % n as usize]])
                 .collect();
-            let discrete = (1..n).map(|k| Pose::new(axis_angle(V3::z(), TAU * k as f64 / n as f64), V3::zeros())).collect();
+            let discrete = (1..n)
+                .map(|k| Pose::new(axis_angle(V3::z(), TAU * k as f64 / n as f64), V3::zeros()))
+                .collect();
             Shape {
                 patches: prism_patches(&poly, &caps, -h / 2.0, h / 2.0),
-                pattern_sym: PatternSymmetry::Discrete { n, ox: 0.0, oy: 0.0 },
+                pattern_sym: PatternSymmetry::Discrete {
+                    n,
+                    ox: 0.0,
+                    oy: 0.0,
+                },
                 discrete,
                 continuous: vec![],
             }
@@ -406,25 +458,44 @@ pub fn generate(obj_id: u32, kind: ObjectKind, rng: &mut Rng) -> SynthObject {
         p.translate(&-c);
     }
     // x ↦ R x + t in the old frame becomes x' ↦ R x' + (R c + t − c).
-    let discrete: Vec<Pose> = shape.discrete.iter().map(|s| Pose::new(s.r, s.r * c + s.t - c)).collect();
+    let discrete: Vec<Pose> = shape
+        .discrete
+        .iter()
+        .map(|s| Pose::new(s.r, s.r * c + s.t - c))
+        .collect();
     let continuous: Vec<ContinuousSymmetry> = shape
         .continuous
         .iter()
-        .map(|s| ContinuousSymmetry { axis: s.axis, offset: [s.offset[0] - c.x, s.offset[1] - c.y, s.offset[2] - c.z] })
+        .map(|s| ContinuousSymmetry {
+            axis: s.axis,
+            offset: [s.offset[0] - c.x, s.offset[1] - c.y, s.offset[2] - c.z],
+        })
         .collect();
     let pattern_sym = match shape.pattern_sym {
-        PatternSymmetry::Discrete { n, ox, oy } => PatternSymmetry::Discrete { n, ox: ox - c.x, oy: oy - c.y },
+        PatternSymmetry::Discrete { n, ox, oy } => PatternSymmetry::Discrete {
+            n,
+            ox: ox - c.x,
+            oy: oy - c.y,
+        },
         other => other,
     };
     if matches!(pattern_sym, PatternSymmetry::Continuous) {
-        assert!(c.x.abs() < 1e-9 && c.y.abs() < 1e-9, "revolved objects are centred on their axis");
+        assert!(
+            c.x.abs() < 1e-9 && c.y.abs() < 1e-9,
+            "revolved objects are centred on their axis"
+        );
     }
 
     // The pattern, with spots sampled on the surface.
     let total_area: f64 = shape.patches.iter().map(|p| p.area()).sum();
     let mut pattern = Pattern {
         symmetry: pattern_sym,
-        palette: [random_color(rng), random_color(rng), random_color(rng), random_color(rng)],
+        palette: [
+            random_color(rng),
+            random_color(rng),
+            random_color(rng),
+            random_color(rng),
+        ],
         scale: rng.range(15.0, 35.0),
         seed: rng.next_u64(),
         stripe_dir: V3::new(rng.normal(), rng.normal(), rng.normal()).normalize(),
@@ -450,7 +521,9 @@ pub fn generate(obj_id: u32, kind: ObjectKind, rng: &mut Rng) -> SynthObject {
         let tri = chosen.tris()[rng.int(0, chosen.tris().len() as i64 - 1) as usize];
         let p = cs[tri[0]] + (cs[tri[1]] - cs[tri[0]]) * a + (cs[tri[2]] - cs[tri[0]]) * b;
         let centre = pattern.canonical(&p);
-        pattern.spots.push((centre, rng.range(5.0, 14.0), random_color(rng)));
+        pattern
+            .spots
+            .push((centre, rng.range(5.0, 14.0), random_color(rng)));
     }
 
     // Texture atlas: one cell per patch.
@@ -462,10 +535,16 @@ pub fn generate(obj_id: u32, kind: ObjectKind, rng: &mut Rng) -> SynthObject {
         .map(|p| {
             let c = p.corners();
             let (lu, lv) = match p {
-                Patch::Quad(_) => ((c[1] - c[0]).norm().max((c[2] - c[3]).norm()), (c[3] - c[0]).norm().max((c[2] - c[1]).norm())),
+                Patch::Quad(_) => (
+                    (c[1] - c[0]).norm().max((c[2] - c[3]).norm()),
+                    (c[3] - c[0]).norm().max((c[2] - c[1]).norm()),
+                ),
                 Patch::Tri(_) => ((c[1] - c[0]).norm(), (c[2] - c[0]).norm()),
             };
-            ((lu * density).ceil().max(2.0) as u32 + 2 * pad, (lv * density).ceil().max(2.0) as u32 + 2 * pad)
+            (
+                (lu * density).ceil().max(2.0) as u32 + 2 * pad,
+                (lv * density).ceil().max(2.0) as u32 + 2 * pad,
+            )
         })
         .collect();
     let atlas_w = 1024u32;
@@ -473,7 +552,13 @@ pub fn generate(obj_id: u32, kind: ObjectKind, rng: &mut Rng) -> SynthObject {
     let atlas_h = used_h.div_ceil(16) * 16;
     let mut tex = vec![0u8; (atlas_w * atlas_h * 3) as usize];
 
-    let mut model = Mesh { normals: Some(vec![]), colors: Some(vec![]), uvs: Some(vec![]), texture_file: Some(format!("obj_{obj_id:06}.png")), ..Default::default() };
+    let mut model = Mesh {
+        normals: Some(vec![]),
+        colors: Some(vec![]),
+        uvs: Some(vec![]),
+        texture_file: Some(format!("obj_{obj_id:06}.png")),
+        ..Default::default()
+    };
     for (pi, patch) in shape.patches.iter().enumerate() {
         let (x0, y0) = pos[pi];
         let (cw, ch) = cells[pi];
@@ -492,7 +577,10 @@ pub fn generate(obj_id: u32, kind: ObjectKind, rng: &mut Rng) -> SynthObject {
                 for t in patch.tris() {
                     let b = barycentric_2d(p2, tc[t[0]], tc[t[1]], tc[t[2]]);
                     let m = b.iter().cloned().fold(f64::INFINITY, f64::min);
-                    if best.as_ref().is_none_or(|(bb, _)| bb.iter().cloned().fold(f64::INFINITY, f64::min) < m) {
+                    if best
+                        .as_ref()
+                        .is_none_or(|(bb, _)| bb.iter().cloned().fold(f64::INFINITY, f64::min) < m)
+                    {
                         best = Some((b, *t));
                     }
                 }
@@ -505,11 +593,17 @@ pub fn generate(obj_id: u32, kind: ObjectKind, rng: &mut Rng) -> SynthObject {
                 }
             }
         }
-        let n = (corners[1] - corners[0]).cross(&(corners[corners.len() - 1] - corners[0])).normalize();
+        let n = (corners[1] - corners[0])
+            .cross(&(corners[corners.len() - 1] - corners[0]))
+            .normalize();
         let base = model.vertices.len() as u32;
         for (k, p) in corners.iter().enumerate() {
             model.vertices.push([p.x as f32, p.y as f32, p.z as f32]);
-            model.normals.as_mut().unwrap().push([n.x as f32, n.y as f32, n.z as f32]);
+            model
+                .normals
+                .as_mut()
+                .unwrap()
+                .push([n.x as f32, n.y as f32, n.z as f32]);
             let col = pattern.color(p);
             model.colors.as_mut().unwrap().push([
                 (col[0].clamp(0.0, 1.0) * 255.0) as u8,
@@ -517,10 +611,15 @@ pub fn generate(obj_id: u32, kind: ObjectKind, rng: &mut Rng) -> SynthObject {
                 (col[2].clamp(0.0, 1.0) * 255.0) as u8,
             ]);
             let (u, v) = tc[k];
-            model.uvs.as_mut().unwrap().push([(u / atlas_w as f64) as f32, (1.0 - v / atlas_h as f64) as f32]);
+            model.uvs.as_mut().unwrap().push([
+                (u / atlas_w as f64) as f32,
+                (1.0 - v / atlas_h as f64) as f32,
+            ]);
         }
         for t in patch.tris() {
-            model.faces.push([base + t[0] as u32, base + t[1] as u32, base + t[2] as u32]);
+            model
+                .faces
+                .push([base + t[0] as u32, base + t[1] as u32, base + t[2] as u32]);
         }
     }
 
@@ -536,7 +635,11 @@ pub fn generate(obj_id: u32, kind: ObjectKind, rng: &mut Rng) -> SynthObject {
         kind,
         model,
         eval,
-        texture: Texture { width: atlas_w, height: atlas_h, data: tex },
+        texture: Texture {
+            width: atlas_w,
+            height: atlas_h,
+            data: tex,
+        },
         info,
         eval_info,
     }
@@ -548,7 +651,11 @@ fn eval_mesh(patches: &[Patch], max_edge: f64) -> Mesh {
     let mut mesh = Mesh::default();
     let mut index: HashMap<[i64; 3], u32> = HashMap::new();
     let mut vid = |p: V3, mesh: &mut Mesh| -> u32 {
-        let key = [(p.x * 1e3).round() as i64, (p.y * 1e3).round() as i64, (p.z * 1e3).round() as i64];
+        let key = [
+            (p.x * 1e3).round() as i64,
+            (p.y * 1e3).round() as i64,
+            (p.z * 1e3).round() as i64,
+        ];
         *index.entry(key).or_insert_with(|| {
             mesh.vertices.push([p.x as f32, p.y as f32, p.z as f32]);
             (mesh.vertices.len() - 1) as u32
@@ -557,11 +664,18 @@ fn eval_mesh(patches: &[Patch], max_edge: f64) -> Mesh {
     for patch in patches {
         match patch {
             Patch::Quad(c) => {
-                let nu = (((c[1] - c[0]).norm().max((c[2] - c[3]).norm())) / max_edge).ceil().max(1.0) as usize;
-                let nv = (((c[3] - c[0]).norm().max((c[2] - c[1]).norm())) / max_edge).ceil().max(1.0) as usize;
+                let nu = (((c[1] - c[0]).norm().max((c[2] - c[3]).norm())) / max_edge)
+                    .ceil()
+                    .max(1.0) as usize;
+                let nv = (((c[3] - c[0]).norm().max((c[2] - c[1]).norm())) / max_edge)
+                    .ceil()
+                    .max(1.0) as usize;
                 let at = |i: usize, j: usize| {
                     let (s, t) = (i as f64 / nu as f64, j as f64 / nv as f64);
-                    c[0] * ((1.0 - s) * (1.0 - t)) + c[1] * (s * (1.0 - t)) + c[2] * (s * t) + c[3] * ((1.0 - s) * t)
+                    c[0] * ((1.0 - s) * (1.0 - t))
+                        + c[1] * (s * (1.0 - t))
+                        + c[2] * (s * t)
+                        + c[3] * ((1.0 - s) * t)
                 };
                 let mut ids = vec![vec![0u32; nv + 1]; nu + 1];
                 for (i, row) in ids.iter_mut().enumerate() {
@@ -571,27 +685,35 @@ fn eval_mesh(patches: &[Patch], max_edge: f64) -> Mesh {
                 }
                 for i in 0..nu {
                     for j in 0..nv {
-                        let (a, b, cc, d) = (ids[i][j], ids[i + 1][j], ids[i + 1][j + 1], ids[i][j + 1]);
+                        let (a, b, cc, d) =
+                            (ids[i][j], ids[i + 1][j], ids[i + 1][j + 1], ids[i][j + 1]);
                         mesh.faces.push([a, b, cc]);
                         mesh.faces.push([a, cc, d]);
                     }
                 }
             }
             Patch::Tri(c) => {
-                let longest = (c[1] - c[0]).norm().max((c[2] - c[1]).norm()).max((c[0] - c[2]).norm());
+                let longest = (c[1] - c[0])
+                    .norm()
+                    .max((c[2] - c[1]).norm())
+                    .max((c[0] - c[2]).norm());
                 let n = (longest / max_edge).ceil().max(1.0) as usize;
-                let at = |i: usize, j: usize| c[0] + (c[1] - c[0]) * (i as f64 / n as f64) + (c[2] - c[0]) * (j as f64 / n as f64);
+                let at = |i: usize, j: usize| {
+                    c[0] + (c[1] - c[0]) * (i as f64 / n as f64)
+                        + (c[2] - c[0]) * (j as f64 / n as f64)
+                };
                 let mut ids = vec![vec![0u32; n + 1]; n + 1];
-                for i in 0..=n {
-                    for j in 0..=n - i {
-                        ids[i][j] = vid(at(i, j), &mut mesh);
+                for (i, row) in ids.iter_mut().enumerate() {
+                    for (j, id) in row.iter_mut().enumerate().take(n + 1 - i) {
+                        *id = vid(at(i, j), &mut mesh);
                     }
                 }
                 for i in 0..n {
                     for j in 0..n - i {
                         mesh.faces.push([ids[i][j], ids[i + 1][j], ids[i][j + 1]]);
                         if i + j + 1 < n {
-                            mesh.faces.push([ids[i + 1][j], ids[i + 1][j + 1], ids[i][j + 1]]);
+                            mesh.faces
+                                .push([ids[i + 1][j], ids[i + 1][j + 1], ids[i][j + 1]]);
                         }
                     }
                 }
