@@ -9,7 +9,9 @@ log() { printf '\n== %s\n' "$*"; }
 
 # System packages the tests need (Debian names). Installed with apt-get when missing and we
 # are root; otherwise we say what to install.
-APT_PACKAGES=(pkg-config)
+# (None yet: the Rust toolchain is all the current tests need. The kernels, Slurm, COLMAP and
+# toolkit-comparison tests add mesa-vulkan-drivers, slurm-wlm, munge, colmap, python3-venv here.)
+APT_PACKAGES=()
 
 need_apt=()
 for p in "${APT_PACKAGES[@]}"; do
