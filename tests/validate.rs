@@ -433,3 +433,33 @@ fn help_lists_exit_codes_and_subcommands() {
         assert!(s.contains(w), "--help lacks {w}: {s}");
     }
 }
+
+#[test]
+fn a_malformed_dataset_file_is_named_with_its_json_path() {
+    let f = fixture();
+    // A copy of the dataset with one broken rotation in scene 1's scene_camera.json.
+    let copy = f.dir.join("small11");
+    let o = std::process::Command::new("cp")
+        .args(["-r", f.ds.to_str().unwrap(), copy.to_str().unwrap()])
+        .status()
+        .unwrap();
+    assert!(o.success());
+    let cam = copy.join("test/000001/scene_camera.json");
+    let text = read(&cam).replacen("\"cam_K\":[", "\"cam_K\":[\"x\",", 1);
+    std::fs::write(&cam, text).unwrap();
+    let p = write_lines(&f.dir, NAME, &f.lines);
+    let o = run(&[
+        "validate",
+        p.to_str().unwrap(),
+        "--dataset",
+        copy.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    let e = stderr(&o);
+    assert!(
+        e.contains("test/000001/scene_camera.json")
+            && e.contains("0.cam_K[0]")
+            && e.contains("expected f64"),
+        "{e}"
+    );
+}

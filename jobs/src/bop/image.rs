@@ -147,6 +147,52 @@ impl RgbImage {
     }
 }
 
+impl RgbImage {
+    /// Read an RGB image by extension: PNG, or JPEG (HANDAL and the PBR splits use `.jpg`).
+    /// Grayscale images are expanded to RGB.
+    pub fn read(path: &Path) -> Result<Self> {
+        let ext = path
+            .extension()
+            .map(|e| e.to_string_lossy().to_ascii_lowercase())
+            .unwrap_or_default();
+        match ext.as_str() {
+            "png" => Self::read_png(path),
+            "jpg" | "jpeg" => Self::read_jpeg(path),
+            other => Err(BopError::invalid(
+                path,
+                format!("unsupported image type .{other}; expected .png or .jpg"),
+            )),
+        }
+    }
+
+    pub fn read_jpeg(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| BopError::io(path, e))?;
+        let mut dec = jpeg_decoder::Decoder::new(Cursor::new(bytes));
+        let pixels = dec
+            .decode()
+            .map_err(|e| BopError::invalid(path, format!("not a readable JPEG: {e}")))?;
+        let info = dec
+            .info()
+            .ok_or_else(|| BopError::invalid(path, "JPEG without image info"))?;
+        let (width, height) = (info.width as u32, info.height as u32);
+        let data = match info.pixel_format {
+            jpeg_decoder::PixelFormat::RGB24 => pixels,
+            jpeg_decoder::PixelFormat::L8 => pixels.iter().flat_map(|&g| [g, g, g]).collect(),
+            other => {
+                return Err(BopError::invalid(
+                    path,
+                    format!("JPEG pixel format {other:?}; expected RGB or grayscale"),
+                ));
+            }
+        };
+        Ok(RgbImage {
+            width,
+            height,
+            data,
+        })
+    }
+}
+
 impl Gray16Image {
     pub fn write_png(&self, path: &Path) -> Result<()> {
         let bytes: Vec<u8> = self.data.iter().flat_map(|v| v.to_be_bytes()).collect();
@@ -252,6 +298,26 @@ mod tests {
         };
         m.write_png(&p).unwrap();
         assert_eq!(Mask::read_png(&p).unwrap(), m);
+        let jpg = dir.path().join("a.jpg");
+        let src = RgbImage {
+            width: 16,
+            height: 8,
+            data: (0..16 * 8 * 3).map(|i| (i % 200) as u8).collect(),
+        };
+        jpeg_encoder::Encoder::new_file(&jpg, 100)
+            .unwrap()
+            .encode(&src.data, 16, 8, jpeg_encoder::ColorType::Rgb)
+            .unwrap();
+        let back = RgbImage::read(&jpg).unwrap();
+        assert_eq!((back.width, back.height), (16, 8));
+        let err: i32 = back
+            .data
+            .iter()
+            .zip(&src.data)
+            .map(|(a, b)| (*a as i32 - *b as i32).abs())
+            .max()
+            .unwrap();
+        assert!(err < 40, "JPEG round trip error {err}");
         std::fs::write(&p, b"not a png").unwrap();
         assert!(
             Mask::read_png(&p)

@@ -426,6 +426,57 @@ mod tests {
     }
 
     #[test]
+    fn dynamic_onboarding_accepts_both_scene_gt_forms() {
+        let dir = tempfile::tempdir().unwrap();
+        let layout = DatasetLayout::new(dir.path());
+        let d = layout.onboarding_dynamic_dir(7);
+        std::fs::create_dir_all(d.join("rgb")).unwrap();
+        let mut cams = SceneCamera::new();
+        for f in 0..3u32 {
+            std::fs::write(d.join("rgb").join(format!("{f:06}.png")), b"").unwrap();
+            cams.insert(
+                f,
+                CameraEntry {
+                    cam_k: Some([500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0]),
+                    ..Default::default()
+                },
+            );
+        }
+        write_scene_camera(&d.join("scene_camera.json"), &cams).unwrap();
+        let pose = Pose::new(
+            nalgebra::Matrix3::identity(),
+            nalgebra::Vector3::new(0.0, 0.0, 500.0),
+        );
+        let placeholder = GtEntry {
+            obj_id: 7,
+            cam_r_m2c: [-1.0; 9],
+            cam_t_m2c: [-1.0; 3],
+            extra: BTreeMap::new(),
+        };
+        // Form 1: only the first frame listed.
+        let first_only: SceneGt = [(0, vec![GtEntry::new(7, &pose)])].into_iter().collect();
+        write_scene_gt(&d.join("scene_gt.json"), &first_only).unwrap();
+        let a = DynamicOnboarding::load(&layout, 7).unwrap();
+        assert_eq!((a.first_frame, a.frames.len()), (0, 3));
+        assert_eq!(a.first_pose, pose);
+        // Form 2: every frame listed, placeholders after the first.
+        let all: SceneGt = [
+            (0, vec![GtEntry::new(7, &pose)]),
+            (1, vec![placeholder.clone()]),
+            (2, vec![placeholder]),
+        ]
+        .into_iter()
+        .collect();
+        write_scene_gt(&d.join("scene_gt.json"), &all).unwrap();
+        let b = DynamicOnboarding::load(&layout, 7).unwrap();
+        assert_eq!((b.first_frame, b.first_pose), (0, pose));
+        // No pose at all is a clear error.
+        write_scene_gt(&d.join("scene_gt.json"), &SceneGt::new()).unwrap();
+        let e = DynamicOnboarding::load(&layout, 7).unwrap_err().to_string();
+        assert!(e.contains("first frame's GT pose"), "{e}");
+    }
+
+    #[test]
     fn targets_round_trip() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("t.json");
