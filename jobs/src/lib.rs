@@ -5,6 +5,7 @@
 pub mod bop;
 pub mod fsutil;
 pub mod geom;
+pub mod metrics;
 pub mod render;
 pub mod rng;
 pub mod synth;

@@ -1,6 +1,7 @@
 //! Subcommands. Each returns the process exit code; errors are printed with their cause chain.
 
 mod demo;
+mod eval;
 mod gt_results;
 mod synth;
 mod validate;
@@ -54,6 +55,9 @@ enum Command {
     Validate(validate::Args),
     /// Write a BOP results CSV from a dataset's ground truth, optionally perturbed.
     GtResults(gt_results::Args),
+    /// Score a results file with the BOP metrics (MSSD, MSPD, VSD; AR for bop19, AP for bop24),
+    /// as the official toolkit does.
+    Eval(eval::Args),
 }
 
 fn init_logging(format: LogFormat) {
@@ -76,6 +80,7 @@ pub fn main() -> ExitCode {
         Command::Synth(a) => synth::run(a),
         Command::Validate(a) => validate::run(a),
         Command::GtResults(a) => gt_results::run(a),
+        Command::Eval(a) => eval::run(a),
     };
     match result {
         Ok(code) => ExitCode::from(code),
