@@ -1,0 +1,361 @@
+//! `x0 eval` gives the BOP scores: perfect for the GT itself, the predicted values for known
+//! perturbations, the documented behaviour for bad or partial files, and the official toolkit's
+//! numbers on a fixed dataset and results (golden values produced by the toolkit).
+
+mod common;
+
+use common::*;
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use x0_jobs::bop::layout::DatasetLayout;
+use x0_jobs::bop::models::read_models_info;
+use x0_jobs::bop::results::{Estimate, read_results, write_results};
+use x0_jobs::rng::Rng;
+
+fn eval_json(results: &Path, ds: &Path, extra: &[&str]) -> (i32, Value, String) {
+    let out = results.parent().unwrap().join("scores");
+    let mut args = vec![
+        "eval",
+        results.to_str().unwrap(),
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--json",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let o = run(&args);
+    let code = o.status.code().unwrap();
+    let v = if code == 0 {
+        serde_json::from_str(&stdout(&o)).unwrap_or_else(|e| panic!("{e}: {}", stdout(&o)))
+    } else {
+        Value::Null
+    };
+    (code, v, stderr(&o))
+}
+
+fn gt_results(ds: &Path, dir: &Path, name: &str, targets: &str) -> PathBuf {
+    let out = dir.join(name);
+    let t = ds.join(targets);
+    let o = run(&[
+        "gt-results",
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--targets",
+        t.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--time",
+        "0.5",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    out
+}
+
+fn score(v: &Value, key: &str) -> f64 {
+    v["scores"][key]
+        .as_f64()
+        .unwrap_or_else(|| panic!("no {key} in {}", v["scores"]))
+}
+
+#[test]
+fn the_ground_truth_scores_one() {
+    let ds = small_dataset();
+    let tmp = tempfile::tempdir().unwrap();
+    let r = gt_results(
+        &ds,
+        tmp.path(),
+        "gt_small11-test.csv",
+        "test_targets_bop19.json",
+    );
+    let (code, v, e) = eval_json(&r, &ds, &[]);
+    assert_eq!(code, 0, "{e}");
+    for k in [
+        "bop19_average_recall_vsd",
+        "bop19_average_recall_mssd",
+        "bop19_average_recall_mspd",
+        "bop19_average_recall",
+    ] {
+        assert_eq!(score(&v, k), 1.0, "{k}");
+    }
+    assert!((score(&v, "bop19_average_time_per_image") - 0.5).abs() < 1e-12);
+    assert!(tmp.path().join("scores/scores_bop19.json").is_file());
+    let r = gt_results(
+        &ds,
+        tmp.path(),
+        "gt24_small11-test.csv",
+        "test_targets_bop24.json",
+    );
+    let (code, v, e) = eval_json(&r, &ds, &["--task", "bop24"]);
+    assert_eq!(code, 0, "{e}");
+    for k in [
+        "bop24_mAP_mssd",
+        "bop24_mAP_mspd",
+        "bop24_mAP",
+        "bop25_mAP",
+        "bop25_mAP_mm",
+    ] {
+        assert_eq!(score(&v, k), 1.0, "{k}");
+    }
+}
+
+/// GT rows changed by `f` (given the object's diameter).
+fn perturbed(ds: &Path, dir: &Path, name: &str, f: impl Fn(&mut Estimate, f64)) -> PathBuf {
+    let src = gt_results(ds, dir, &format!("src{name}"), "test_targets_bop19.json");
+    let info = read_models_info(
+        &DatasetLayout::new(ds)
+            .models_eval_dir()
+            .join("models_info.json"),
+    )
+    .unwrap();
+    let mut rows = read_results(&src).unwrap();
+    for r in &mut rows {
+        f(r, info[&r.obj_id].diameter);
+    }
+    let out = dir.join(name);
+    write_results(&out, &rows).unwrap();
+    out
+}
+
+#[test]
+fn a_translation_of_d_gives_mssd_d_and_the_predicted_recalls() {
+    let ds = small_dataset();
+    let tmp = tempfile::tempdir().unwrap();
+    // Every estimate moved by 0.12·diameter along the camera's x axis: MSSD/d = 0.12, so it is
+    // correct at θ ≥ 0.15 only: AR_MSSD = 8/10.
+    let r = perturbed(&ds, tmp.path(), "shift_small11-test.csv", |e, d| {
+        e.t[0] += 0.12 * d
+    });
+    let (code, v, e) = eval_json(&r, &ds, &["--errors", "mssd"]);
+    assert_eq!(code, 0, "{e}");
+    let per: Vec<f64> = v["errors"][0]["per_threshold"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(per, vec![0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
+    assert!((score(&v, "bop19_average_recall_mssd") - 0.8).abs() < 1e-12);
+}
+
+#[test]
+fn rotations_about_a_symmetry_axis_cost_nothing() {
+    use nalgebra::{Matrix3, Vector3};
+    let ds = small_dataset();
+    let layout = DatasetLayout::new(&ds);
+    let info = read_models_info(&layout.models_eval_dir().join("models_info.json")).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    // Symmetric objects rotated by a symmetry (discrete: the declared one; continuous: 37°) in
+    // the model frame; asymmetric ones left at the GT. MSSD stays below 5% of the diameter for
+    // every estimate (continuous: the nearest of the 315 steps is within 0.57°).
+    let info2 = info.clone();
+    let r = perturbed(&ds, tmp.path(), "sym_small11-test.csv", move |e, _| {
+        let i = &info2[&e.obj_id];
+        let r = Matrix3::from_row_slice(&e.r);
+        let s = if let Some(s) = i.symmetries_discrete.first() {
+            x0_jobs::geom::Pose::from_row_major_4x4(s)
+        } else if let Some(c) = i.symmetries_continuous.first() {
+            let a = Vector3::new(c.axis[0], c.axis[1], c.axis[2]);
+            let o = Vector3::new(c.offset[0], c.offset[1], c.offset[2]);
+            let rs = x0_jobs::geom::axis_angle(a, 37f64.to_radians());
+            x0_jobs::geom::Pose::new(rs, o - rs * o)
+        } else {
+            return;
+        };
+        // x ↦ R(R_s x + t_s) + t
+        let t = Vector3::new(e.t[0], e.t[1], e.t[2]);
+        let p = x0_jobs::geom::Pose::new(r * s.r, r * s.t + t);
+        e.r = p.r_row_major();
+        e.t = p.t_array();
+    });
+    let (code, v, e) = eval_json(&r, &ds, &["--errors", "mssd"]);
+    assert_eq!(code, 0, "{e}");
+    assert_eq!(score(&v, "bop19_average_recall_mssd"), 1.0);
+    // Without symmetries the same poses would be wrong: MSPD of a 37° turn is large, but MSPD is
+    // symmetry-aware too, so check MSSD on an asymmetric rotation instead.
+    let r2 = perturbed(&ds, tmp.path(), "rot_small11-test.csv", |e, _| {
+        let r = Matrix3::from_row_slice(&e.r)
+            * x0_jobs::geom::axis_angle(Vector3::new(1.0, 1.0, 0.0), 37f64.to_radians());
+        e.r = x0_jobs::geom::Pose::new(r, Vector3::zeros()).r_row_major();
+    });
+    let (_, v2, _) = eval_json(&r2, &ds, &["--errors", "mssd"]);
+    assert!(score(&v2, "bop19_average_recall_mssd") < 0.5);
+}
+
+#[test]
+fn missing_images_extra_objects_duplicates_and_nan() {
+    let ds = small_dataset();
+    let tmp = tempfile::tempdir().unwrap();
+    let gt = gt_results(
+        &ds,
+        tmp.path(),
+        "gt_small11-test.csv",
+        "test_targets_bop19.json",
+    );
+    let rows = read_results(&gt).unwrap();
+    let n_all = rows.len() as f64;
+    // Missing images: scene 2 left out. Recall = targets covered / all targets.
+    let kept: Vec<Estimate> = rows.iter().filter(|e| e.scene_id != 2).cloned().collect();
+    let p = tmp.path().join("part_small11-test.csv");
+    write_results(&p, &kept).unwrap();
+    let (code, v, e) = eval_json(&p, &ds, &["--errors", "mssd,mspd"]);
+    assert_eq!(code, 0, "{e}");
+    let expect = kept.len() as f64 / n_all;
+    assert!((score(&v, "bop19_average_recall_mssd") - expect).abs() < 1e-12);
+    // Extra objects: estimates of an object that is not in the image change nothing.
+    let mut extra = rows.clone();
+    for e in rows.iter().take(5) {
+        let mut x = e.clone();
+        x.obj_id = 5;
+        x.score = 2.0;
+        extra.push(x);
+    }
+    let p = tmp.path().join("extra_small11-test.csv");
+    write_results(&p, &extra).unwrap();
+    let (code, v, _) = eval_json(&p, &ds, &["--errors", "mssd"]);
+    assert_eq!(code, 0);
+    assert_eq!(score(&v, "bop19_average_recall_mssd"), 1.0);
+    // Duplicates and NaN: refused (exit 1) with the lines named, nothing guessed.
+    let mut text = read(&gt);
+    let second = text.lines().nth(1).unwrap().to_string();
+    text.push('\n');
+    text.push_str(&second);
+    let p = tmp.path().join("dup_small11-test.csv");
+    std::fs::write(&p, &text).unwrap();
+    let (code, _, e) = eval_json(&p, &ds, &[]);
+    assert_eq!(code, 1);
+    assert!(e.contains("duplicate of line 2"), "{e}");
+    let text = read(&gt).replacen(",0.5\n", ",nan\n", 1);
+    let p = tmp.path().join("nan_small11-test.csv");
+    std::fs::write(&p, &text).unwrap();
+    let (code, _, e) = eval_json(&p, &ds, &[]);
+    assert_eq!(code, 1);
+    assert!(e.contains("non-finite"), "{e}");
+}
+
+/// The fixture of the toolkit comparison: `x0 synth --like tudl --scenes 3 --images 8 --seed 21
+/// --onboarding-images 1` and results made from its GT with seeded noise, two estimates per
+/// target for bop19 (scores shuffled so the worse one sometimes wins), and for bop24 also
+/// estimates of wrong objects and equal scores.
+fn toolkit_fixture(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let ds = cached_dataset(
+        "tudl21",
+        &[
+            "--like",
+            "tudl",
+            "--scenes",
+            "3",
+            "--images",
+            "8",
+            "--seed",
+            "21",
+            "--onboarding-images",
+            "1",
+        ],
+    );
+    let noisy = |targets: &str, rot: &str, t: &str, seed: &str| -> Vec<Estimate> {
+        let out = dir.join(format!("n{seed}_tudl-test.csv"));
+        let tp = ds.join(targets);
+        let o = run(&[
+            "gt-results",
+            "--dataset",
+            ds.to_str().unwrap(),
+            "--targets",
+            tp.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--rot-noise-deg",
+            rot,
+            "--t-noise-mm",
+            t,
+            "--seed",
+            seed,
+            "--time",
+            "0.2",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        read_results(&out).unwrap()
+    };
+    let mut rng = Rng::new(7);
+    let mut tweak = |rows: Vec<Estimate>, lo: f64| -> Vec<Estimate> {
+        rows.into_iter()
+            .map(|mut e| {
+                e.score *= rng.range(lo, 1.0);
+                e
+            })
+            .collect()
+    };
+    let mut a = tweak(noisy("test_targets_bop19.json", "3", "6", "1"), 0.5);
+    a.extend(tweak(
+        noisy("test_targets_bop19.json", "12", "25", "2"),
+        0.4,
+    ));
+    let p19 = dir.join("x0noisy_tudl-test.csv");
+    write_results(&p19, &a).unwrap();
+    let c = noisy("test_targets_bop24.json", "4", "8", "3");
+    let mut d = tweak(c.clone(), 0.5);
+    d.extend(noisy("test_targets_bop24.json", "20", "40", "4"));
+    for e in c.iter().take(10) {
+        let mut x = e.clone();
+        x.obj_id = 1 + (x.obj_id % 3);
+        x.score = 0.5;
+        d.push(x);
+    }
+    let p24 = dir.join("x0det_tudl-test.csv");
+    write_results(&p24, &d).unwrap();
+    if let Ok(keep) = std::env::var("X0_KEEP_TOOLKIT_FIXTURE") {
+        for p in [&p19, &p24] {
+            std::fs::copy(p, Path::new(&keep).join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    (ds, p19, p24)
+}
+
+#[test]
+fn agrees_with_the_official_toolkit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (ds, p19, p24) = toolkit_fixture(tmp.path());
+    // Produced by thodan/bop_toolkit at cea62d651c7e (eval_calc_errors.py + eval_calc_scores.py
+    // for MSSD/MSPD with n_top=-1, visib_gt_min=-1; eval_bop24_pose.py), numpy 1.26, on this
+    // fixture. See the closing note of the metrics issue for the commands.
+    let golden19 = [
+        ("bop19_average_recall_mssd", GOLDEN_19_MSSD),
+        ("bop19_average_recall_mspd", GOLDEN_19_MSPD),
+    ];
+    let golden24 = [
+        ("bop24_mAP_mssd", GOLDEN_24[0]),
+        ("bop24_mAP_mspd", GOLDEN_24[1]),
+        ("bop24_mAP_mssd_mm", GOLDEN_24[2]),
+        ("bop24_mAP", GOLDEN_24[3]),
+        ("bop24_average_time_per_image", 0.2),
+    ];
+    let (code, v, e) = eval_json(&p19, &ds, &["--errors", "mssd,mspd"]);
+    assert_eq!(code, 0, "{e}");
+    for (k, g) in golden19 {
+        assert!(
+            (score(&v, k) - g).abs() < 1e-6,
+            "{k}: x0 {} vs toolkit {g}",
+            score(&v, k)
+        );
+    }
+    let (code, v, e) = eval_json(&p24, &ds, &["--task", "bop24"]);
+    assert_eq!(code, 0, "{e}");
+    for (k, g) in golden24 {
+        assert!(
+            (score(&v, k) - g).abs() < 1e-6,
+            "{k}: x0 {} vs toolkit {g}",
+            score(&v, k)
+        );
+    }
+}
+
+// scores_th=*.json "recall" averaged over the 10 thresholds.
+const GOLDEN_19_MSSD: f64 = 0.744642857142857;
+const GOLDEN_19_MSPD: f64 = 0.6839285714285716;
+// scores_bop24.json: bop24_mAP_mssd, bop24_mAP_mspd, bop24_mAP_mssd_mm, bop24_mAP.
+const GOLDEN_24: [f64; 4] = [
+    0.43856850812746967,
+    0.4204516928741353,
+    0.11007850501579537,
+    0.4295101005008025,
+];
