@@ -121,6 +121,9 @@ pub struct EvalReport {
     pub seconds: f64,
 }
 
+/// (scene, image, object) → (est_id, estimate) in load order.
+type EstimateGroups<'a> = HashMap<(u32, u32, u32), Vec<(usize, &'a Estimate)>>;
+
 struct Model {
     pts: Vec<[f64; 3]>,
     syms: Vec<Sym>,
@@ -387,7 +390,7 @@ pub fn evaluate(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
             -1.0
         }
     };
-    let mut groups: HashMap<(u32, u32, u32), Vec<(usize, &Estimate)>> = HashMap::new();
+    let mut groups: EstimateGroups = HashMap::new();
     for e in &ests {
         let g = groups.entry((e.scene_id, e.im_id, e.obj_id)).or_default();
         let id = g.len();
