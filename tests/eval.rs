@@ -316,7 +316,7 @@ fn agrees_with_the_official_toolkit() {
     let tmp = tempfile::tempdir().unwrap();
     let (ds, p19, p24) = toolkit_fixture(tmp.path());
     // Produced by thodan/bop_toolkit at cea62d651c7e (eval_calc_errors.py + eval_calc_scores.py
-    // for MSSD/MSPD with n_top=-1, visib_gt_min=-1; eval_bop24_pose.py), numpy 1.26, on this
+    // for MSSD, MSPD and VSD with n_top=-1, visib_gt_min=-1; eval_bop24_pose.py), numpy 1.26, on this
     // fixture. See the closing note of the metrics issue for the commands.
     let golden19 = [
         ("bop19_average_recall_mssd", GOLDEN_19_MSSD),
@@ -329,7 +329,7 @@ fn agrees_with_the_official_toolkit() {
         ("bop24_mAP", GOLDEN_24[3]),
         ("bop24_average_time_per_image", 0.2),
     ];
-    let (code, v, e) = eval_json(&p19, &ds, &["--errors", "mssd,mspd"]);
+    let (code, v, e) = eval_json(&p19, &ds, &[]);
     assert_eq!(code, 0, "{e}");
     for (k, g) in golden19 {
         assert!(
@@ -352,6 +352,7 @@ fn agrees_with_the_official_toolkit() {
 // scores_th=*.json "recall" averaged over the 10 thresholds.
 const GOLDEN_19_MSSD: f64 = 0.744642857142857;
 const GOLDEN_19_MSPD: f64 = 0.6839285714285716;
+const GOLDEN_19_VSD: f64 = 0.47875000000000023;
 // scores_bop24.json: bop24_mAP_mssd, bop24_mAP_mspd, bop24_mAP_mssd_mm, bop24_mAP.
 const GOLDEN_24: [f64; 4] = [
     0.43856850812746967,
