@@ -12,8 +12,15 @@ fn demo_runs_and_reruns() {
         let o = run(&["demo", "--out", out.to_str().unwrap()]);
         assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
         let s = stdout(&o);
-        assert!(s.contains("3/3") && s.contains("VALID"), "{s}");
+        assert!(
+            s.contains("3/4") && s.contains("VALID") && s.contains("4/4 x0 eval"),
+            "{s}"
+        );
     }
     assert!(out.join("x0gt_synth-test.csv").is_file());
+    assert!(
+        out.join("scores/x0gt_synth-test/scores_bop19.json")
+            .is_file()
+    );
     assert!(out.join("synth/test/000001/scene_gt.json").is_file());
 }

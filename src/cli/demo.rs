@@ -6,7 +6,7 @@ use x0_jobs::bop::results::{ResultFileName, write_results};
 use x0_jobs::bop::validate::{ValidateOptions, validate_file};
 use x0_jobs::synth::{SynthConfig, generate_dataset};
 
-/// `x0 demo`: the embedded default run.
+/// `x0 demo`: the embedded default run (synth → results → validate → eval).
 #[derive(clap::Args)]
 pub struct Args {
     /// Working folder (created; a dataset from an earlier demo in it is regenerated).
@@ -36,7 +36,7 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
     let pb = super::progress_bar("synth");
     let s = generate_dataset(&cfg, &pb)?;
     println!(
-        "1/3 synthetic dataset {}: {} objects [{}], {} test images, {} onboarding images ({:.1} s)",
+        "1/4 synthetic dataset {}: {} objects [{}], {} test images, {} onboarding images ({:.1} s)",
         dataset.display(),
         s.obj_ids.len(),
         s.object_kinds.join(", "),
@@ -61,7 +61,7 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         .join(ResultFileName::format("x0gt", &s.name, "test", None));
     write_results(&results, &rows)?;
     println!(
-        "2/3 results from the ground truth with noise (2 deg, 3 mm): {} ({} estimates)",
+        "2/4 results from the ground truth with noise (2 deg, 3 mm): {} ({} estimates)",
         results.display(),
         rows.len()
     );
@@ -78,17 +78,37 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         .map(|w| w.so3_distance)
         .unwrap_or(0.0);
     println!(
-        "3/3 x0 validate --dataset {} --targets {}: {} ({} rows, {} problems, max SO(3) distance {:.1e})",
+        "3/4 x0 validate --dataset {} --targets {}: {} ({} rows, {} errors, {} warnings, max SO(3) distance {:.1e})",
         dataset.display(),
         layout.targets_bop19_path().display(),
         if report.valid { "VALID" } else { "INVALID" },
         report.rows_parsed,
-        report.problems.len(),
+        report.errors().count(),
+        report.problems.len() - report.errors().count(),
         worst
     );
-    Ok(if report.valid {
-        super::exit::OK
-    } else {
-        super::exit::INVALID
-    })
+    if !report.valid {
+        return Ok(super::exit::INVALID);
+    }
+    let scores = x0_jobs::metrics::evaluate(&x0_jobs::metrics::EvalOptions {
+        results: results.clone(),
+        dataset: dataset.clone(),
+        split: None,
+        targets: None,
+        task: x0_jobs::metrics::Task::Bop19,
+        errors: None,
+        vsd_delta: None,
+    })?;
+    let out = args.out.join("scores").join(&scores.result_name);
+    x0_jobs::metrics::write_report(&out, &scores)?;
+    let get = |k: &str| scores.scores.get(k).copied().unwrap_or(f64::NAN);
+    println!(
+        "4/4 x0 eval (bop19): AR {:.3} = mean(AR_VSD {:.3}, AR_MSSD {:.3}, AR_MSPD {:.3}); scores in {}",
+        get("bop19_average_recall"),
+        get("bop19_average_recall_vsd"),
+        get("bop19_average_recall_mssd"),
+        get("bop19_average_recall_mspd"),
+        out.display()
+    );
+    Ok(super::exit::OK)
 }

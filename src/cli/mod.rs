@@ -46,7 +46,7 @@ enum LogFormat {
 #[derive(Subcommand)]
 enum Command {
     /// Run the embedded demo: generate a synthetic BOP dataset, write a results file from its
-    /// ground truth (with noise) and validate it.
+    /// ground truth (with noise), validate it and score it with the BOP metrics.
     Demo(demo::Args),
     /// Generate a synthetic BOP dataset (models, test scenes, targets, default detections,
     /// onboarding).
