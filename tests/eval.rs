@@ -318,9 +318,11 @@ fn agrees_with_the_official_toolkit() {
     // Produced by thodan/bop_toolkit at cea62d651c7e (eval_calc_errors.py + eval_calc_scores.py
     // for MSSD, MSPD and VSD with n_top=-1, visib_gt_min=-1; eval_bop24_pose.py), numpy 1.26, on this
     // fixture. See the closing note of the metrics issue for the commands.
+    // VSD: the toolkit's vispy renderer on Mesa EGL (surfaceless llvmpipe), 10 τ x 10 θ.
     let golden19 = [
         ("bop19_average_recall_mssd", GOLDEN_19_MSSD),
         ("bop19_average_recall_mspd", GOLDEN_19_MSPD),
+        ("bop19_average_recall_vsd", GOLDEN_19_VSD),
     ];
     let golden24 = [
         ("bop24_mAP_mssd", GOLDEN_24[0]),
