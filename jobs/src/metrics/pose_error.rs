@@ -360,6 +360,53 @@ mod tests {
     }
 
     #[test]
+    fn known_perturbations() {
+        // A box's vertices, a half-turn symmetry about z declared.
+        let pts: Vec<[f64; 3]> = [-1.0, 1.0]
+            .iter()
+            .flat_map(|&x| {
+                [-1.0, 1.0].iter().flat_map(move |&y| {
+                    [-1.0, 1.0]
+                        .iter()
+                        .map(move |&z| [40.0 * x, 25.0 * y, 15.0 * z])
+                })
+            })
+            .collect();
+        let half = crate::geom::Pose::new(
+            crate::geom::axis_angle(Vector3::z(), std::f64::consts::PI),
+            Vector3::zeros(),
+        )
+        .to_row_major_4x4();
+        let syms = symmetry_transformations(&info(vec![half], vec![]), 0.01);
+        let gt = RT {
+            r: crate::geom::axis_angle(Vector3::new(1.0, 2.0, 3.0), 0.7),
+            t: Vector3::new(20.0, -10.0, 700.0),
+        };
+        // Rotating by the symmetry (in the model frame) costs nothing.
+        let est = RT {
+            r: gt.r * crate::geom::axis_angle(Vector3::z(), std::f64::consts::PI),
+            t: gt.t,
+        };
+        assert!(mssd(&est, &gt, &pts, &syms) < 1e-9);
+        // A translation of d mm gives MSSD = d.
+        let est = RT {
+            r: gt.r,
+            t: gt.t + Vector3::new(3.0, -4.0, 12.0),
+        };
+        assert!((mssd(&est, &gt, &pts, &syms) - 13.0).abs() < 1e-9);
+        // Without the symmetry the half turn is an error of the full box diagonal in xy.
+        let none = symmetry_transformations(&info(vec![], vec![]), 0.01);
+        let est = RT {
+            r: gt.r * crate::geom::axis_angle(Vector3::z(), std::f64::consts::PI),
+            t: gt.t,
+        };
+        assert!(
+            (mssd(&est, &gt, &pts, &none) - 2.0 * (40f64.powi(2) + 25f64.powi(2)).sqrt()).abs()
+                < 1e-9
+        );
+    }
+
+    #[test]
     fn pruned_mssd_equals_the_exhaustive_definition() {
         let mut rng = crate::rng::Rng::new(1);
         let pts: Vec<[f64; 3]> = (0..300)
