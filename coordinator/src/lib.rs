@@ -1,5 +1,7 @@
-//! x0 coordinator: owns the run's SQLite job database and serves workers over HTTP
-//! (leases, heartbeats, fencing tokens).
-//!
-//! Not built yet: this crate is a workspace member so that the layout of the design card holds
-//! from the start. The job-system issue fills it in; see ARCHITECTURE.md.
+//! x0 coordinator: the run's job queue. It alone opens the SQLite database (on local disk) and
+//! serves workers over HTTP: register, lease (long-poll), heartbeat, complete, fail, release,
+//! status, Prometheus metrics. Leases carry a fencing token (the job's attempt number); a stale
+//! completion is refused with 409 and changes nothing.
+
+pub mod db;
+pub mod protocol;

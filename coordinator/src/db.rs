@@ -1,0 +1,842 @@
+//! The queue's state in SQLite, and the lease state machine (DESIGN.md §3). Only the
+//! coordinator process opens this database, on local disk. One connection: every writer is
+//! serialised in-process, and every writing transaction is `BEGIN IMMEDIATE`.
+
+use crate::protocol::*;
+use sqlx::sqlite::{
+    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+};
+use sqlx::{Row, Sqlite, Transaction};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Duration;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DbError {
+    #[error("database: {0}")]
+    Sqlx(#[from] sqlx::Error),
+    #[error("database migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    /// The fencing token does not match the job's current lease: a late or duplicate call.
+    #[error("stale lease: job {job_id} attempt {attempt} is not the current lease")]
+    Stale { job_id: i64, attempt: i64 },
+    #[error("{0}")]
+    NotFound(String),
+    #[error("{0}")]
+    Invalid(String),
+}
+
+pub type Result<T> = std::result::Result<T, DbError>;
+
+pub const STATES: [&str; 5] = ["pending", "leased", "done", "failed", "cancelled"];
+
+/// Lease and retry timing.
+#[derive(Clone, Debug)]
+pub struct QueueConfig {
+    pub lease_ttl_ms: u64,
+    pub backoff_base_ms: u64,
+    pub backoff_max_ms: u64,
+}
+
+impl Default for QueueConfig {
+    fn default() -> Self {
+        QueueConfig {
+            lease_ttl_ms: 30_000,
+            backoff_base_ms: 1_000,
+            backoff_max_ms: 60_000,
+        }
+    }
+}
+
+/// A job to plan.
+#[derive(Clone, Debug)]
+pub struct NewJob {
+    pub kind: String,
+    pub key: String,
+    pub params: serde_json::Value,
+    pub max_attempts: i64,
+    pub priority: i64,
+    /// (kind, key) of jobs this one waits for.
+    pub deps: Vec<(String, String)>,
+}
+
+pub enum LeaseOutcome {
+    Job(Box<LeasedJob>),
+    /// Nothing runnable now; the earliest `not_before` if a job waits for its backoff.
+    Wait(Option<i64>),
+    Drained,
+}
+
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+/// Where a job's artifacts live, relative to the run folder.
+pub fn job_dir(kind: &str, key: &str) -> String {
+    let area = match kind {
+        "onboard" => "onboarding",
+        "eval" => "eval",
+        _ => kind,
+    };
+    format!("{area}/{key}")
+}
+
+#[derive(Clone)]
+pub struct Db {
+    pool: SqlitePool,
+    pub cfg: QueueConfig,
+}
+
+async fn begin(pool: &SqlitePool) -> Result<Transaction<'static, Sqlite>> {
+    Ok(pool.begin_with("BEGIN IMMEDIATE").await?)
+}
+
+impl Db {
+    /// Open (and migrate) the queue database; `create` makes a new file.
+    pub async fn open(path: &Path, create: bool, cfg: QueueConfig) -> Result<Db> {
+        let opts = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(create)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .busy_timeout(Duration::from_secs(10))
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(1)
+            .min_connections(1)
+            .connect_with(opts)
+            .await?;
+        sqlx::migrate!("./migrations").run(&pool).await?;
+        Ok(Db { pool, cfg })
+    }
+
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+
+    pub async fn init_run(
+        &self,
+        run_dir: &str,
+        dataset: Option<&str>,
+        split: Option<&str>,
+        task: Option<&str>,
+    ) -> Result<()> {
+        let mut tx = begin(&self.pool).await?;
+        sqlx::query("INSERT INTO runs (id, run_dir, dataset, split, task, created_at) VALUES (1, ?, ?, ?, ?, ?) ON CONFLICT (id) DO UPDATE SET run_dir = excluded.run_dir")
+            .bind(run_dir).bind(dataset).bind(split).bind(task).bind(now_ms())
+            .execute(&mut *tx).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Add jobs; existing (kind, key) pairs are left as they are. Returns (added, already there).
+    pub async fn add_jobs(&self, jobs: &[NewJob]) -> Result<(usize, usize)> {
+        let now = now_ms();
+        let mut tx = begin(&self.pool).await?;
+        let mut added = 0;
+        for j in jobs {
+            let r = sqlx::query("INSERT INTO jobs (kind, key, params, state, max_attempts, priority, created_at, updated_at) VALUES (?, ?, ?, 'pending', ?, ?, ?, ?) ON CONFLICT (kind, key) DO NOTHING")
+                .bind(&j.kind).bind(&j.key).bind(j.params.to_string()).bind(j.max_attempts).bind(j.priority).bind(now).bind(now)
+                .execute(&mut *tx).await?;
+            added += r.rows_affected() as usize;
+        }
+        for j in jobs {
+            for (dk, dkey) in &j.deps {
+                let r = sqlx::query("INSERT OR IGNORE INTO job_deps (job_id, dep_id) SELECT a.id, b.id FROM jobs a, jobs b WHERE a.kind = ? AND a.key = ? AND b.kind = ? AND b.key = ?")
+                    .bind(&j.kind).bind(&j.key).bind(dk).bind(dkey).execute(&mut *tx).await?;
+                let exists: i64 =
+                    sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE kind = ? AND key = ?")
+                        .bind(dk)
+                        .bind(dkey)
+                        .fetch_one(&mut *tx)
+                        .await?;
+                if exists == 0 && r.rows_affected() == 0 {
+                    return Err(DbError::Invalid(format!(
+                        "job {}/{} depends on {dk}/{dkey}, which is not planned",
+                        j.kind, j.key
+                    )));
+                }
+            }
+        }
+        tx.commit().await?;
+        Ok((added, jobs.len() - added))
+    }
+
+    pub async fn register_worker(&self, req: &RegisterRequest) -> Result<String> {
+        let now = now_ms();
+        let mut tx = begin(&self.pool).await?;
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM workers")
+            .fetch_one(&mut *tx)
+            .await?;
+        let id = format!("w{:04}-{}-{}", n + 1, req.host, req.pid);
+        sqlx::query("INSERT INTO workers (id, host, pid, device, scheduler_ids, registered_at, last_heartbeat) VALUES (?, ?, ?, ?, ?, ?, ?)")
+            .bind(&id).bind(&req.host).bind(req.pid as i64).bind(req.device.to_string()).bind(serde_json::to_string(&req.scheduler).unwrap_or_default()).bind(now).bind(now)
+            .execute(&mut *tx).await?;
+        tx.commit().await?;
+        Ok(id)
+    }
+
+    /// Lease the next runnable job (pending, backoff over, every dependency done).
+    pub async fn lease(&self, worker_id: &str) -> Result<LeaseOutcome> {
+        let now = now_ms();
+        let mut tx = begin(&self.pool).await?;
+        let row = sqlx::query(
+            "SELECT j.id FROM jobs j WHERE j.state = 'pending' AND j.not_before <= ?
+             AND NOT EXISTS (SELECT 1 FROM job_deps d JOIN jobs dj ON dj.id = d.dep_id WHERE d.job_id = j.id AND dj.state != 'done')
+             ORDER BY j.priority DESC, j.id LIMIT 1",
+        )
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(row) = row else {
+            let active: i64 = sqlx::query_scalar(
+                "SELECT COUNT(*) FROM jobs WHERE state IN ('pending', 'leased')",
+            )
+            .fetch_one(&mut *tx)
+            .await?;
+            let next: Option<i64> = sqlx::query_scalar(
+                "SELECT MIN(not_before) FROM jobs WHERE state = 'pending' AND not_before > ?",
+            )
+            .bind(now)
+            .fetch_one(&mut *tx)
+            .await?;
+            tx.commit().await?;
+            return Ok(if active == 0 {
+                LeaseOutcome::Drained
+            } else {
+                LeaseOutcome::Wait(next)
+            });
+        };
+        let id: i64 = row.get(0);
+        let expires = now + self.cfg.lease_ttl_ms as i64;
+        let r = sqlx::query(
+            "UPDATE jobs SET state = 'leased', attempt = attempt + 1, attempts_used = attempts_used + 1, lease_owner = ?, lease_expires = ?, updated_at = ?
+             WHERE id = ? RETURNING kind, key, params, attempt, attempts_used, max_attempts, updated_at",
+        )
+        .bind(worker_id).bind(expires).bind(now).bind(id)
+        .fetch_one(&mut *tx)
+        .await?;
+        let (kind, key, params, attempt, attempts_used, max_attempts): (
+            String,
+            String,
+            String,
+            i64,
+            i64,
+            i64,
+        ) = (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4), r.get(5));
+        let w = sqlx::query("SELECT host, device, scheduler_ids FROM workers WHERE id = ?")
+            .bind(worker_id)
+            .fetch_optional(&mut *tx)
+            .await?;
+        let (host, device, sched): (Option<String>, Option<String>, Option<String>) = match &w {
+            Some(w) => (w.get(0), w.get(1), w.get(2)),
+            None => (None, None, None),
+        };
+        let queued: Option<i64> =
+            sqlx::query_scalar("SELECT MAX(COALESCE(ended_at, 0)) FROM attempts WHERE job_id = ?")
+                .bind(id)
+                .fetch_one(&mut *tx)
+                .await?;
+        let created: i64 = sqlx::query_scalar("SELECT created_at FROM jobs WHERE id = ?")
+            .bind(id)
+            .fetch_one(&mut *tx)
+            .await?;
+        sqlx::query("INSERT INTO attempts (job_id, attempt, worker_id, host, device, scheduler_ids, queued_at, started_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
+            .bind(id).bind(attempt).bind(worker_id).bind(host).bind(device).bind(sched).bind(queued.filter(|&q| q > 0).unwrap_or(created)).bind(now)
+            .execute(&mut *tx).await?;
+        sqlx::query("UPDATE workers SET current_job = ?, last_heartbeat = ? WHERE id = ?")
+            .bind(id)
+            .bind(now)
+            .bind(worker_id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        let dir = job_dir(&kind, &key);
+        Ok(LeaseOutcome::Job(Box::new(LeasedJob {
+            job_id: id,
+            params: serde_json::from_str(&params).unwrap_or(serde_json::Value::Null),
+            out_dir: format!("{dir}.attempt-{attempt}.tmp"),
+            log_path: format!("logs/{kind}/{key}/attempt-{attempt}.log"),
+            kind,
+            key,
+            attempt,
+            attempts_used,
+            max_attempts,
+            lease_ttl_ms: self.cfg.lease_ttl_ms,
+        })))
+    }
+
+    /// Check that (job, attempt) is the current lease inside a transaction.
+    async fn guard(tx: &mut Transaction<'static, Sqlite>, r: &JobRef) -> Result<(String, String)> {
+        let row = sqlx::query("SELECT state, attempt, kind, key FROM jobs WHERE id = ?")
+            .bind(r.job_id)
+            .fetch_optional(&mut **tx)
+            .await?;
+        let Some(row) = row else {
+            return Err(DbError::NotFound(format!("no job {}", r.job_id)));
+        };
+        let (state, attempt): (String, i64) = (row.get(0), row.get(1));
+        if state != "leased" || attempt != r.attempt {
+            return Err(DbError::Stale {
+                job_id: r.job_id,
+                attempt: r.attempt,
+            });
+        }
+        Ok((row.get(2), row.get(3)))
+    }
+
+    /// Extend a lease. `Stale` if it is no longer this worker's.
+    pub async fn heartbeat(&self, r: &JobRef) -> Result<()> {
+        let now = now_ms();
+        let mut tx = begin(&self.pool).await?;
+        let n = sqlx::query(
+            "UPDATE jobs SET lease_expires = ? WHERE id = ? AND attempt = ? AND state = 'leased'",
+        )
+        .bind(now + self.cfg.lease_ttl_ms as i64)
+        .bind(r.job_id)
+        .bind(r.attempt)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        sqlx::query("UPDATE workers SET last_heartbeat = ? WHERE id = ?")
+            .bind(now)
+            .bind(&r.worker_id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        if n == 0 {
+            return Err(DbError::Stale {
+                job_id: r.job_id,
+                attempt: r.attempt,
+            });
+        }
+        Ok(())
+    }
+
+    /// Complete a lease. `promote` runs inside the transaction, after the fencing check and
+    /// before the commit: it moves the artifacts into place and returns their final
+    /// (path, size, sha256); if it fails nothing changes.
+    pub async fn complete<F>(&self, req: &CompleteRequest, promote: F) -> Result<()>
+    where
+        F: FnOnce(&str, &str) -> std::result::Result<Vec<(String, u64, String)>, String>,
+    {
+        let now = now_ms();
+        let mut tx = begin(&self.pool).await?;
+        let r = JobRef {
+            worker_id: req.worker_id.clone(),
+            job_id: req.job_id,
+            attempt: req.attempt,
+        };
+        let (kind, key) = Self::guard(&mut tx, &r).await?;
+        let arts = promote(&kind, &key).map_err(DbError::Invalid)?;
+        sqlx::query("DELETE FROM artifacts WHERE job_id = ?")
+            .bind(req.job_id)
+            .execute(&mut *tx)
+            .await?;
+        for (p, size, sha) in &arts {
+            sqlx::query("INSERT INTO artifacts (job_id, attempt, path, size, sha256) VALUES (?, ?, ?, ?, ?)")
+                .bind(req.job_id).bind(req.attempt).bind(p).bind(*size as i64).bind(sha).execute(&mut *tx).await?;
+        }
+        sqlx::query("UPDATE jobs SET state = 'done', lease_owner = NULL, lease_expires = NULL, done_at = ?, updated_at = ?, error_class = NULL, error_message = NULL WHERE id = ?")
+            .bind(now).bind(now).bind(req.job_id).execute(&mut *tx).await?;
+        sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'done', stage_ms = ? WHERE job_id = ? AND attempt = ?")
+            .bind(now).bind(serde_json::to_string(&req.stage_ms).unwrap_or_default()).bind(req.job_id).bind(req.attempt).execute(&mut *tx).await?;
+        sqlx::query("UPDATE workers SET current_job = NULL, last_heartbeat = ? WHERE id = ?")
+            .bind(now)
+            .bind(&req.worker_id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    fn backoff(&self, attempts_used: i64) -> i64 {
+        let exp = (attempts_used.max(1) - 1).min(20) as u32;
+        (self.cfg.backoff_base_ms.saturating_mul(1u64 << exp)).min(self.cfg.backoff_max_ms) as i64
+    }
+
+    /// Cancel everything that (transitively) depends on `job_id`.
+    async fn cancel_dependents(
+        tx: &mut Transaction<'static, Sqlite>,
+        job_id: i64,
+        key: &str,
+        now: i64,
+    ) -> Result<()> {
+        sqlx::query(
+            "WITH RECURSIVE dep(id) AS (SELECT job_id FROM job_deps WHERE dep_id = ? UNION SELECT d.job_id FROM job_deps d JOIN dep ON d.dep_id = dep.id)
+             UPDATE jobs SET state = 'cancelled', error_class = 'dependency_failed', error_message = ?, updated_at = ? WHERE id IN dep AND state = 'pending'",
+        )
+        .bind(job_id).bind(format!("dependency {key} failed")).bind(now)
+        .execute(&mut **tx).await?;
+        Ok(())
+    }
+
+    /// Record a failed attempt: retried after a backoff, or failed for good after
+    /// `max_attempts` (or at once for `bad_input`).
+    pub async fn fail(&self, req: &FailRequest) -> Result<()> {
+        let now = now_ms();
+        let mut tx = begin(&self.pool).await?;
+        let r = JobRef {
+            worker_id: req.worker_id.clone(),
+            job_id: req.job_id,
+            attempt: req.attempt,
+        };
+        let (_, key) = Self::guard(&mut tx, &r).await?;
+        let (used, max): (i64, i64) = {
+            let row = sqlx::query("SELECT attempts_used, max_attempts FROM jobs WHERE id = ?")
+                .bind(req.job_id)
+                .fetch_one(&mut *tx)
+                .await?;
+            (row.get(0), row.get(1))
+        };
+        let tail: String = tail_chars(&req.log_tail, 64 * 1024);
+        sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'failed', error_class = ?, log_tail = ? WHERE job_id = ? AND attempt = ?")
+            .bind(now).bind(&req.error_class).bind(&tail).bind(req.job_id).bind(req.attempt).execute(&mut *tx).await?;
+        let permanent = used >= max || req.error_class == "bad_input";
+        if permanent {
+            sqlx::query("UPDATE jobs SET state = 'failed', lease_owner = NULL, lease_expires = NULL, error_class = ?, error_message = ?, log_tail = ?, updated_at = ? WHERE id = ?")
+                .bind(&req.error_class).bind(&req.message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
+            Self::cancel_dependents(&mut tx, req.job_id, &key, now).await?;
+        } else {
+            sqlx::query("UPDATE jobs SET state = 'pending', lease_owner = NULL, lease_expires = NULL, not_before = ?, error_class = ?, error_message = ?, log_tail = ?, updated_at = ? WHERE id = ?")
+                .bind(now + self.backoff(used)).bind(&req.error_class).bind(&req.message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
+        }
+        sqlx::query("UPDATE workers SET current_job = NULL WHERE id = ?")
+            .bind(&req.worker_id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Give a lease back (drain, preemption): pending again, the attempt not consumed.
+    pub async fn release(&self, r: &JobRef) -> Result<()> {
+        let now = now_ms();
+        let mut tx = begin(&self.pool).await?;
+        Self::guard(&mut tx, r).await?;
+        sqlx::query("UPDATE jobs SET state = 'pending', attempts_used = attempts_used - 1, lease_owner = NULL, lease_expires = NULL, updated_at = ? WHERE id = ?")
+            .bind(now).bind(r.job_id).execute(&mut *tx).await?;
+        sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'released' WHERE job_id = ? AND attempt = ?").bind(now).bind(r.job_id).bind(r.attempt).execute(&mut *tx).await?;
+        sqlx::query("UPDATE workers SET current_job = NULL WHERE id = ?")
+            .bind(&r.worker_id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Expire leases past their deadline: pending again with the attempt consumed (after a
+    /// backoff), or failed with `timeout` when no attempt is left. Returns how many expired.
+    pub async fn reap(&self, now: i64) -> Result<usize> {
+        let mut tx = begin(&self.pool).await?;
+        let rows = sqlx::query("SELECT id, attempt, attempts_used, max_attempts, key FROM jobs WHERE state = 'leased' AND lease_expires < ?").bind(now).fetch_all(&mut *tx).await?;
+        for row in &rows {
+            let (id, attempt, used, max, key): (i64, i64, i64, i64, String) =
+                (row.get(0), row.get(1), row.get(2), row.get(3), row.get(4));
+            sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'expired', error_class = 'timeout' WHERE job_id = ? AND attempt = ?").bind(now).bind(id).bind(attempt).execute(&mut *tx).await?;
+            let msg = format!(
+                "lease of attempt {attempt} expired (no heartbeat): the worker died or lost contact"
+            );
+            if used >= max {
+                sqlx::query("UPDATE jobs SET state = 'failed', lease_owner = NULL, lease_expires = NULL, error_class = 'timeout', error_message = ?, updated_at = ? WHERE id = ?")
+                    .bind(&msg).bind(now).bind(id).execute(&mut *tx).await?;
+                Self::cancel_dependents(&mut tx, id, &key, now).await?;
+            } else {
+                sqlx::query("UPDATE jobs SET state = 'pending', lease_owner = NULL, lease_expires = NULL, not_before = ?, error_class = 'timeout', error_message = ?, updated_at = ? WHERE id = ?")
+                    .bind(now + self.backoff(used)).bind(&msg).bind(now).bind(id).execute(&mut *tx).await?;
+            }
+            sqlx::query("UPDATE workers SET current_job = NULL WHERE current_job = ?")
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(rows.len())
+    }
+
+    /// Failed (and cancelled) jobs back to pending with fresh attempts.
+    pub async fn retry(&self, key: Option<&str>) -> Result<usize> {
+        let now = now_ms();
+        let mut tx = begin(&self.pool).await?;
+        let n = match key {
+            Some(k) => sqlx::query("UPDATE jobs SET state = 'pending', attempts_used = 0, not_before = 0, updated_at = ? WHERE key = ? AND state IN ('failed', 'cancelled')").bind(now).bind(k).execute(&mut *tx).await?,
+            None => sqlx::query("UPDATE jobs SET state = 'pending', attempts_used = 0, not_before = 0, updated_at = ? WHERE state IN ('failed', 'cancelled')").bind(now).execute(&mut *tx).await?,
+        }
+        .rows_affected() as usize;
+        tx.commit().await?;
+        if n == 0
+            && let Some(k) = key
+        {
+            let exists: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE key = ?")
+                .bind(k)
+                .fetch_one(&self.pool)
+                .await?;
+            return Err(if exists == 0 {
+                DbError::NotFound(format!("no job with key {k}"))
+            } else {
+                DbError::Invalid(format!("job {k} is not failed or cancelled"))
+            });
+        }
+        Ok(n)
+    }
+
+    pub async fn status(&self) -> Result<Status> {
+        let mut counts: BTreeMap<String, i64> = STATES.iter().map(|s| (s.to_string(), 0)).collect();
+        let mut by_kind: BTreeMap<String, BTreeMap<String, i64>> = BTreeMap::new();
+        for row in sqlx::query("SELECT kind, state, COUNT(*) FROM jobs GROUP BY kind, state")
+            .fetch_all(&self.pool)
+            .await?
+        {
+            let (k, s, n): (String, String, i64) = (row.get(0), row.get(1), row.get(2));
+            *counts.entry(s.clone()).or_default() += n;
+            *by_kind.entry(k).or_default().entry(s).or_default() += n;
+        }
+        let failures = sqlx::query("SELECT kind, key, error_class, error_message, attempts_used FROM jobs WHERE state IN ('failed', 'cancelled') ORDER BY id")
+            .fetch_all(&self.pool).await?
+            .iter()
+            .map(|r| Failure { kind: r.get(0), key: r.get(1), error_class: r.get(2), message: r.get(3), attempts_used: r.get(4) })
+            .collect();
+        let now = now_ms();
+        let workers = sqlx::query("SELECT w.id, w.host, j.key, w.last_heartbeat, (SELECT COUNT(*) FROM attempts a WHERE a.worker_id = w.id AND a.outcome = 'done') FROM workers w LEFT JOIN jobs j ON j.id = w.current_job ORDER BY w.registered_at")
+            .fetch_all(&self.pool).await?
+            .iter()
+            .map(|r| WorkerInfo { worker_id: r.get(0), host: r.get(1), current_job: r.get(2), last_heartbeat_ms_ago: now - r.get::<i64, _>(3), jobs_done: r.get(4) })
+            .collect();
+        let recent: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'done' AND done_at > ?")
+                .bind(now - 60_000)
+                .fetch_one(&self.pool)
+                .await?;
+        let first: Option<i64> = sqlx::query_scalar(
+            "SELECT MIN(done_at) FROM jobs WHERE state = 'done' AND done_at > ?",
+        )
+        .bind(now - 60_000)
+        .fetch_one(&self.pool)
+        .await?;
+        let total: i64 = counts.values().sum();
+        let remaining = counts["pending"] + counts["leased"];
+        let rate = first
+            .filter(|&f| recent > 1 && now > f)
+            .map(|f| recent as f64 / ((now - f) as f64 / 1000.0));
+        Ok(Status {
+            eta_s: rate.map(|r| remaining as f64 / r),
+            jobs_per_s: rate,
+            counts,
+            total,
+            by_kind,
+            failures,
+            workers,
+        })
+    }
+
+    /// The log tail recorded for a job's attempt (latest when `attempt` is None).
+    pub async fn attempt_log(
+        &self,
+        key: &str,
+        attempt: Option<i64>,
+    ) -> Result<(String, i64, Option<String>)> {
+        let row = sqlx::query(
+            "SELECT j.kind, a.attempt, a.log_tail FROM attempts a JOIN jobs j ON j.id = a.job_id WHERE j.key = ? AND (? IS NULL OR a.attempt = ?) ORDER BY a.attempt DESC LIMIT 1",
+        )
+        .bind(key).bind(attempt).bind(attempt)
+        .fetch_optional(&self.pool).await?;
+        match row {
+            Some(r) => Ok((r.get(0), r.get(1), r.get(2))),
+            None => Err(DbError::NotFound(format!(
+                "no attempt of job {key}{}",
+                attempt
+                    .map(|a| format!(" numbered {a}"))
+                    .unwrap_or_default()
+            ))),
+        }
+    }
+
+    /// Recorded artifacts (job key, path, size, sha256) of done jobs.
+    pub async fn artifacts(&self) -> Result<Vec<(String, String, i64, String)>> {
+        Ok(sqlx::query("SELECT j.key, a.path, a.size, a.sha256 FROM artifacts a JOIN jobs j ON j.id = a.job_id WHERE j.state = 'done' ORDER BY j.id, a.path")
+            .fetch_all(&self.pool).await?
+            .iter()
+            .map(|r| (r.get(0), r.get(1), r.get(2), r.get(3)))
+            .collect())
+    }
+
+    /// Per-job attempt outcomes: (key, attempt, outcome) for tests and reports.
+    pub async fn attempts(&self) -> Result<Vec<(String, i64, Option<String>)>> {
+        Ok(sqlx::query("SELECT j.key, a.attempt, a.outcome FROM attempts a JOIN jobs j ON j.id = a.job_id ORDER BY j.id, a.attempt")
+            .fetch_all(&self.pool).await?
+            .iter()
+            .map(|r| (r.get(0), r.get(1), r.get(2)))
+            .collect())
+    }
+
+    /// A consistent copy of the database (`VACUUM INTO`), written to a temporary name and
+    /// renamed into place.
+    pub async fn snapshot(&self, dest: &Path) -> Result<()> {
+        let tmp = dest.with_extension("db.tmp");
+        let _ = std::fs::remove_file(&tmp);
+        let p = tmp.to_string_lossy().replace('\'', "''");
+        sqlx::query(sqlx::AssertSqlSafe(format!("VACUUM INTO '{p}'")))
+            .execute(&self.pool)
+            .await?;
+        std::fs::rename(&tmp, dest)
+            .map_err(|e| DbError::Invalid(format!("snapshot {}: {e}", dest.display())))?;
+        Ok(())
+    }
+}
+
+fn tail_chars(s: &str, max: usize) -> String {
+    if s.len() <= max {
+        return s.to_string();
+    }
+    let mut start = s.len() - max;
+    while !s.is_char_boundary(start) {
+        start += 1;
+    }
+    s[start..].to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    async fn db(dir: &tempfile::TempDir, ttl: u64) -> Db {
+        Db::open(
+            &dir.path().join("q.db"),
+            true,
+            QueueConfig {
+                lease_ttl_ms: ttl,
+                backoff_base_ms: 0,
+                backoff_max_ms: 0,
+            },
+        )
+        .await
+        .unwrap()
+    }
+
+    fn job(key: &str, max: i64) -> NewJob {
+        NewJob {
+            kind: "compute".into(),
+            key: key.into(),
+            params: serde_json::json!({"ms": 0}),
+            max_attempts: max,
+            priority: 0,
+            deps: vec![],
+        }
+    }
+
+    async fn worker(db: &Db) -> String {
+        db.register_worker(&RegisterRequest {
+            host: "h".into(),
+            pid: 1,
+            device: serde_json::Value::Null,
+            scheduler: Default::default(),
+        })
+        .await
+        .unwrap()
+    }
+
+    async fn lease(db: &Db, w: &str) -> LeasedJob {
+        match db.lease(w).await.unwrap() {
+            LeaseOutcome::Job(j) => *j,
+            _ => panic!("expected a job"),
+        }
+    }
+
+    fn complete(w: &str, j: &LeasedJob) -> CompleteRequest {
+        CompleteRequest {
+            worker_id: w.into(),
+            job_id: j.job_id,
+            attempt: j.attempt,
+            artifacts: vec![],
+            stage_ms: Default::default(),
+        }
+    }
+
+    #[tokio::test]
+    async fn plan_is_idempotent_and_deps_gate_leases() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        let mut b = job("b", 3);
+        b.deps = vec![("compute".into(), "a".into())];
+        assert_eq!(
+            db.add_jobs(&[job("a", 3), b.clone()]).await.unwrap(),
+            (2, 0)
+        );
+        assert_eq!(
+            db.add_jobs(&[job("a", 3), b, job("c", 3)]).await.unwrap(),
+            (1, 2)
+        );
+        let w = worker(&db).await;
+        let a = lease(&db, &w).await;
+        assert_eq!(a.key, "a");
+        let c = lease(&db, &w).await;
+        assert_eq!(c.key, "c", "b waits for a");
+        assert!(matches!(db.lease(&w).await.unwrap(), LeaseOutcome::Wait(_)));
+        db.complete(&complete(&w, &a), |_, _| Ok(vec![]))
+            .await
+            .unwrap();
+        assert_eq!(lease(&db, &w).await.key, "b");
+        let mut bad = job("d", 3);
+        bad.deps = vec![("compute".into(), "nosuch".into())];
+        assert!(db.add_jobs(&[bad]).await.is_err());
+    }
+
+    #[tokio::test]
+    async fn late_completion_of_an_expired_lease_is_refused_and_changes_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 50).await;
+        db.add_jobs(&[job("a", 3)]).await.unwrap();
+        let w1 = worker(&db).await;
+        let w2 = worker(&db).await;
+        let first = lease(&db, &w1).await;
+        tokio::time::sleep(Duration::from_millis(80)).await;
+        assert_eq!(db.reap(now_ms()).await.unwrap(), 1);
+        let before = db.status().await.unwrap();
+        assert_eq!(before.counts["pending"], 1);
+        // The expired worker comes back: heartbeat, complete, fail and release are all stale.
+        let r1 = JobRef {
+            worker_id: w1.clone(),
+            job_id: first.job_id,
+            attempt: first.attempt,
+        };
+        assert!(matches!(
+            db.heartbeat(&r1).await,
+            Err(DbError::Stale { .. })
+        ));
+        assert!(matches!(
+            db.complete(&complete(&w1, &first), |_, _| panic!(
+                "promote must not run"
+            ))
+            .await,
+            Err(DbError::Stale { .. })
+        ));
+        assert!(matches!(db.release(&r1).await, Err(DbError::Stale { .. })));
+        assert_eq!(db.status().await.unwrap().counts, before.counts);
+        // The second lease gets a new fencing token and attempt 2 of 3.
+        let second = lease(&db, &w2).await;
+        assert_eq!((second.attempt, second.attempts_used), (2, 2));
+        assert!(matches!(
+            db.complete(&complete(&w1, &first), |_, _| Ok(vec![])).await,
+            Err(DbError::Stale { .. })
+        ));
+        db.complete(&complete(&w2, &second), |_, _| {
+            Ok(vec![("compute/a/result.json".into(), 3, "x".into())])
+        })
+        .await
+        .unwrap();
+        let s = db.status().await.unwrap();
+        assert_eq!(s.counts["done"], 1);
+        // A duplicate completion of the done job is stale too.
+        assert!(matches!(
+            db.complete(&complete(&w2, &second), |_, _| Ok(vec![]))
+                .await,
+            Err(DbError::Stale { .. })
+        ));
+        let outcomes: Vec<_> = db
+            .attempts()
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|a| a.2)
+            .collect();
+        assert_eq!(outcomes, vec![Some("expired".into()), Some("done".into())]);
+        assert_eq!(db.artifacts().await.unwrap().len(), 1);
+    }
+
+    #[tokio::test]
+    async fn release_does_not_consume_an_attempt_and_failures_do() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        db.add_jobs(&[job("a", 2)]).await.unwrap();
+        let w = worker(&db).await;
+        let j = lease(&db, &w).await;
+        db.release(&JobRef {
+            worker_id: w.clone(),
+            job_id: j.job_id,
+            attempt: j.attempt,
+        })
+        .await
+        .unwrap();
+        let j = lease(&db, &w).await;
+        assert_eq!(
+            (j.attempt, j.attempts_used),
+            (2, 1),
+            "token moves on, the attempt was not consumed"
+        );
+        let fail = |j: &LeasedJob| FailRequest {
+            worker_id: w.clone(),
+            job_id: j.job_id,
+            attempt: j.attempt,
+            error_class: "internal".into(),
+            message: "boom".into(),
+            log_tail: "last lines".into(),
+        };
+        db.fail(&fail(&j)).await.unwrap();
+        assert_eq!(db.status().await.unwrap().counts["pending"], 1);
+        let j = lease(&db, &w).await;
+        assert_eq!(j.attempts_used, 2);
+        db.fail(&fail(&j)).await.unwrap();
+        let s = db.status().await.unwrap();
+        assert_eq!(s.counts["failed"], 1);
+        assert_eq!(s.failures[0].error_class.as_deref(), Some("internal"));
+        assert!(matches!(db.lease(&w).await.unwrap(), LeaseOutcome::Drained));
+        let (_, _, tail) = db.attempt_log("a", None).await.unwrap();
+        assert_eq!(tail.as_deref(), Some("last lines"));
+        assert_eq!(db.retry(Some("a")).await.unwrap(), 1);
+        assert_eq!(lease(&db, &w).await.attempts_used, 1);
+    }
+
+    #[tokio::test]
+    async fn bad_input_fails_at_once_and_cancels_dependents() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        let mut b = job("b", 3);
+        b.deps = vec![("compute".into(), "a".into())];
+        db.add_jobs(&[job("a", 3), b]).await.unwrap();
+        let w = worker(&db).await;
+        let j = lease(&db, &w).await;
+        db.fail(&FailRequest {
+            worker_id: w.clone(),
+            job_id: j.job_id,
+            attempt: j.attempt,
+            error_class: "bad_input".into(),
+            message: "scene_gt.json: ...".into(),
+            log_tail: String::new(),
+        })
+        .await
+        .unwrap();
+        let s = db.status().await.unwrap();
+        assert_eq!((s.counts["failed"], s.counts["cancelled"]), (1, 1));
+        assert!(matches!(db.lease(&w).await.unwrap(), LeaseOutcome::Drained));
+    }
+
+    #[tokio::test]
+    async fn expiry_after_the_last_attempt_fails_with_timeout() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 20).await;
+        db.add_jobs(&[job("a", 1)]).await.unwrap();
+        let w = worker(&db).await;
+        lease(&db, &w).await;
+        tokio::time::sleep(Duration::from_millis(40)).await;
+        db.reap(now_ms()).await.unwrap();
+        let s = db.status().await.unwrap();
+        assert_eq!(s.counts["failed"], 1);
+        assert_eq!(s.failures[0].error_class.as_deref(), Some("timeout"));
+    }
+
+    #[tokio::test]
+    async fn snapshot_is_a_consistent_copy() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        db.add_jobs(&[job("a", 3), job("b", 3)]).await.unwrap();
+        let snap = dir.path().join("snap.db");
+        db.snapshot(&snap).await.unwrap();
+        let copy = Db::open(&snap, false, QueueConfig::default())
+            .await
+            .unwrap();
+        assert_eq!(copy.status().await.unwrap().total, 2);
+    }
+}
