@@ -288,6 +288,22 @@ impl Db {
         Ok((row.get(2), row.get(3)))
     }
 
+    /// The (kind, key) of a job.
+    pub async fn job_kind_key(&self, job_id: i64) -> Result<(String, String)> {
+        let row = sqlx::query("SELECT kind, key FROM jobs WHERE id = ?").bind(job_id).fetch_optional(&self.pool).await?;
+        row.map(|r| (r.get(0), r.get(1))).ok_or_else(|| DbError::NotFound(format!("no job {job_id}")))
+    }
+
+    /// `Stale` unless (job, attempt) is the current lease.
+    pub async fn check_lease(&self, job_id: i64, attempt: i64) -> Result<()> {
+        let row = sqlx::query("SELECT state, attempt FROM jobs WHERE id = ?").bind(job_id).fetch_optional(&self.pool).await?;
+        match row {
+            Some(r) if r.get::<String, _>(0) == "leased" && r.get::<i64, _>(1) == attempt => Ok(()),
+            Some(_) => Err(DbError::Stale { job_id, attempt }),
+            None => Err(DbError::NotFound(format!("no job {job_id}"))),
+        }
+    }
+
     /// Extend a lease. `Stale` if it is no longer this worker's.
     pub async fn heartbeat(&self, r: &JobRef) -> Result<()> {
         let now = now_ms();

@@ -2,6 +2,177 @@
 //! serves workers over HTTP: register, lease (long-poll), heartbeat, complete, fail, release,
 //! status, Prometheus metrics. Leases carry a fencing token (the job's attempt number); a stale
 //! completion is refused with 409 and changes nothing.
+//!
+//! Layers: [`protocol`] (wire types) → [`api`] (HTTP, auth) → [`db`] (state machine, SQLite);
+//! [`rundir`] is the run folder on shared storage.
 
+pub mod api;
 pub mod db;
 pub mod protocol;
+pub mod rundir;
+
+use db::{Db, QueueConfig};
+use rundir::{Rendezvous, RunDir};
+use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Debug, thiserror::Error)]
+pub enum CoordinatorError {
+    #[error(transparent)]
+    Db(#[from] db::DbError),
+    #[error(transparent)]
+    RunDir(#[from] rundir::RunDirError),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind { addr: SocketAddr, source: std::io::Error },
+    #[error("{0}")]
+    Other(String),
+}
+
+#[derive(Clone, Debug)]
+pub struct CoordinatorConfig {
+    pub run_dir: PathBuf,
+    pub db_path: PathBuf,
+    pub bind: IpAddr,
+    /// 0: pick a free port and publish it in `coordinator.json`.
+    pub port: u16,
+    pub queue: QueueConfig,
+    pub reap_every: Duration,
+    pub snapshot_every: Duration,
+    pub heartbeat_ms: u64,
+}
+
+impl CoordinatorConfig {
+    pub fn new(run_dir: PathBuf, db_path: PathBuf) -> Self {
+        CoordinatorConfig {
+            run_dir,
+            db_path,
+            bind: IpAddr::from([127, 0, 0, 1]),
+            port: 0,
+            queue: QueueConfig::default(),
+            reap_every: Duration::from_millis(500),
+            snapshot_every: Duration::from_secs(60),
+            heartbeat_ms: 5_000,
+        }
+    }
+}
+
+/// A running coordinator.
+pub struct Coordinator {
+    pub addr: SocketAddr,
+    pub url: String,
+    pub state: api::Shared,
+    stop: tokio::sync::watch::Sender<bool>,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+    run: RunDir,
+}
+
+/// Open the database (restoring the newest snapshot when the local file is missing), start
+/// serving, the reaper and the snapshotter, and publish `coordinator.json`.
+pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorError> {
+    let run = RunDir::new(&cfg.run_dir);
+    let token = run.read_token()?;
+    if !cfg.db_path.exists() {
+        if let Some(snap) = run.newest_snapshot() {
+            tracing::info!(snapshot = %snap.display(), db = %cfg.db_path.display(), "database missing on this host: restoring the newest snapshot");
+            if let Some(p) = cfg.db_path.parent() {
+                std::fs::create_dir_all(p).map_err(|e| CoordinatorError::Other(format!("{}: {e}", p.display())))?;
+            }
+            std::fs::copy(&snap, &cfg.db_path).map_err(|e| CoordinatorError::Other(format!("restoring {}: {e}", snap.display())))?;
+        } else {
+            return Err(CoordinatorError::Other(format!(
+                "no queue database at {} and no snapshot in {}; run `x0 plan` first",
+                cfg.db_path.display(),
+                run.snapshots_dir().display()
+            )));
+        }
+    }
+    let db = Db::open(&cfg.db_path, false, cfg.queue.clone()).await?;
+    let state = Arc::new(api::AppState {
+        db: db.clone(),
+        token,
+        run_dir: cfg.run_dir.clone(),
+        notify: tokio::sync::Notify::new(),
+        metrics: api::Metrics::default(),
+        heartbeat_ms: cfg.heartbeat_ms,
+    });
+    let addr = SocketAddr::new(cfg.bind, cfg.port);
+    let listener = tokio::net::TcpListener::bind(addr).await.map_err(|source| CoordinatorError::Bind { addr, source })?;
+    let addr = listener.local_addr().map_err(|source| CoordinatorError::Bind { addr, source })?;
+    let host = rundir::hostname();
+    let url_host = if cfg.bind.is_unspecified() { host.clone() } else { cfg.bind.to_string() };
+    let url = format!("http://{url_host}:{}", addr.port());
+    let (stop, stop_rx) = tokio::sync::watch::channel(false);
+    let mut tasks = Vec::new();
+    let app = api::router(state.clone());
+    let mut rx = stop_rx.clone();
+    tasks.push(tokio::spawn(async move {
+        let _ = axum::serve(listener, app).with_graceful_shutdown(async move {
+            let _ = rx.wait_for(|s| *s).await;
+        }).await;
+    }));
+    // Reaper.
+    let (st, mut rx) = (state.clone(), stop_rx.clone());
+    let every = cfg.reap_every;
+    tasks.push(tokio::spawn(async move {
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep(every) => {}
+                _ = rx.wait_for(|s| *s) => break,
+            }
+            match st.db.reap(db::now_ms()).await {
+                Ok(n) if n > 0 => {
+                    tracing::warn!(expired = n, "leases expired");
+                    st.notify.notify_waiters();
+                }
+                Ok(_) => {}
+                Err(e) => tracing::error!("reaper: {e}"),
+            }
+        }
+    }));
+    // Snapshotter.
+    let (st, mut rx, run2) = (state.clone(), stop_rx.clone(), run.clone());
+    let every = cfg.snapshot_every;
+    tasks.push(tokio::spawn(async move {
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep(every) => {}
+                _ = rx.wait_for(|s| *s) => break,
+            }
+            if let Err(e) = snapshot(&st.db, &run2).await {
+                tracing::error!("snapshot: {e}");
+            }
+        }
+    }));
+    run.write_rendezvous(&Rendezvous { url: url.clone(), host, port: addr.port(), pid: std::process::id(), started_at_ms: db::now_ms() })?;
+    tracing::info!(%url, db = %cfg.db_path.display(), "coordinator listening");
+    Ok(Coordinator { addr, url, state, stop, tasks, run })
+}
+
+/// Copy the database to `RUN/snapshots/queue-<time>.db`, keeping the newest three.
+pub async fn snapshot(db: &Db, run: &RunDir) -> Result<PathBuf, CoordinatorError> {
+    let dir = run.snapshots_dir();
+    std::fs::create_dir_all(&dir).map_err(|e| CoordinatorError::Other(format!("{}: {e}", dir.display())))?;
+    let dest = dir.join(format!("queue-{:015}.db", db::now_ms()));
+    db.snapshot(&dest).await?;
+    let mut all: Vec<PathBuf> = std::fs::read_dir(&dir).map(|r| r.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e == "db")).collect()).unwrap_or_default();
+    all.sort();
+    while all.len() > 3 {
+        let _ = std::fs::remove_file(all.remove(0));
+    }
+    Ok(dest)
+}
+
+impl Coordinator {
+    /// Stop serving, take a final snapshot, close the database.
+    pub async fn shutdown(self) -> Result<(), CoordinatorError> {
+        let _ = self.stop.send(true);
+        for t in self.tasks {
+            let _ = t.await;
+        }
+        snapshot(&self.state.db, &self.run).await?;
+        self.state.db.close().await;
+        Ok(())
+    }
+}

@@ -1,0 +1,272 @@
+//! The HTTP layer: routes, bearer-token auth, JSON errors, long-poll, Prometheus metrics.
+//! State changes all go through [`crate::db::Db`].
+
+use crate::db::{Db, DbError, LeaseOutcome, job_dir};
+use crate::protocol::*;
+use crate::rundir::constant_time_eq;
+use axum::extract::rejection::JsonRejection;
+use axum::extract::{Request, State};
+use axum::http::{StatusCode, header};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+use tokio::sync::Notify;
+
+const LATENCY_BUCKETS_MS: [f64; 10] = [1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0];
+
+#[derive(Default)]
+pub struct Metrics {
+    leases: AtomicU64,
+    lease_buckets: [AtomicU64; 10],
+    lease_sum_us: AtomicU64,
+    completions: AtomicU64,
+    stale: AtomicU64,
+    unauthorized: AtomicU64,
+}
+
+pub struct AppState {
+    pub db: Db,
+    pub token: String,
+    pub run_dir: PathBuf,
+    pub notify: Notify,
+    pub metrics: Metrics,
+    pub heartbeat_ms: u64,
+}
+
+pub type Shared = Arc<AppState>;
+
+pub struct ApiError(StatusCode, String);
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        (self.0, Json(ErrorBody { error: self.1 })).into_response()
+    }
+}
+
+impl From<DbError> for ApiError {
+    fn from(e: DbError) -> Self {
+        let code = match &e {
+            DbError::Stale { .. } => StatusCode::CONFLICT,
+            DbError::NotFound(_) => StatusCode::NOT_FOUND,
+            DbError::Invalid(_) => StatusCode::UNPROCESSABLE_ENTITY,
+            _ => StatusCode::INTERNAL_SERVER_ERROR,
+        };
+        ApiError(code, e.to_string())
+    }
+}
+
+fn body<T>(r: Result<Json<T>, JsonRejection>) -> Result<T, ApiError> {
+    r.map(|Json(v)| v).map_err(|e| ApiError(StatusCode::BAD_REQUEST, format!("malformed request body: {}", e.body_text())))
+}
+
+async fn auth(State(s): State<Shared>, req: Request, next: Next) -> Response {
+    let ok = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .is_some_and(|t| constant_time_eq(t.trim().as_bytes(), s.token.as_bytes()));
+    if !ok {
+        s.metrics.unauthorized.fetch_add(1, Ordering::Relaxed);
+        return ApiError(StatusCode::UNAUTHORIZED, "missing or wrong bearer token (see RUN/token)".into()).into_response();
+    }
+    next.run(req).await
+}
+
+pub fn router(state: Shared) -> Router {
+    let v1 = Router::new()
+        .route("/register", post(register))
+        .route("/lease", post(lease))
+        .route("/heartbeat", post(heartbeat))
+        .route("/complete", post(complete))
+        .route("/fail", post(fail))
+        .route("/release", post(release))
+        .route("/retry", post(retry))
+        .route("/status", get(status));
+    Router::new()
+        .nest(API, v1)
+        .route("/metrics", get(metrics))
+        .route_layer(middleware::from_fn_with_state(state.clone(), auth))
+        .route("/healthz", get(|| async { "ok" }))
+        .with_state(state)
+}
+
+async fn register(State(s): State<Shared>, b: Result<Json<RegisterRequest>, JsonRejection>) -> Result<Json<RegisterResponse>, ApiError> {
+    let req = body(b)?;
+    let id = s.db.register_worker(&req).await?;
+    tracing::info!(worker = %id, host = %req.host, "worker registered");
+    Ok(Json(RegisterResponse { worker_id: id, lease_ttl_ms: s.db.cfg.lease_ttl_ms, heartbeat_ms: s.heartbeat_ms }))
+}
+
+async fn lease(State(s): State<Shared>, b: Result<Json<LeaseRequest>, JsonRejection>) -> Result<Json<LeaseResponse>, ApiError> {
+    let req = body(b)?;
+    let deadline = Instant::now() + Duration::from_millis(req.wait_ms.min(60_000));
+    loop {
+        let notified = s.notify.notified();
+        tokio::pin!(notified);
+        notified.as_mut().enable();
+        let t0 = Instant::now();
+        match s.db.lease(&req.worker_id).await? {
+            LeaseOutcome::Job(job) => {
+                let us = t0.elapsed().as_micros() as u64;
+                s.metrics.leases.fetch_add(1, Ordering::Relaxed);
+                s.metrics.lease_sum_us.fetch_add(us, Ordering::Relaxed);
+                for (i, b) in LATENCY_BUCKETS_MS.iter().enumerate() {
+                    if us as f64 / 1000.0 <= *b {
+                        s.metrics.lease_buckets[i].fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                return Ok(Json(LeaseResponse { job: Some(*job), drained: false }));
+            }
+            LeaseOutcome::Drained => return Ok(Json(LeaseResponse { job: None, drained: true })),
+            LeaseOutcome::Wait(next) => {
+                let now = Instant::now();
+                if now >= deadline {
+                    return Ok(Json(LeaseResponse { job: None, drained: false }));
+                }
+                let mut until = deadline;
+                if let Some(nb) = next {
+                    let ms = (nb - crate::db::now_ms()).max(1) as u64;
+                    until = until.min(now + Duration::from_millis(ms));
+                }
+                let _ = tokio::time::timeout_at(until.into(), notified).await;
+            }
+        }
+    }
+}
+
+async fn heartbeat(State(s): State<Shared>, b: Result<Json<JobRef>, JsonRejection>) -> Result<StatusCode, ApiError> {
+    let r = body(b)?;
+    s.db.heartbeat(&r).await.inspect_err(|e| stale(&s, e))?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+fn stale(s: &Shared, e: &DbError) {
+    if matches!(e, DbError::Stale { .. }) {
+        s.metrics.stale.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+
+/// Check a manifest against the files in `dir`: exist, size and SHA-256 match, no escaping path.
+fn verify_manifest(dir: &Path, arts: &[ArtifactEntry]) -> Result<(), String> {
+    for a in arts {
+        let rel = Path::new(&a.path);
+        if rel.is_absolute() || rel.components().any(|c| matches!(c, std::path::Component::ParentDir)) {
+            return Err(format!("artifact path {:?} must be relative to the job folder", a.path));
+        }
+        let p = dir.join(rel);
+        let meta = std::fs::metadata(&p).map_err(|e| format!("artifact {}: {e}", p.display()))?;
+        if meta.len() != a.size {
+            return Err(format!("artifact {}: size {} on disk, {} in the manifest", p.display(), meta.len(), a.size));
+        }
+        let sha = x0_jobs::fsutil::sha256_file(&p).map_err(|e| format!("artifact {}: {e}", p.display()))?;
+        if sha != a.sha256 {
+            return Err(format!("artifact {}: SHA-256 {sha} on disk, {} in the manifest", p.display(), a.sha256));
+        }
+    }
+    Ok(())
+}
+
+async fn complete(State(s): State<Shared>, b: Result<Json<CompleteRequest>, JsonRejection>) -> Result<StatusCode, ApiError> {
+    let req = body(b)?;
+    // The attempt's folder is derived here, never taken from the worker.
+    let kind_key: Option<(String, String)> = {
+        let st = s.db.job_kind_key(req.job_id).await?;
+        Some(st)
+    };
+    let (kind, key) = kind_key.expect("found");
+    let rel = job_dir(&kind, &key);
+    let tmp = s.run_dir.join(format!("{rel}.attempt-{}.tmp", req.attempt));
+    let dest = s.run_dir.join(&rel);
+    let arts = req.artifacts.clone();
+    // Hash outside the transaction: the folder is private to this attempt.
+    let check = {
+        let tmp = tmp.clone();
+        let arts = arts.clone();
+        tokio::task::spawn_blocking(move || verify_manifest(&tmp, &arts)).await.map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+    };
+    if let Err(m) = check {
+        // A stale attempt must not learn anything else; check the fence first.
+        s.db.check_lease(req.job_id, req.attempt).await.inspect_err(|e| stale(&s, e))?;
+        return Err(ApiError(StatusCode::UNPROCESSABLE_ENTITY, m));
+    }
+    let result = s
+        .db
+        .complete(&req, |_, _| {
+            if dest.exists() {
+                // Only a promotion whose commit never happened leaves this behind.
+                std::fs::remove_dir_all(&dest).map_err(|e| format!("{}: {e}", dest.display()))?;
+            }
+            if let Some(p) = dest.parent() {
+                std::fs::create_dir_all(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            }
+            if tmp.exists() {
+                std::fs::rename(&tmp, &dest).map_err(|e| format!("promoting {}: {e}", tmp.display()))?;
+            } else if !arts.is_empty() {
+                return Err(format!("{} does not exist", tmp.display()));
+            } else {
+                std::fs::create_dir_all(&dest).map_err(|e| format!("{}: {e}", dest.display()))?;
+            }
+            Ok(arts.iter().map(|a| (format!("{rel}/{}", a.path), a.size, a.sha256.clone())).collect())
+        })
+        .await;
+    result.inspect_err(|e| stale(&s, e))?;
+    s.metrics.completions.fetch_add(1, Ordering::Relaxed);
+    s.notify.notify_waiters();
+    Ok(StatusCode::NO_CONTENT)
+}
+
+async fn fail(State(s): State<Shared>, b: Result<Json<FailRequest>, JsonRejection>) -> Result<StatusCode, ApiError> {
+    let req = body(b)?;
+    s.db.fail(&req).await.inspect_err(|e| stale(&s, e))?;
+    s.notify.notify_waiters();
+    Ok(StatusCode::NO_CONTENT)
+}
+
+async fn release(State(s): State<Shared>, b: Result<Json<JobRef>, JsonRejection>) -> Result<StatusCode, ApiError> {
+    let r = body(b)?;
+    s.db.release(&r).await.inspect_err(|e| stale(&s, e))?;
+    s.notify.notify_waiters();
+    Ok(StatusCode::NO_CONTENT)
+}
+
+async fn retry(State(s): State<Shared>, b: Result<Json<RetryRequest>, JsonRejection>) -> Result<Json<serde_json::Value>, ApiError> {
+    let r = body(b)?;
+    let n = s.db.retry(Some(&r.key)).await?;
+    s.notify.notify_waiters();
+    Ok(Json(serde_json::json!({ "retried": n })))
+}
+
+async fn status(State(s): State<Shared>) -> Result<Json<Status>, ApiError> {
+    Ok(Json(s.db.status().await?))
+}
+
+async fn metrics(State(s): State<Shared>) -> Result<Response, ApiError> {
+    let st = s.db.status().await?;
+    let m = &s.metrics;
+    let mut out = String::new();
+    out.push_str("# HELP x0_jobs Jobs by state.\n# TYPE x0_jobs gauge\n");
+    for (state, n) in &st.counts {
+        out.push_str(&format!("x0_jobs{{state=\"{state}\"}} {n}\n"));
+    }
+    out.push_str(&format!("# HELP x0_workers Registered workers.\n# TYPE x0_workers gauge\nx0_workers {}\n", st.workers.len()));
+    out.push_str(&format!("# HELP x0_leases_total Leases handed out.\n# TYPE x0_leases_total counter\nx0_leases_total {}\n", m.leases.load(Ordering::Relaxed)));
+    out.push_str(&format!("# HELP x0_completions_total Completions accepted.\n# TYPE x0_completions_total counter\nx0_completions_total {}\n", m.completions.load(Ordering::Relaxed)));
+    out.push_str(&format!("# HELP x0_stale_total Calls refused with 409 (stale lease).\n# TYPE x0_stale_total counter\nx0_stale_total {}\n", m.stale.load(Ordering::Relaxed)));
+    out.push_str(&format!("# HELP x0_unauthorized_total Calls refused with 401.\n# TYPE x0_unauthorized_total counter\nx0_unauthorized_total {}\n", m.unauthorized.load(Ordering::Relaxed)));
+    out.push_str("# HELP x0_lease_latency_seconds Time to hand out a lease (excluding long-poll waiting).\n# TYPE x0_lease_latency_seconds histogram\n");
+    for (i, b) in LATENCY_BUCKETS_MS.iter().enumerate() {
+        out.push_str(&format!("x0_lease_latency_seconds_bucket{{le=\"{}\"}} {}\n", b / 1000.0, m.lease_buckets[i].load(Ordering::Relaxed)));
+    }
+    let n = m.leases.load(Ordering::Relaxed);
+    out.push_str(&format!("x0_lease_latency_seconds_bucket{{le=\"+Inf\"}} {n}\n"));
+    out.push_str(&format!("x0_lease_latency_seconds_sum {}\n", m.lease_sum_us.load(Ordering::Relaxed) as f64 / 1e6));
+    out.push_str(&format!("x0_lease_latency_seconds_count {n}\n"));
+    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response())
+}
