@@ -17,7 +17,8 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 use tokio::sync::Notify;
 
-const LATENCY_BUCKETS_MS: [f64; 10] = [1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0];
+const LATENCY_BUCKETS_MS: [f64; 10] =
+    [1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0];
 
 #[derive(Default)]
 pub struct Metrics {
@@ -36,6 +37,8 @@ pub struct AppState {
     pub notify: Notify,
     pub metrics: Metrics,
     pub heartbeat_ms: u64,
+    /// job id → (kind, key) of leased jobs, to find the attempt's folder without a query.
+    pub jobs: std::sync::Mutex<std::collections::HashMap<i64, (String, String)>>,
 }
 
 pub type Shared = Arc<AppState>;
@@ -61,7 +64,12 @@ impl From<DbError> for ApiError {
 }
 
 fn body<T>(r: Result<Json<T>, JsonRejection>) -> Result<T, ApiError> {
-    r.map(|Json(v)| v).map_err(|e| ApiError(StatusCode::BAD_REQUEST, format!("malformed request body: {}", e.body_text())))
+    r.map(|Json(v)| v).map_err(|e| {
+        ApiError(
+            StatusCode::BAD_REQUEST,
+            format!("malformed request body: {}", e.body_text()),
+        )
+    })
 }
 
 async fn auth(State(s): State<Shared>, req: Request, next: Next) -> Response {
@@ -73,7 +81,11 @@ async fn auth(State(s): State<Shared>, req: Request, next: Next) -> Response {
         .is_some_and(|t| constant_time_eq(t.trim().as_bytes(), s.token.as_bytes()));
     if !ok {
         s.metrics.unauthorized.fetch_add(1, Ordering::Relaxed);
-        return ApiError(StatusCode::UNAUTHORIZED, "missing or wrong bearer token (see RUN/token)".into()).into_response();
+        return ApiError(
+            StatusCode::UNAUTHORIZED,
+            "missing or wrong bearer token (see RUN/token)".into(),
+        )
+        .into_response();
     }
     next.run(req).await
 }
@@ -96,14 +108,24 @@ pub fn router(state: Shared) -> Router {
         .with_state(state)
 }
 
-async fn register(State(s): State<Shared>, b: Result<Json<RegisterRequest>, JsonRejection>) -> Result<Json<RegisterResponse>, ApiError> {
+async fn register(
+    State(s): State<Shared>,
+    b: Result<Json<RegisterRequest>, JsonRejection>,
+) -> Result<Json<RegisterResponse>, ApiError> {
     let req = body(b)?;
     let id = s.db.register_worker(&req).await?;
     tracing::info!(worker = %id, host = %req.host, "worker registered");
-    Ok(Json(RegisterResponse { worker_id: id, lease_ttl_ms: s.db.cfg.lease_ttl_ms, heartbeat_ms: s.heartbeat_ms }))
+    Ok(Json(RegisterResponse {
+        worker_id: id,
+        lease_ttl_ms: s.db.cfg.lease_ttl_ms,
+        heartbeat_ms: s.heartbeat_ms,
+    }))
 }
 
-async fn lease(State(s): State<Shared>, b: Result<Json<LeaseRequest>, JsonRejection>) -> Result<Json<LeaseResponse>, ApiError> {
+async fn lease(
+    State(s): State<Shared>,
+    b: Result<Json<LeaseRequest>, JsonRejection>,
+) -> Result<Json<LeaseResponse>, ApiError> {
     let req = body(b)?;
     let deadline = Instant::now() + Duration::from_millis(req.wait_ms.min(60_000));
     loop {
@@ -121,13 +143,28 @@ async fn lease(State(s): State<Shared>, b: Result<Json<LeaseRequest>, JsonReject
                         s.metrics.lease_buckets[i].fetch_add(1, Ordering::Relaxed);
                     }
                 }
-                return Ok(Json(LeaseResponse { job: Some(*job), drained: false }));
+                s.jobs
+                    .lock()
+                    .expect("lock")
+                    .insert(job.job_id, (job.kind.clone(), job.key.clone()));
+                return Ok(Json(LeaseResponse {
+                    job: Some(*job),
+                    drained: false,
+                }));
             }
-            LeaseOutcome::Drained => return Ok(Json(LeaseResponse { job: None, drained: true })),
+            LeaseOutcome::Drained => {
+                return Ok(Json(LeaseResponse {
+                    job: None,
+                    drained: true,
+                }));
+            }
             LeaseOutcome::Wait(next) => {
                 let now = Instant::now();
                 if now >= deadline {
-                    return Ok(Json(LeaseResponse { job: None, drained: false }));
+                    return Ok(Json(LeaseResponse {
+                        job: None,
+                        drained: false,
+                    }));
                 }
                 let mut until = deadline;
                 if let Some(nb) = next {
@@ -140,7 +177,10 @@ async fn lease(State(s): State<Shared>, b: Result<Json<LeaseRequest>, JsonReject
     }
 }
 
-async fn heartbeat(State(s): State<Shared>, b: Result<Json<JobRef>, JsonRejection>) -> Result<StatusCode, ApiError> {
+async fn heartbeat(
+    State(s): State<Shared>,
+    b: Result<Json<JobRef>, JsonRejection>,
+) -> Result<StatusCode, ApiError> {
     let r = body(b)?;
     s.db.heartbeat(&r).await.inspect_err(|e| stale(&s, e))?;
     Ok(StatusCode::NO_CONTENT)
@@ -152,35 +192,54 @@ fn stale(s: &Shared, e: &DbError) {
     }
 }
 
-
 /// Check a manifest against the files in `dir`: exist, size and SHA-256 match, no escaping path.
 fn verify_manifest(dir: &Path, arts: &[ArtifactEntry]) -> Result<(), String> {
     for a in arts {
         let rel = Path::new(&a.path);
-        if rel.is_absolute() || rel.components().any(|c| matches!(c, std::path::Component::ParentDir)) {
-            return Err(format!("artifact path {:?} must be relative to the job folder", a.path));
+        if rel.is_absolute()
+            || rel
+                .components()
+                .any(|c| matches!(c, std::path::Component::ParentDir))
+        {
+            return Err(format!(
+                "artifact path {:?} must be relative to the job folder",
+                a.path
+            ));
         }
         let p = dir.join(rel);
         let meta = std::fs::metadata(&p).map_err(|e| format!("artifact {}: {e}", p.display()))?;
         if meta.len() != a.size {
-            return Err(format!("artifact {}: size {} on disk, {} in the manifest", p.display(), meta.len(), a.size));
+            return Err(format!(
+                "artifact {}: size {} on disk, {} in the manifest",
+                p.display(),
+                meta.len(),
+                a.size
+            ));
         }
-        let sha = x0_jobs::fsutil::sha256_file(&p).map_err(|e| format!("artifact {}: {e}", p.display()))?;
+        let sha = x0_jobs::fsutil::sha256_file(&p)
+            .map_err(|e| format!("artifact {}: {e}", p.display()))?;
         if sha != a.sha256 {
-            return Err(format!("artifact {}: SHA-256 {sha} on disk, {} in the manifest", p.display(), a.sha256));
+            return Err(format!(
+                "artifact {}: SHA-256 {sha} on disk, {} in the manifest",
+                p.display(),
+                a.sha256
+            ));
         }
     }
     Ok(())
 }
 
-async fn complete(State(s): State<Shared>, b: Result<Json<CompleteRequest>, JsonRejection>) -> Result<StatusCode, ApiError> {
+async fn complete(
+    State(s): State<Shared>,
+    b: Result<Json<CompleteRequest>, JsonRejection>,
+) -> Result<StatusCode, ApiError> {
     let req = body(b)?;
     // The attempt's folder is derived here, never taken from the worker.
-    let kind_key: Option<(String, String)> = {
-        let st = s.db.job_kind_key(req.job_id).await?;
-        Some(st)
+    let cached = s.jobs.lock().expect("lock").get(&req.job_id).cloned();
+    let (kind, key) = match cached {
+        Some(kk) => kk,
+        None => s.db.job_kind_key(req.job_id).await?,
     };
-    let (kind, key) = kind_key.expect("found");
     let rel = job_dir(&kind, &key);
     let tmp = s.run_dir.join(format!("{rel}.attempt-{}.tmp", req.attempt));
     let dest = s.run_dir.join(&rel);
@@ -189,16 +248,22 @@ async fn complete(State(s): State<Shared>, b: Result<Json<CompleteRequest>, Json
     let check = {
         let tmp = tmp.clone();
         let arts = arts.clone();
-        tokio::task::spawn_blocking(move || verify_manifest(&tmp, &arts)).await.map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
+        tokio::task::spawn_blocking(move || verify_manifest(&tmp, &arts))
+            .await
+            .map_err(|e| ApiError(StatusCode::INTERNAL_SERVER_ERROR, e.to_string()))?
     };
     if let Err(m) = check {
         // A stale attempt must not learn anything else; check the fence first.
-        s.db.check_lease(req.job_id, req.attempt).await.inspect_err(|e| stale(&s, e))?;
+        s.db.check_lease(req.job_id, req.attempt)
+            .await
+            .inspect_err(|e| stale(&s, e))?;
         return Err(ApiError(StatusCode::UNPROCESSABLE_ENTITY, m));
     }
-    let result = s
-        .db
-        .complete(&req, |_, _| {
+    let result =
+        s.db.complete(&req, |_, _| {
+            if arts.is_empty() && !tmp.exists() {
+                return Ok(vec![]);
+            }
             if dest.exists() {
                 // Only a promotion whose commit never happened leaves this behind.
                 std::fs::remove_dir_all(&dest).map_err(|e| format!("{}: {e}", dest.display()))?;
@@ -207,36 +272,48 @@ async fn complete(State(s): State<Shared>, b: Result<Json<CompleteRequest>, Json
                 std::fs::create_dir_all(p).map_err(|e| format!("{}: {e}", p.display()))?;
             }
             if tmp.exists() {
-                std::fs::rename(&tmp, &dest).map_err(|e| format!("promoting {}: {e}", tmp.display()))?;
+                std::fs::rename(&tmp, &dest)
+                    .map_err(|e| format!("promoting {}: {e}", tmp.display()))?;
             } else if !arts.is_empty() {
                 return Err(format!("{} does not exist", tmp.display()));
-            } else {
-                std::fs::create_dir_all(&dest).map_err(|e| format!("{}: {e}", dest.display()))?;
             }
-            Ok(arts.iter().map(|a| (format!("{rel}/{}", a.path), a.size, a.sha256.clone())).collect())
+            Ok(arts
+                .iter()
+                .map(|a| (format!("{rel}/{}", a.path), a.size, a.sha256.clone()))
+                .collect())
         })
         .await;
     result.inspect_err(|e| stale(&s, e))?;
+    s.jobs.lock().expect("lock").remove(&req.job_id);
     s.metrics.completions.fetch_add(1, Ordering::Relaxed);
     s.notify.notify_waiters();
     Ok(StatusCode::NO_CONTENT)
 }
 
-async fn fail(State(s): State<Shared>, b: Result<Json<FailRequest>, JsonRejection>) -> Result<StatusCode, ApiError> {
+async fn fail(
+    State(s): State<Shared>,
+    b: Result<Json<FailRequest>, JsonRejection>,
+) -> Result<StatusCode, ApiError> {
     let req = body(b)?;
     s.db.fail(&req).await.inspect_err(|e| stale(&s, e))?;
     s.notify.notify_waiters();
     Ok(StatusCode::NO_CONTENT)
 }
 
-async fn release(State(s): State<Shared>, b: Result<Json<JobRef>, JsonRejection>) -> Result<StatusCode, ApiError> {
+async fn release(
+    State(s): State<Shared>,
+    b: Result<Json<JobRef>, JsonRejection>,
+) -> Result<StatusCode, ApiError> {
     let r = body(b)?;
     s.db.release(&r).await.inspect_err(|e| stale(&s, e))?;
     s.notify.notify_waiters();
     Ok(StatusCode::NO_CONTENT)
 }
 
-async fn retry(State(s): State<Shared>, b: Result<Json<RetryRequest>, JsonRejection>) -> Result<Json<serde_json::Value>, ApiError> {
+async fn retry(
+    State(s): State<Shared>,
+    b: Result<Json<RetryRequest>, JsonRejection>,
+) -> Result<Json<serde_json::Value>, ApiError> {
     let r = body(b)?;
     let n = s.db.retry(Some(&r.key)).await?;
     s.notify.notify_waiters();
@@ -255,18 +332,30 @@ async fn metrics(State(s): State<Shared>) -> Result<Response, ApiError> {
     for (state, n) in &st.counts {
         out.push_str(&format!("x0_jobs{{state=\"{state}\"}} {n}\n"));
     }
-    out.push_str(&format!("# HELP x0_workers Registered workers.\n# TYPE x0_workers gauge\nx0_workers {}\n", st.workers.len()));
+    out.push_str(&format!(
+        "# HELP x0_workers Registered workers.\n# TYPE x0_workers gauge\nx0_workers {}\n",
+        st.workers.len()
+    ));
     out.push_str(&format!("# HELP x0_leases_total Leases handed out.\n# TYPE x0_leases_total counter\nx0_leases_total {}\n", m.leases.load(Ordering::Relaxed)));
     out.push_str(&format!("# HELP x0_completions_total Completions accepted.\n# TYPE x0_completions_total counter\nx0_completions_total {}\n", m.completions.load(Ordering::Relaxed)));
     out.push_str(&format!("# HELP x0_stale_total Calls refused with 409 (stale lease).\n# TYPE x0_stale_total counter\nx0_stale_total {}\n", m.stale.load(Ordering::Relaxed)));
     out.push_str(&format!("# HELP x0_unauthorized_total Calls refused with 401.\n# TYPE x0_unauthorized_total counter\nx0_unauthorized_total {}\n", m.unauthorized.load(Ordering::Relaxed)));
     out.push_str("# HELP x0_lease_latency_seconds Time to hand out a lease (excluding long-poll waiting).\n# TYPE x0_lease_latency_seconds histogram\n");
     for (i, b) in LATENCY_BUCKETS_MS.iter().enumerate() {
-        out.push_str(&format!("x0_lease_latency_seconds_bucket{{le=\"{}\"}} {}\n", b / 1000.0, m.lease_buckets[i].load(Ordering::Relaxed)));
+        out.push_str(&format!(
+            "x0_lease_latency_seconds_bucket{{le=\"{}\"}} {}\n",
+            b / 1000.0,
+            m.lease_buckets[i].load(Ordering::Relaxed)
+        ));
     }
     let n = m.leases.load(Ordering::Relaxed);
-    out.push_str(&format!("x0_lease_latency_seconds_bucket{{le=\"+Inf\"}} {n}\n"));
-    out.push_str(&format!("x0_lease_latency_seconds_sum {}\n", m.lease_sum_us.load(Ordering::Relaxed) as f64 / 1e6));
+    out.push_str(&format!(
+        "x0_lease_latency_seconds_bucket{{le=\"+Inf\"}} {n}\n"
+    ));
+    out.push_str(&format!(
+        "x0_lease_latency_seconds_sum {}\n",
+        m.lease_sum_us.load(Ordering::Relaxed) as f64 / 1e6
+    ));
     out.push_str(&format!("x0_lease_latency_seconds_count {n}\n"));
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response())
 }

@@ -182,16 +182,19 @@ impl Db {
     /// Lease the next runnable job (pending, backoff over, every dependency done).
     pub async fn lease(&self, worker_id: &str) -> Result<LeaseOutcome> {
         let now = now_ms();
+        let expires = now + self.cfg.lease_ttl_ms as i64;
         let mut tx = begin(&self.pool).await?;
         let row = sqlx::query(
-            "SELECT j.id FROM jobs j WHERE j.state = 'pending' AND j.not_before <= ?
-             AND NOT EXISTS (SELECT 1 FROM job_deps d JOIN jobs dj ON dj.id = d.dep_id WHERE d.job_id = j.id AND dj.state != 'done')
-             ORDER BY j.priority DESC, j.id LIMIT 1",
+            "UPDATE jobs SET state = 'leased', attempt = attempt + 1, attempts_used = attempts_used + 1, lease_owner = ?1, lease_expires = ?2, updated_at = ?3
+             WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'pending' AND j.not_before <= ?3
+                         AND NOT EXISTS (SELECT 1 FROM job_deps d JOIN jobs dj ON dj.id = d.dep_id WHERE d.job_id = j.id AND dj.state != 'done')
+                         ORDER BY j.priority DESC, j.id LIMIT 1)
+             RETURNING id, kind, key, params, attempt, attempts_used, max_attempts, created_at",
         )
-        .bind(now)
+        .bind(worker_id).bind(expires).bind(now)
         .fetch_optional(&mut *tx)
         .await?;
-        let Some(row) = row else {
+        let Some(r) = row else {
             let active: i64 = sqlx::query_scalar(
                 "SELECT COUNT(*) FROM jobs WHERE state IN ('pending', 'leased')",
             )
@@ -210,43 +213,34 @@ impl Db {
                 LeaseOutcome::Wait(next)
             });
         };
-        let id: i64 = row.get(0);
-        let expires = now + self.cfg.lease_ttl_ms as i64;
-        let r = sqlx::query(
-            "UPDATE jobs SET state = 'leased', attempt = attempt + 1, attempts_used = attempts_used + 1, lease_owner = ?, lease_expires = ?, updated_at = ?
-             WHERE id = ? RETURNING kind, key, params, attempt, attempts_used, max_attempts, updated_at",
+        let (id, kind, key, params, attempt, attempts_used, max_attempts, created): (
+            i64,
+            String,
+            String,
+            String,
+            i64,
+            i64,
+            i64,
+            i64,
+        ) = (
+            r.get(0),
+            r.get(1),
+            r.get(2),
+            r.get(3),
+            r.get(4),
+            r.get(5),
+            r.get(6),
+            r.get(7),
+        );
+        // Queue wait starts when the job became pending: its creation or its previous attempt's end.
+        sqlx::query(
+            "INSERT INTO attempts (job_id, attempt, worker_id, host, device, scheduler_ids, queued_at, started_at)
+             SELECT ?1, ?2, ?3, w.host, w.device, w.scheduler_ids,
+                    COALESCE((SELECT MAX(ended_at) FROM attempts WHERE job_id = ?1), ?4), ?5
+             FROM (SELECT 1) LEFT JOIN workers w ON w.id = ?3",
         )
-        .bind(worker_id).bind(expires).bind(now).bind(id)
-        .fetch_one(&mut *tx)
-        .await?;
-        let (kind, key, params, attempt, attempts_used, max_attempts): (
-            String,
-            String,
-            String,
-            i64,
-            i64,
-            i64,
-        ) = (r.get(0), r.get(1), r.get(2), r.get(3), r.get(4), r.get(5));
-        let w = sqlx::query("SELECT host, device, scheduler_ids FROM workers WHERE id = ?")
-            .bind(worker_id)
-            .fetch_optional(&mut *tx)
-            .await?;
-        let (host, device, sched): (Option<String>, Option<String>, Option<String>) = match &w {
-            Some(w) => (w.get(0), w.get(1), w.get(2)),
-            None => (None, None, None),
-        };
-        let queued: Option<i64> =
-            sqlx::query_scalar("SELECT MAX(COALESCE(ended_at, 0)) FROM attempts WHERE job_id = ?")
-                .bind(id)
-                .fetch_one(&mut *tx)
-                .await?;
-        let created: i64 = sqlx::query_scalar("SELECT created_at FROM jobs WHERE id = ?")
-            .bind(id)
-            .fetch_one(&mut *tx)
-            .await?;
-        sqlx::query("INSERT INTO attempts (job_id, attempt, worker_id, host, device, scheduler_ids, queued_at, started_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
-            .bind(id).bind(attempt).bind(worker_id).bind(host).bind(device).bind(sched).bind(queued.filter(|&q| q > 0).unwrap_or(created)).bind(now)
-            .execute(&mut *tx).await?;
+        .bind(id).bind(attempt).bind(worker_id).bind(created).bind(now)
+        .execute(&mut *tx).await?;
         sqlx::query("UPDATE workers SET current_job = ?, last_heartbeat = ? WHERE id = ?")
             .bind(id)
             .bind(now)
@@ -290,13 +284,20 @@ impl Db {
 
     /// The (kind, key) of a job.
     pub async fn job_kind_key(&self, job_id: i64) -> Result<(String, String)> {
-        let row = sqlx::query("SELECT kind, key FROM jobs WHERE id = ?").bind(job_id).fetch_optional(&self.pool).await?;
-        row.map(|r| (r.get(0), r.get(1))).ok_or_else(|| DbError::NotFound(format!("no job {job_id}")))
+        let row = sqlx::query("SELECT kind, key FROM jobs WHERE id = ?")
+            .bind(job_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        row.map(|r| (r.get(0), r.get(1)))
+            .ok_or_else(|| DbError::NotFound(format!("no job {job_id}")))
     }
 
     /// `Stale` unless (job, attempt) is the current lease.
     pub async fn check_lease(&self, job_id: i64, attempt: i64) -> Result<()> {
-        let row = sqlx::query("SELECT state, attempt FROM jobs WHERE id = ?").bind(job_id).fetch_optional(&self.pool).await?;
+        let row = sqlx::query("SELECT state, attempt FROM jobs WHERE id = ?")
+            .bind(job_id)
+            .fetch_optional(&self.pool)
+            .await?;
         match row {
             Some(r) if r.get::<String, _>(0) == "leased" && r.get::<i64, _>(1) == attempt => Ok(()),
             Some(_) => Err(DbError::Stale { job_id, attempt }),

@@ -25,7 +25,10 @@ pub enum CoordinatorError {
     #[error(transparent)]
     RunDir(#[from] rundir::RunDirError),
     #[error("cannot listen on {addr}: {source}")]
-    Bind { addr: SocketAddr, source: std::io::Error },
+    Bind {
+        addr: SocketAddr,
+        source: std::io::Error,
+    },
     #[error("{0}")]
     Other(String),
 }
@@ -77,9 +80,12 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
         if let Some(snap) = run.newest_snapshot() {
             tracing::info!(snapshot = %snap.display(), db = %cfg.db_path.display(), "database missing on this host: restoring the newest snapshot");
             if let Some(p) = cfg.db_path.parent() {
-                std::fs::create_dir_all(p).map_err(|e| CoordinatorError::Other(format!("{}: {e}", p.display())))?;
+                std::fs::create_dir_all(p)
+                    .map_err(|e| CoordinatorError::Other(format!("{}: {e}", p.display())))?;
             }
-            std::fs::copy(&snap, &cfg.db_path).map_err(|e| CoordinatorError::Other(format!("restoring {}: {e}", snap.display())))?;
+            std::fs::copy(&snap, &cfg.db_path).map_err(|e| {
+                CoordinatorError::Other(format!("restoring {}: {e}", snap.display()))
+            })?;
         } else {
             return Err(CoordinatorError::Other(format!(
                 "no queue database at {} and no snapshot in {}; run `x0 plan` first",
@@ -96,21 +102,32 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
         notify: tokio::sync::Notify::new(),
         metrics: api::Metrics::default(),
         heartbeat_ms: cfg.heartbeat_ms,
+        jobs: Default::default(),
     });
     let addr = SocketAddr::new(cfg.bind, cfg.port);
-    let listener = tokio::net::TcpListener::bind(addr).await.map_err(|source| CoordinatorError::Bind { addr, source })?;
-    let addr = listener.local_addr().map_err(|source| CoordinatorError::Bind { addr, source })?;
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .map_err(|source| CoordinatorError::Bind { addr, source })?;
+    let addr = listener
+        .local_addr()
+        .map_err(|source| CoordinatorError::Bind { addr, source })?;
     let host = rundir::hostname();
-    let url_host = if cfg.bind.is_unspecified() { host.clone() } else { cfg.bind.to_string() };
+    let url_host = if cfg.bind.is_unspecified() {
+        host.clone()
+    } else {
+        cfg.bind.to_string()
+    };
     let url = format!("http://{url_host}:{}", addr.port());
     let (stop, stop_rx) = tokio::sync::watch::channel(false);
     let mut tasks = Vec::new();
     let app = api::router(state.clone());
     let mut rx = stop_rx.clone();
     tasks.push(tokio::spawn(async move {
-        let _ = axum::serve(listener, app).with_graceful_shutdown(async move {
-            let _ = rx.wait_for(|s| *s).await;
-        }).await;
+        let _ = axum::serve(listener, app)
+            .with_graceful_shutdown(async move {
+                let _ = rx.wait_for(|s| *s).await;
+            })
+            .await;
     }));
     // Reaper.
     let (st, mut rx) = (state.clone(), stop_rx.clone());
@@ -145,18 +162,38 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
             }
         }
     }));
-    run.write_rendezvous(&Rendezvous { url: url.clone(), host, port: addr.port(), pid: std::process::id(), started_at_ms: db::now_ms() })?;
+    run.write_rendezvous(&Rendezvous {
+        url: url.clone(),
+        host,
+        port: addr.port(),
+        pid: std::process::id(),
+        started_at_ms: db::now_ms(),
+    })?;
     tracing::info!(%url, db = %cfg.db_path.display(), "coordinator listening");
-    Ok(Coordinator { addr, url, state, stop, tasks, run })
+    Ok(Coordinator {
+        addr,
+        url,
+        state,
+        stop,
+        tasks,
+        run,
+    })
 }
 
 /// Copy the database to `RUN/snapshots/queue-<time>.db`, keeping the newest three.
 pub async fn snapshot(db: &Db, run: &RunDir) -> Result<PathBuf, CoordinatorError> {
     let dir = run.snapshots_dir();
-    std::fs::create_dir_all(&dir).map_err(|e| CoordinatorError::Other(format!("{}: {e}", dir.display())))?;
+    std::fs::create_dir_all(&dir)
+        .map_err(|e| CoordinatorError::Other(format!("{}: {e}", dir.display())))?;
     let dest = dir.join(format!("queue-{:015}.db", db::now_ms()));
     db.snapshot(&dest).await?;
-    let mut all: Vec<PathBuf> = std::fs::read_dir(&dir).map(|r| r.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e == "db")).collect()).unwrap_or_default();
+    let mut all: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .map(|r| {
+            r.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|e| e == "db"))
+                .collect()
+        })
+        .unwrap_or_default();
     all.sort();
     while all.len() > 3 {
         let _ = std::fs::remove_file(all.remove(0));

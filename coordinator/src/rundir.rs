@@ -9,7 +9,10 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, thiserror::Error)]
 pub enum RunDirError {
     #[error("{}: {source}", path.display())]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{}: {message}", path.display())]
     Invalid { path: PathBuf, message: String },
 }
@@ -17,7 +20,10 @@ pub enum RunDirError {
 type Result<T> = std::result::Result<T, RunDirError>;
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RunDirError + '_ {
-    move |source| RunDirError::Io { path: path.to_path_buf(), source }
+    move |source| RunDirError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// `run.toml`: what the run is.
@@ -75,10 +81,15 @@ impl RunDir {
     /// The default database location: node-local `$TMPDIR/x0-queue-<hash of the run path>/`.
     pub fn default_db_path(&self) -> PathBuf {
         use sha2::Digest;
-        let canon = self.root.canonicalize().unwrap_or_else(|_| self.root.clone());
+        let canon = self
+            .root
+            .canonicalize()
+            .unwrap_or_else(|_| self.root.clone());
         let h = sha2::Sha256::digest(canon.to_string_lossy().as_bytes());
         let hex: String = h.iter().take(6).map(|b| format!("{b:02x}")).collect();
-        std::env::temp_dir().join(format!("x0-queue-{hex}")).join("queue.db")
+        std::env::temp_dir()
+            .join(format!("x0-queue-{hex}"))
+            .join("queue.db")
     }
 
     /// Create the token (32 random bytes, hex, mode 0600) unless it exists.
@@ -88,13 +99,20 @@ impl RunDir {
             return self.read_token();
         }
         let mut bytes = [0u8; 32];
-        std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut bytes)).map_err(io(Path::new("/dev/urandom")))?;
+        std::fs::File::open("/dev/urandom")
+            .and_then(|mut f| f.read_exact(&mut bytes))
+            .map_err(io(Path::new("/dev/urandom")))?;
         let token: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
         std::fs::create_dir_all(&self.root).map_err(io(&self.root))?;
         {
             use std::io::Write;
             use std::os::unix::fs::OpenOptionsExt;
-            let mut f = std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).open(&p).map_err(io(&p))?;
+            let mut f = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .mode(0o600)
+                .open(&p)
+                .map_err(io(&p))?;
             f.write_all(token.as_bytes()).map_err(io(&p))?;
         }
         Ok(token)
@@ -106,14 +124,20 @@ impl RunDir {
 
     pub fn write_config(&self, c: &RunConfig) -> Result<()> {
         let p = self.config_path();
-        let text = toml::to_string(c).map_err(|e| RunDirError::Invalid { path: p.clone(), message: e.to_string() })?;
+        let text = toml::to_string(c).map_err(|e| RunDirError::Invalid {
+            path: p.clone(),
+            message: e.to_string(),
+        })?;
         x0_jobs::fsutil::atomic_write(&p, text.as_bytes()).map_err(io(&p))
     }
 
     pub fn read_config(&self) -> Result<RunConfig> {
         let p = self.config_path();
         let text = std::fs::read_to_string(&p).map_err(io(&p))?;
-        toml::from_str(&text).map_err(|e| RunDirError::Invalid { path: p.clone(), message: format!("{e}; expected the run.toml that `x0 plan` writes") })
+        toml::from_str(&text).map_err(|e| RunDirError::Invalid {
+            path: p.clone(),
+            message: format!("{e}; expected the run.toml that `x0 plan` writes"),
+        })
     }
 
     pub fn write_rendezvous(&self, r: &Rendezvous) -> Result<()> {
@@ -125,7 +149,10 @@ impl RunDir {
     pub fn read_rendezvous(&self) -> Result<Rendezvous> {
         let p = self.rendezvous_path();
         let text = std::fs::read_to_string(&p).map_err(io(&p))?;
-        serde_json::from_str(&text).map_err(|e| RunDirError::Invalid { path: p.clone(), message: e.to_string() })
+        serde_json::from_str(&text).map_err(|e| RunDirError::Invalid {
+            path: p.clone(),
+            message: e.to_string(),
+        })
     }
 
     /// The newest `snapshots/queue-*.db`.
@@ -133,7 +160,11 @@ impl RunDir {
         let mut v: Vec<PathBuf> = std::fs::read_dir(self.snapshots_dir())
             .ok()?
             .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|e| e == "db") && p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("queue-")))
+            .filter(|p| {
+                p.extension().is_some_and(|e| e == "db")
+                    && p.file_name()
+                        .is_some_and(|n| n.to_string_lossy().starts_with("queue-"))
+            })
             .collect();
         v.sort();
         v.pop()
@@ -141,9 +172,15 @@ impl RunDir {
 }
 
 pub fn read_token_file(p: &Path) -> Result<String> {
-    let t = std::fs::read_to_string(p).map_err(io(p))?.trim().to_string();
+    let t = std::fs::read_to_string(p)
+        .map_err(io(p))?
+        .trim()
+        .to_string();
     if t.is_empty() {
-        return Err(RunDirError::Invalid { path: p.to_path_buf(), message: "the token file is empty".into() });
+        return Err(RunDirError::Invalid {
+            path: p.to_path_buf(),
+            message: "the token file is empty".into(),
+        });
     }
     Ok(t)
 }

@@ -1,8 +1,10 @@
 //! Subcommands. Each returns the process exit code; errors are printed with their cause chain.
 
+mod bench;
 mod demo;
 mod eval;
 mod gt_results;
+mod queue;
 mod synth;
 mod validate;
 
@@ -24,6 +26,8 @@ Exit codes:
   0  success (validate: the results file is valid)
   1  the check failed (validate: invalid file, or --project refused rows)
   2  usage error, unreadable or malformed input, or an I/O error
+  3  (worker) configuration error: bad token or run folder; do not retry
+  4  (worker) the coordinator stayed unreachable; transient
 
 Logs go to stderr; set RUST_LOG (e.g. RUST_LOG=debug) for more, --log-format json for clusters.";
 
@@ -58,6 +62,27 @@ enum Command {
     /// Score a results file with the BOP metrics (MSSD, MSPD, VSD; AR for bop19, AP for bop24),
     /// as the official toolkit does.
     Eval(eval::Args),
+    /// Create or extend a run: one onboard job per object and one eval job per test scene
+    /// (or COUNT compute jobs); idempotent.
+    Plan(queue::PlanArgs),
+    /// Serve a run's queue over HTTP until SIGTERM/SIGINT/SIGUSR1 (cluster use).
+    Coordinator(queue::CoordinatorArgs),
+    /// Lease and run jobs until the queue is drained (one per GPU). Exit codes: 0 drained,
+    /// 3 configuration error (do not retry), 4 coordinator unreachable (transient).
+    Worker(queue::WorkerArgs),
+    /// Plan (if asked) and run on this machine: coordinator in-process, N worker processes.
+    Run(queue::RunArgs),
+    /// Continue a run where it stopped (from its database or newest snapshot).
+    Resume(queue::ResumeArgs),
+    /// Job counts by state, per kind, failures, ETA.
+    Status(queue::StatusArgs),
+    /// Put one failed job back to pending.
+    Retry(queue::RetryArgs),
+    /// Print a job attempt's log.
+    Logs(queue::LogsArgs),
+    /// Benchmarks (numbers, not tests).
+    #[command(subcommand)]
+    Bench(bench::Bench),
 }
 
 fn init_logging(format: LogFormat) {
@@ -81,6 +106,15 @@ pub fn main() -> ExitCode {
         Command::Validate(a) => validate::run(a),
         Command::GtResults(a) => gt_results::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Plan(a) => queue::run_plan(a),
+        Command::Coordinator(a) => queue::run_coordinator(a),
+        Command::Worker(a) => queue::run_worker(a),
+        Command::Run(a) => queue::run_run(a),
+        Command::Resume(a) => queue::run_resume(a),
+        Command::Status(a) => queue::run_status(a),
+        Command::Retry(a) => queue::run_retry(a),
+        Command::Logs(a) => queue::run_logs(a),
+        Command::Bench(b) => bench::run(b),
     };
     match result {
         Ok(code) => ExitCode::from(code),

@@ -32,7 +32,10 @@ pub enum Endpoint {
     /// Read `coordinator.json` and `token` from the run folder (re-read when the coordinator
     /// moves, e.g. after a restart).
     RunDir,
-    Url { url: String, token: String },
+    Url {
+        url: String,
+        token: String,
+    },
 }
 
 #[derive(Clone, Debug)]
@@ -78,7 +81,11 @@ impl Client {
     }
 
     /// POST (or GET with `body = None`), retrying connection failures until `connect_timeout`.
-    async fn call<B: Serialize, R: DeserializeOwned>(&self, path: &str, body: Option<&B>) -> Result<Option<R>, CallError> {
+    async fn call<B: Serialize, R: DeserializeOwned>(
+        &self,
+        path: &str,
+        body: Option<&B>,
+    ) -> Result<Option<R>, CallError> {
         let start = Instant::now();
         let mut delay = Duration::from_millis(100);
         loop {
@@ -103,7 +110,11 @@ impl Client {
                         let text = resp.text().await.unwrap_or_default();
                         return Err(CallError::Status(code, text));
                     }
-                    return resp.json::<R>().await.map(Some).map_err(|e| CallError::Status(code, e.to_string()));
+                    return resp
+                        .json::<R>()
+                        .await
+                        .map(Some)
+                        .map_err(|e| CallError::Status(code, e.to_string()));
                 }
                 Err(e) => {
                     if start.elapsed() > self.cfg.connect_timeout {
@@ -122,10 +133,20 @@ impl Client {
 }
 
 fn scheduler_ids() -> BTreeMap<String, String> {
-    ["SLURM_JOB_ID", "SLURM_ARRAY_JOB_ID", "SLURM_ARRAY_TASK_ID", "SLURM_PROCID", "SLURM_LOCALID", "SLURM_NODEID", "SLURM_RESTART_COUNT", "JOB_COMPLETION_INDEX", "HOSTNAME"]
-        .iter()
-        .filter_map(|k| std::env::var(k).ok().map(|v| (k.to_string(), v)))
-        .collect()
+    [
+        "SLURM_JOB_ID",
+        "SLURM_ARRAY_JOB_ID",
+        "SLURM_ARRAY_TASK_ID",
+        "SLURM_PROCID",
+        "SLURM_LOCALID",
+        "SLURM_NODEID",
+        "SLURM_RESTART_COUNT",
+        "JOB_COMPLETION_INDEX",
+        "HOSTNAME",
+    ]
+    .iter()
+    .filter_map(|k| std::env::var(k).ok().map(|v| (k.to_string(), v)))
+    .collect()
 }
 
 fn manifest(dir: &Path) -> std::io::Result<Vec<ArtifactEntry>> {
@@ -137,8 +158,16 @@ fn manifest(dir: &Path) -> std::io::Result<Vec<ArtifactEntry>> {
             if p.is_dir() {
                 stack.push(p);
             } else {
-                let rel = p.strip_prefix(dir).expect("inside").to_string_lossy().into_owned();
-                out.push(ArtifactEntry { size: std::fs::metadata(&p)?.len(), sha256: x0_jobs::fsutil::sha256_file(&p)?, path: rel });
+                let rel = p
+                    .strip_prefix(dir)
+                    .expect("inside")
+                    .to_string_lossy()
+                    .into_owned();
+                out.push(ArtifactEntry {
+                    size: std::fs::metadata(&p)?.len(),
+                    sha256: x0_jobs::fsutil::sha256_file(&p)?,
+                    path: rel,
+                });
             }
         }
     }
@@ -148,7 +177,9 @@ fn manifest(dir: &Path) -> std::io::Result<Vec<ArtifactEntry>> {
 
 fn log_tail(p: &Path, max: u64) -> String {
     use std::io::{Read, Seek, SeekFrom};
-    let Ok(mut f) = std::fs::File::open(p) else { return String::new() };
+    let Ok(mut f) = std::fs::File::open(p) else {
+        return String::new();
+    };
     let len = f.metadata().map(|m| m.len()).unwrap_or(0);
     let _ = f.seek(SeekFrom::Start(len.saturating_sub(max)));
     let mut buf = Vec::new();
@@ -162,7 +193,11 @@ pub async fn run(cfg: WorkerConfig, runner: Arc<dyn JobRunner>) -> i32 {
     let drain_notify = Arc::new(Notify::new());
     {
         use tokio::signal::unix::{SignalKind, signal};
-        for kind in [SignalKind::terminate(), SignalKind::interrupt(), SignalKind::user_defined1()] {
+        for kind in [
+            SignalKind::terminate(),
+            SignalKind::interrupt(),
+            SignalKind::user_defined1(),
+        ] {
             let (d, n) = (drain.clone(), drain_notify.clone());
             match signal(kind) {
                 Ok(mut s) => {
@@ -184,18 +219,37 @@ pub async fn run(cfg: WorkerConfig, runner: Arc<dyn JobRunner>) -> i32 {
         match Client::locate(&cfg).await {
             Ok(l) => break l,
             Err(e) => {
-                if matches!(cfg.endpoint, Endpoint::RunDir) && RunDir::new(&cfg.run_dir).token_path().exists() && start.elapsed() < cfg.connect_timeout {
+                if matches!(cfg.endpoint, Endpoint::RunDir)
+                    && RunDir::new(&cfg.run_dir).token_path().exists()
+                    && start.elapsed() < cfg.connect_timeout
+                {
                     tokio::time::sleep(Duration::from_millis(200)).await;
                     continue;
                 }
                 tracing::error!("cannot find the coordinator: {e}");
-                return if start.elapsed() >= cfg.connect_timeout { exit::TRANSIENT } else { exit::CONFIG };
+                return if start.elapsed() >= cfg.connect_timeout {
+                    exit::TRANSIENT
+                } else {
+                    exit::CONFIG
+                };
             }
         }
     };
-    let client = Client { http: reqwest::Client::builder().timeout(Duration::from_secs(90)).build().expect("http client"), cfg: cfg.clone(), url: tokio::sync::RwLock::new(loc) };
+    let client = Client {
+        http: reqwest::Client::builder()
+            .timeout(Duration::from_secs(90))
+            .build()
+            .expect("http client"),
+        cfg: cfg.clone(),
+        url: tokio::sync::RwLock::new(loc),
+    };
     let host = x0_coordinator::rundir::hostname();
-    let reg = RegisterRequest { host: host.clone(), pid: std::process::id(), device: cfg.device.clone(), scheduler: scheduler_ids() };
+    let reg = RegisterRequest {
+        host: host.clone(),
+        pid: std::process::id(),
+        device: cfg.device.clone(),
+        scheduler: scheduler_ids(),
+    };
     let reg: RegisterResponse = match client.call("/register", Some(&reg)).await {
         Ok(Some(r)) => r,
         Ok(None) => return exit::TRANSIENT,
@@ -216,9 +270,13 @@ pub async fn run(cfg: WorkerConfig, runner: Arc<dyn JobRunner>) -> i32 {
             tracing::info!("drained by signal; exiting");
             return exit::OK;
         }
-        let req = LeaseRequest { worker_id: wid.clone(), wait_ms: cfg.lease_wait_ms };
+        let req = LeaseRequest {
+            worker_id: wid.clone(),
+            wait_ms: cfg.lease_wait_ms,
+        };
         // Not cancelled by a drain: a lease granted meanwhile must be seen (and released).
-        let resp: LeaseResponse = match client.call::<_, LeaseResponse>("/lease", Some(&req)).await {
+        let resp: LeaseResponse = match client.call::<_, LeaseResponse>("/lease", Some(&req)).await
+        {
             Ok(Some(r)) => r,
             Ok(None) => continue,
             Err(CallError::Unauthorized) => return exit::CONFIG,
@@ -237,12 +295,29 @@ pub async fn run(cfg: WorkerConfig, runner: Arc<dyn JobRunner>) -> i32 {
             return exit::OK;
         }
         let Some(job) = resp.job else { continue };
-        let r = JobRef { worker_id: wid.clone(), job_id: job.job_id, attempt: job.attempt };
+        let r = JobRef {
+            worker_id: wid.clone(),
+            job_id: job.job_id,
+            attempt: job.attempt,
+        };
         if drain.load(Ordering::SeqCst) {
-            let _ = client.call::<_, serde_json::Value>("/release", Some(&r)).await;
+            let _ = client
+                .call::<_, serde_json::Value>("/release", Some(&r))
+                .await;
             continue;
         }
-        if let Err(code) = run_one(&cfg, &client, &job, &r, &runner, &drain, &drain_notify, reg.heartbeat_ms).await {
+        if let Err(code) = run_one(
+            &cfg,
+            &client,
+            &job,
+            &r,
+            &runner,
+            &drain,
+            &drain_notify,
+            reg.heartbeat_ms,
+        )
+        .await
+        {
             return code;
         }
     }
@@ -264,10 +339,22 @@ async fn run_one(
     let log_path = cfg.run_dir.join(&job.log_path);
     let _ = std::fs::remove_dir_all(&out_dir);
     let cancel = Arc::new(AtomicBool::new(false));
-    let ctx = match JobContext::new(cfg.run_dir.clone(), out_dir.clone(), log_path.clone(), cancel.clone()) {
+    let ctx = match JobContext::new(
+        cfg.run_dir.clone(),
+        out_dir.clone(),
+        log_path.clone(),
+        cancel.clone(),
+    ) {
         Ok(c) => c,
         Err(e) => {
-            let f = FailRequest { worker_id: r.worker_id.clone(), job_id: r.job_id, attempt: r.attempt, error_class: "internal".into(), message: format!("cannot prepare {}: {e}", out_dir.display()), log_tail: String::new() };
+            let f = FailRequest {
+                worker_id: r.worker_id.clone(),
+                job_id: r.job_id,
+                attempt: r.attempt,
+                error_class: "internal".into(),
+                message: format!("cannot prepare {}: {e}", out_dir.display()),
+                log_tail: String::new(),
+            };
             let _ = client.call::<_, serde_json::Value>("/fail", Some(&f)).await;
             return Ok(());
         }
@@ -280,7 +367,10 @@ async fn run_one(
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(every).await;
-                match client.call::<_, serde_json::Value>("/heartbeat", Some(&r)).await {
+                match client
+                    .call::<_, serde_json::Value>("/heartbeat", Some(&r))
+                    .await
+                {
                     Ok(_) => {}
                     Err(CallError::Stale) => {
                         tracing::warn!(job = r.job_id, "lease lost; stopping the job");
@@ -293,7 +383,12 @@ async fn run_one(
             }
         })
     };
-    let spec = JobSpec { kind: job.kind.clone(), key: job.key.clone(), params: job.params.clone(), attempt: job.attempt };
+    let spec = JobSpec {
+        kind: job.kind.clone(),
+        key: job.key.clone(),
+        params: job.params.clone(),
+        attempt: job.attempt,
+    };
     let handle = {
         let runner = runner.clone();
         tokio::task::spawn_blocking(move || {
@@ -317,7 +412,12 @@ async fn run_one(
         }
     };
     hb.abort();
-    let result = result.unwrap_or_else(|e| Err(x0_jobs::exec::JobError::new(ErrorClass::Internal, format!("job panicked: {e}"))));
+    let result = result.unwrap_or_else(|e| {
+        Err(x0_jobs::exec::JobError::new(
+            ErrorClass::Internal,
+            format!("job panicked: {e}"),
+        ))
+    });
     if lost.load(Ordering::SeqCst) {
         let _ = std::fs::remove_dir_all(&out_dir);
         return Ok(());
@@ -327,13 +427,29 @@ async fn run_one(
             let arts = match manifest(&out_dir) {
                 Ok(a) => a,
                 Err(e) => {
-                    let f = FailRequest { worker_id: r.worker_id.clone(), job_id: r.job_id, attempt: r.attempt, error_class: "internal".into(), message: format!("reading artifacts in {}: {e}", out_dir.display()), log_tail: log_tail(&log_path, 64 * 1024) };
+                    let f = FailRequest {
+                        worker_id: r.worker_id.clone(),
+                        job_id: r.job_id,
+                        attempt: r.attempt,
+                        error_class: "internal".into(),
+                        message: format!("reading artifacts in {}: {e}", out_dir.display()),
+                        log_tail: log_tail(&log_path, 64 * 1024),
+                    };
                     let _ = client.call::<_, serde_json::Value>("/fail", Some(&f)).await;
                     return Ok(());
                 }
             };
-            let c = CompleteRequest { worker_id: r.worker_id.clone(), job_id: r.job_id, attempt: r.attempt, artifacts: arts, stage_ms: outcome.stage_ms };
-            match client.call::<_, serde_json::Value>("/complete", Some(&c)).await {
+            let c = CompleteRequest {
+                worker_id: r.worker_id.clone(),
+                job_id: r.job_id,
+                attempt: r.attempt,
+                artifacts: arts,
+                stage_ms: outcome.stage_ms,
+            };
+            match client
+                .call::<_, serde_json::Value>("/complete", Some(&c))
+                .await
+            {
                 Ok(_) => tracing::info!(key = %job.key, "done"),
                 Err(CallError::Stale) => {
                     tracing::warn!(key = %job.key, "completion refused: the lease is stale (another attempt owns the job)");
@@ -345,14 +461,24 @@ async fn run_one(
                 }
                 Err(e) => {
                     tracing::error!(key = %job.key, "completion refused: {e}");
-                    let f = FailRequest { worker_id: r.worker_id.clone(), job_id: r.job_id, attempt: r.attempt, error_class: "internal".into(), message: e.to_string(), log_tail: log_tail(&log_path, 64 * 1024) };
+                    let f = FailRequest {
+                        worker_id: r.worker_id.clone(),
+                        job_id: r.job_id,
+                        attempt: r.attempt,
+                        error_class: "internal".into(),
+                        message: e.to_string(),
+                        log_tail: log_tail(&log_path, 64 * 1024),
+                    };
                     let _ = client.call::<_, serde_json::Value>("/fail", Some(&f)).await;
                 }
             }
         }
         Err(e) if e.class == ErrorClass::Interrupted => {
             let _ = std::fs::remove_dir_all(&out_dir);
-            match client.call::<_, serde_json::Value>("/release", Some(r)).await {
+            match client
+                .call::<_, serde_json::Value>("/release", Some(r))
+                .await
+            {
                 Ok(_) => tracing::info!(key = %job.key, "released (drain)"),
                 Err(e) => tracing::warn!("release: {e}"),
             }
@@ -360,7 +486,14 @@ async fn run_one(
         Err(e) => {
             let _ = std::fs::remove_dir_all(&out_dir);
             tracing::warn!(key = %job.key, "failed: {e}");
-            let f = FailRequest { worker_id: r.worker_id.clone(), job_id: r.job_id, attempt: r.attempt, error_class: e.class.as_str().into(), message: e.message.clone(), log_tail: log_tail(&log_path, 64 * 1024) };
+            let f = FailRequest {
+                worker_id: r.worker_id.clone(),
+                job_id: r.job_id,
+                attempt: r.attempt,
+                error_class: e.class.as_str().into(),
+                message: e.message.clone(),
+                log_tail: log_tail(&log_path, 64 * 1024),
+            };
             if let Err(err) = client.call::<_, serde_json::Value>("/fail", Some(&f)).await {
                 tracing::warn!("fail: {err}");
             }

@@ -1,0 +1,644 @@
+//! Job-system commands: plan, coordinator, worker, run, resume, status, retry, logs, and the
+//! queue benchmark.
+
+use anyhow::{Context, bail};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use x0_coordinator::db::{Db, NewJob, QueueConfig};
+use x0_coordinator::protocol::Status;
+use x0_coordinator::rundir::{RunConfig, RunDir};
+use x0_coordinator::{CoordinatorConfig, start};
+use x0_jobs::bop::layout::{DatasetLayout, Side};
+
+#[derive(clap::Args, Clone)]
+pub struct PlanArgs {
+    /// Run folder (created; shared storage on a cluster).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Plan onboarding and evaluation of this BOP dataset.
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// bop19 (localization) or bop24 (detection): which targets file gives the scenes.
+    #[arg(long, default_value = "bop19")]
+    pub task: String,
+    /// Plan COUNT `compute` benchmark jobs instead of (or besides) a dataset.
+    #[arg(long, value_name = "COUNT")]
+    pub compute: Option<usize>,
+    /// CPU time each compute job burns.
+    #[arg(long, default_value_t = 100)]
+    pub compute_ms: u64,
+    /// Make the first K compute jobs fail on every attempt (for failure-path tests).
+    #[arg(long, default_value_t = 0)]
+    pub compute_fail: usize,
+    /// Attempts per job before it is failed.
+    #[arg(long, default_value_t = 3)]
+    pub max_attempts: i64,
+    /// Queue database on this host's local disk (default: $TMPDIR/x0-queue-HASH/queue.db).
+    #[arg(long)]
+    pub db: Option<PathBuf>,
+}
+
+fn plan_jobs(a: &PlanArgs) -> anyhow::Result<Vec<NewJob>> {
+    let mut jobs = Vec::new();
+    if let Some(ds) = &a.dataset {
+        let layout = DatasetLayout::new(ds);
+        let mut info_path = layout.models_eval_dir().join("models_info.json");
+        if !info_path.is_file() {
+            info_path = layout.models_dir().join("models_info.json");
+        }
+        let info = x0_jobs::bop::models::read_models_info(&info_path)?;
+        for obj in info.keys() {
+            let source = if layout.onboarding_static_dir(*obj, Side::Up).is_dir() {
+                "static"
+            } else if layout.onboarding_dynamic_dir(*obj).is_dir() {
+                "dynamic"
+            } else {
+                bail!(
+                    "object {obj}: no onboarding_static/obj_{obj:06}_up/ or onboarding_dynamic/obj_{obj:06}/ in {}",
+                    ds.display()
+                );
+            };
+            jobs.push(NewJob {
+                kind: "onboard".into(),
+                key: format!("obj_{obj:06}"),
+                params: serde_json::json!({"dataset": ds, "obj_id": obj, "source": source}),
+                max_attempts: a.max_attempts,
+                priority: 1,
+                deps: vec![],
+            });
+        }
+        let targets = match a.task.as_str() {
+            "bop19" => layout.targets_bop19_path(),
+            "bop24" => layout.targets_bop24_path(),
+            t => bail!("--task {t}: expected bop19 or bop24"),
+        };
+        let mut scene_objs: std::collections::BTreeMap<u32, std::collections::BTreeSet<u32>> =
+            Default::default();
+        if a.task == "bop19" {
+            for t in x0_jobs::bop::scene::read_targets_bop19(&targets)? {
+                scene_objs.entry(t.scene_id).or_default().insert(t.obj_id);
+            }
+        } else {
+            for t in x0_jobs::bop::scene::read_targets_bop24(&targets)? {
+                scene_objs
+                    .entry(t.scene_id)
+                    .or_default()
+                    .extend(info.keys().copied());
+            }
+        }
+        for (scene, objs) in scene_objs {
+            jobs.push(NewJob {
+                kind: "eval".into(),
+                key: format!("{scene:06}"),
+                params: serde_json::json!({"dataset": ds, "split": a.split, "scene_id": scene, "task": a.task}),
+                max_attempts: a.max_attempts,
+                priority: 0,
+                deps: objs.iter().map(|o| ("onboard".to_string(), format!("obj_{o:06}"))).collect(),
+            });
+        }
+    }
+    if let Some(n) = a.compute {
+        for i in 0..n {
+            jobs.push(NewJob {
+                kind: "compute".into(),
+                key: format!("c{:06}", i + 1),
+                params: serde_json::json!({"ms": a.compute_ms, "fail": i < a.compute_fail}),
+                max_attempts: a.max_attempts,
+                priority: 0,
+                deps: vec![],
+            });
+        }
+    }
+    if jobs.is_empty() {
+        bail!("nothing to plan: give --dataset DIR and/or --compute COUNT");
+    }
+    Ok(jobs)
+}
+
+/// Create or extend the run. Returns the run config.
+pub async fn plan(a: &PlanArgs) -> anyhow::Result<RunConfig> {
+    let run = RunDir::new(&a.run);
+    std::fs::create_dir_all(&a.run).with_context(|| format!("creating {}", a.run.display()))?;
+    run.ensure_token()?;
+    let cfg = match run.read_config() {
+        Ok(c) => c,
+        Err(_) => RunConfig {
+            dataset: a.dataset.as_ref().map(|d| d.display().to_string()),
+            split: Some(a.split.clone()),
+            task: Some(a.task.clone()),
+            db_path: a.db.clone().unwrap_or_else(|| run.default_db_path()),
+            created_at_ms: x0_coordinator::db::now_ms(),
+        },
+    };
+    let jobs = plan_jobs(a)?;
+    if let Some(p) = cfg.db_path.parent() {
+        std::fs::create_dir_all(p)?;
+    }
+    let db = Db::open(&cfg.db_path, true, QueueConfig::default()).await?;
+    db.init_run(
+        &a.run.display().to_string(),
+        cfg.dataset.as_deref(),
+        cfg.split.as_deref(),
+        cfg.task.as_deref(),
+    )
+    .await?;
+    let (added, existing) = db.add_jobs(&jobs).await?;
+    db.close().await;
+    run.write_config(&cfg)?;
+    println!(
+        "planned {}: {added} new jobs, {existing} already planned (queue {})",
+        a.run.display(),
+        cfg.db_path.display()
+    );
+    Ok(cfg)
+}
+
+pub fn run_plan(a: PlanArgs) -> anyhow::Result<u8> {
+    rt()?.block_on(plan(&a))?;
+    Ok(super::exit::OK)
+}
+
+fn rt() -> anyhow::Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?)
+}
+
+#[derive(clap::Args, Clone)]
+pub struct ServeArgs {
+    /// Address to listen on (0.0.0.0 on a cluster so workers on other nodes reach it).
+    #[arg(long, default_value = "127.0.0.1")]
+    pub bind: std::net::IpAddr,
+    /// Port; 0 picks a free one, published in RUN/coordinator.json.
+    #[arg(long, default_value_t = 0)]
+    pub port: u16,
+    /// Lease lifetime without a heartbeat.
+    #[arg(long, default_value_t = 30_000)]
+    pub lease_ttl_ms: u64,
+    /// First retry delay after a failure (doubles each attempt, up to 60 s).
+    #[arg(long, default_value_t = 1_000)]
+    pub backoff_ms: u64,
+    /// Seconds between database snapshots to RUN/snapshots/.
+    #[arg(long, default_value_t = 60)]
+    pub snapshot_every_s: u64,
+}
+
+fn coordinator_config(run: &Path, s: &ServeArgs) -> anyhow::Result<CoordinatorConfig> {
+    let rc = RunDir::new(run)
+        .read_config()
+        .with_context(|| format!("{} is not a planned run (x0 plan --run {0})", run.display()))?;
+    let mut c = CoordinatorConfig::new(run.to_path_buf(), rc.db_path);
+    c.bind = s.bind;
+    c.port = s.port;
+    c.queue = QueueConfig {
+        lease_ttl_ms: s.lease_ttl_ms,
+        backoff_base_ms: s.backoff_ms,
+        backoff_max_ms: 60_000,
+    };
+    c.snapshot_every = Duration::from_secs(s.snapshot_every_s.max(1));
+    c.heartbeat_ms = (s.lease_ttl_ms / 4).clamp(50, 5_000);
+    Ok(c)
+}
+
+#[derive(clap::Args)]
+pub struct CoordinatorArgs {
+    #[arg(long)]
+    pub run: PathBuf,
+    #[command(flatten)]
+    pub serve: ServeArgs,
+    /// Put failed jobs back to pending first.
+    #[arg(long)]
+    pub retry_failed: bool,
+}
+
+/// `x0 coordinator`: serve until SIGTERM/SIGINT/SIGUSR1, then snapshot and exit.
+pub fn run_coordinator(a: CoordinatorArgs) -> anyhow::Result<u8> {
+    rt()?.block_on(async {
+        let cfg = coordinator_config(&a.run, &a.serve)?;
+        let c = start(cfg).await?;
+        if a.retry_failed {
+            let n = c.state.db.retry(None).await?;
+            println!("retrying {n} failed jobs");
+        }
+        println!("coordinator {} for {}", c.url, a.run.display());
+        wait_signal().await;
+        c.shutdown().await?;
+        Ok::<_, anyhow::Error>(())
+    })?;
+    Ok(super::exit::OK)
+}
+
+async fn wait_signal() {
+    use tokio::signal::unix::{SignalKind, signal};
+    let mut t = signal(SignalKind::terminate()).expect("signal");
+    let mut i = signal(SignalKind::interrupt()).expect("signal");
+    let mut u = signal(SignalKind::user_defined1()).expect("signal");
+    tokio::select! { _ = t.recv() => {}, _ = i.recv() => {}, _ = u.recv() => {} }
+}
+
+#[derive(clap::Args)]
+pub struct WorkerArgs {
+    /// Run folder: read coordinator.json and token from it.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Coordinator URL instead of RUN/coordinator.json.
+    #[arg(long, requires = "token_file")]
+    pub coordinator: Option<String>,
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// Seconds the current job may run on after a drain signal before it is interrupted.
+    #[arg(long, default_value_t = 30.0)]
+    pub grace: f64,
+    /// Seconds to keep trying to reach the coordinator.
+    #[arg(long, default_value_t = 120.0)]
+    pub connect_timeout: f64,
+}
+
+/// `x0 worker`. Exit codes: 0 drained, 3 configuration error (do not retry), 4 transient.
+pub fn run_worker(a: WorkerArgs) -> anyhow::Result<u8> {
+    let endpoint = match (&a.coordinator, &a.token_file) {
+        (Some(url), Some(tf)) => match x0_coordinator::rundir::read_token_file(tf) {
+            Ok(token) => x0_worker::Endpoint::Url {
+                url: url.clone(),
+                token,
+            },
+            Err(e) => {
+                eprintln!("error: {e}");
+                return Ok(x0_worker::exit::CONFIG as u8);
+            }
+        },
+        _ => x0_worker::Endpoint::RunDir,
+    };
+    let cfg = x0_worker::WorkerConfig {
+        run_dir: a.run.clone(),
+        endpoint,
+        grace: Duration::from_secs_f64(a.grace),
+        connect_timeout: Duration::from_secs_f64(a.connect_timeout),
+        lease_wait_ms: 2_000,
+        device: serde_json::json!({"backend": "cpu", "name": "CPU reference backend"}),
+    };
+    let code = rt()?.block_on(x0_worker::run(cfg, Arc::new(x0_jobs::exec::DefaultRunner)));
+    Ok(code as u8)
+}
+
+#[derive(clap::Args)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub plan: PlanArgs,
+    /// Local worker processes.
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    #[command(flatten)]
+    pub serve: ServeArgs,
+    /// Seconds a worker's current job may run on after Ctrl-C.
+    #[arg(long, default_value_t = 30.0)]
+    pub grace: f64,
+}
+
+#[derive(clap::Args)]
+pub struct ResumeArgs {
+    pub run: PathBuf,
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    /// Put failed jobs back to pending.
+    #[arg(long)]
+    pub retry_failed: bool,
+    #[command(flatten)]
+    pub serve: ServeArgs,
+    #[arg(long, default_value_t = 30.0)]
+    pub grace: f64,
+}
+
+pub fn run_run(a: RunArgs) -> anyhow::Result<u8> {
+    let rt = rt()?;
+    if a.plan.dataset.is_some() || a.plan.compute.is_some() {
+        rt.block_on(plan(&a.plan))?;
+    }
+    rt.block_on(local_run(&a.plan.run, a.workers, &a.serve, a.grace, false))
+}
+
+pub fn run_resume(a: ResumeArgs) -> anyhow::Result<u8> {
+    rt()?.block_on(local_run(
+        &a.run,
+        a.workers,
+        &a.serve,
+        a.grace,
+        a.retry_failed,
+    ))
+}
+
+/// Coordinator in this process, `workers` worker processes, a progress display; Ctrl-C drains.
+async fn local_run(
+    run: &Path,
+    workers: usize,
+    serve: &ServeArgs,
+    grace: f64,
+    retry_failed: bool,
+) -> anyhow::Result<u8> {
+    let cfg = coordinator_config(run, serve)?;
+    let c = start(cfg).await?;
+    if retry_failed {
+        let n = c.state.db.retry(None).await?;
+        println!("retrying {n} failed jobs");
+    }
+    let exe = std::env::current_exe()?;
+    let logs = run.join("logs");
+    std::fs::create_dir_all(&logs)?;
+    let mut children = Vec::new();
+    for i in 0..workers {
+        let log = std::fs::File::create(logs.join(format!("worker-{i}.log")))?;
+        let child = tokio::process::Command::new(&exe)
+            .args(["worker", "--run"])
+            .arg(run)
+            .args(["--grace", &grace.to_string()])
+            .env("X0_LOCAL_WORKER_INDEX", i.to_string())
+            .stdout(log.try_clone()?)
+            .stderr(log)
+            .kill_on_drop(true)
+            .spawn()
+            .with_context(|| format!("starting worker {i}"))?;
+        children.push(child);
+    }
+    let mp = indicatif::MultiProgress::new();
+    let overall = mp.add(indicatif::ProgressBar::new(0));
+    overall.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix:>8} [{elapsed_precise}] {wide_bar} {pos}/{len} {msg} (eta {eta})",
+        )
+        .expect("template"),
+    );
+    overall.set_prefix("jobs");
+    let bars: Vec<indicatif::ProgressBar> = (0..workers)
+        .map(|i| {
+            let b = mp.add(indicatif::ProgressBar::new_spinner());
+            b.set_prefix(format!("worker {i}"));
+            b.set_style(
+                indicatif::ProgressStyle::with_template("{prefix:>8} {spinner} {msg}")
+                    .expect("template"),
+            );
+            b
+        })
+        .collect();
+    let t0 = Instant::now();
+    let mut interrupted = false;
+    let mut sig = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())?;
+    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+    let status = loop {
+        let st: Status = c.state.db.status().await?;
+        overall.set_length(st.total as u64);
+        overall.set_position(
+            (st.counts["done"] + st.counts["failed"] + st.counts["cancelled"]) as u64,
+        );
+        overall.set_message(format!(
+            "done {} failed {} leased {}",
+            st.counts["done"], st.counts["failed"], st.counts["leased"]
+        ));
+        for (i, w) in st.workers.iter().enumerate().take(bars.len()) {
+            bars[i].set_message(format!(
+                "{} {} ({} done)",
+                w.worker_id,
+                w.current_job.as_deref().unwrap_or("idle"),
+                w.jobs_done
+            ));
+            bars[i].tick();
+        }
+        let mut alive = 0;
+        for ch in children.iter_mut() {
+            if ch.try_wait()?.is_none() {
+                alive += 1;
+            }
+        }
+        if alive == 0 {
+            break st;
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
+            _ = sig.recv(), if !interrupted => { interrupted = true; drain(&children); overall.set_message("draining (Ctrl-C)"); }
+            _ = term.recv(), if !interrupted => { interrupted = true; drain(&children); }
+        }
+    };
+    for b in &bars {
+        b.finish_and_clear();
+    }
+    overall.finish_and_clear();
+    let mut codes = Vec::new();
+    for ch in children.iter_mut() {
+        codes.push(ch.wait().await?.code().unwrap_or(-1));
+    }
+    c.shutdown().await?;
+    let secs = t0.elapsed().as_secs_f64();
+    println!(
+        "run {}: {} done, {} failed, {} cancelled, {} pending of {} jobs in {:.1} s with {} workers{}",
+        run.display(),
+        status.counts["done"],
+        status.counts["failed"],
+        status.counts["cancelled"],
+        status.counts["pending"] + status.counts["leased"],
+        status.total,
+        secs,
+        workers,
+        if interrupted {
+            " (interrupted: `x0 resume` continues)"
+        } else {
+            ""
+        }
+    );
+    for f in status.failures.iter().take(10) {
+        println!(
+            "  {} {} {}: {}",
+            f.kind,
+            f.key,
+            f.error_class.as_deref().unwrap_or("-"),
+            f.message.as_deref().unwrap_or("")
+        );
+    }
+    if codes.iter().any(|&c| c != 0) {
+        println!(
+            "  worker exit codes: {codes:?} (logs in {})",
+            logs.display()
+        );
+    }
+    Ok(
+        if status.counts["failed"] + status.counts["cancelled"] > 0 {
+            super::exit::INVALID
+        } else {
+            super::exit::OK
+        },
+    )
+}
+
+fn drain(children: &[tokio::process::Child]) {
+    for ch in children {
+        if let Some(pid) = ch.id() {
+            // SIGTERM starts the worker's drain.
+            unsafe_kill(pid as i32, 15);
+        }
+    }
+}
+
+fn unsafe_kill(pid: i32, sig: i32) {
+    let _ = std::process::Command::new("kill")
+        .arg(format!("-{sig}"))
+        .arg(pid.to_string())
+        .status();
+}
+
+#[derive(clap::Args)]
+pub struct StatusArgs {
+    pub run: PathBuf,
+    /// Print JSON: an object whose `counts` maps each state to its number.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Status from the live coordinator, else from the local database, else the newest snapshot.
+async fn fetch_status(run: &Path) -> anyhow::Result<Status> {
+    let rd = RunDir::new(run);
+    if let (Ok(r), Ok(token)) = (rd.read_rendezvous(), rd.read_token()) {
+        let http = reqwest::Client::builder()
+            .timeout(Duration::from_secs(5))
+            .build()?;
+        if let Ok(resp) = http
+            .get(format!("{}/v1/status", r.url))
+            .bearer_auth(&token)
+            .send()
+            .await
+            && resp.status().is_success()
+        {
+            return Ok(resp.json().await?);
+        }
+    }
+    let cfg = rd
+        .read_config()
+        .with_context(|| format!("{} is not a run folder", run.display()))?;
+    let path = if cfg.db_path.exists() {
+        cfg.db_path.clone()
+    } else {
+        rd.newest_snapshot()
+            .with_context(|| format!("no database at {} and no snapshot", cfg.db_path.display()))?
+    };
+    let db = Db::open(&path, false, QueueConfig::default()).await?;
+    let s = db.status().await?;
+    db.close().await;
+    Ok(s)
+}
+
+pub fn run_status(a: StatusArgs) -> anyhow::Result<u8> {
+    let s = rt()?.block_on(fetch_status(&a.run))?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+        return Ok(super::exit::OK);
+    }
+    println!("{}: {} jobs", a.run.display(), s.total);
+    for (k, n) in &s.counts {
+        println!("  {k:<10} {n}");
+    }
+    for (kind, c) in &s.by_kind {
+        let done = c.get("done").copied().unwrap_or(0);
+        let total: i64 = c.values().sum();
+        println!("  {kind:<10} {done}/{total} done");
+    }
+    if let Some(eta) = s.eta_s {
+        println!(
+            "  rate {:.2} jobs/s, eta {:.0} s",
+            s.jobs_per_s.unwrap_or(0.0),
+            eta
+        );
+    }
+    for f in &s.failures {
+        println!(
+            "  {} {} {} after {} attempts: {}",
+            f.kind,
+            f.key,
+            f.error_class.as_deref().unwrap_or("-"),
+            f.attempts_used,
+            f.message.as_deref().unwrap_or("")
+        );
+    }
+    Ok(super::exit::OK)
+}
+
+#[derive(clap::Args)]
+pub struct RetryArgs {
+    pub run: PathBuf,
+    /// Job key (e.g. obj_000001, 000048, c000001).
+    #[arg(long)]
+    pub job: String,
+}
+
+pub fn run_retry(a: RetryArgs) -> anyhow::Result<u8> {
+    rt()?.block_on(async {
+        let rd = RunDir::new(&a.run);
+        if let (Ok(r), Ok(token)) = (rd.read_rendezvous(), rd.read_token()) {
+            let http = reqwest::Client::builder()
+                .timeout(Duration::from_secs(5))
+                .build()?;
+            if let Ok(resp) = http
+                .post(format!("{}/v1/retry", r.url))
+                .bearer_auth(&token)
+                .json(&serde_json::json!({"key": a.job}))
+                .send()
+                .await
+            {
+                if resp.status().is_success() {
+                    println!("job {} is pending again", a.job);
+                    return Ok(());
+                }
+                let t = resp.text().await.unwrap_or_default();
+                bail!("retry {}: {t}", a.job);
+            }
+        }
+        let cfg = rd.read_config()?;
+        let db = Db::open(&cfg.db_path, false, QueueConfig::default()).await?;
+        db.retry(Some(&a.job)).await?;
+        db.close().await;
+        println!("job {} is pending again", a.job);
+        Ok(())
+    })?;
+    Ok(super::exit::OK)
+}
+
+#[derive(clap::Args)]
+pub struct LogsArgs {
+    pub run: PathBuf,
+    #[arg(long)]
+    pub job: String,
+    /// Attempt number (default: the latest).
+    #[arg(long)]
+    pub attempt: Option<i64>,
+}
+
+pub fn run_logs(a: LogsArgs) -> anyhow::Result<u8> {
+    let logs = a.run.join("logs");
+    for kind in ["onboard", "eval", "compute"] {
+        let dir = logs.join(kind).join(&a.job);
+        if !dir.is_dir() {
+            continue;
+        }
+        let attempt = match a.attempt {
+            Some(n) => n,
+            None => std::fs::read_dir(&dir)?
+                .filter_map(|e| {
+                    e.ok()?
+                        .file_name()
+                        .to_string_lossy()
+                        .strip_prefix("attempt-")?
+                        .strip_suffix(".log")?
+                        .parse::<i64>()
+                        .ok()
+                })
+                .max()
+                .context("no attempt logs")?,
+        };
+        let p = dir.join(format!("attempt-{attempt}.log"));
+        let text =
+            std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
+        println!("== {kind} {} attempt {attempt} ({})", a.job, p.display());
+        print!("{text}");
+        return Ok(super::exit::OK);
+    }
+    bail!("no logs for job {} under {}", a.job, logs.display())
+}

@@ -1,0 +1,578 @@
+//! The job system with real processes, real HTTP and real SQLite: worker crashes, coordinator
+//! crashes and resume, drains, permanent failures, many workers, and the API's auth and errors.
+
+mod common;
+
+use common::*;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use x0_coordinator::db::{Db, QueueConfig};
+use x0_coordinator::rundir::RunDir;
+
+fn spawn(args: &[&str], log: &Path) -> Child {
+    let f = std::fs::File::create(log).unwrap();
+    x0().args(args)
+        .stdout(f.try_clone().unwrap())
+        .stderr(f)
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("spawn x0")
+}
+
+fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
+    let t = Instant::now();
+    while !f() {
+        assert!(t.elapsed() < timeout, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn wait_exit(c: &mut Child, timeout: Duration) -> i32 {
+    let t = Instant::now();
+    loop {
+        if let Some(s) = c.try_wait().unwrap() {
+            return s.code().unwrap_or(-1);
+        }
+        if t.elapsed() > timeout {
+            let _ = c.kill();
+            panic!("process did not exit within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn signal(c: &Child, sig: &str) {
+    assert!(
+        Command::new("kill")
+            .args([&format!("-{sig}"), &c.id().to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+}
+
+fn plan(run: &Path, extra: &[&str]) {
+    let mut args = vec!["plan", "--run", run.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let o = run_x0(&args);
+    assert!(o.status.success(), "plan: {}", stderr(&o));
+}
+
+fn run_x0(args: &[&str]) -> std::process::Output {
+    run(args)
+}
+
+/// `x0 status RUN --json`.
+fn status(run: &Path) -> serde_json::Value {
+    let o = run_x0(&["status", run.to_str().unwrap(), "--json"]);
+    assert!(o.status.success(), "status: {}", stderr(&o));
+    serde_json::from_str(&stdout(&o)).unwrap()
+}
+
+fn count(s: &serde_json::Value, state: &str) -> i64 {
+    s["counts"][state].as_i64().unwrap()
+}
+
+fn start_coordinator(run: &Path, extra: &[&str]) -> Child {
+    let _ = std::fs::remove_file(run.join("coordinator.json"));
+    let mut args = vec!["coordinator", "--run", run.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let c = spawn(&args, &run.join("coordinator.log"));
+    wait_for("coordinator.json", Duration::from_secs(20), || {
+        run.join("coordinator.json").is_file()
+    });
+    c
+}
+
+/// Open the queue after the coordinator has exited (tests only).
+fn open_db(run: &Path) -> (tokio::runtime::Runtime, Db) {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let cfg = RunDir::new(run).read_config().unwrap();
+    let db = rt
+        .block_on(Db::open(&cfg.db_path, false, QueueConfig::default()))
+        .unwrap();
+    (rt, db)
+}
+
+/// Every job done exactly once: one accepted completion, one artifact that matches its record.
+fn assert_each_done_once(run: &Path, n: usize) {
+    let (rt, db) = open_db(run);
+    let st = rt.block_on(db.status()).unwrap();
+    assert_eq!(st.counts["done"] as usize, n, "{:?}", st.counts);
+    let attempts = rt.block_on(db.attempts()).unwrap();
+    let mut done_per_job = std::collections::BTreeMap::<String, (usize, i64)>::new();
+    for (key, attempt, outcome) in &attempts {
+        if outcome.as_deref() == Some("done") {
+            let e = done_per_job.entry(key.clone()).or_default();
+            e.0 += 1;
+            e.1 = *attempt;
+        }
+    }
+    assert_eq!(done_per_job.len(), n);
+    assert!(
+        done_per_job.values().all(|(c, _)| *c == 1),
+        "a job completed twice"
+    );
+    let arts = rt.block_on(db.artifacts()).unwrap();
+    assert_eq!(arts.len(), n, "one artifact per job");
+    for (key, path, size, sha) in &arts {
+        let p = run.join(path);
+        let bytes = std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+        assert_eq!(bytes.len() as i64, *size);
+        assert_eq!(
+            &x0_jobs::fsutil::sha256_file(&p).unwrap(),
+            sha,
+            "{key}: artifact differs from its record"
+        );
+        let v: serde_json::Value = serde_json::from_slice(&bytes).expect("artifact not torn");
+        assert_eq!(v["key"], key.as_str());
+        assert_eq!(
+            v["attempt"].as_i64().unwrap(),
+            done_per_job[key].1,
+            "{key}: the artifact is from the accepted attempt"
+        );
+    }
+    let dirs = std::fs::read_dir(run.join("compute"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| !e.file_name().to_string_lossy().ends_with(".tmp"))
+        .count();
+    assert_eq!(dirs, n, "no duplicated job folders");
+    rt.block_on(db.close());
+}
+
+#[test]
+fn killed_worker_job_is_leased_again_and_completes_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    plan(
+        &run,
+        &[
+            "--compute",
+            "3",
+            "--compute-ms",
+            "1500",
+            "--db",
+            tmp.path().join("db/q.db").to_str().unwrap(),
+        ],
+    );
+    let mut coord = start_coordinator(&run, &["--lease-ttl-ms", "1000", "--backoff-ms", "50"]);
+    let mut a = spawn(
+        &["worker", "--run", run.to_str().unwrap()],
+        &tmp.path().join("a.log"),
+    );
+    wait_for("a lease", Duration::from_secs(20), || {
+        count(&status(&run), "leased") == 1
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    signal(&a, "KILL");
+    wait_exit(&mut a, Duration::from_secs(5));
+    let mut b = spawn(
+        &["worker", "--run", run.to_str().unwrap()],
+        &tmp.path().join("b.log"),
+    );
+    assert_eq!(
+        wait_exit(&mut b, Duration::from_secs(60)),
+        0,
+        "{}",
+        read(&tmp.path().join("b.log"))
+    );
+    signal(&coord, "TERM");
+    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    assert_each_done_once(&run, 3);
+    let (rt, db) = open_db(&run);
+    let outcomes: Vec<_> = rt
+        .block_on(db.attempts())
+        .unwrap()
+        .into_iter()
+        .filter(|a| a.0 == "c000001")
+        .map(|a| a.2)
+        .collect();
+    assert_eq!(
+        outcomes,
+        vec![Some("expired".to_string()), Some("done".to_string())]
+    );
+    assert!(
+        run.join("snapshots").read_dir().unwrap().count() >= 1,
+        "final snapshot"
+    );
+}
+
+#[test]
+fn killed_coordinator_resumes_without_losing_or_repeating_jobs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let db = tmp.path().join("db/q.db");
+    let mut r = spawn(
+        &[
+            "run",
+            "--run",
+            run.to_str().unwrap(),
+            "--compute",
+            "30",
+            "--compute-ms",
+            "150",
+            "--workers",
+            "2",
+            "--db",
+            db.to_str().unwrap(),
+        ],
+        &tmp.path().join("run1.log"),
+    );
+    wait_for("some jobs done", Duration::from_secs(60), || {
+        run.join("coordinator.json").is_file() && {
+            let o = run_x0(&["status", run.to_str().unwrap(), "--json"]);
+            o.status.success()
+                && serde_json::from_str::<serde_json::Value>(&stdout(&o))
+                    .map(|s| count(&s, "done") >= 5)
+                    .unwrap_or(false)
+        }
+    });
+    signal(&r, "KILL");
+    wait_exit(&mut r, Duration::from_secs(5));
+    // The orphaned workers keep retrying and find the new coordinator through coordinator.json.
+    let o = run_x0(&["resume", run.to_str().unwrap(), "--workers", "2"]);
+    assert!(o.status.success(), "resume: {}{}", stdout(&o), stderr(&o));
+    assert!(stdout(&o).contains("30 done"), "{}", stdout(&o));
+    // Let orphans notice the drained queue and leave.
+    std::thread::sleep(Duration::from_millis(500));
+    assert_each_done_once(&run, 30);
+}
+
+#[test]
+fn drain_releases_without_consuming_an_attempt_and_exits_0() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    plan(
+        &run,
+        &[
+            "--compute",
+            "2",
+            "--compute-ms",
+            "5000",
+            "--db",
+            tmp.path().join("db/q.db").to_str().unwrap(),
+        ],
+    );
+    let mut coord = start_coordinator(&run, &[]);
+    for sig in ["USR1", "TERM"] {
+        let mut w = spawn(
+            &["worker", "--run", run.to_str().unwrap(), "--grace", "0.2"],
+            &tmp.path().join(format!("{sig}.log")),
+        );
+        wait_for("a lease", Duration::from_secs(20), || {
+            count(&status(&run), "leased") == 1
+        });
+        signal(&w, sig);
+        assert_eq!(
+            wait_exit(&mut w, Duration::from_secs(10)),
+            0,
+            "{}",
+            read(&tmp.path().join(format!("{sig}.log")))
+        );
+        let s = status(&run);
+        assert_eq!((count(&s, "pending"), count(&s, "leased")), (2, 0));
+    }
+    signal(&coord, "TERM");
+    wait_exit(&mut coord, Duration::from_secs(20));
+    let (rt, db) = open_db(&run);
+    let outcomes: Vec<_> = rt
+        .block_on(db.attempts())
+        .unwrap()
+        .into_iter()
+        .map(|a| a.2)
+        .collect();
+    assert_eq!(
+        outcomes,
+        vec![Some("released".to_string()), Some("released".to_string())]
+    );
+    // Released attempts were not consumed: the next lease is attempt 1 of 3 again.
+    let job = match rt.block_on(db.lease("t")).unwrap() {
+        x0_coordinator::db::LeaseOutcome::Job(j) => j,
+        _ => panic!("expected a job"),
+    };
+    assert_eq!((job.attempt, job.attempts_used), (3, 1));
+}
+
+#[test]
+fn a_job_within_grace_finishes_before_the_worker_exits() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    plan(
+        &run,
+        &[
+            "--compute",
+            "3",
+            "--compute-ms",
+            "800",
+            "--db",
+            tmp.path().join("db/q.db").to_str().unwrap(),
+        ],
+    );
+    let mut coord = start_coordinator(&run, &[]);
+    let mut w = spawn(
+        &["worker", "--run", run.to_str().unwrap(), "--grace", "20"],
+        &tmp.path().join("w.log"),
+    );
+    wait_for("a lease", Duration::from_secs(20), || {
+        count(&status(&run), "leased") == 1
+    });
+    signal(&w, "TERM");
+    assert_eq!(wait_exit(&mut w, Duration::from_secs(20)), 0);
+    let s = status(&run);
+    assert_eq!(
+        (count(&s, "done"), count(&s, "pending")),
+        (1, 2),
+        "finished the current job, took no new one"
+    );
+    signal(&coord, "TERM");
+    wait_exit(&mut coord, Duration::from_secs(20));
+}
+
+#[test]
+fn an_always_failing_job_fails_after_max_attempts_and_the_rest_completes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let o = run_x0(&[
+        "run",
+        "--run",
+        run.to_str().unwrap(),
+        "--compute",
+        "6",
+        "--compute-ms",
+        "10",
+        "--compute-fail",
+        "1",
+        "--workers",
+        "2",
+        "--backoff-ms",
+        "20",
+        "--db",
+        tmp.path().join("db/q.db").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}{}", stdout(&o), stderr(&o));
+    let s = status(&run);
+    assert_eq!((count(&s, "done"), count(&s, "failed")), (5, 1));
+    let f = &s["failures"][0];
+    assert_eq!(f["key"], "c000001");
+    assert_eq!(f["error_class"], "internal");
+    assert_eq!(f["attempts_used"], 3);
+    let (rt, db) = open_db(&run);
+    let (_, attempt, tail) = rt.block_on(db.attempt_log("c000001", None)).unwrap();
+    assert_eq!(attempt, 3);
+    assert!(tail.unwrap().contains("failing on purpose"));
+    rt.block_on(db.close());
+    let o = run_x0(&[
+        "logs",
+        run.to_str().unwrap(),
+        "--job",
+        "c000001",
+        "--attempt",
+        "2",
+    ]);
+    assert!(
+        stdout(&o).contains("attempt 2") && stdout(&o).contains("failing on purpose"),
+        "{}",
+        stdout(&o)
+    );
+    // Retry puts it back; it fails again (params say so) but the command works.
+    let o = run_x0(&["retry", run.to_str().unwrap(), "--job", "c000001"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(count(&status(&run), "pending"), 1);
+}
+
+#[test]
+fn sixteen_workers_run_two_thousand_jobs_exactly_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let o = run_x0(&[
+        "run",
+        "--run",
+        run.to_str().unwrap(),
+        "--compute",
+        "2000",
+        "--compute-ms",
+        "0",
+        "--workers",
+        "16",
+        "--db",
+        tmp.path().join("db/q.db").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}{}", stdout(&o), stderr(&o));
+    assert_each_done_once(&run, 2000);
+    // Re-planning is idempotent.
+    plan(&run, &["--compute", "2000", "--compute-ms", "0"]);
+    assert_eq!(status(&run)["total"], 2000);
+}
+
+#[test]
+fn requests_need_the_token_and_well_formed_bodies() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    plan(
+        &run,
+        &[
+            "--compute",
+            "2",
+            "--db",
+            tmp.path().join("db/q.db").to_str().unwrap(),
+        ],
+    );
+    let mut coord = start_coordinator(&run, &[]);
+    let rd = RunDir::new(&run);
+    let url = rd.read_rendezvous().unwrap().url;
+    let token = rd.read_token().unwrap();
+    assert_eq!(
+        std::fs::metadata(rd.token_path())
+            .map(|m| {
+                use std::os::unix::fs::PermissionsExt;
+                m.permissions().mode() & 0o777
+            })
+            .unwrap(),
+        0o600
+    );
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let http = reqwest::Client::new();
+        let before = status(&run);
+        let lease = serde_json::json!({"worker_id": "x", "wait_ms": 0});
+        for auth in [None, Some("wrong"), Some("")] {
+            let mut req = http.post(format!("{url}/v1/lease")).json(&lease);
+            if let Some(t) = auth {
+                req = req.bearer_auth(t);
+            }
+            let r = req.send().await.unwrap();
+            assert_eq!(r.status(), 401);
+            let r = http.get(format!("{url}/v1/status")).send().await.unwrap();
+            assert_eq!(r.status(), 401);
+            let r = http.get(format!("{url}/metrics")).send().await.unwrap();
+            assert_eq!(r.status(), 401);
+        }
+        assert_eq!(
+            status(&run)["counts"],
+            before["counts"],
+            "no state change without the token"
+        );
+        assert_eq!(
+            http.get(format!("{url}/healthz"))
+                .send()
+                .await
+                .unwrap()
+                .status(),
+            200
+        );
+        // Malformed JSON: 400 with a message, nothing changed.
+        let r = http
+            .post(format!("{url}/v1/lease"))
+            .bearer_auth(&token)
+            .header("content-type", "application/json")
+            .body("{\"worker_id\": ")
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400);
+        let body: serde_json::Value = r.json().await.unwrap();
+        assert!(
+            body["error"].as_str().unwrap().contains("malformed"),
+            "{body}"
+        );
+        let r = http
+            .post(format!("{url}/v1/complete"))
+            .bearer_auth(&token)
+            .json(&serde_json::json!({"job_id": "one"}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 400);
+        // A stale fencing token: 409.
+        let r = http
+            .post(format!("{url}/v1/heartbeat"))
+            .bearer_auth(&token)
+            .json(&serde_json::json!({"worker_id": "x", "job_id": 1, "attempt": 7}))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 409);
+        assert_eq!(status(&run)["counts"], before["counts"]);
+        let m = http
+            .get(format!("{url}/metrics"))
+            .bearer_auth(&token)
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        assert!(
+            m.contains("x0_jobs{state=\"pending\"} 2")
+                && m.contains("x0_unauthorized_total 9")
+                && m.contains("x0_stale_total 1"),
+            "{m}"
+        );
+    });
+    signal(&coord, "TERM");
+    wait_exit(&mut coord, Duration::from_secs(20));
+}
+
+#[test]
+fn worker_exit_codes_for_configuration_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    plan(
+        &run,
+        &[
+            "--compute",
+            "1",
+            "--db",
+            tmp.path().join("db/q.db").to_str().unwrap(),
+        ],
+    );
+    let mut coord = start_coordinator(&run, &[]);
+    let url = RunDir::new(&run).read_rendezvous().unwrap().url;
+    let bad = tmp.path().join("bad-token");
+    std::fs::write(&bad, "nope").unwrap();
+    let o = run_x0(&[
+        "worker",
+        "--run",
+        run.to_str().unwrap(),
+        "--coordinator",
+        &url,
+        "--token-file",
+        bad.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    let o = run_x0(&[
+        "worker",
+        "--run",
+        run.to_str().unwrap(),
+        "--coordinator",
+        &url,
+        "--token-file",
+        tmp.path().join("missing").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(3));
+    signal(&coord, "TERM");
+    wait_exit(&mut coord, Duration::from_secs(20));
+    // Nobody listening: transient.
+    let good = RunDir::new(&run).token_path();
+    let o = run_x0(&[
+        "worker",
+        "--run",
+        run.to_str().unwrap(),
+        "--coordinator",
+        "http://127.0.0.1:9",
+        "--token-file",
+        good.to_str().unwrap(),
+        "--connect-timeout",
+        "1",
+    ]);
+    assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
+    let _: PathBuf = run;
+}
