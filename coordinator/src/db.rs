@@ -179,46 +179,39 @@ impl Db {
         Ok(id)
     }
 
-    /// Lease the next runnable job (pending, backoff over, every dependency done).
+    /// Lease the next runnable job (pending, backoff over, every dependency done). One
+    /// statement: the choice and the claim are atomic; the `jobs_leased` trigger records the
+    /// attempt and the worker's current job.
     pub async fn lease(&self, worker_id: &str) -> Result<LeaseOutcome> {
         let now = now_ms();
         let expires = now + self.cfg.lease_ttl_ms as i64;
-        let mut tx = begin(&self.pool).await?;
         let row = sqlx::query(
             "UPDATE jobs SET state = 'leased', attempt = attempt + 1, attempts_used = attempts_used + 1, lease_owner = ?1, lease_expires = ?2, updated_at = ?3
              WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'pending' AND j.not_before <= ?3
                          AND NOT EXISTS (SELECT 1 FROM job_deps d JOIN jobs dj ON dj.id = d.dep_id WHERE d.job_id = j.id AND dj.state != 'done')
                          ORDER BY j.priority DESC, j.id LIMIT 1)
-             RETURNING id, kind, key, params, attempt, attempts_used, max_attempts, created_at",
+             RETURNING id, kind, key, params, attempt, attempts_used, max_attempts",
         )
         .bind(worker_id).bind(expires).bind(now)
-        .fetch_optional(&mut *tx)
+        .fetch_optional(&self.pool)
         .await?;
         let Some(r) = row else {
-            let active: i64 = sqlx::query_scalar(
-                "SELECT COUNT(*) FROM jobs WHERE state IN ('pending', 'leased')",
-            )
-            .fetch_one(&mut *tx)
-            .await?;
-            let next: Option<i64> = sqlx::query_scalar(
-                "SELECT MIN(not_before) FROM jobs WHERE state = 'pending' AND not_before > ?",
-            )
-            .bind(now)
-            .fetch_one(&mut *tx)
-            .await?;
-            tx.commit().await?;
+            let row = sqlx::query("SELECT (SELECT COUNT(*) FROM jobs WHERE state IN ('pending', 'leased')), (SELECT MIN(not_before) FROM jobs WHERE state = 'pending' AND not_before > ?)")
+                .bind(now)
+                .fetch_one(&self.pool)
+                .await?;
+            let (active, next): (i64, Option<i64>) = (row.get(0), row.get(1));
             return Ok(if active == 0 {
                 LeaseOutcome::Drained
             } else {
                 LeaseOutcome::Wait(next)
             });
         };
-        let (id, kind, key, params, attempt, attempts_used, max_attempts, created): (
+        let (id, kind, key, params, attempt, attempts_used, max_attempts): (
             i64,
             String,
             String,
             String,
-            i64,
             i64,
             i64,
             i64,
@@ -230,24 +223,7 @@ impl Db {
             r.get(4),
             r.get(5),
             r.get(6),
-            r.get(7),
         );
-        // Queue wait starts when the job became pending: its creation or its previous attempt's end.
-        sqlx::query(
-            "INSERT INTO attempts (job_id, attempt, worker_id, host, device, scheduler_ids, queued_at, started_at)
-             SELECT ?1, ?2, ?3, w.host, w.device, w.scheduler_ids,
-                    COALESCE((SELECT MAX(ended_at) FROM attempts WHERE job_id = ?1), ?4), ?5
-             FROM (SELECT 1) LEFT JOIN workers w ON w.id = ?3",
-        )
-        .bind(id).bind(attempt).bind(worker_id).bind(created).bind(now)
-        .execute(&mut *tx).await?;
-        sqlx::query("UPDATE workers SET current_job = ?, last_heartbeat = ? WHERE id = ?")
-            .bind(id)
-            .bind(now)
-            .bind(worker_id)
-            .execute(&mut *tx)
-            .await?;
-        tx.commit().await?;
         let dir = job_dir(&kind, &key);
         Ok(LeaseOutcome::Job(Box::new(LeasedJob {
             job_id: id,
@@ -307,23 +283,18 @@ impl Db {
 
     /// Extend a lease. `Stale` if it is no longer this worker's.
     pub async fn heartbeat(&self, r: &JobRef) -> Result<()> {
-        let now = now_ms();
-        let mut tx = begin(&self.pool).await?;
+        // One statement, atomic on its own: the lease is extended only if it is still this one.
+        // The worker's liveness is the lease itself; `workers.last_heartbeat` moves with leases
+        // and completions.
         let n = sqlx::query(
             "UPDATE jobs SET lease_expires = ? WHERE id = ? AND attempt = ? AND state = 'leased'",
         )
-        .bind(now + self.cfg.lease_ttl_ms as i64)
+        .bind(now_ms() + self.cfg.lease_ttl_ms as i64)
         .bind(r.job_id)
         .bind(r.attempt)
-        .execute(&mut *tx)
+        .execute(&self.pool)
         .await?
         .rows_affected();
-        sqlx::query("UPDATE workers SET last_heartbeat = ? WHERE id = ?")
-            .bind(now)
-            .bind(&r.worker_id)
-            .execute(&mut *tx)
-            .await?;
-        tx.commit().await?;
         if n == 0 {
             return Err(DbError::Stale {
                 job_id: r.job_id,
@@ -341,31 +312,44 @@ impl Db {
         F: FnOnce(&str, &str) -> std::result::Result<Vec<(String, u64, String)>, String>,
     {
         let now = now_ms();
+        let stage = serde_json::to_string(&req.stage_ms).unwrap_or_default();
         let mut tx = begin(&self.pool).await?;
-        let r = JobRef {
-            worker_id: req.worker_id.clone(),
-            job_id: req.job_id,
-            attempt: req.attempt,
+        // The fencing check and the state change in one statement; the `jobs_done` trigger
+        // closes the attempt and frees the worker.
+        let row = sqlx::query(
+            "UPDATE jobs SET state = 'done', lease_owner = NULL, lease_expires = NULL, done_at = ?1, updated_at = ?1, error_class = NULL, error_message = NULL, stage_ms = ?4
+             WHERE id = ?2 AND attempt = ?3 AND state = 'leased' RETURNING kind, key",
+        )
+        .bind(now).bind(req.job_id).bind(req.attempt).bind(&stage)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(row) = row else {
+            drop(tx);
+            return Err(match self.job_kind_key(req.job_id).await {
+                Ok(_) => DbError::Stale {
+                    job_id: req.job_id,
+                    attempt: req.attempt,
+                },
+                Err(e) => e,
+            });
         };
-        let (kind, key) = Self::guard(&mut tx, &r).await?;
+        let (kind, key): (String, String) = (row.get(0), row.get(1));
+        // Rolled back (nothing changes) if the promotion fails.
         let arts = promote(&kind, &key).map_err(DbError::Invalid)?;
-        sqlx::query("DELETE FROM artifacts WHERE job_id = ?")
-            .bind(req.job_id)
-            .execute(&mut *tx)
-            .await?;
-        for (p, size, sha) in &arts {
-            sqlx::query("INSERT INTO artifacts (job_id, attempt, path, size, sha256) VALUES (?, ?, ?, ?, ?)")
-                .bind(req.job_id).bind(req.attempt).bind(p).bind(*size as i64).bind(sha).execute(&mut *tx).await?;
+        if !arts.is_empty() {
+            let mut q = sqlx::QueryBuilder::<Sqlite>::new(
+                "INSERT INTO artifacts (job_id, attempt, path, size, sha256) ",
+            );
+            q.push_values(&arts, |mut b, (p, size, sha)| {
+                b.push_bind(req.job_id)
+                    .push_bind(req.attempt)
+                    .push_bind(p.clone())
+                    .push_bind(*size as i64)
+                    .push_bind(sha.clone());
+            });
+            q.push(" ON CONFLICT (job_id, path) DO UPDATE SET attempt = excluded.attempt, size = excluded.size, sha256 = excluded.sha256");
+            q.build().execute(&mut *tx).await?;
         }
-        sqlx::query("UPDATE jobs SET state = 'done', lease_owner = NULL, lease_expires = NULL, done_at = ?, updated_at = ?, error_class = NULL, error_message = NULL WHERE id = ?")
-            .bind(now).bind(now).bind(req.job_id).execute(&mut *tx).await?;
-        sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'done', stage_ms = ? WHERE job_id = ? AND attempt = ?")
-            .bind(now).bind(serde_json::to_string(&req.stage_ms).unwrap_or_default()).bind(req.job_id).bind(req.attempt).execute(&mut *tx).await?;
-        sqlx::query("UPDATE workers SET current_job = NULL, last_heartbeat = ? WHERE id = ?")
-            .bind(now)
-            .bind(&req.worker_id)
-            .execute(&mut *tx)
-            .await?;
         tx.commit().await?;
         Ok(())
     }
