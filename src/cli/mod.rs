@@ -85,9 +85,9 @@ enum Command {
     Bench(bench::Bench),
 }
 
-fn init_logging(format: LogFormat) {
+fn init_logging(format: LogFormat, default_level: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_level));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr);
@@ -99,7 +99,12 @@ fn init_logging(format: LogFormat) {
 
 pub fn main() -> ExitCode {
     let cli = Cli::parse();
-    init_logging(cli.log_format);
+    // Progress bars own the terminal during local runs: only warnings interleave with them.
+    let level = match cli.command {
+        Command::Run(_) | Command::Resume(_) | Command::Bench(_) => "warn",
+        _ => "info",
+    };
+    init_logging(cli.log_format, level);
     let result = match cli.command {
         Command::Demo(a) => demo::run(a),
         Command::Synth(a) => synth::run(a),
