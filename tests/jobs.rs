@@ -576,3 +576,32 @@ fn worker_exit_codes_for_configuration_errors() {
     assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
     let _: PathBuf = run;
 }
+
+#[test]
+fn planning_a_dataset_makes_onboard_and_eval_jobs_with_dependencies() {
+    let ds = small_dataset();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let args = [
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--task",
+        "bop19",
+        "--db",
+        tmp.path().join("db/q.db").to_str().unwrap(),
+    ];
+    plan(&run, &args);
+    plan(&run, &args);
+    let s = status(&run);
+    assert_eq!(s["total"], 7, "5 objects + 2 scenes, planned once: {s}");
+    assert_eq!(s["by_kind"]["onboard"]["pending"], 5);
+    assert_eq!(s["by_kind"]["eval"]["pending"], 2);
+    let (rt, db) = open_db(&run);
+    // Onboarding first; an eval job waits until its objects are onboarded.
+    let mut keys = Vec::new();
+    while let x0_coordinator::db::LeaseOutcome::Job(j) = rt.block_on(db.lease("t")).unwrap() {
+        keys.push(j.kind.clone());
+    }
+    assert_eq!(keys, vec!["onboard"; 5]);
+    rt.block_on(db.close());
+}
