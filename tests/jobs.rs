@@ -582,13 +582,14 @@ fn planning_a_dataset_makes_onboard_and_eval_jobs_with_dependencies() {
     let ds = small_dataset();
     let tmp = tempfile::tempdir().unwrap();
     let run = tmp.path().join("run");
+    let db_path = tmp.path().join("db/q.db");
     let args = [
         "--dataset",
         ds.to_str().unwrap(),
         "--task",
         "bop19",
         "--db",
-        tmp.path().join("db/q.db").to_str().unwrap(),
+        db_path.to_str().unwrap(),
     ];
     plan(&run, &args);
     plan(&run, &args);
