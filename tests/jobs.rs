@@ -59,6 +59,24 @@ fn plan(run: &Path, extra: &[&str]) {
     assert!(o.status.success(), "plan: {}", stderr(&o));
 }
 
+/// A run of `n` compute jobs of `ms` each in `dir/run`, its queue in `dir/db`.
+fn plan_compute(dir: &Path, n: usize, ms: u64) -> PathBuf {
+    let run = dir.join("run");
+    let db = dir.join("db/q.db");
+    plan(
+        &run,
+        &[
+            "--compute",
+            &n.to_string(),
+            "--compute-ms",
+            &ms.to_string(),
+            "--db",
+            db.to_str().unwrap(),
+        ],
+    );
+    run
+}
+
 fn run_x0(args: &[&str]) -> std::process::Output {
     run(args)
 }
@@ -148,18 +166,7 @@ fn assert_each_done_once(run: &Path, n: usize) {
 #[test]
 fn killed_worker_job_is_leased_again_and_completes_once() {
     let tmp = tempfile::tempdir().unwrap();
-    let run = tmp.path().join("run");
-    plan(
-        &run,
-        &[
-            "--compute",
-            "3",
-            "--compute-ms",
-            "1500",
-            "--db",
-            tmp.path().join("db/q.db").to_str().unwrap(),
-        ],
-    );
+    let run = plan_compute(tmp.path(), 3, 1500);
     let mut coord = start_coordinator(&run, &["--lease-ttl-ms", "1000", "--backoff-ms", "50"]);
     let mut a = spawn(
         &["worker", "--run", run.to_str().unwrap()],
@@ -246,18 +253,7 @@ fn killed_coordinator_resumes_without_losing_or_repeating_jobs() {
 #[test]
 fn drain_releases_without_consuming_an_attempt_and_exits_0() {
     let tmp = tempfile::tempdir().unwrap();
-    let run = tmp.path().join("run");
-    plan(
-        &run,
-        &[
-            "--compute",
-            "2",
-            "--compute-ms",
-            "5000",
-            "--db",
-            tmp.path().join("db/q.db").to_str().unwrap(),
-        ],
-    );
+    let run = plan_compute(tmp.path(), 2, 5000);
     let mut coord = start_coordinator(&run, &[]);
     for sig in ["USR1", "TERM"] {
         let mut w = spawn(
@@ -301,18 +297,7 @@ fn drain_releases_without_consuming_an_attempt_and_exits_0() {
 #[test]
 fn a_job_within_grace_finishes_before_the_worker_exits() {
     let tmp = tempfile::tempdir().unwrap();
-    let run = tmp.path().join("run");
-    plan(
-        &run,
-        &[
-            "--compute",
-            "3",
-            "--compute-ms",
-            "800",
-            "--db",
-            tmp.path().join("db/q.db").to_str().unwrap(),
-        ],
-    );
+    let run = plan_compute(tmp.path(), 3, 800);
     let mut coord = start_coordinator(&run, &[]);
     let mut w = spawn(
         &["worker", "--run", run.to_str().unwrap(), "--grace", "20"],
@@ -412,16 +397,7 @@ fn sixteen_workers_run_two_thousand_jobs_exactly_once() {
 #[test]
 fn requests_need_the_token_and_well_formed_bodies() {
     let tmp = tempfile::tempdir().unwrap();
-    let run = tmp.path().join("run");
-    plan(
-        &run,
-        &[
-            "--compute",
-            "2",
-            "--db",
-            tmp.path().join("db/q.db").to_str().unwrap(),
-        ],
-    );
+    let run = plan_compute(tmp.path(), 2, 100);
     let mut coord = start_coordinator(&run, &[]);
     let rd = RunDir::new(&run);
     let url = rd.read_rendezvous().unwrap().url;
@@ -524,16 +500,7 @@ fn requests_need_the_token_and_well_formed_bodies() {
 #[test]
 fn worker_exit_codes_for_configuration_errors() {
     let tmp = tempfile::tempdir().unwrap();
-    let run = tmp.path().join("run");
-    plan(
-        &run,
-        &[
-            "--compute",
-            "1",
-            "--db",
-            tmp.path().join("db/q.db").to_str().unwrap(),
-        ],
-    );
+    let run = plan_compute(tmp.path(), 1, 100);
     let mut coord = start_coordinator(&run, &[]);
     let url = RunDir::new(&run).read_rendezvous().unwrap().url;
     let bad = tmp.path().join("bad-token");

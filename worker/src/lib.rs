@@ -347,14 +347,12 @@ async fn run_one(
     ) {
         Ok(c) => c,
         Err(e) => {
-            let f = FailRequest {
-                worker_id: r.worker_id.clone(),
-                job_id: r.job_id,
-                attempt: r.attempt,
-                error_class: "internal".into(),
-                message: format!("cannot prepare {}: {e}", out_dir.display()),
-                log_tail: String::new(),
-            };
+            let f = fail_request(
+                r,
+                "internal",
+                format!("cannot prepare {}: {e}", out_dir.display()),
+                String::new(),
+            );
             let _ = client.call::<_, serde_json::Value>("/fail", Some(&f)).await;
             return Ok(());
         }
@@ -427,14 +425,12 @@ async fn run_one(
             let arts = match manifest(&out_dir) {
                 Ok(a) => a,
                 Err(e) => {
-                    let f = FailRequest {
-                        worker_id: r.worker_id.clone(),
-                        job_id: r.job_id,
-                        attempt: r.attempt,
-                        error_class: "internal".into(),
-                        message: format!("reading artifacts in {}: {e}", out_dir.display()),
-                        log_tail: log_tail(&log_path, 64 * 1024),
-                    };
+                    let f = fail_request(
+                        r,
+                        "internal",
+                        format!("reading artifacts in {}: {e}", out_dir.display()),
+                        log_tail(&log_path, 64 * 1024),
+                    );
                     let _ = client.call::<_, serde_json::Value>("/fail", Some(&f)).await;
                     return Ok(());
                 }
@@ -461,14 +457,8 @@ async fn run_one(
                 }
                 Err(e) => {
                     tracing::error!(key = %job.key, "completion refused: {e}");
-                    let f = FailRequest {
-                        worker_id: r.worker_id.clone(),
-                        job_id: r.job_id,
-                        attempt: r.attempt,
-                        error_class: "internal".into(),
-                        message: e.to_string(),
-                        log_tail: log_tail(&log_path, 64 * 1024),
-                    };
+                    let f =
+                        fail_request(r, "internal", e.to_string(), log_tail(&log_path, 64 * 1024));
                     let _ = client.call::<_, serde_json::Value>("/fail", Some(&f)).await;
                 }
             }
@@ -486,20 +476,29 @@ async fn run_one(
         Err(e) => {
             let _ = std::fs::remove_dir_all(&out_dir);
             tracing::warn!(key = %job.key, "failed: {e}");
-            let f = FailRequest {
-                worker_id: r.worker_id.clone(),
-                job_id: r.job_id,
-                attempt: r.attempt,
-                error_class: e.class.as_str().into(),
-                message: e.message.clone(),
-                log_tail: log_tail(&log_path, 64 * 1024),
-            };
+            let f = fail_request(
+                r,
+                e.class.as_str(),
+                e.message.clone(),
+                log_tail(&log_path, 64 * 1024),
+            );
             if let Err(err) = client.call::<_, serde_json::Value>("/fail", Some(&f)).await {
                 tracing::warn!("fail: {err}");
             }
         }
     }
     Ok(())
+}
+
+fn fail_request(r: &JobRef, class: &str, message: String, log_tail: String) -> FailRequest {
+    FailRequest {
+        worker_id: r.worker_id.clone(),
+        job_id: r.job_id,
+        attempt: r.attempt,
+        error_class: class.into(),
+        message,
+        log_tail,
+    }
 }
 
 async fn wait_drain(drain: &AtomicBool, n: &Notify) {

@@ -89,36 +89,48 @@ impl RT {
     }
 }
 
-/// MSSD: min over symmetries of the max vertex distance (mm). Per symmetry the distance is
-/// ‖(R_e − R_g R_s) x + (t_e − R_g t_s − t_g)‖; a symmetry is abandoned as soon as one vertex
-/// exceeds the best maximum found so far (same result, less work).
-pub fn mssd(est: &RT, gt: &RT, pts: &[[f64; 3]], syms: &[Sym]) -> f64 {
+/// min over symmetries of max over points of `dist_sq(prepared, i)`. A symmetry is abandoned
+/// as soon as one point reaches the best maximum found so far (same result, less work).
+fn min_over_syms_of_max_sq<P>(
+    syms: &[Sym],
+    n_pts: usize,
+    prepare: impl Fn(&Sym) -> P,
+    dist_sq: impl Fn(&P, usize) -> f64,
+) -> f64 {
     let mut best_sq = f64::INFINITY;
-    for s in syms {
-        let rg = gt.r * s.r;
-        let tg = gt.r * s.t + gt.t;
-        let a = est.r - rg;
-        let b = est.t - tg;
+    'syms: for s in syms {
+        let prepared = prepare(s);
         let mut max_sq = 0.0f64;
-        let mut pruned = false;
-        for p in pts {
-            let dx = a[(0, 0)] * p[0] + a[(0, 1)] * p[1] + a[(0, 2)] * p[2] + b.x;
-            let dy = a[(1, 0)] * p[0] + a[(1, 1)] * p[1] + a[(1, 2)] * p[2] + b.y;
-            let dz = a[(2, 0)] * p[0] + a[(2, 1)] * p[1] + a[(2, 2)] * p[2] + b.z;
-            let d = dx * dx + dy * dy + dz * dz;
+        for i in 0..n_pts {
+            let d = dist_sq(&prepared, i);
             if d > max_sq {
                 max_sq = d;
                 if max_sq >= best_sq {
-                    pruned = true;
-                    break;
+                    continue 'syms;
                 }
             }
         }
-        if !pruned && max_sq < best_sq {
-            best_sq = max_sq;
-        }
+        best_sq = max_sq;
     }
-    best_sq.sqrt()
+    best_sq
+}
+
+/// MSSD: min over symmetries of the max vertex distance (mm). Per symmetry the distance is
+/// ‖(R_e − R_g R_s) x + (t_e − R_g t_s − t_g)‖.
+pub fn mssd(est: &RT, gt: &RT, pts: &[[f64; 3]], syms: &[Sym]) -> f64 {
+    min_over_syms_of_max_sq(
+        syms,
+        pts.len(),
+        |s| (est.r - gt.r * s.r, est.t - (gt.r * s.t + gt.t)),
+        |(a, b), i| {
+            let p = &pts[i];
+            let dx = a[(0, 0)] * p[0] + a[(0, 1)] * p[1] + a[(0, 2)] * p[2] + b.x;
+            let dy = a[(1, 0)] * p[0] + a[(1, 1)] * p[1] + a[(1, 2)] * p[2] + b.y;
+            let dz = a[(2, 0)] * p[0] + a[(2, 1)] * p[1] + a[(2, 2)] * p[2] + b.z;
+            dx * dx + dy * dy + dz * dz
+        },
+    )
+    .sqrt()
 }
 
 /// Pinhole intrinsics (row-major K).
@@ -151,27 +163,16 @@ fn project(p: &[[f64; 4]; 3], x: &[f64; 3]) -> (f64, f64) {
 pub fn mspd(est: &RT, gt: &RT, k: &Intrinsics, pts: &[[f64; 3]], syms: &[Sym]) -> f64 {
     let pe = projection(&k.k, &est.r, &est.t);
     let proj_est: Vec<(f64, f64)> = pts.iter().map(|x| project(&pe, x)).collect();
-    let mut best_sq = f64::INFINITY;
-    for s in syms {
-        let pg = projection(&k.k, &(gt.r * s.r), &(gt.r * s.t + gt.t));
-        let mut max_sq = 0.0f64;
-        let mut pruned = false;
-        for (x, e) in pts.iter().zip(&proj_est) {
-            let g = project(&pg, x);
-            let d = (e.0 - g.0).powi(2) + (e.1 - g.1).powi(2);
-            if d > max_sq {
-                max_sq = d;
-                if max_sq >= best_sq {
-                    pruned = true;
-                    break;
-                }
-            }
-        }
-        if !pruned && max_sq < best_sq {
-            best_sq = max_sq;
-        }
-    }
-    best_sq.sqrt()
+    min_over_syms_of_max_sq(
+        syms,
+        pts.len(),
+        |s| projection(&k.k, &(gt.r * s.r), &(gt.r * s.t + gt.t)),
+        |pg, i| {
+            let (e, g) = (proj_est[i], project(pg, &pts[i]));
+            (e.0 - g.0).powi(2) + (e.1 - g.1).powi(2)
+        },
+    )
+    .sqrt()
 }
 
 /// `misc.overlapping_sphere_projections`: VSD's shortcut test.
