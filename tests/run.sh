@@ -28,6 +28,16 @@ if ((${#need_apt[@]})); then
   fi
 fi
 
+# Python tools in a venv under target/ (PyPI): kubernetes-validate for the manifest tests.
+TOOLS=target/tools
+if [[ ! -x $TOOLS/kv-venv/bin/kubernetes-validate ]]; then
+  log "installing kubernetes-validate into $TOOLS/kv-venv"
+  python3 -m venv "$TOOLS/kv-venv"
+  "$TOOLS/kv-venv/bin/pip" install -q kubernetes-validate
+fi
+export X0_KUBERNETES_VALIDATE=$PWD/$TOOLS/kv-venv/bin/kubernetes-validate
+command -v kubectl >/dev/null || { echo "kubectl is missing (the machine image ships it; apt-get install kubectl)" >&2; exit 1; }
+
 # One shared target directory; tests are built once and run in parallel.
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 
