@@ -125,11 +125,18 @@ impl Db {
         task: Option<&str>,
     ) -> Result<()> {
         let mut tx = begin(&self.pool).await?;
-        sqlx::query("INSERT INTO runs (id, run_dir, dataset, split, task, created_at) VALUES (1, ?, ?, ?, ?, ?) ON CONFLICT (id) DO UPDATE SET run_dir = excluded.run_dir")
+        sqlx::query("INSERT INTO runs (id, run_dir, dataset, split, task, created_at) VALUES (1, ?, ?, ?, ?, ?) ON CONFLICT (id) DO NOTHING")
             .bind(run_dir).bind(dataset).bind(split).bind(task).bind(now_ms())
             .execute(&mut *tx).await?;
         tx.commit().await?;
         Ok(())
+    }
+
+    /// The run folder this database was planned for.
+    pub async fn run_dir(&self) -> Result<Option<String>> {
+        Ok(sqlx::query_scalar("SELECT run_dir FROM runs WHERE id = 1")
+            .fetch_optional(&self.pool)
+            .await?)
     }
 
     /// Add jobs; existing (kind, key) pairs are left as they are. Returns (added, already there).

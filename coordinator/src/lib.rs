@@ -95,6 +95,18 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
         }
     }
     let db = Db::open(&cfg.db_path, false, cfg.queue.clone()).await?;
+    // Never serve another run's queue (job ids and temp paths repeat across clusters).
+    if let Some(owner) = db.run_dir().await? {
+        let canon = |p: &std::path::Path| p.canonicalize().unwrap_or_else(|_| p.to_path_buf());
+        if canon(std::path::Path::new(&owner)) != canon(&cfg.run_dir) {
+            db.close().await;
+            return Err(CoordinatorError::Other(format!(
+                "the queue database {} belongs to the run {owner}, not {}; pass --db for this run's own queue",
+                cfg.db_path.display(),
+                cfg.run_dir.display()
+            )));
+        }
+    }
     let state = Arc::new(api::AppState {
         db: db.clone(),
         token,

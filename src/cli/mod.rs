@@ -5,6 +5,7 @@ mod demo;
 mod eval;
 mod gt_results;
 mod queue;
+mod slurm;
 mod synth;
 mod validate;
 
@@ -80,6 +81,9 @@ enum Command {
     Retry(queue::RetryArgs),
     /// Print a job attempt's log.
     Logs(queue::LogsArgs),
+    /// Slurm launchers (see slurm/README.md).
+    #[command(subcommand)]
+    Slurm(slurm::Slurm),
     /// Benchmarks (numbers, not tests).
     #[command(subcommand)]
     Bench(bench::Bench),
@@ -88,8 +92,10 @@ enum Command {
 fn init_logging(format: LogFormat, default_level: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_level));
+    use std::io::IsTerminal;
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(std::io::stderr().is_terminal())
         .with_writer(std::io::stderr);
     match format {
         LogFormat::Text => builder.with_target(false).init(),
@@ -120,6 +126,7 @@ pub fn main() -> ExitCode {
         Command::Retry(a) => queue::run_retry(a),
         Command::Logs(a) => queue::run_logs(a),
         Command::Bench(b) => bench::run(b),
+        Command::Slurm(s) => slurm::run(s),
     };
     match result {
         Ok(code) => ExitCode::from(code),

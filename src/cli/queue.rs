@@ -138,14 +138,28 @@ pub async fn plan(a: &PlanArgs) -> anyhow::Result<RunConfig> {
         std::fs::create_dir_all(p)?;
     }
     let db = Db::open(&cfg.db_path, true, QueueConfig::default()).await?;
+    let canon = a.run.canonicalize()?;
+    if let Some(owner) = db.run_dir().await?
+        && Path::new(&owner)
+            .canonicalize()
+            .unwrap_or_else(|_| PathBuf::from(&owner))
+            != canon
+    {
+        bail!(
+            "the queue database {} belongs to the run {owner}; give this run its own --db",
+            cfg.db_path.display()
+        );
+    }
     db.init_run(
-        &a.run.display().to_string(),
+        &canon.display().to_string(),
         cfg.dataset.as_deref(),
         cfg.split.as_deref(),
         cfg.task.as_deref(),
     )
     .await?;
     let (added, existing) = db.add_jobs(&jobs).await?;
+    // A snapshot lets a coordinator on another host (a Slurm batch node) start from the plan.
+    x0_coordinator::snapshot(&db, &run).await?;
     db.close().await;
     run.write_config(&cfg)?;
     println!(
@@ -207,6 +221,10 @@ fn coordinator_config(run: &Path, s: &ServeArgs) -> anyhow::Result<CoordinatorCo
 pub struct CoordinatorArgs {
     #[arg(long)]
     pub run: PathBuf,
+    /// Queue database on this host's local disk (default: the one in run.toml). Restored from
+    /// the newest snapshot when missing.
+    #[arg(long)]
+    pub db: Option<PathBuf>,
     #[command(flatten)]
     pub serve: ServeArgs,
     /// Put failed jobs back to pending first.
@@ -217,7 +235,10 @@ pub struct CoordinatorArgs {
 /// `x0 coordinator`: serve until SIGTERM/SIGINT/SIGUSR1, then snapshot and exit.
 pub fn run_coordinator(a: CoordinatorArgs) -> anyhow::Result<u8> {
     rt()?.block_on(async {
-        let cfg = coordinator_config(&a.run, &a.serve)?;
+        let mut cfg = coordinator_config(&a.run, &a.serve)?;
+        if let Some(db) = &a.db {
+            cfg.db_path = db.clone();
+        }
         let c = start(cfg).await?;
         if a.retry_failed {
             let n = c.state.db.retry(None).await?;
@@ -514,11 +535,27 @@ async fn fetch_status(run: &Path) -> anyhow::Result<Status> {
     let cfg = rd
         .read_config()
         .with_context(|| format!("{} is not a run folder", run.display()))?;
-    let path = if cfg.db_path.exists() {
-        cfg.db_path.clone()
-    } else {
-        rd.newest_snapshot()
-            .with_context(|| format!("no database at {} and no snapshot", cfg.db_path.display()))?
+    // The newer of this host's database and the newest snapshot (the coordinator may have run
+    // on another node).
+    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    let path = match (
+        cfg.db_path.exists().then(|| cfg.db_path.clone()),
+        rd.newest_snapshot(),
+    ) {
+        (Some(db), Some(snap)) => {
+            if mtime(&snap) > mtime(&db) {
+                snap
+            } else {
+                db
+            }
+        }
+        (Some(db), None) => db,
+        (None, Some(snap)) => snap,
+        (None, None) => bail!(
+            "no database at {} and no snapshot in {}",
+            cfg.db_path.display(),
+            rd.snapshots_dir().display()
+        ),
     };
     let db = Db::open(&path, false, QueueConfig::default()).await?;
     let s = db.status().await?;

@@ -1,0 +1,22 @@
+#!/bin/bash
+# Workers as a job array, one GPU per task, reading RUN/coordinator.json (written by
+# x0-coordinator.sbatch). A preempted or requeued task releases its lease on USR1/TERM.
+#
+#   X0_RUN="$SCRATCH/x0/hopev2" sbatch --array=0-15%8 slurm/x0-workers-array.sbatch
+#SBATCH --job-name=x0-workers
+#SBATCH --ntasks=1
+#SBATCH --gpus=1
+#SBATCH --cpus-per-task=4
+#SBATCH --time=04:00:00
+#SBATCH --requeue
+#SBATCH --signal=B:USR1@120
+#SBATCH --output=x0-worker-%A_%a.out
+set -uo pipefail
+X0=${X0_BIN:-x0}
+RUN=${X0_RUN:?set X0_RUN to the run folder made by x0 plan}
+"$X0" worker --run "$RUN" --grace "${X0_GRACE:-90}" &
+W=$!
+trap 'kill -USR1 "$W" 2>/dev/null' USR1 TERM
+wait "$W"
+# A trap interrupts the first wait; wait again for the worker's own exit code.
+wait "$W"

@@ -1,0 +1,188 @@
+//! `x0 slurm submit`: render the launch files in `slurm/` with a run's paths and submit them.
+
+use anyhow::{Context, bail};
+use std::path::{Path, PathBuf};
+
+const RUN_SBATCH: &str = include_str!("../../slurm/x0-run.sbatch");
+const COORD_SBATCH: &str = include_str!("../../slurm/x0-coordinator.sbatch");
+const ARRAY_SBATCH: &str = include_str!("../../slurm/x0-workers-array.sbatch");
+
+#[derive(clap::Subcommand)]
+pub enum Slurm {
+    /// Render the batch scripts for RUN and submit them (or print them with --dry-run).
+    Submit(SubmitArgs),
+}
+
+#[derive(clap::Args)]
+pub struct SubmitArgs {
+    /// Run folder (made by `x0 plan`), on shared storage such as $SCRATCH.
+    run: PathBuf,
+    /// GPUs, one worker each.
+    #[arg(long, default_value_t = 2)]
+    gpus: usize,
+    /// GPU type as the cluster names it (Euler: e.g. rtx_4090, a100_80gb, h100; see slurm/README.md).
+    #[arg(long)]
+    gpu_type: Option<String>,
+    /// Time limit per allocation; USR1 arrives 120 s before it and the job requeues itself.
+    #[arg(long, default_value = "04:00:00")]
+    time: String,
+    #[arg(long)]
+    partition: Option<String>,
+    #[arg(long, default_value_t = 1)]
+    cpus_per_task: usize,
+    /// A coordinator CPU job plus a worker array (--array=0-(GPUS-1)) instead of one allocation.
+    #[arg(long)]
+    array: bool,
+    /// Print the scripts instead of submitting them.
+    #[arg(long)]
+    dry_run: bool,
+}
+
+fn header_set(script: &str, key: &str, value: &str) -> String {
+    let prefix = format!("#SBATCH --{key}=");
+    let mut found = false;
+    let mut out: Vec<String> = script
+        .lines()
+        .map(|l| {
+            if l.starts_with(&prefix) {
+                found = true;
+                format!("{prefix}{value}")
+            } else {
+                l.to_string()
+            }
+        })
+        .collect();
+    if !found {
+        let at = out
+            .iter()
+            .rposition(|l| l.starts_with("#SBATCH"))
+            .map_or(1, |i| i + 1);
+        out.insert(at, format!("{prefix}{value}"));
+    }
+    out.join("\n") + "\n"
+}
+
+fn with_env(script: &str, run: &Path, exe: &Path) -> String {
+    let mut lines: Vec<String> = script.lines().map(String::from).collect();
+    let at = lines
+        .iter()
+        .rposition(|l| l.starts_with("#SBATCH"))
+        .map_or(1, |i| i + 1);
+    lines.insert(
+        at,
+        format!(
+            "export X0_RUN={:?}\nexport X0_BIN={:?}",
+            run.display().to_string(),
+            exe.display().to_string()
+        ),
+    );
+    lines.join("\n") + "\n"
+}
+
+fn render(a: &SubmitArgs, run: &Path, exe: &Path) -> Vec<(&'static str, String)> {
+    let gpu = |n: &str| match &a.gpu_type {
+        Some(t) => format!("{t}:{n}"),
+        None => n.to_string(),
+    };
+    let common = |s: &str| {
+        let mut s = header_set(s, "time", &a.time);
+        if let Some(p) = &a.partition {
+            s = header_set(&s, "partition", p);
+        }
+        s
+    };
+    if a.array {
+        let coord = with_env(&common(COORD_SBATCH), run, exe);
+        let mut w = header_set(&common(ARRAY_SBATCH), "gpus", &gpu("1"));
+        w = header_set(&w, "cpus-per-task", &a.cpus_per_task.to_string());
+        w = header_set(&w, "array", &format!("0-{}", a.gpus.saturating_sub(1)));
+        vec![
+            ("x0-coordinator.sbatch", coord),
+            ("x0-workers-array.sbatch", with_env(&w, run, exe)),
+        ]
+    } else {
+        let mut s = header_set(&common(RUN_SBATCH), "ntasks", &a.gpus.to_string());
+        s = header_set(&s, "gpus-per-task", &gpu("1"));
+        s = header_set(&s, "cpus-per-task", &a.cpus_per_task.to_string());
+        vec![("x0-run.sbatch", with_env(&s, run, exe))]
+    }
+}
+
+fn sbatch(path: &Path, extra: &[String]) -> anyhow::Result<String> {
+    let o = std::process::Command::new("sbatch")
+        .arg("--parsable")
+        .args(extra)
+        .arg(path)
+        .current_dir(path.parent().unwrap_or(Path::new(".")))
+        .output()
+        .context("running sbatch (is Slurm installed and SLURM_CONF set?)")?;
+    if !o.status.success() {
+        bail!(
+            "sbatch {}: {}",
+            path.display(),
+            String::from_utf8_lossy(&o.stderr).trim()
+        );
+    }
+    Ok(String::from_utf8_lossy(&o.stdout)
+        .trim()
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .to_string())
+}
+
+pub fn run(s: Slurm) -> anyhow::Result<u8> {
+    let Slurm::Submit(a) = s;
+    let run = a.run.canonicalize().with_context(|| {
+        format!(
+            "{} does not exist; run `x0 plan --run {0}` first",
+            a.run.display()
+        )
+    })?;
+    x0_coordinator::rundir::RunDir::new(&run)
+        .read_config()
+        .with_context(|| format!("{} is not a planned run", run.display()))?;
+    let exe = std::env::current_exe()?;
+    let scripts = render(&a, &run, &exe);
+    if a.dry_run {
+        for (name, text) in &scripts {
+            println!("# ---- {name}\n{text}");
+        }
+        return Ok(super::exit::OK);
+    }
+    let dir = run.join("slurm");
+    std::fs::create_dir_all(&dir)?;
+    let mut first: Option<String> = None;
+    for (name, text) in &scripts {
+        let p = dir.join(name);
+        x0_jobs::fsutil::atomic_write(&p, text.as_bytes())?;
+        let extra: Vec<String> = first
+            .iter()
+            .map(|id| format!("--dependency=after:{id}"))
+            .collect();
+        let id = sbatch(&p, &extra)?;
+        println!("submitted {name} as job {id}");
+        first.get_or_insert(id);
+    }
+    Ok(super::exit::OK)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn header_lines_are_replaced_or_added() {
+        let s = header_set(
+            "#!/bin/bash\n#SBATCH --ntasks=2\n#SBATCH --time=1:00\necho\n",
+            "ntasks",
+            "8",
+        );
+        assert!(s.contains("#SBATCH --ntasks=8\n") && !s.contains("--ntasks=2"));
+        let s = header_set(&s, "partition", "gpu");
+        assert!(
+            s.contains("#SBATCH --time=1:00\n#SBATCH --partition=gpu\necho"),
+            "{s}"
+        );
+    }
+}

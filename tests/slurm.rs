@@ -1,0 +1,289 @@
+//! The Slurm launcher on a real single-node Slurm (slurm-wlm + munge, fake GPUs): a run with two
+//! GPU workers does every job exactly once, and a run requeued mid-way through USR1 (the
+//! pre-time-limit signal) resumes and finishes with nothing lost or duplicated.
+
+mod common;
+
+use common::*;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+struct LocalSlurm {
+    dir: PathBuf,
+    conf: String,
+}
+
+impl LocalSlurm {
+    fn start() -> Option<LocalSlurm> {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("slurm/local");
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("slurm-local");
+        let ci = std::env::var("CI").as_deref() == Ok("true");
+        let is_root = Command::new("id")
+            .arg("-u")
+            .output()
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0")
+            .unwrap_or(false);
+        if !is_root {
+            assert!(
+                !ci,
+                "the Slurm test needs root to start slurmctld and slurmd"
+            );
+            eprintln!(
+                "warning: not root; the Slurm test checks nothing here (it fails under CI=true)"
+            );
+            return None;
+        }
+        let _ = Command::new("bash")
+            .arg(root.join("stop-slurm-local.sh"))
+            .arg("--purge")
+            .env("SLURM_LOCAL_DIR", &dir)
+            .status();
+        let o = Command::new("bash")
+            .arg(root.join("start-slurm-local.sh"))
+            .env("SLURM_LOCAL_DIR", &dir)
+            .env("SLURM_LOCAL_GPUS", "2")
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "starting the local Slurm failed:\n{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        Some(LocalSlurm {
+            conf: dir.join("slurm.conf").display().to_string(),
+            dir,
+        })
+    }
+
+    fn cmd(&self, prog: &str) -> Command {
+        let mut c = Command::new(prog);
+        c.env("SLURM_CONF", &self.conf);
+        c
+    }
+
+    fn state(&self, id: &str) -> String {
+        let o = self
+            .cmd("scontrol")
+            .args(["show", "job", id])
+            .output()
+            .unwrap();
+        let s = String::from_utf8_lossy(&o.stdout);
+        s.split_whitespace()
+            .find_map(|w| w.strip_prefix("JobState="))
+            .unwrap_or("UNKNOWN")
+            .to_string()
+    }
+
+    fn wait_state(&self, id: &str, want: &[&str], timeout: Duration) -> String {
+        let t = Instant::now();
+        loop {
+            let s = self.state(id);
+            if want.contains(&s.as_str()) {
+                return s;
+            }
+            assert!(
+                t.elapsed() < timeout,
+                "job {id} stayed {s}, expected one of {want:?}"
+            );
+            std::thread::sleep(Duration::from_millis(250));
+        }
+    }
+}
+
+impl Drop for LocalSlurm {
+    fn drop(&mut self) {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("slurm/local");
+        let _ = Command::new("bash")
+            .arg(root.join("stop-slurm-local.sh"))
+            .env("SLURM_LOCAL_DIR", &self.dir)
+            .status();
+    }
+}
+
+/// `x0 slurm submit RUN --gpus 2`; `grace` is the workers' X0_GRACE (sbatch exports the
+/// environment).
+fn submit(slurm: &LocalSlurm, run: &Path, grace: &str) -> String {
+    let o = x0()
+        .env("SLURM_CONF", &slurm.conf)
+        .env("X0_GRACE", grace)
+        .args([
+            "slurm",
+            "submit",
+            run.to_str().unwrap(),
+            "--gpus",
+            "2",
+            "--time",
+            "00:10:00",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "x0 slurm submit: {}", stderr(&o));
+    stdout(&o).split_whitespace().last().unwrap().to_string()
+}
+
+/// From the final snapshot: all `n` jobs done, each with exactly one accepted completion.
+fn check_exactly_once(run: &Path, n: usize) -> Vec<Option<String>> {
+    let snap = x0_coordinator::rundir::RunDir::new(run)
+        .newest_snapshot()
+        .expect("a snapshot");
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let db = rt
+        .block_on(x0_coordinator::db::Db::open(
+            &snap,
+            false,
+            Default::default(),
+        ))
+        .unwrap();
+    let st = rt.block_on(db.status()).unwrap();
+    assert_eq!(st.counts["done"] as usize, n, "{:?}", st.counts);
+    let attempts = rt.block_on(db.attempts()).unwrap();
+    let mut done = std::collections::BTreeMap::<String, usize>::new();
+    for (k, _, o) in &attempts {
+        if o.as_deref() == Some("done") {
+            *done.entry(k.clone()).or_default() += 1;
+        }
+    }
+    assert_eq!(done.len(), n);
+    assert!(done.values().all(|&c| c == 1), "a job completed twice");
+    assert_eq!(rt.block_on(db.artifacts()).unwrap().len(), n);
+    attempts.into_iter().map(|a| a.2).collect()
+}
+
+fn slurm_out(run: &Path) -> String {
+    std::fs::read_dir(run.join("slurm"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().ends_with(".out"))
+        .map(|e| read(&e.path()))
+        .collect()
+}
+
+fn done_count(run: &Path) -> i64 {
+    let o = run_status(run);
+    o["counts"]["done"].as_i64().unwrap_or(0)
+}
+
+fn run_status(run: &Path) -> serde_json::Value {
+    let o = common::run(&["status", run.to_str().unwrap(), "--json"]);
+    serde_json::from_str(&stdout(&o)).unwrap_or(serde_json::Value::Null)
+}
+
+#[test]
+fn slurm_run_and_requeue() {
+    let Some(slurm) = LocalSlurm::start() else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+
+    // 1. Two GPU workers in one allocation: every job exactly once.
+    let run = tmp.path().join("run1");
+    let o = common::run(&[
+        "plan",
+        "--run",
+        run.to_str().unwrap(),
+        "--compute",
+        "16",
+        "--compute-ms",
+        "100",
+        "--db",
+        tmp.path().join("plan1.db").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let id = submit(&slurm, &run, "30");
+    let st = slurm.wait_state(
+        &id,
+        &["COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"],
+        Duration::from_secs(120),
+    );
+    let out = slurm_out(&run);
+    assert_eq!(st, "COMPLETED", "{out}");
+    check_exactly_once(&run, 16);
+    // Both workers ran, each with its own fake GPU.
+    assert!(out.matches("queue drained").count() >= 2, "{out}");
+
+    // 2. USR1 mid-run (as before the time limit): drain, snapshot, requeue, resume.
+    let run = tmp.path().join("run2");
+    let o = common::run(&[
+        "plan",
+        "--run",
+        run.to_str().unwrap(),
+        "--compute",
+        "20",
+        "--compute-ms",
+        "400",
+        "--db",
+        tmp.path().join("plan2.db").to_str().unwrap(),
+    ]);
+    assert!(o.status.success());
+    // A short grace: the jobs running at USR1 are interrupted and released.
+    let id = submit(&slurm, &run, "0.05");
+    let t = Instant::now();
+    while done_count(&run) < 4 {
+        assert!(
+            t.elapsed() < Duration::from_secs(120),
+            "the run did not start"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    assert!(
+        slurm
+            .cmd("scancel")
+            .args(["--signal=USR1", "--batch", &id])
+            .status()
+            .unwrap()
+            .success()
+    );
+    slurm.wait_state(&id, &["PENDING"], Duration::from_secs(60));
+    let mid = done_count(&run);
+    assert!(
+        mid < 20,
+        "the requeue came too late to test anything ({mid} done)"
+    );
+    // Requeued jobs wait ~120 s to be eligible; start it now, once the old instance's
+    // credential is gone (starting at once gets "Job credential revoked").
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(
+        slurm
+            .cmd("scontrol")
+            .args(["update", &format!("JobId={id}"), "StartTime=now"])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let st = slurm.wait_state(
+        &id,
+        &["COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"],
+        Duration::from_secs(180),
+    );
+    if st != "COMPLETED" {
+        let job = slurm
+            .cmd("scontrol")
+            .args(["show", "job", &id])
+            .output()
+            .unwrap();
+        let log = std::fs::read_to_string(slurm.dir.join("log/slurmctld.log")).unwrap_or_default();
+        let tail: Vec<&str> = log.lines().rev().take(25).collect();
+        panic!(
+            "job {id} ended {st}\n{}\n{}\n{}",
+            slurm_out(&run),
+            String::from_utf8_lossy(&job.stdout),
+            tail.into_iter().rev().collect::<Vec<_>>().join("\n")
+        );
+    }
+    let o = slurm
+        .cmd("scontrol")
+        .args(["show", "job", &id])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&o.stdout).contains("Restarts=1"));
+    let outcomes = check_exactly_once(&run, 20);
+    assert!(
+        outcomes.iter().any(|o| o.as_deref() == Some("released")),
+        "the drained jobs were released: {outcomes:?}"
+    );
+    assert!(!outcomes.iter().any(|o| o.as_deref() == Some("failed")));
+}
