@@ -573,3 +573,33 @@ fn planning_a_dataset_makes_onboard_and_eval_jobs_with_dependencies() {
     assert_eq!(keys, vec!["onboard"; 5]);
     rt.block_on(db.close());
 }
+
+#[test]
+fn scaling_benchmark_runs_and_reports() {
+    let o = run_x0(&[
+        "bench",
+        "scaling",
+        "--workers",
+        "1,2",
+        "--jobs",
+        "4",
+        "--job-ms",
+        "100",
+        "--simulate",
+        "8",
+        "--simulate-job-ms",
+        "50",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    for r in runs {
+        let span = r["makespan_s"].as_f64().unwrap();
+        // 4 jobs of 100 ms: at least the ideal time, and a speedup the numbers support.
+        assert!(span >= r["ideal_s"].as_f64().unwrap() - 0.01, "{r}");
+        assert!(r["efficiency"].as_f64().unwrap() > 0.0);
+    }
+    assert_eq!(v["simulated"][0]["jobs"], 24);
+}

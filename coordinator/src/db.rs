@@ -132,6 +132,12 @@ impl Db {
         Ok(())
     }
 
+    /// (first start, last end) in unix ms over the accepted attempts.
+    pub async fn done_span_ms(&self) -> Result<(i64, i64)> {
+        let row = sqlx::query("SELECT COALESCE(MIN(started_at), 0), COALESCE(MAX(ended_at), 0) FROM attempts WHERE outcome = 'done'").fetch_one(&self.pool).await?;
+        Ok((row.get(0), row.get(1)))
+    }
+
     /// The run folder this database was planned for.
     pub async fn run_dir(&self) -> Result<Option<String>> {
         Ok(sqlx::query_scalar("SELECT run_dir FROM runs WHERE id = 1")

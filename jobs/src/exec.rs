@@ -142,6 +142,10 @@ pub struct ComputeParams {
     /// Fail on every attempt (for failure-path tests).
     #[serde(default)]
     pub fail: bool,
+    /// Wait instead of burning CPU: stands for time spent on a GPU (scaling benchmarks on
+    /// machines with fewer cores than workers).
+    #[serde(default)]
+    pub sleep: bool,
 }
 
 impl JobRunner for DefaultRunner {
@@ -169,8 +173,15 @@ fn run_compute(spec: &JobSpec, ctx: &JobContext) -> Result<JobOutcome, JobError>
     let mut acc = 0x9E37_79B9_7F4A_7C15u64;
     let mut iterations = 0u64;
     while start.elapsed() < Duration::from_millis(p.ms) {
-        for _ in 0..10_000 {
-            acc = acc.rotate_left(5) ^ acc.wrapping_mul(0x2545_F491_4F6C_DD1D);
+        if p.sleep {
+            std::thread::sleep(
+                Duration::from_millis(2)
+                    .min(Duration::from_millis(p.ms).saturating_sub(start.elapsed())),
+            );
+        } else {
+            for _ in 0..10_000 {
+                acc = acc.rotate_left(5) ^ acc.wrapping_mul(0x2545_F491_4F6C_DD1D);
+            }
         }
         iterations += 1;
         if ctx.cancelled() {

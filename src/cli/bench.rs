@@ -11,6 +11,31 @@ pub enum Bench {
     /// Full lease → heartbeat → complete cycles of no-op jobs over loopback HTTP against one
     /// in-process coordinator: jobs/s and lease latency percentiles.
     Queue(QueueArgs),
+    /// The same workload at several worker counts (real worker processes; compute jobs that
+    /// wait, standing for GPU time): speedup and efficiency. Then simulated workers (64–1,024
+    /// lightweight tasks) against one coordinator, to show where it saturates.
+    Scaling(ScalingArgs),
+}
+
+#[derive(clap::Args)]
+pub struct ScalingArgs {
+    /// Worker counts for the real-process runs.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
+    workers: Vec<usize>,
+    /// Jobs per run.
+    #[arg(long, default_value_t = 64)]
+    jobs: usize,
+    /// Simulated GPU time per job.
+    #[arg(long, default_value_t = 500)]
+    job_ms: u64,
+    /// Simulated worker counts (0 to skip).
+    #[arg(long, value_delimiter = ',', default_value = "64,256,1024")]
+    simulate: Vec<usize>,
+    /// Simulated job length.
+    #[arg(long, default_value_t = 1000)]
+    simulate_job_ms: u64,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(clap::Args)]
@@ -29,6 +54,7 @@ pub struct QueueArgs {
 pub fn run(b: Bench) -> anyhow::Result<u8> {
     match b {
         Bench::Queue(a) => queue(a),
+        Bench::Scaling(a) => scaling(a),
     }
 }
 
@@ -112,4 +138,218 @@ fn queue(a: QueueArgs) -> anyhow::Result<u8> {
         Ok::<_, anyhow::Error>(())
     })?;
     Ok(super::exit::OK)
+}
+
+/// Makespan of a finished run from its attempts: first start to last end, seconds.
+async fn makespan(db_path: &std::path::Path) -> anyhow::Result<f64> {
+    let db = Db::open(db_path, false, QueueConfig::default()).await?;
+    let st = db.status().await?;
+    anyhow::ensure!(
+        st.counts["done"] == st.total,
+        "not every job finished: {:?}",
+        st.counts
+    );
+    let (a, b) = db.done_span_ms().await?;
+    db.close().await;
+    Ok((b - a) as f64 / 1000.0)
+}
+
+fn scaling(a: ScalingArgs) -> anyhow::Result<u8> {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let exe = std::env::current_exe()?;
+    let base = std::env::temp_dir().join(format!("x0-bench-scaling-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let mut rows = Vec::new();
+    let mut t1 = None;
+    for &w in &a.workers {
+        let run = base.join(format!("run-w{w}"));
+        let db = base.join(format!("db-w{w}/queue.db"));
+        let t = Instant::now();
+        let o = std::process::Command::new(&exe)
+            .args(["run", "--run"])
+            .arg(&run)
+            .args(["--db"])
+            .arg(&db)
+            .args([
+                "--compute",
+                &a.jobs.to_string(),
+                "--compute-ms",
+                &a.job_ms.to_string(),
+                "--compute-sleep",
+                "--workers",
+                &w.to_string(),
+            ])
+            .env("RUST_LOG", "error")
+            .output()?;
+        anyhow::ensure!(
+            o.status.success(),
+            "x0 run with {w} workers failed: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let wall = t.elapsed().as_secs_f64();
+        let span = rt.block_on(makespan(&db))?;
+        let ideal = (a.jobs as f64 / w as f64).ceil() * a.job_ms as f64 / 1000.0;
+        let t_one = *t1.get_or_insert(span * w as f64);
+        let speedup = t_one / span;
+        rows.push(serde_json::json!({"workers": w, "makespan_s": span, "wall_s": wall, "ideal_s": ideal, "speedup": speedup, "efficiency": speedup / w as f64, "efficiency_vs_ideal": ideal / span}));
+    }
+    let mut sim = Vec::new();
+    for &k in a.simulate.iter().filter(|&&k| k > 0) {
+        sim.push(rt.block_on(simulate(k, a.simulate_job_ms))?);
+    }
+    let _ = std::fs::remove_dir_all(&base);
+    let out =
+        serde_json::json!({"jobs": a.jobs, "job_ms": a.job_ms, "runs": rows, "simulated": sim});
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(super::exit::OK);
+    }
+    println!(
+        "{} jobs of {} ms (simulated GPU time), real worker processes:",
+        a.jobs, a.job_ms
+    );
+    println!(
+        "  {:>7} {:>10} {:>9} {:>8} {:>10} {:>10}",
+        "workers", "makespan s", "ideal s", "speedup", "efficiency", "vs ideal"
+    );
+    for r in &rows {
+        println!(
+            "  {:>7} {:>10.2} {:>9.2} {:>8.2} {:>10.3} {:>10.3}",
+            r["workers"],
+            r["makespan_s"].as_f64().unwrap(),
+            r["ideal_s"].as_f64().unwrap(),
+            r["speedup"].as_f64().unwrap(),
+            r["efficiency"].as_f64().unwrap(),
+            r["efficiency_vs_ideal"].as_f64().unwrap()
+        );
+    }
+    if !sim.is_empty() {
+        println!(
+            "simulated workers (tasks sharing one HTTP client pool), {} ms jobs, one coordinator:",
+            a.simulate_job_ms
+        );
+        println!(
+            "  {:>7} {:>12} {:>12} {:>10} {:>12}",
+            "workers", "demand job/s", "served job/s", "efficiency", "lease p99 ms"
+        );
+        for r in &sim {
+            println!(
+                "  {:>7} {:>12.0} {:>12.0} {:>10.3} {:>12.2}",
+                r["workers"],
+                r["demand_jobs_per_s"].as_f64().unwrap(),
+                r["jobs_per_s"].as_f64().unwrap(),
+                r["efficiency"].as_f64().unwrap(),
+                r["lease_p99_ms"].as_f64().unwrap()
+            );
+        }
+    }
+    Ok(super::exit::OK)
+}
+
+/// `k` simulated workers, each doing 3 jobs of `job_ms` (tokio sleeps) through the real HTTP API.
+async fn simulate(k: usize, job_ms: u64) -> anyhow::Result<serde_json::Value> {
+    let tmp = std::env::temp_dir().join(format!("x0-bench-sim-{}-{k}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let run = RunDir::new(tmp.join("run"));
+    std::fs::create_dir_all(&run.root)?;
+    let token = run.ensure_token()?;
+    let db_path = tmp.join("db/queue.db");
+    std::fs::create_dir_all(db_path.parent().unwrap())?;
+    run.write_config(&RunConfig {
+        dataset: None,
+        split: None,
+        task: None,
+        db_path: db_path.clone(),
+        created_at_ms: 0,
+    })?;
+    let db = Db::open(&db_path, true, QueueConfig::default()).await?;
+    let n = 3 * k;
+    let jobs: Vec<NewJob> = (0..n)
+        .map(|i| NewJob {
+            kind: "compute".into(),
+            key: format!("s{i:07}"),
+            params: serde_json::json!({"ms": job_ms, "sleep": true}),
+            max_attempts: 3,
+            priority: 0,
+            deps: vec![],
+        })
+        .collect();
+    db.add_jobs(&jobs).await?;
+    db.close().await;
+    let mut cfg = x0_coordinator::CoordinatorConfig::new(run.root.clone(), db_path);
+    cfg.snapshot_every = Duration::from_secs(3600);
+    let c = x0_coordinator::start(cfg).await?;
+    let (url, token) = (Arc::new(c.url.clone()), Arc::new(token));
+    let http = reqwest::Client::new();
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    for w in 0..k {
+        let (url, token, http) = (url.clone(), token.clone(), http.clone());
+        tasks.push(tokio::spawn(async move {
+            let post = |path: &str| {
+                http.post(format!("{url}/v1{path}"))
+                    .bearer_auth(token.as_str())
+            };
+            let reg: RegisterResponse = post("/register")
+                .json(&RegisterRequest {
+                    host: "sim".into(),
+                    pid: w as u32,
+                    device: serde_json::Value::Null,
+                    scheduler: Default::default(),
+                })
+                .send()
+                .await?
+                .json()
+                .await?;
+            let mut lat = Vec::new();
+            loop {
+                let t = Instant::now();
+                let r: LeaseResponse = post("/lease")
+                    .json(&LeaseRequest {
+                        worker_id: reg.worker_id.clone(),
+                        wait_ms: 0,
+                    })
+                    .send()
+                    .await?
+                    .json()
+                    .await?;
+                let Some(job) = r.job else {
+                    if r.drained {
+                        break;
+                    }
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                    continue;
+                };
+                lat.push(t.elapsed().as_secs_f64() * 1e3);
+                tokio::time::sleep(Duration::from_millis(job_ms)).await;
+                let s = post("/complete")
+                    .json(&CompleteRequest {
+                        worker_id: reg.worker_id.clone(),
+                        job_id: job.job_id,
+                        attempt: job.attempt,
+                        artifacts: vec![],
+                        stage_ms: Default::default(),
+                    })
+                    .send()
+                    .await?
+                    .status();
+                anyhow::ensure!(s.is_success(), "complete {s}");
+            }
+            Ok::<_, anyhow::Error>(lat)
+        }));
+    }
+    let mut lat = Vec::new();
+    for t in tasks {
+        lat.extend(t.await??);
+    }
+    let secs = t0.elapsed().as_secs_f64();
+    c.shutdown().await?;
+    let _ = std::fs::remove_dir_all(&tmp);
+    let demand = k as f64 / (job_ms as f64 / 1000.0);
+    let served = n as f64 / secs;
+    Ok(
+        serde_json::json!({"workers": k, "jobs": n, "seconds": secs, "demand_jobs_per_s": demand, "jobs_per_s": served, "efficiency": (3.0 * job_ms as f64 / 1000.0) / secs, "lease_p99_ms": pct(&mut lat, 0.99)}),
+    )
 }

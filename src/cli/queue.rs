@@ -33,6 +33,9 @@ pub struct PlanArgs {
     /// Make the first K compute jobs fail on every attempt (for failure-path tests).
     #[arg(long, default_value_t = 0)]
     pub compute_fail: usize,
+    /// Compute jobs wait instead of burning CPU (simulated GPU time).
+    #[arg(long)]
+    pub compute_sleep: bool,
     /// Attempts per job before it is failed.
     #[arg(long, default_value_t = 3)]
     pub max_attempts: i64,
@@ -105,7 +108,7 @@ fn plan_jobs(a: &PlanArgs) -> anyhow::Result<Vec<NewJob>> {
             jobs.push(NewJob {
                 kind: "compute".into(),
                 key: format!("c{:06}", i + 1),
-                params: serde_json::json!({"ms": a.compute_ms, "fail": i < a.compute_fail}),
+                params: serde_json::json!({"ms": a.compute_ms, "fail": i < a.compute_fail, "sleep": a.compute_sleep}),
                 max_attempts: a.max_attempts,
                 priority: 0,
                 deps: vec![],
