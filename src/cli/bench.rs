@@ -58,6 +58,45 @@ pub fn run(b: Bench) -> anyhow::Result<u8> {
     }
 }
 
+/// A throwaway run in $TMPDIR with `n` compute jobs and its coordinator, started in this process.
+/// Returns the coordinator, the token and the folder to remove afterwards.
+async fn bench_coordinator(
+    name: &str,
+    n: usize,
+    params: &serde_json::Value,
+) -> anyhow::Result<(x0_coordinator::Coordinator, String, std::path::PathBuf)> {
+    let tmp = std::env::temp_dir().join(format!("x0-bench-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let run = RunDir::new(tmp.join("run"));
+    std::fs::create_dir_all(&run.root)?;
+    let token = run.ensure_token()?;
+    let db_path = tmp.join("db/queue.db");
+    std::fs::create_dir_all(db_path.parent().expect("has a parent"))?;
+    run.write_config(&RunConfig {
+        dataset: None,
+        split: None,
+        task: None,
+        db_path: db_path.clone(),
+        created_at_ms: 0,
+    })?;
+    let db = Db::open(&db_path, true, QueueConfig::default()).await?;
+    let jobs: Vec<NewJob> = (0..n)
+        .map(|i| NewJob {
+            kind: "compute".into(),
+            key: format!("c{i:07}"),
+            params: params.clone(),
+            max_attempts: 3,
+            priority: 0,
+            deps: vec![],
+        })
+        .collect();
+    db.add_jobs(&jobs).await?;
+    db.close().await;
+    let mut cfg = x0_coordinator::CoordinatorConfig::new(run.root.clone(), db_path);
+    cfg.snapshot_every = Duration::from_secs(3600);
+    Ok((x0_coordinator::start(cfg).await?, token, tmp))
+}
+
 fn pct(v: &mut [f64], p: f64) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     if v.is_empty() {
@@ -71,21 +110,8 @@ fn queue(a: QueueArgs) -> anyhow::Result<u8> {
         .enable_all()
         .build()?;
     rt.block_on(async {
-        let tmp = std::env::temp_dir().join(format!("x0-bench-queue-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&tmp);
-        let run = RunDir::new(tmp.join("run"));
-        std::fs::create_dir_all(&run.root)?;
-        let token = run.ensure_token()?;
-        let db_path = tmp.join("db/queue.db");
-        std::fs::create_dir_all(db_path.parent().unwrap())?;
-        run.write_config(&RunConfig { dataset: None, split: None, task: None, db_path: db_path.clone(), created_at_ms: 0 })?;
-        let db = Db::open(&db_path, true, QueueConfig::default()).await?;
-        let jobs: Vec<NewJob> = (0..a.jobs).map(|i| NewJob { kind: "compute".into(), key: format!("c{i:07}"), params: serde_json::json!({"ms": 0}), max_attempts: 3, priority: 0, deps: vec![] }).collect();
-        db.add_jobs(&jobs).await?;
-        db.close().await;
-        let mut cfg = x0_coordinator::CoordinatorConfig::new(run.root.clone(), db_path);
-        cfg.snapshot_every = Duration::from_secs(3600);
-        let c = x0_coordinator::start(cfg).await?;
+        let params = serde_json::json!({"ms": 0});
+        let (c, token, tmp) = bench_coordinator("queue", a.jobs, &params).await?;
         let url = Arc::new(c.url.clone());
         let token = Arc::new(token);
         let t0 = Instant::now();
@@ -250,37 +276,13 @@ fn scaling(a: ScalingArgs) -> anyhow::Result<u8> {
 
 /// `k` simulated workers, each doing 3 jobs of `job_ms` (tokio sleeps) through the real HTTP API.
 async fn simulate(k: usize, job_ms: u64) -> anyhow::Result<serde_json::Value> {
-    let tmp = std::env::temp_dir().join(format!("x0-bench-sim-{}-{k}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    let run = RunDir::new(tmp.join("run"));
-    std::fs::create_dir_all(&run.root)?;
-    let token = run.ensure_token()?;
-    let db_path = tmp.join("db/queue.db");
-    std::fs::create_dir_all(db_path.parent().unwrap())?;
-    run.write_config(&RunConfig {
-        dataset: None,
-        split: None,
-        task: None,
-        db_path: db_path.clone(),
-        created_at_ms: 0,
-    })?;
-    let db = Db::open(&db_path, true, QueueConfig::default()).await?;
     let n = 3 * k;
-    let jobs: Vec<NewJob> = (0..n)
-        .map(|i| NewJob {
-            kind: "compute".into(),
-            key: format!("s{i:07}"),
-            params: serde_json::json!({"ms": job_ms, "sleep": true}),
-            max_attempts: 3,
-            priority: 0,
-            deps: vec![],
-        })
-        .collect();
-    db.add_jobs(&jobs).await?;
-    db.close().await;
-    let mut cfg = x0_coordinator::CoordinatorConfig::new(run.root.clone(), db_path);
-    cfg.snapshot_every = Duration::from_secs(3600);
-    let c = x0_coordinator::start(cfg).await?;
+    let (c, token, tmp) = bench_coordinator(
+        &format!("sim-{k}"),
+        n,
+        &serde_json::json!({"ms": job_ms, "sleep": true}),
+    )
+    .await?;
     let (url, token) = (Arc::new(c.url.clone()), Arc::new(token));
     let http = reqwest::Client::new();
     let t0 = Instant::now();
