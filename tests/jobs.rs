@@ -541,7 +541,6 @@ fn worker_exit_codes_for_configuration_errors() {
         "1",
     ]);
     assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
-    let _: PathBuf = run;
 }
 
 #[test]

@@ -5,7 +5,7 @@
 mod common;
 
 use common::*;
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use x0_jobs::bop::detections::read_detections;
@@ -424,7 +424,6 @@ fn declared_symmetries_map_the_models_onto_themselves() {
         }
     }
     assert!(n_disc >= 1 && n_cont >= 1);
-    let _ = Matrix3::<f64>::identity();
 }
 
 fn tree_digest(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {

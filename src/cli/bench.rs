@@ -1,6 +1,5 @@
 //! `x0 bench`: measurements reported as numbers, never as timed tests.
 
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 use x0_coordinator::db::{Db, NewJob, QueueConfig};
 use x0_coordinator::protocol::*;
@@ -58,6 +57,105 @@ pub fn run(b: Bench) -> anyhow::Result<u8> {
     }
 }
 
+/// What each benchmark worker does with a job.
+struct BenchWork {
+    /// One HTTP client (connection pool) for all workers, instead of one each.
+    shared_client: bool,
+    heartbeat: bool,
+    /// Simulated compute per job (a sleep).
+    job_ms: u64,
+    /// Pause before asking again when no job is ready.
+    idle_ms: u64,
+}
+
+/// `n` workers as tasks: register, then lease → (heartbeat) → (sleep) → complete until the
+/// queue is drained. Returns every lease latency in ms.
+async fn bench_workers(
+    url: &str,
+    token: &str,
+    n: usize,
+    work: &BenchWork,
+) -> anyhow::Result<Vec<f64>> {
+    let shared = reqwest::Client::new();
+    let mut tasks = Vec::new();
+    for w in 0..n {
+        let http = if work.shared_client {
+            shared.clone()
+        } else {
+            reqwest::Client::new()
+        };
+        let (url, token) = (url.to_string(), token.to_string());
+        let (heartbeat, job_ms, idle_ms) = (work.heartbeat, work.job_ms, work.idle_ms);
+        tasks.push(tokio::spawn(async move {
+            let post = |path: &str| http.post(format!("{url}/v1{path}")).bearer_auth(&token);
+            let reg: RegisterResponse = post("/register")
+                .json(&RegisterRequest {
+                    host: "bench".into(),
+                    pid: w as u32,
+                    device: serde_json::Value::Null,
+                    scheduler: Default::default(),
+                })
+                .send()
+                .await?
+                .json()
+                .await?;
+            let mut lat = Vec::new();
+            loop {
+                let t = Instant::now();
+                let r: LeaseResponse = post("/lease")
+                    .json(&LeaseRequest {
+                        worker_id: reg.worker_id.clone(),
+                        wait_ms: 0,
+                    })
+                    .send()
+                    .await?
+                    .json()
+                    .await?;
+                let Some(job) = r.job else {
+                    if r.drained {
+                        break;
+                    }
+                    if idle_ms > 0 {
+                        tokio::time::sleep(Duration::from_millis(idle_ms)).await;
+                    }
+                    continue;
+                };
+                lat.push(t.elapsed().as_secs_f64() * 1e3);
+                let jr = JobRef {
+                    worker_id: reg.worker_id.clone(),
+                    job_id: job.job_id,
+                    attempt: job.attempt,
+                };
+                if heartbeat {
+                    let s = post("/heartbeat").json(&jr).send().await?.status();
+                    anyhow::ensure!(s.is_success(), "heartbeat {s}");
+                }
+                if job_ms > 0 {
+                    tokio::time::sleep(Duration::from_millis(job_ms)).await;
+                }
+                let s = post("/complete")
+                    .json(&CompleteRequest {
+                        worker_id: jr.worker_id,
+                        job_id: jr.job_id,
+                        attempt: jr.attempt,
+                        artifacts: vec![],
+                        stage_ms: Default::default(),
+                    })
+                    .send()
+                    .await?
+                    .status();
+                anyhow::ensure!(s.is_success(), "complete {s}");
+            }
+            Ok::<_, anyhow::Error>(lat)
+        }));
+    }
+    let mut lat = Vec::new();
+    for t in tasks {
+        lat.extend(t.await??);
+    }
+    Ok(lat)
+}
+
 /// A throwaway run in $TMPDIR with `n` compute jobs and its coordinator, started in this process.
 /// Returns the coordinator, the token and the folder to remove afterwards.
 async fn bench_coordinator(
@@ -112,38 +210,8 @@ fn queue(a: QueueArgs) -> anyhow::Result<u8> {
     rt.block_on(async {
         let params = serde_json::json!({"ms": 0});
         let (c, token, tmp) = bench_coordinator("queue", a.jobs, &params).await?;
-        let url = Arc::new(c.url.clone());
-        let token = Arc::new(token);
         let t0 = Instant::now();
-        let mut tasks = Vec::new();
-        for w in 0..a.workers {
-            let (url, token) = (url.clone(), token.clone());
-            tasks.push(tokio::spawn(async move {
-                let http = reqwest::Client::new();
-                let post = |path: &str| http.post(format!("{url}/v1{path}")).bearer_auth(token.as_str());
-                let reg: RegisterResponse = post("/register").json(&RegisterRequest { host: "bench".into(), pid: w as u32, device: serde_json::Value::Null, scheduler: Default::default() }).send().await?.json().await?;
-                let mut lat = Vec::new();
-                loop {
-                    let t = Instant::now();
-                    let r: LeaseResponse = post("/lease").json(&LeaseRequest { worker_id: reg.worker_id.clone(), wait_ms: 0 }).send().await?.json().await?;
-                    let Some(job) = r.job else {
-                        if r.drained { break; }
-                        continue;
-                    };
-                    lat.push(t.elapsed().as_secs_f64() * 1e3);
-                    let jr = JobRef { worker_id: reg.worker_id.clone(), job_id: job.job_id, attempt: job.attempt };
-                    let s = post("/heartbeat").json(&jr).send().await?.status();
-                    anyhow::ensure!(s.is_success(), "heartbeat {s}");
-                    let s = post("/complete").json(&CompleteRequest { worker_id: jr.worker_id.clone(), job_id: jr.job_id, attempt: jr.attempt, artifacts: vec![], stage_ms: Default::default() }).send().await?.status();
-                    anyhow::ensure!(s.is_success(), "complete {s}");
-                }
-                Ok::<_, anyhow::Error>(lat)
-            }));
-        }
-        let mut lat = Vec::new();
-        for t in tasks {
-            lat.extend(t.await??);
-        }
+        let mut lat = bench_workers(&c.url, &token, a.workers, &BenchWork { shared_client: false, heartbeat: true, job_ms: 0, idle_ms: 0 }).await?;
         let secs = t0.elapsed().as_secs_f64();
         let st = c.state.db.status().await?;
         anyhow::ensure!(st.counts["done"] as usize == a.jobs, "only {} of {} jobs done", st.counts["done"], a.jobs);
@@ -283,69 +351,19 @@ async fn simulate(k: usize, job_ms: u64) -> anyhow::Result<serde_json::Value> {
         &serde_json::json!({"ms": job_ms, "sleep": true}),
     )
     .await?;
-    let (url, token) = (Arc::new(c.url.clone()), Arc::new(token));
-    let http = reqwest::Client::new();
     let t0 = Instant::now();
-    let mut tasks = Vec::new();
-    for w in 0..k {
-        let (url, token, http) = (url.clone(), token.clone(), http.clone());
-        tasks.push(tokio::spawn(async move {
-            let post = |path: &str| {
-                http.post(format!("{url}/v1{path}"))
-                    .bearer_auth(token.as_str())
-            };
-            let reg: RegisterResponse = post("/register")
-                .json(&RegisterRequest {
-                    host: "sim".into(),
-                    pid: w as u32,
-                    device: serde_json::Value::Null,
-                    scheduler: Default::default(),
-                })
-                .send()
-                .await?
-                .json()
-                .await?;
-            let mut lat = Vec::new();
-            loop {
-                let t = Instant::now();
-                let r: LeaseResponse = post("/lease")
-                    .json(&LeaseRequest {
-                        worker_id: reg.worker_id.clone(),
-                        wait_ms: 0,
-                    })
-                    .send()
-                    .await?
-                    .json()
-                    .await?;
-                let Some(job) = r.job else {
-                    if r.drained {
-                        break;
-                    }
-                    tokio::time::sleep(Duration::from_millis(20)).await;
-                    continue;
-                };
-                lat.push(t.elapsed().as_secs_f64() * 1e3);
-                tokio::time::sleep(Duration::from_millis(job_ms)).await;
-                let s = post("/complete")
-                    .json(&CompleteRequest {
-                        worker_id: reg.worker_id.clone(),
-                        job_id: job.job_id,
-                        attempt: job.attempt,
-                        artifacts: vec![],
-                        stage_ms: Default::default(),
-                    })
-                    .send()
-                    .await?
-                    .status();
-                anyhow::ensure!(s.is_success(), "complete {s}");
-            }
-            Ok::<_, anyhow::Error>(lat)
-        }));
-    }
-    let mut lat = Vec::new();
-    for t in tasks {
-        lat.extend(t.await??);
-    }
+    let mut lat = bench_workers(
+        &c.url,
+        &token,
+        k,
+        &BenchWork {
+            shared_client: true,
+            heartbeat: false,
+            job_ms,
+            idle_ms: 20,
+        },
+    )
+    .await?;
     let secs = t0.elapsed().as_secs_f64();
     c.shutdown().await?;
     let _ = std::fs::remove_dir_all(&tmp);

@@ -498,12 +498,12 @@ fn drain(children: &[tokio::process::Child]) {
     for ch in children {
         if let Some(pid) = ch.id() {
             // SIGTERM starts the worker's drain.
-            unsafe_kill(pid as i32, 15);
+            send_signal(pid, "TERM");
         }
     }
 }
 
-fn unsafe_kill(pid: i32, sig: i32) {
+fn send_signal(pid: u32, sig: &str) {
     let _ = std::process::Command::new("kill")
         .arg(format!("-{sig}"))
         .arg(pid.to_string())

@@ -1,5 +1,5 @@
 use anyhow::Context;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use x0_jobs::bop::results::write_results;
 use x0_jobs::bop::validate::{Report, Severity, ValidateOptions, project_rows, validate_file};
 
@@ -144,7 +144,7 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
             eprintln!(
                 "projected {} rows onto SO(3) into {}: {}",
                 rows.len(),
-                display(out),
+                out.display(),
                 if again.valid {
                     "valid"
                 } else {
@@ -158,8 +158,4 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
             })
         }
     }
-}
-
-fn display(p: &Path) -> String {
-    p.display().to_string()
 }

@@ -59,7 +59,6 @@ pub fn results_from_gt(
                 e.insert(SceneAnnotations::load(&layout.scene_dir(split, scene_id))?)
             }
         };
-        let scene = &*scene;
         let gts = scene.gt.get(&im_id).ok_or_else(|| {
             BopError::invalid(
                 targets,

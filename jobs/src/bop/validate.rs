@@ -273,7 +273,6 @@ pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<
     // Rotations: measured for every row; judged in strict mode.
     let mut rotations = Vec::with_capacity(parsed.rows.len());
     for (line, e) in &parsed.rows {
-        let values_finite = e.r.iter().chain(&e.t).all(|v| v.is_finite());
         if strict {
             let mut bad = Vec::new();
             if !e.score.is_finite() {
@@ -305,7 +304,6 @@ pub fn validate_text(path: &Path, text: &str, opts: &ValidateOptions) -> Result<
             });
             continue;
         }
-        let _ = values_finite;
         let m = Matrix3::from_row_slice(&e.r);
         let (_, dist) = nearest_rotation(&m);
         let ortho = (m.transpose() * m - Matrix3::identity()).norm();

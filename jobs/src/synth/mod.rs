@@ -788,6 +788,8 @@ fn render_view(
     let mut gt = Vec::new();
     let mut gt_info = Vec::new();
     let mut dets = Vec::new();
+    // (obj_id, score, mask) of every detection of this view: GT-derived, then false positives.
+    let mut candidates: Vec<(u32, f64, Vec<bool>)> = Vec::new();
     let pad_cam = v.cam.padded(w, h);
     let det_time = 0.05;
     for (gt_id, (inst, pose)) in v.instances.iter().zip(&poses).enumerate() {
@@ -853,10 +855,7 @@ fn render_view(
         }
         .write_png(&sl.mask_visib(v.im_id, gt_id))?;
 
-        if let Some(scene_id) = v.detections_scene
-            && visib_fract >= 0.1
-            && !rng.chance(cfg.det_miss)
-        {
+        if v.detections_scene.is_some() && visib_fract >= 0.1 && !rng.chance(cfg.det_miss) {
             let k = if cfg.det_mask_noise_px == 0 {
                 0
             } else {
@@ -868,20 +867,7 @@ fn render_view(
             let m = morph(&visib, w, h, k);
             let score =
                 (0.55 + 0.4 * visib_fract + cfg.det_score_noise * rng.normal()).clamp(0.01, 1.0);
-            if let Some(d) = detection(
-                DetImage {
-                    scene_id,
-                    im_id: v.im_id,
-                    time: det_time,
-                },
-                o.obj_id,
-                score,
-                &m,
-                w,
-                h,
-            ) {
-                dets.push(d);
-            }
+            candidates.push((o.obj_id, score, m));
         }
     }
     if let Some(scene_id) = v.detections_scene {
@@ -908,21 +894,18 @@ fn render_view(
                 })
                 .collect();
             let score = rng.range(0.05, 0.6);
-            if let Some(d) = detection(
-                DetImage {
-                    scene_id,
-                    im_id: v.im_id,
-                    time: det_time,
-                },
-                o.obj_id,
-                score,
-                &m,
-                w,
-                h,
-            ) {
-                dets.push(d);
-            }
+            candidates.push((o.obj_id, score, m));
         }
+        let at = DetImage {
+            scene_id,
+            im_id: v.im_id,
+            time: det_time,
+        };
+        dets.extend(
+            candidates
+                .into_iter()
+                .filter_map(|(obj_id, score, m)| detection(at, obj_id, score, &m, w, h)),
+        );
     }
     Ok(ViewResult {
         dir: v.dir.clone(),
