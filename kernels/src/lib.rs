@@ -4,4 +4,8 @@
 //! Built so far: [`device`], the device-selection rules. The kernels and the backends that
 //! enumerate devices come with the kernels issue; see ARCHITECTURE.md.
 
+pub mod backend;
 pub mod device;
+pub mod engine;
+pub mod gpu;
+pub mod splat;

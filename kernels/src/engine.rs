@@ -1,0 +1,342 @@
+//! The compute engine a worker uses: one GPU runtime on one pinned device, or the CPU reference.
+
+use serde::Serialize;
+
+use crate::backend::{self, BackendReport};
+use crate::device::{self, Backend, Selection};
+use crate::gpu::{AtomicPath, Gpu, GpuError};
+use crate::splat::{Camera, GaussianGrads, Gaussians, PixelGrads, Pose, RenderOutput, cpu};
+
+/// Which backend to use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum BackendChoice {
+    /// CUDA, then HIP, then Vulkan, whichever is compiled in and has a device; else the CPU.
+    Auto,
+    Vulkan,
+    Cuda,
+    Hip,
+    Cpu,
+}
+
+impl std::str::FromStr for BackendChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Ok(match s.to_ascii_lowercase().as_str() {
+            "auto" => BackendChoice::Auto,
+            "vulkan" | "wgpu" => BackendChoice::Vulkan,
+            "cuda" => BackendChoice::Cuda,
+            "hip" | "rocm" => BackendChoice::Hip,
+            "cpu" => BackendChoice::Cpu,
+            other => {
+                return Err(format!(
+                    "unknown backend {other:?}: expected auto, vulkan, cuda, hip or cpu"
+                ));
+            }
+        })
+    }
+}
+
+/// How to open the engine.
+#[derive(Clone, Debug)]
+pub struct EngineOptions {
+    pub backend: BackendChoice,
+    /// Explicit device: UUID, PCI bus id or ordinal.
+    pub device: Option<String>,
+    /// Accept a software (CPU-type) Vulkan device such as lavapipe.
+    pub allow_software: bool,
+}
+
+impl Default for EngineOptions {
+    fn default() -> Self {
+        EngineOptions {
+            backend: BackendChoice::Auto,
+            device: None,
+            allow_software: false,
+        }
+    }
+}
+
+/// What the engine runs on, for logs and artifacts.
+#[derive(Clone, Debug, Serialize)]
+pub struct EngineInfo {
+    pub backend: &'static str,
+    pub runtime: &'static str,
+    pub device: String,
+    pub uuid: Option<String>,
+    pub pci_bus_id: Option<String>,
+    pub atomics: Option<AtomicPath>,
+    pub reason: String,
+}
+
+pub enum Engine {
+    Cpu(EngineInfo),
+    #[cfg(feature = "wgpu")]
+    Wgpu(Gpu<cubecl::wgpu::WgpuRuntime>, EngineInfo),
+    #[cfg(feature = "cuda")]
+    Cuda(Gpu<cubecl::cuda::CudaRuntime>, EngineInfo),
+    #[cfg(feature = "hip")]
+    Hip(Gpu<cubecl::hip::HipRuntime>, EngineInfo),
+}
+
+/// Runs `$body` with `$g` bound to the GPU context of whichever runtime the engine holds, or
+/// `$cpu` on the CPU reference.
+#[macro_export]
+macro_rules! with_engine {
+    ($engine:expr, $g:ident => $body:expr, cpu => $cpu:expr) => {
+        match $engine {
+            $crate::engine::Engine::Cpu(_) => $cpu,
+            #[cfg(feature = "wgpu")]
+            $crate::engine::Engine::Wgpu($g, _) => $body,
+            #[cfg(feature = "cuda")]
+            $crate::engine::Engine::Cuda($g, _) => $body,
+            #[cfg(feature = "hip")]
+            $crate::engine::Engine::Hip($g, _) => $body,
+        }
+    };
+}
+
+impl Engine {
+    /// The CPU reference backend.
+    pub fn cpu(reason: &str) -> Engine {
+        Engine::Cpu(EngineInfo {
+            backend: "cpu",
+            runtime: "rayon",
+            device: format!("CPU reference ({} threads)", rayon::current_num_threads()),
+            uuid: None,
+            pci_bus_id: None,
+            atomics: None,
+            reason: reason.into(),
+        })
+    }
+
+    pub fn info(&self) -> &EngineInfo {
+        match self {
+            Engine::Cpu(i) => i,
+            #[cfg(feature = "wgpu")]
+            Engine::Wgpu(_, i) => i,
+            #[cfg(feature = "cuda")]
+            Engine::Cuda(_, i) => i,
+            #[cfg(feature = "hip")]
+            Engine::Hip(_, i) => i,
+        }
+    }
+
+    pub fn is_gpu(&self) -> bool {
+        !matches!(self, Engine::Cpu(_))
+    }
+
+    /// Opens the engine by the selection rules of [`device::select`], reading the process
+    /// environment.
+    pub fn open(opts: &EngineOptions) -> Result<Engine, GpuError> {
+        let env = |k: &str| std::env::var(k).ok();
+        Self::open_with_env(opts, &env)
+    }
+
+    pub fn open_with_env(
+        opts: &EngineOptions,
+        env: &dyn Fn(&str) -> Option<String>,
+    ) -> Result<Engine, GpuError> {
+        let order: &[Backend] = match opts.backend {
+            BackendChoice::Cpu => return Ok(Engine::cpu("--backend cpu")),
+            BackendChoice::Vulkan => &[Backend::Vulkan],
+            BackendChoice::Cuda => &[Backend::Cuda],
+            BackendChoice::Hip => &[Backend::Hip],
+            BackendChoice::Auto => &[Backend::Cuda, Backend::Hip, Backend::Vulkan],
+        };
+        let mut why = Vec::new();
+        for &b in order {
+            let report = backend::enumerate(b);
+            if !report.compiled || report.error.is_some() {
+                let msg = format!(
+                    "{}: {}",
+                    report.backend,
+                    report.error.clone().unwrap_or_default()
+                );
+                if opts.backend != BackendChoice::Auto {
+                    return Err(GpuError::NoDevice(msg));
+                }
+                why.push(msg);
+                continue;
+            }
+            let infos = backend::device_infos(&report, b);
+            let sel = device::select(b, &infos, opts.device.as_deref(), env, opts.allow_software)
+                .map_err(|e| GpuError::NoDevice(e.to_string()))?;
+            match sel {
+                Selection::Device { device, reason } => {
+                    return open_device(b, &report, device.ordinal, reason);
+                }
+                Selection::CpuReference { reason } => {
+                    if opts.backend != BackendChoice::Auto {
+                        return Err(GpuError::NoDevice(format!("{}: {reason}", report.backend)));
+                    }
+                    why.push(format!("{}: {reason}", report.backend));
+                }
+            }
+        }
+        let reason = format!(
+            "no usable GPU ({}); using the CPU reference backend",
+            why.join("; ")
+        );
+        tracing::warn!("{reason}");
+        Ok(Engine::cpu(&reason))
+    }
+
+    /// Renders one view.
+    pub fn render(
+        &self,
+        g: &Gaussians,
+        cam: &Camera,
+        pose: &Pose,
+        background: [f32; 3],
+    ) -> Result<RenderOutput, GpuError> {
+        with_engine!(self, gpu => {
+            let d = crate::splat::pipeline::DeviceGaussians::upload(gpu, g)?;
+            let f = crate::splat::pipeline::forward(gpu, &d, cam, pose, background)?;
+            crate::splat::pipeline::read_frame(gpu, g.len(), &f)
+        }, cpu => Ok(cpu::render(g, cam, pose, background)))
+    }
+
+    /// Renders one view and back-propagates per-pixel loss gradients.
+    pub fn render_backward(
+        &self,
+        g: &Gaussians,
+        cam: &Camera,
+        pose: &Pose,
+        background: [f32; 3],
+        dl: &PixelGrads,
+    ) -> Result<(RenderOutput, GaussianGrads), GpuError> {
+        with_engine!(self, gpu => {
+            let d = crate::splat::pipeline::DeviceGaussians::upload(gpu, g)?;
+            let f = crate::splat::pipeline::forward(gpu, &d, cam, pose, background)?;
+            let out = crate::splat::pipeline::read_frame(gpu, g.len(), &f)?;
+            let grads = crate::splat::pipeline::backward(gpu, &d, &f, dl)?;
+            Ok((out, grads))
+        }, cpu => Ok((
+            cpu::render(g, cam, pose, background),
+            cpu::backward(g, cam, pose, background, dl),
+        )))
+    }
+
+    /// Forces the compare-and-swap atomic path (tests).
+    pub fn with_atomics(self, path: AtomicPath) -> Result<Engine, GpuError> {
+        Ok(match self {
+            Engine::Cpu(i) => Engine::Cpu(i),
+            #[cfg(feature = "wgpu")]
+            Engine::Wgpu(g, mut i) => {
+                i.atomics = Some(path);
+                Engine::Wgpu(g.with_atomics(path)?, i)
+            }
+            #[cfg(feature = "cuda")]
+            Engine::Cuda(g, mut i) => {
+                i.atomics = Some(path);
+                Engine::Cuda(g.with_atomics(path)?, i)
+            }
+            #[cfg(feature = "hip")]
+            Engine::Hip(g, mut i) => {
+                i.atomics = Some(path);
+                Engine::Hip(g.with_atomics(path)?, i)
+            }
+        })
+    }
+}
+
+fn open_device(
+    b: Backend,
+    report: &BackendReport,
+    ordinal: usize,
+    reason: String,
+) -> Result<Engine, GpuError> {
+    let d = report
+        .devices
+        .iter()
+        .find(|d| d.ordinal == ordinal)
+        .ok_or_else(|| GpuError::NoDevice(format!("device {ordinal} vanished")))?;
+    let mut info = EngineInfo {
+        backend: report.backend,
+        runtime: "",
+        device: d.name.clone(),
+        uuid: d.uuid.clone(),
+        pci_bus_id: d.pci_bus_id.clone(),
+        atomics: None,
+        reason,
+    };
+    match b {
+        #[cfg(feature = "wgpu")]
+        Backend::Vulkan => {
+            let gpu = open_wgpu(ordinal, &d.name)?;
+            info.runtime = "cubecl-wgpu (WGSL on Vulkan)";
+            info.atomics = Some(gpu.atomics);
+            Ok(Engine::Wgpu(gpu, info))
+        }
+        #[cfg(feature = "cuda")]
+        Backend::Cuda => {
+            use cubecl::prelude::Runtime;
+            let client =
+                cubecl::cuda::CudaRuntime::client(&cubecl::cuda::CudaDevice { index: ordinal });
+            let gpu = Gpu::new(client, d.name.clone(), u32::MAX as u64);
+            info.runtime = "cubecl-cuda (NVRTC)";
+            info.atomics = Some(gpu.atomics);
+            Ok(Engine::Cuda(gpu, info))
+        }
+        #[cfg(feature = "hip")]
+        Backend::Hip => {
+            use cubecl::prelude::Runtime;
+            let client =
+                cubecl::hip::HipRuntime::client(&cubecl::hip::AmdDevice { index: ordinal });
+            let gpu = Gpu::new(client, d.name.clone(), u32::MAX as u64);
+            info.runtime = "cubecl-hip (hiprtc)";
+            info.atomics = Some(gpu.atomics);
+            Ok(Engine::Hip(gpu, info))
+        }
+        #[allow(unreachable_patterns)]
+        _ => Err(GpuError::NoDevice(format!(
+            "{} is not compiled in",
+            report.backend
+        ))),
+    }
+}
+
+/// Opens the Vulkan physical device `ordinal` (as enumerated through ash) on wgpu's own
+/// Vulkan-only instance and hands it to CubeCL.
+#[cfg(feature = "wgpu")]
+fn open_wgpu(ordinal: usize, name: &str) -> Result<Gpu<cubecl::wgpu::WgpuRuntime>, GpuError> {
+    use cubecl::prelude::Runtime;
+    let instance = backend::vk::instance();
+    let list = backend::vk::list(&instance).map_err(GpuError::NoDevice)?;
+    let adapter = list
+        .into_iter()
+        .find(|(d, _)| d.ordinal == ordinal)
+        .and_then(|(_, a)| a)
+        .ok_or_else(|| {
+            GpuError::NoDevice(format!("wgpu does not expose Vulkan device {ordinal}"))
+        })?;
+    let limits = adapter.limits();
+    let (device, queue) = pollster::block_on(
+        adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("x0"),
+            required_features: adapter
+                .features()
+                .difference(wgpu::Features::MAPPABLE_PRIMARY_BUFFERS),
+            required_limits: limits.clone(),
+            memory_hints: wgpu::MemoryHints::MemoryUsage,
+            trace: wgpu::Trace::Off,
+            // SAFETY: CubeCL's own wgpu setup enables the same experimental features.
+            experimental_features: unsafe { wgpu::ExperimentalFeatures::enabled() },
+        }),
+    )
+    .map_err(|e| GpuError::NoDevice(format!("request_device on {name}: {e}")))?;
+    let setup = cubecl::wgpu::WgpuSetup {
+        instance,
+        adapter,
+        device,
+        queue,
+        backend: wgpu::Backend::Vulkan,
+    };
+    let dev = cubecl::wgpu::init_device(setup, Default::default());
+    let client = cubecl::wgpu::WgpuRuntime::client(&dev);
+    Ok(Gpu::new(
+        client,
+        name.to_string(),
+        limits.max_storage_buffer_binding_size as u64,
+    ))
+}
