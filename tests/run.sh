@@ -8,10 +8,9 @@ cd "$(dirname "$0")/.."
 log() { printf '\n== %s\n' "$*"; }
 
 # System packages the tests need (Debian names). Installed with apt-get when missing and we
-# are root; otherwise we say what to install.
-# (None yet: the Rust toolchain is all the current tests need. The kernels, Slurm, COLMAP and
-# toolkit-comparison tests add mesa-vulkan-drivers, slurm-wlm, munge, colmap, python3-venv here.)
-APT_PACKAGES=()
+# are root; otherwise we say what to install. mesa-vulkan-drivers + libvulkan1: the kernels run
+# on Mesa lavapipe (software Vulkan); slurm-wlm + munge: the real single-node Slurm tests.
+APT_PACKAGES=(mesa-vulkan-drivers libvulkan1 slurm-wlm munge)
 
 need_apt=()
 for p in "${APT_PACKAGES[@]}"; do
@@ -41,11 +40,23 @@ command -v kubectl >/dev/null || { echo "kubectl is missing (the machine image s
 # One shared target directory; tests are built once and run in parallel.
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 
+# GPU kernel tests run on lavapipe: point the Vulkan loader at it alone, and keep Mesa's
+# device-select layer quiet.
+LVP_ICD=/usr/share/vulkan/icd.d/lvp_icd.x86_64.json
+[[ -f $LVP_ICD ]] || { echo "lavapipe ICD $LVP_ICD is missing (apt-get install mesa-vulkan-drivers)" >&2; exit 1; }
+export VK_DRIVER_FILES=$LVP_ICD VK_ICD_FILENAMES=$LVP_ICD NODEVICE_SELECT=1
+
 log "cargo fmt --check"
 cargo fmt --all -- --check
 
 log "cargo clippy --all-targets -- -D warnings"
 cargo clippy --workspace --all-targets --locked -- -D warnings
+
+# The CUDA and HIP runtimes must keep compiling without their vendor libraries.
+for f in cuda hip; do
+  log "cargo check --features $f"
+  cargo check --workspace --all-targets --locked --features "$f"
+done
 
 log "tests"
 if cargo nextest --version >/dev/null 2>&1; then

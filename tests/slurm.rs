@@ -107,6 +107,8 @@ fn submit(slurm: &LocalSlurm, run: &Path, grace: &str) -> String {
     let o = x0()
         .env("SLURM_CONF", &slurm.conf)
         .env("X0_GRACE", grace)
+        // The GRES GPUs are fake: the workers compute on the CPU reference backend.
+        .env("X0_BACKEND", "cpu")
         .args([
             "slurm",
             "submit",

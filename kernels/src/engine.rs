@@ -80,17 +80,16 @@ pub enum Engine {
 
 /// Runs `$body` with `$g` bound to the GPU context of whichever runtime the engine holds, or
 /// `$cpu` on the CPU reference.
-#[macro_export]
 macro_rules! with_engine {
     ($engine:expr, $g:ident => $body:expr, cpu => $cpu:expr) => {
         match $engine {
-            $crate::engine::Engine::Cpu(_) => $cpu,
+            Engine::Cpu(_) => $cpu,
             #[cfg(feature = "wgpu")]
-            $crate::engine::Engine::Wgpu($g, _) => $body,
+            Engine::Wgpu($g, _) => $body,
             #[cfg(feature = "cuda")]
-            $crate::engine::Engine::Cuda($g, _) => $body,
+            Engine::Cuda($g, _) => $body,
             #[cfg(feature = "hip")]
-            $crate::engine::Engine::Hip($g, _) => $body,
+            Engine::Hip($g, _) => $body,
         }
     };
 }
@@ -169,6 +168,9 @@ impl Engine {
                     if opts.backend != BackendChoice::Auto {
                         return Err(GpuError::NoDevice(format!("{}: {reason}", report.backend)));
                     }
+                    let reason = reason
+                        .trim_end_matches(": using the CPU reference backend")
+                        .to_string();
                     why.push(format!("{}: {reason}", report.backend));
                 }
             }
@@ -215,6 +217,46 @@ impl Engine {
             cpu::render(g, cam, pose, background),
             cpu::backward(g, cam, pose, background, dl),
         )))
+    }
+
+    /// Exact cosine top-k of `queries` against `bank` (rows of `d` floats).
+    pub fn topk(
+        &self,
+        queries: &[f32],
+        bank: &[f32],
+        d: usize,
+        k: usize,
+    ) -> Result<crate::retrieval::TopK, crate::retrieval::RetrievalError> {
+        with_engine!(self, gpu => crate::retrieval::topk_gpu(gpu, queries, bank, d, k),
+            cpu => crate::retrieval::topk_cpu(queries, bank, d, k))
+    }
+
+    /// Runs `steps` Adam steps on `param` with a fixed `grad` (a test and benchmark hook for
+    /// the kernel; training keeps everything on the device).
+    pub fn adam(
+        &self,
+        param: &mut [f32],
+        grad: &[f32],
+        cfg: &crate::optim::AdamConfig,
+        steps: u32,
+    ) -> Result<(), GpuError> {
+        with_engine!(self, gpu => {
+            let p = gpu.upload_f32(param);
+            let g = gpu.upload_f32(grad);
+            let mut st = crate::optim::DeviceAdam::new(gpu, param.len());
+            for _ in 0..steps {
+                st.step(gpu, &p, &g, cfg);
+            }
+            param.copy_from_slice(&gpu.read_f32(&p, param.len())?);
+            Ok(())
+        }, cpu => {
+            let mut m = vec![0.0; param.len()];
+            let mut v = vec![0.0; param.len()];
+            for t in 1..=steps {
+                crate::optim::adam_cpu(param, grad, &mut m, &mut v, cfg, t);
+            }
+            Ok(())
+        })
     }
 
     /// Forces the compare-and-swap atomic path (tests).
@@ -337,6 +379,6 @@ fn open_wgpu(ordinal: usize, name: &str) -> Result<Gpu<cubecl::wgpu::WgpuRuntime
     Ok(Gpu::new(
         client,
         name.to_string(),
-        limits.max_storage_buffer_binding_size as u64,
+        limits.max_storage_buffer_binding_size,
     ))
 }

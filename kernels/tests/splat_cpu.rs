@@ -1,5 +1,6 @@
 //! The CPU reference against closed-form renders and its gradients against central finite
 //! differences of its own f64 forward.
+#![allow(clippy::needless_range_loop)]
 
 use x0_kernels::splat::cpu::{self, Gaussians64, PixelGrads64};
 use x0_kernels::splat::{

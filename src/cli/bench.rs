@@ -14,6 +14,9 @@ pub enum Bench {
     /// wait, standing for GPU time): speedup and efficiency. Then simulated workers (64–1,024
     /// lightweight tasks) against one coordinator, to show where it saturates.
     Scaling(ScalingArgs),
+    /// 3DGS render forward+backward (10k/100k Gaussians at 256x256) and top-5 cosine retrieval
+    /// (100k x 384 bank, 1,024 queries): the GPU backend against the CPU reference, same run.
+    Kernels(super::bench_kernels::Args),
 }
 
 #[derive(clap::Args)]
@@ -54,6 +57,7 @@ pub fn run(b: Bench) -> anyhow::Result<u8> {
     match b {
         Bench::Queue(a) => queue(a),
         Bench::Scaling(a) => scaling(a),
+        Bench::Kernels(a) => super::bench_kernels::run(a),
     }
 }
 

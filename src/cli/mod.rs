@@ -1,7 +1,9 @@
 //! Subcommands. Each returns the process exit code; errors are printed with their cause chain.
 
 mod bench;
+mod bench_kernels;
 mod demo;
+mod devices;
 mod eval;
 mod gt_results;
 mod queue;
@@ -81,6 +83,9 @@ enum Command {
     Retry(queue::RetryArgs),
     /// Print a job attempt's log.
     Logs(queue::LogsArgs),
+    /// List GPU devices per backend (Vulkan through ash, CUDA, HIP) and the one the selection
+    /// rules pick here. Exit 2 when the requested device cannot be opened.
+    Devices(devices::Args),
     /// Slurm launchers (see slurm/README.md).
     #[command(subcommand)]
     Slurm(slurm::Slurm),
@@ -126,6 +131,7 @@ pub fn main() -> ExitCode {
         Command::Retry(a) => queue::run_retry(a),
         Command::Logs(a) => queue::run_logs(a),
         Command::Bench(b) => bench::run(b),
+        Command::Devices(a) => devices::run(a),
         Command::Slurm(s) => slurm::run(s),
     };
     match result {

@@ -279,6 +279,8 @@ pub struct WorkerArgs {
     /// Seconds to keep trying to reach the coordinator.
     #[arg(long, default_value_t = 120.0)]
     pub connect_timeout: f64,
+    #[command(flatten)]
+    pub select: super::devices::DeviceArgs,
 }
 
 /// `x0 worker`. Exit codes: 0 drained, 3 configuration error (do not retry), 4 transient.
@@ -296,13 +298,23 @@ pub fn run_worker(a: WorkerArgs) -> anyhow::Result<u8> {
         },
         _ => x0_worker::Endpoint::RunDir,
     };
+    // The device is pinned before the first lease: an assigned GPU that is missing is a
+    // configuration error (exit 3), never a silent fallback to another device.
+    let engine = match x0_kernels::engine::Engine::open(&a.select.options()) {
+        Ok(e) => e,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return Ok(x0_worker::exit::CONFIG as u8);
+        }
+    };
+    tracing::info!(device = ?engine.info(), "worker device");
     let cfg = x0_worker::WorkerConfig {
         run_dir: a.run.clone(),
         endpoint,
         grace: Duration::from_secs_f64(a.grace),
         connect_timeout: Duration::from_secs_f64(a.connect_timeout),
         lease_wait_ms: 2_000,
-        device: serde_json::json!({"backend": "cpu", "name": "CPU reference backend"}),
+        device: serde_json::to_value(engine.info())?,
     };
     let code = rt()?.block_on(x0_worker::run(cfg, Arc::new(x0_jobs::exec::DefaultRunner)));
     Ok(code as u8)

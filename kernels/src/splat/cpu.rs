@@ -285,7 +285,7 @@ fn project_one(
     let s01 = (0..3).map(|k| jc[0][k] * j[1][k]).sum::<f64>();
     let s11 = (0..3).map(|k| jc[1][k] * j[1][k]).sum::<f64>() + LOW_PASS;
     let det = s00 * s11 - s01 * s01;
-    if !(det > 0.0) {
+    if det.is_nan() || det <= 0.0 {
         return (p, c);
     }
     let mid = 0.5 * (s00 + s11);

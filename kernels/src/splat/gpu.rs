@@ -577,7 +577,7 @@ pub fn tile_ranges(key_tile: &Array<u32>, ranges: &mut Array<u32>, m: u32) {
 /// One 16×16 cube per tile, one unit per pixel; splats are staged through shared memory in
 /// batches of 256.
 #[cube(launch)]
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments, clippy::manual_div_ceil)]
 pub fn rasterize(
     ranges: &Array<u32>,
     key_gid: &Array<u32>,

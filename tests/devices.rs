@@ -1,0 +1,136 @@
+//! `x0 devices` and `x0 bench kernels` on the machine's Vulkan (lavapipe in CI).
+
+mod common;
+
+fn in_ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| v == "true" || v == "1")
+}
+
+#[test]
+fn devices_lists_vulkan_and_selects_by_the_rules() {
+    let out = common::x0()
+        .args([
+            "devices",
+            "--json",
+            "--backend",
+            "vulkan",
+            "--allow-software-device",
+        ])
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON on stdout");
+    let vk = v["backends"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|b| b["backend"] == "vulkan")
+        .unwrap()
+        .clone();
+    assert_eq!(vk["compiled"], true);
+    if vk["devices"].as_array().unwrap().is_empty() {
+        assert!(
+            !in_ci(),
+            "CI=true but x0 devices found no Vulkan device: {vk}"
+        );
+        return;
+    }
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let d = &vk["devices"][0];
+    assert_eq!(
+        d["uuid"].as_str().unwrap().len(),
+        32,
+        "deviceUUID as 32 hex digits: {d}"
+    );
+    assert_eq!(v["selected"]["backend"], "vulkan");
+    assert_eq!(v["selected"]["uuid"], d["uuid"]);
+
+    // The same device by its UUID; a UUID that is not there is an error naming what was found.
+    let uuid = d["uuid"].as_str().unwrap();
+    let ok = common::x0()
+        .args([
+            "devices",
+            "--backend",
+            "vulkan",
+            "--allow-software-device",
+            "--device",
+            uuid,
+        ])
+        .output()
+        .unwrap();
+    assert!(ok.status.success());
+    let bad = common::x0()
+        .args([
+            "devices",
+            "--backend",
+            "vulkan",
+            "--device",
+            "GPU-00000000-1111-2222-3333-444444444444",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    let text = String::from_utf8_lossy(&bad.stdout);
+    assert!(
+        text.contains("not among the Vulkan devices found"),
+        "{text}"
+    );
+
+    // Without --allow-software-device a software device is not taken: CPU reference, with why.
+    let auto = common::x0().args(["devices", "--json"]).output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&auto.stdout).unwrap();
+    if d["device_type"] == "cpu" {
+        assert_eq!(v["selected"]["backend"], "cpu");
+        assert!(
+            v["selected"]["reason"]
+                .as_str()
+                .unwrap()
+                .contains("only software devices")
+        );
+    }
+}
+
+#[test]
+fn bench_kernels_runs_and_backends_agree() {
+    let out = common::x0()
+        .args([
+            "bench",
+            "kernels",
+            "--backend",
+            "vulkan",
+            "--allow-software-device",
+            "--json",
+            "--gaussians",
+            "300",
+            "--resolution",
+            "48",
+            "--bank",
+            "3000",
+            "--dim",
+            "64",
+            "--queries",
+            "20",
+            "--reps",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    if !out.status.success() && !in_ci() {
+        eprintln!("skipping: {}", String::from_utf8_lossy(&out.stderr));
+        return;
+    }
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["engine"]["backend"], "vulkan");
+    let r = &v["render"][0];
+    assert!(r["gpu_ms"].as_f64().unwrap() > 0.0 && r["cpu_ms"].as_f64().unwrap() > 0.0);
+    assert!(r["intersections"].as_u64().unwrap() > 0);
+    assert_eq!(v["retrieval"]["agree"], true);
+}
