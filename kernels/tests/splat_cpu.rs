@@ -164,7 +164,7 @@ fn single_isotropic_gaussian_has_the_closed_form_profile() {
     let var = 2.0f64 * 2.0 + 0.3;
     let o = sigmoid_f64(0.0);
     for (x, y) in [(32u32, 24u32), (33, 24), (34, 25), (30, 21)] {
-        let d2 = (x as f64 - 32.0).powi(2) + (y as f64 - 24.0).powi(2);
+        let d2 = (x as f64 + 0.5 - 32.0).powi(2) + (y as f64 + 0.5 - 24.0).powi(2);
         let alpha = o * (-0.5 * d2 / var).exp();
         let want = alpha * 0.8 + (1.0 - alpha) * 0.25;
         let pix = (y * cam.width + x) as usize;
@@ -187,8 +187,8 @@ fn two_overlapping_gaussians_composite_front_to_back() {
     let cam = Camera {
         fx: 100.0,
         fy: 100.0,
-        cx: 16.0,
-        cy: 16.0,
+        cx: 16.5,
+        cy: 16.5,
         width: 32,
         height: 32,
         near: 1.0,

@@ -435,7 +435,7 @@ pub fn render64(g: &Gaussians64, cam: &Camera, pose: &Pose, background: [f64; 3]
                     let mut dep = 0.0;
                     for &gid in list {
                         let p = &proj[gid as usize];
-                        let Some((alpha, ..)) = splat_alpha(p, x as f64, y as f64) else {
+                        let Some((alpha, ..)) = splat_alpha(p, x as f64 + 0.5, y as f64 + 0.5) else {
                             continue;
                         };
                         let next = tr * (1.0 - alpha);
@@ -495,7 +495,7 @@ pub fn backward64(
         .map(|(t, list)| {
             let mut acc: Vec<SplatGrad> = vec![[0.0; 10]; list.len()];
             for (x, y) in tile_pixels(t, cam) {
-                let (px, py) = (x as f64, y as f64);
+                let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
                 // Forward replay to find the last contributor and the final T.
                 let mut tr = 1.0;
                 let mut last = 0usize;

@@ -599,8 +599,8 @@ pub fn rasterize(
     let start = ranges[(tile * 2) as usize];
     let end = ranges[(tile * 2 + 1) as usize];
     let mut stage = SharedMemory::<f32>::new(256usize * 10usize);
-    let fx = f32::cast_from(px);
-    let fy = f32::cast_from(py);
+    let fx = f32::cast_from(px) + 0.5;
+    let fy = f32::cast_from(py) + 0.5;
     let mut tr = 1.0f32;
     let mut r = 0.0f32;
     let mut g = 0.0f32;
@@ -716,8 +716,8 @@ macro_rules! rasterize_backward_kernel {
                 let tile = CUBE_POS_Y * tiles_x + CUBE_POS_X;
                 let start = ranges[(tile * 2) as usize];
                 let pix = (py * width + px) as usize;
-                let fx = f32::cast_from(px);
-                let fy = f32::cast_from(py);
+                let fx = f32::cast_from(px) + 0.5;
+                let fy = f32::cast_from(py) + 0.5;
                 let dcr = dl_color[pix * 3];
                 let dcg = dl_color[pix * 3 + 1];
                 let dcb = dl_color[pix * 3 + 2];
