@@ -233,14 +233,24 @@ fn vulkan_enumerate() -> (bool, Result<Vec<DeviceReport>, String>) {
 
 // ---------------------------------------------------------------- CUDA
 
-/// Whether the CUDA driver library can be loaded (checked before any cudarc call, which
-/// would panic otherwise).
+/// Whether the CUDA driver library and NVRTC can be loaded, tried under the names cudarc
+/// itself tries (checked before any cudarc call, which would panic otherwise).
 #[cfg(feature = "cuda")]
 pub fn cuda_available() -> Result<(), String> {
-    // SAFETY: loading the driver library runs its initialisers only.
-    unsafe { libloading::Library::new("libcuda.so.1") }
-        .map(drop)
-        .map_err(|e| format!("the CUDA driver library libcuda.so.1 cannot be loaded: {e}"))
+    for lib in ["cuda", "nvrtc"] {
+        let names = cudarc::get_lib_name_candidates(lib);
+        // SAFETY: loading the vendor library runs its initialisers only.
+        let found = names
+            .iter()
+            .any(|n| unsafe { libloading::Library::new(n) }.is_ok());
+        if !found {
+            return Err(format!(
+                "the CUDA library {lib} cannot be loaded (tried {}); install the NVIDIA driver and the CUDA runtime (NVRTC), or set LD_LIBRARY_PATH",
+                names.join(", ")
+            ));
+        }
+    }
+    Ok(())
 }
 
 #[cfg(feature = "cuda")]

@@ -94,6 +94,29 @@ macro_rules! with_engine {
     };
 }
 
+/// Applies [`device::normalise_amd_env`] to this process before HIP starts: removes a
+/// CUDA/HIP_VISIBLE_DEVICES that repeats ROCR_VISIBLE_DEVICES (Slurm's AMD gres exports the
+/// same index in both, which HIP would apply twice). Returns the variables removed.
+///
+/// Call it at process start, before other threads exist (it edits the environment).
+pub fn prepare_process_env() -> Vec<&'static str> {
+    #[cfg(feature = "hip")]
+    {
+        let env = |k: &str| std::env::var(k).ok();
+        let remove = device::normalise_amd_env(&env);
+        for var in &remove {
+            tracing::info!(
+                "removing {var} (it repeats ROCR_VISIBLE_DEVICES, which HIP already applies)"
+            );
+            // SAFETY: documented precondition: no other threads yet.
+            unsafe { std::env::remove_var(var) };
+        }
+        remove
+    }
+    #[cfg(not(feature = "hip"))]
+    Vec::new()
+}
+
 impl Engine {
     /// The CPU reference backend.
     pub fn cpu(reason: &str) -> Engine {

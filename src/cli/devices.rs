@@ -44,6 +44,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<u8> {
+    x0_kernels::engine::prepare_process_env();
     let reports = backend::enumerate_all();
     let selected = Engine::open(&a.select.options());
     if a.json {

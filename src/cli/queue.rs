@@ -300,6 +300,7 @@ pub fn run_worker(a: WorkerArgs) -> anyhow::Result<u8> {
     };
     // The device is pinned before the first lease: an assigned GPU that is missing is a
     // configuration error (exit 3), never a silent fallback to another device.
+    x0_kernels::engine::prepare_process_env();
     let engine = match x0_kernels::engine::Engine::open(&a.select.options()) {
         Ok(e) => e,
         Err(e) => {

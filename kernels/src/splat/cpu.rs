@@ -435,7 +435,8 @@ pub fn render64(g: &Gaussians64, cam: &Camera, pose: &Pose, background: [f64; 3]
                     let mut dep = 0.0;
                     for &gid in list {
                         let p = &proj[gid as usize];
-                        let Some((alpha, ..)) = splat_alpha(p, x as f64 + 0.5, y as f64 + 0.5) else {
+                        let Some((alpha, ..)) = splat_alpha(p, x as f64 + 0.5, y as f64 + 0.5)
+                        else {
                             continue;
                         };
                         let next = tr * (1.0 - alpha);
