@@ -27,14 +27,16 @@ if ((${#need_apt[@]})); then
   fi
 fi
 
-# Python tools in a venv under target/ (PyPI): kubernetes-validate for the manifest tests.
+# Python tools in a venv under target/ (PyPI): kubernetes-validate for the manifest tests,
+# plyfile for the gaussians.ply test.
 TOOLS=target/tools
-if [[ ! -x $TOOLS/kv-venv/bin/kubernetes-validate ]]; then
-  log "installing kubernetes-validate into $TOOLS/kv-venv"
+if [[ ! -x $TOOLS/kv-venv/bin/kubernetes-validate ]] || ! "$TOOLS/kv-venv/bin/python" -c "import plyfile" 2>/dev/null; then
+  log "installing kubernetes-validate and plyfile into $TOOLS/kv-venv"
   python3 -m venv "$TOOLS/kv-venv"
-  "$TOOLS/kv-venv/bin/pip" install -q kubernetes-validate
+  "$TOOLS/kv-venv/bin/pip" install -q kubernetes-validate plyfile
 fi
 export X0_KUBERNETES_VALIDATE=$PWD/$TOOLS/kv-venv/bin/kubernetes-validate
+export X0_PYTHON=$PWD/$TOOLS/kv-venv/bin/python
 command -v kubectl >/dev/null || { echo "kubectl is missing (the machine image ships it; apt-get install kubectl)" >&2; exit 1; }
 
 # One shared target directory; tests are built once and run in parallel.

@@ -7,6 +7,7 @@ pub mod exec;
 pub mod fsutil;
 pub mod geom;
 pub mod metrics;
+pub mod onboard;
 pub mod render;
 pub mod rng;
 pub mod synth;

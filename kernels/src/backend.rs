@@ -7,6 +7,12 @@
 //! - CUDA / HIP: the vendor runtime, after probing that its library can be loaded (a missing
 //!   library is an error value here, never the panic or abort the runtimes would produce).
 
+// Built without any GPU runtime (e.g. `cargo test -p x0-jobs`) only the CPU path remains.
+#![cfg_attr(
+    not(any(feature = "wgpu", feature = "cuda", feature = "hip")),
+    allow(unused)
+)]
+
 use serde::Serialize;
 
 use crate::device::{Backend, DeviceInfo, DeviceKind};

@@ -1,5 +1,11 @@
 //! The compute engine a worker uses: one GPU runtime on one pinned device, or the CPU reference.
 
+// Built without any GPU runtime (e.g. `cargo test -p x0-jobs`) only the CPU path remains.
+#![cfg_attr(
+    not(any(feature = "wgpu", feature = "cuda", feature = "hip")),
+    allow(unused)
+)]
+
 use serde::Serialize;
 
 use crate::backend::{self, BackendReport};

@@ -1,0 +1,5 @@
+//! Onboarding: 3DGS object models from onboarding images.
+//!
+//! Built so far: [`gsply`], the standard 3DGS PLY layout.
+
+pub mod gsply;
