@@ -3,3 +3,4 @@
 //! Built so far: [`gsply`], the standard 3DGS PLY layout.
 
 pub mod gsply;
+pub mod loss;
