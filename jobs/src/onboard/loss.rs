@@ -93,7 +93,14 @@ pub fn ssim_and_grad(x: &[f32], y: &[f32], w: usize, h: usize, channels: usize) 
 }
 
 /// The 3DGS photometric loss `(1 − λ)·L1 + λ·(1 − SSIM)` and its gradient w.r.t. `x`.
-pub fn l1_dssim(x: &[f32], y: &[f32], w: usize, h: usize, channels: usize, lambda: f64) -> (f64, Vec<f32>) {
+pub fn l1_dssim(
+    x: &[f32],
+    y: &[f32],
+    w: usize,
+    h: usize,
+    channels: usize,
+    lambda: f64,
+) -> (f64, Vec<f32>) {
     let n = x.len() as f64;
     let (ssim, gs) = ssim_and_grad(x, y, w, h, channels);
     let mut l1 = 0.0;
@@ -140,7 +147,10 @@ mod tests {
     fn images(w: usize, h: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
         let mut r = SplitMix(seed);
         let y: Vec<f32> = (0..w * h * 3).map(|_| r.range(0.0, 1.0) as f32).collect();
-        let x: Vec<f32> = y.iter().map(|v| (v + r.range(-0.2, 0.2) as f32).clamp(0.0, 1.0)).collect();
+        let x: Vec<f32> = y
+            .iter()
+            .map(|v| (v + r.range(-0.2, 0.2) as f32).clamp(0.0, 1.0))
+            .collect();
         (x, y)
     }
 
@@ -166,12 +176,22 @@ mod tests {
             a[i] += eps;
             let mut b = x.clone();
             b[i] -= eps;
-            let fd = (ssim_and_grad(&a, &y, w, h, 3).0 - ssim_and_grad(&b, &y, w, h, 3).0) / (2.0 * eps as f64);
-            assert!((fd - gs[i] as f64).abs() < 1e-4 * fd.abs().max(1e-3), "ssim grad {i}: {fd} vs {}", gs[i]);
+            let fd = (ssim_and_grad(&a, &y, w, h, 3).0 - ssim_and_grad(&b, &y, w, h, 3).0)
+                / (2.0 * eps as f64);
+            assert!(
+                (fd - gs[i] as f64).abs() < 1e-4 * fd.abs().max(1e-3),
+                "ssim grad {i}: {fd} vs {}",
+                gs[i]
+            );
             // L1 + D-SSIM: away from |x − y| = 0 the L1 part is linear.
             if (x[i] - y[i]).abs() > 2.0 * eps {
-                let fd = (l1_dssim(&a, &y, w, h, 3, 0.2).0 - l1_dssim(&b, &y, w, h, 3, 0.2).0) / (2.0 * eps as f64);
-                assert!((fd - g[i] as f64).abs() < 1e-4 * fd.abs().max(1e-3), "loss grad {i}: {fd} vs {}", g[i]);
+                let fd = (l1_dssim(&a, &y, w, h, 3, 0.2).0 - l1_dssim(&b, &y, w, h, 3, 0.2).0)
+                    / (2.0 * eps as f64);
+                assert!(
+                    (fd - g[i] as f64).abs() < 1e-4 * fd.abs().max(1e-3),
+                    "loss grad {i}: {fd} vs {}",
+                    g[i]
+                );
             }
         }
     }

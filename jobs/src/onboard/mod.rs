@@ -3,4 +3,5 @@
 //! Built so far: [`gsply`], the standard 3DGS PLY layout.
 
 pub mod gsply;
+pub mod hull;
 pub mod loss;
