@@ -101,3 +101,101 @@ fn visual_hull_contains_the_object_and_stays_close_to_it() {
     }
     assert!(checked >= 3, "only {checked} test instances checked");
 }
+
+/// Static onboarding end to end on the CPU reference backend, at a CI-sized setting: the fit
+/// improves on its start, generalises to held-out views, and its silhouette at test-scene
+/// poses (never seen in training) matches the GT masks.
+#[test]
+fn static_onboarding_fits_a_model_that_matches_unseen_views() {
+    use x0_jobs::onboard::fit::FitConfig;
+    let root = dataset();
+    let layout = DatasetLayout::new(&root);
+    let engine = x0_kernels::engine::Engine::cpu("test");
+    let out = tempfile::tempdir().unwrap();
+    let cfg = FitConfig {
+        iterations: 400,
+        downscale: 2,
+        densify_from: 100,
+        densify_every: 100,
+        ..Default::default()
+    };
+    let obj = 1;
+    let report =
+        x0_jobs::onboard::onboard_static(&engine, &layout, obj, &cfg, out.path(), &mut |_| true)
+            .unwrap();
+    eprintln!(
+        "held-out PSNR {:.2} dB SSIM {:.4}, {} -> {} Gaussians, curve {:?}",
+        report.heldout_psnr,
+        report.heldout_ssim,
+        report.gaussians_initial,
+        report.gaussians_final,
+        report
+            .curve
+            .iter()
+            .map(|c| (c.iteration, (c.psnr * 10.0).round() / 10.0))
+            .collect::<Vec<_>>()
+    );
+    assert_eq!(report.views_heldout, 3, "every 8th of 24 views held out");
+    let first = report.curve.first().unwrap().psnr;
+    let last = report.curve.last().unwrap().psnr;
+    assert!(
+        last > first + 3.0,
+        "training PSNR went from {first:.2} to {last:.2} dB"
+    );
+    assert!(
+        report.heldout_psnr > 27.0,
+        "held-out PSNR {:.2} dB",
+        report.heldout_psnr
+    );
+    // The artifacts: a standard 3DGS PLY and train.json.
+    let g = x0_jobs::onboard::gsply::read(&out.path().join("gaussians.ply")).unwrap();
+    assert_eq!(g.len(), report.gaussians_final);
+    let tj: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.path().join("train.json")).unwrap()).unwrap();
+    assert!(
+        tj["curve"].as_array().unwrap().len() >= 8
+            && tj["stage_ms"]["train"].as_f64().unwrap() > 0.0
+    );
+    // Silhouette IoU at the test scene's GT poses.
+    let scene_dir = layout.scene_dir("test", layout.scene_ids("test").unwrap()[0]);
+    let scene = SceneAnnotations::load(&scene_dir).unwrap();
+    let sl = SceneLayout::new(&scene_dir);
+    let mut ious = Vec::new();
+    for (im_id, insts) in &scene.gt {
+        for (gt_id, gi) in insts.iter().enumerate().filter(|(_, gi)| gi.obj_id == obj) {
+            let k = camera_k(&sl.scene_camera(), &scene.camera, *im_id).unwrap();
+            let mask = Mask::read_png(&sl.mask(*im_id, gt_id)).unwrap();
+            let p = gi.pose();
+            let pose = x0_kernels::splat::Pose {
+                r: [0, 1, 2].map(|i| [0, 1, 2].map(|j| p.r[(i, j)])),
+                t: [p.t[0], p.t[1], p.t[2]],
+            };
+            let cam = x0_kernels::splat::Camera {
+                fx: k[0],
+                fy: k[4],
+                cx: k[2],
+                cy: k[5],
+                width: mask.width,
+                height: mask.height,
+                near: 1.0,
+                far: 1e5,
+            };
+            let r = engine.render(&g, &cam, &pose, [0.0; 3]).unwrap();
+            let pred: Vec<bool> = r.alpha.iter().map(|&a| a > 0.5).collect();
+            let inter = pred
+                .iter()
+                .zip(&mask.data)
+                .filter(|(a, b)| **a && **b)
+                .count() as f64;
+            let union = pred
+                .iter()
+                .zip(&mask.data)
+                .filter(|(a, b)| **a || **b)
+                .count() as f64;
+            ious.push(inter / union);
+        }
+    }
+    eprintln!("silhouette IoU at test poses: {ious:?}");
+    assert!(!ious.is_empty());
+    assert!(ious.iter().all(|&i| i > 0.9), "IoU {ious:?}");
+}

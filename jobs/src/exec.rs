@@ -131,8 +131,18 @@ pub trait JobRunner: Send + Sync {
     fn run(&self, spec: &JobSpec, ctx: &JobContext) -> Result<JobOutcome, JobError>;
 }
 
-/// The runner for every built-in job kind.
-pub struct DefaultRunner;
+/// The runner for every built-in job kind, computing on the worker's pinned engine.
+pub struct DefaultRunner {
+    pub engine: std::sync::Arc<x0_kernels::engine::Engine>,
+}
+
+impl DefaultRunner {
+    pub fn new(engine: x0_kernels::engine::Engine) -> Self {
+        DefaultRunner {
+            engine: std::sync::Arc::new(engine),
+        }
+    }
+}
 
 /// Parameters of a `compute` job.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -152,6 +162,7 @@ impl JobRunner for DefaultRunner {
     fn run(&self, spec: &JobSpec, ctx: &JobContext) -> Result<JobOutcome, JobError> {
         match spec.kind.as_str() {
             "compute" => run_compute(spec, ctx),
+            "onboard" => run_onboard(&self.engine, spec, ctx),
             other => Err(JobError::new(
                 ErrorClass::Internal,
                 format!(
@@ -160,6 +171,62 @@ impl JobRunner for DefaultRunner {
             )),
         }
     }
+}
+
+fn run_onboard(
+    engine: &x0_kernels::engine::Engine,
+    spec: &JobSpec,
+    ctx: &JobContext,
+) -> Result<JobOutcome, JobError> {
+    let p: crate::onboard::OnboardParams = serde_json::from_value(spec.params.clone())
+        .map_err(|e| JobError::new(ErrorClass::BadInput, format!("onboard job parameters: {e}")))?;
+    if p.source != "static" {
+        return Err(JobError::new(
+            ErrorClass::Internal,
+            format!(
+                "object {}: {} onboarding (SfM through COLMAP) is not implemented in this version of x0; only static onboarding is",
+                p.obj_id, p.source
+            ),
+        ));
+    }
+    let cfg = p.fit.clone().unwrap_or_default();
+    ctx.log(&format!(
+        "onboarding object {} from {} on {} ({} iterations)",
+        p.obj_id,
+        p.dataset.display(),
+        engine.info().device,
+        cfg.iterations
+    ));
+    let layout = crate::bop::layout::DatasetLayout::new(&p.dataset);
+    let mut progress = |it: usize| {
+        if it.is_multiple_of(500) {
+            ctx.log(&format!("iteration {it}"));
+        }
+        !ctx.cancelled()
+    };
+    let report = crate::onboard::onboard_static(
+        engine,
+        &layout,
+        p.obj_id,
+        &cfg,
+        &ctx.out_dir,
+        &mut progress,
+    )
+    .map_err(|e| match e {
+        crate::onboard::OnboardError::Fit(m) if m == "cancelled" => {
+            JobError::new(ErrorClass::Interrupted, "interrupted by a drain")
+        }
+        crate::onboard::OnboardError::Bop(b) => JobError::new(ErrorClass::BadInput, b.to_string()),
+        crate::onboard::OnboardError::BadInput(m) => JobError::new(ErrorClass::BadInput, m),
+        other => JobError::new(ErrorClass::Internal, other.to_string()),
+    })?;
+    ctx.log(&format!(
+        "done: {} Gaussians, held-out PSNR {:.2} dB, SSIM {:.4}",
+        report.gaussians_final, report.heldout_psnr, report.heldout_ssim
+    ));
+    Ok(JobOutcome {
+        stage_ms: report.stage_ms.clone(),
+    })
 }
 
 fn run_compute(spec: &JobSpec, ctx: &JobContext) -> Result<JobOutcome, JobError> {

@@ -248,6 +248,30 @@ impl Engine {
         )))
     }
 
+    /// Renders one view, asks `loss` for the per-pixel gradients of that render, and
+    /// back-propagates them (one upload and one forward on a GPU).
+    pub fn render_then_backward(
+        &self,
+        g: &Gaussians,
+        cam: &Camera,
+        pose: &Pose,
+        background: [f32; 3],
+        loss: &mut dyn FnMut(&RenderOutput) -> PixelGrads,
+    ) -> Result<(RenderOutput, GaussianGrads), GpuError> {
+        with_engine!(self, gpu => {
+            let d = crate::splat::pipeline::DeviceGaussians::upload(gpu, g)?;
+            let f = crate::splat::pipeline::forward(gpu, &d, cam, pose, background)?;
+            let out = crate::splat::pipeline::read_frame(gpu, g.len(), &f)?;
+            let dl = loss(&out);
+            let grads = crate::splat::pipeline::backward(gpu, &d, &f, &dl)?;
+            Ok((out, grads))
+        }, cpu => {
+            let out = cpu::render(g, cam, pose, background);
+            let dl = loss(&out);
+            Ok((out, cpu::backward(g, cam, pose, background, &dl)))
+        })
+    }
+
     /// Exact cosine top-k of `queries` against `bank` (rows of `d` floats).
     pub fn topk(
         &self,

@@ -6,6 +6,7 @@ mod demo;
 mod devices;
 mod eval;
 mod gt_results;
+mod onboard;
 mod queue;
 mod slurm;
 mod synth;
@@ -83,6 +84,9 @@ enum Command {
     Retry(queue::RetryArgs),
     /// Print a job attempt's log.
     Logs(queue::LogsArgs),
+    /// Fit one object's 3DGS model from its static onboarding views (visual hull, then 3DGS
+    /// training); writes gaussians.ply and train.json with held-out PSNR/SSIM.
+    Onboard(onboard::Args),
     /// List GPU devices per backend (Vulkan through ash, CUDA, HIP) and the one the selection
     /// rules pick here. Exit 2 when the requested device cannot be opened.
     Devices(devices::Args),
@@ -112,7 +116,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     // Progress bars own the terminal during local runs: only warnings interleave with them.
     let level = match cli.command {
-        Command::Run(_) | Command::Resume(_) | Command::Bench(_) => "warn",
+        Command::Run(_) | Command::Resume(_) | Command::Bench(_) | Command::Onboard(_) => "warn",
         _ => "info",
     };
     init_logging(cli.log_format, level);
@@ -132,6 +136,7 @@ pub fn main() -> ExitCode {
         Command::Logs(a) => queue::run_logs(a),
         Command::Bench(b) => bench::run(b),
         Command::Devices(a) => devices::run(a),
+        Command::Onboard(a) => onboard::run(a),
         Command::Slurm(s) => slurm::run(s),
     };
     match result {

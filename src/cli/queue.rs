@@ -36,6 +36,12 @@ pub struct PlanArgs {
     /// Compute jobs wait instead of burning CPU (simulated GPU time).
     #[arg(long)]
     pub compute_sleep: bool,
+    /// 3DGS training iterations per onboarded object.
+    #[arg(long, default_value_t = x0_jobs::onboard::fit::FitConfig::default().iterations)]
+    pub onboard_iterations: usize,
+    /// Onboarding images are downscaled by this factor for training.
+    #[arg(long, default_value_t = 1)]
+    pub onboard_downscale: u32,
     /// Attempts per job before it is failed.
     #[arg(long, default_value_t = 3)]
     pub max_attempts: i64,
@@ -67,7 +73,16 @@ fn plan_jobs(a: &PlanArgs) -> anyhow::Result<Vec<NewJob>> {
             jobs.push(NewJob {
                 kind: "onboard".into(),
                 key: format!("obj_{obj:06}"),
-                params: serde_json::json!({"dataset": ds, "obj_id": obj, "source": source}),
+                params: serde_json::json!({
+                    "dataset": ds,
+                    "obj_id": obj,
+                    "source": source,
+                    "fit": x0_jobs::onboard::fit::FitConfig {
+                        iterations: a.onboard_iterations,
+                        downscale: a.onboard_downscale,
+                        ..Default::default()
+                    },
+                }),
                 max_attempts: a.max_attempts,
                 priority: 1,
                 deps: vec![],
@@ -317,7 +332,10 @@ pub fn run_worker(a: WorkerArgs) -> anyhow::Result<u8> {
         lease_wait_ms: 2_000,
         device: serde_json::to_value(engine.info())?,
     };
-    let code = rt()?.block_on(x0_worker::run(cfg, Arc::new(x0_jobs::exec::DefaultRunner)));
+    let code = rt()?.block_on(x0_worker::run(
+        cfg,
+        Arc::new(x0_jobs::exec::DefaultRunner::new(engine)),
+    ));
     Ok(code as u8)
 }
 

@@ -1,0 +1,499 @@
+//! Fitting a 3DGS object model to posed, masked views (static onboarding, COLMAP-free).
+//!
+//! Loss per iteration on one training view: `(1 − λ)·L1 + λ·D-SSIM` (λ = 0.2) of the render
+//! against the image with everything outside the object mask replaced by the render's
+//! background (a random colour per iteration, so that no splat can hide outside the object),
+//! plus `w_mask · L1(alpha, mask)`. Adam with the 3DGS per-parameter learning rates (positions
+//! scaled by the object's extent and decayed exponentially), one SH band every
+//! `sh_interval` iterations, adaptive density control (clone small / split large Gaussians
+//! with large view-space gradients, prune transparent ones) up to a cap.
+
+use serde::{Deserialize, Serialize};
+use x0_kernels::engine::Engine;
+use x0_kernels::optim::DensifyStats;
+use x0_kernels::splat::{Camera, Gaussians, PixelGrads, SplitMix, sh_coeffs};
+
+use super::hull::View;
+use super::loss::{l1_dssim, psnr, ssim_and_grad};
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FitConfig {
+    pub iterations: usize,
+    /// Train on images downscaled by this integer factor.
+    pub downscale: u32,
+    /// Every k-th view is held out for evaluation.
+    pub holdout_every: usize,
+    pub sh_degree: u32,
+    /// Iterations per added SH band.
+    pub sh_interval: usize,
+    pub lambda_dssim: f64,
+    pub mask_weight: f64,
+    /// Voxel grid of the visual hull.
+    pub hull_resolution: usize,
+    pub densify_from: usize,
+    /// Fraction of the iterations after which density control stops.
+    pub densify_until: f64,
+    pub densify_every: usize,
+    /// Mean view-space gradient above which a Gaussian is cloned or split, in 3DGS's NDC units.
+    pub densify_grad: f64,
+    pub max_gaussians: usize,
+    pub seed: u64,
+}
+
+impl Default for FitConfig {
+    fn default() -> Self {
+        FitConfig {
+            iterations: 3000,
+            downscale: 1,
+            holdout_every: 8,
+            sh_degree: 3,
+            sh_interval: 500,
+            lambda_dssim: 0.2,
+            mask_weight: 0.1,
+            hull_resolution: 64,
+            densify_from: 200,
+            densify_until: 0.6,
+            densify_every: 100,
+            densify_grad: 2e-4,
+            max_gaussians: 200_000,
+            seed: 0,
+        }
+    }
+}
+
+/// One point of the training curve.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CurvePoint {
+    pub iteration: usize,
+    pub loss: f64,
+    pub psnr: f64,
+    pub gaussians: usize,
+}
+
+/// What `train.json` records.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FitReport {
+    pub config: FitConfig,
+    pub device: serde_json::Value,
+    pub views_train: usize,
+    pub views_heldout: usize,
+    pub hull_voxel_mm: f64,
+    pub extent_mm: f64,
+    pub gaussians_initial: usize,
+    pub gaussians_final: usize,
+    pub curve: Vec<CurvePoint>,
+    pub heldout_psnr: f64,
+    pub heldout_ssim: f64,
+    pub iterations_per_s: f64,
+    pub stage_ms: std::collections::BTreeMap<String, f64>,
+}
+
+/// A view at training resolution, as float images.
+struct TrainView {
+    cam: Camera,
+    pose: x0_kernels::splat::Pose,
+    rgb: Vec<f32>,
+    mask: Vec<bool>,
+}
+
+fn prepare(v: &View, s: u32) -> TrainView {
+    let (w, h) = (v.width / s, v.height / s);
+    let mut rgb = vec![0f32; (w * h * 3) as usize];
+    let mut mask = vec![false; (w * h) as usize];
+    for y in 0..h {
+        for x in 0..w {
+            let mut acc = [0f32; 3];
+            let mut m = 0;
+            for dy in 0..s {
+                for dx in 0..s {
+                    let p = ((y * s + dy) * v.width + x * s + dx) as usize;
+                    for c in 0..3 {
+                        acc[c] += v.rgb[p * 3 + c] as f32 / 255.0;
+                    }
+                    m += v.mask[p] as u32;
+                }
+            }
+            let n = (s * s) as f32;
+            let o = (y * w + x) as usize;
+            for c in 0..3 {
+                rgb[o * 3 + c] = acc[c] / n;
+            }
+            mask[o] = 2 * m >= s * s;
+        }
+    }
+    let sf = 1.0 / s as f64;
+    TrainView {
+        cam: Camera {
+            fx: v.k[0] * sf,
+            fy: v.k[4] * sf,
+            cx: v.k[2] * sf,
+            cy: v.k[5] * sf,
+            width: w,
+            height: h,
+            near: 1.0,
+            far: 1e5,
+        },
+        pose: v.pose,
+        rgb,
+        mask,
+    }
+}
+
+fn composite(t: &TrainView, bg: [f32; 3]) -> Vec<f32> {
+    let mut out = t.rgb.clone();
+    for (i, m) in t.mask.iter().enumerate() {
+        if !m {
+            out[i * 3..i * 3 + 3].copy_from_slice(&bg);
+        }
+    }
+    out
+}
+
+/// Adam state of every parameter group, kept in step with the Gaussians.
+struct Optim {
+    means: (Vec<f32>, Vec<f32>),
+    scales: (Vec<f32>, Vec<f32>),
+    quats: (Vec<f32>, Vec<f32>),
+    opacity: (Vec<f32>, Vec<f32>),
+    sh: (Vec<f32>, Vec<f32>),
+}
+
+impl Optim {
+    fn new(n: usize, k: usize) -> Self {
+        let z = |m: usize| (vec![0.0; m], vec![0.0; m]);
+        Optim {
+            means: z(n * 3),
+            scales: z(n * 3),
+            quats: z(n * 4),
+            opacity: z(n),
+            sh: z(n * k * 3),
+        }
+    }
+}
+
+/// Adam with a learning rate per element (the same update as the `adam_step` kernel).
+fn adam(
+    p: &mut [f32],
+    g: &[f32],
+    st: &mut (Vec<f32>, Vec<f32>),
+    t: u32,
+    lr: impl Fn(usize) -> f32,
+) {
+    let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-15f32);
+    let (bc1, bc2) = (1.0 - b1.powi(t as i32), 1.0 - b2.powi(t as i32));
+    for i in 0..p.len() {
+        let l = lr(i);
+        if l == 0.0 {
+            continue;
+        }
+        st.0[i] = b1 * st.0[i] + (1.0 - b1) * g[i];
+        st.1[i] = b2 * st.1[i] + (1.0 - b2) * g[i] * g[i];
+        p[i] -= l * (st.0[i] / bc1) / ((st.1[i] / bc2).sqrt() + eps);
+    }
+}
+
+fn flat3(v: &[[f32; 3]]) -> Vec<f32> {
+    v.iter().flatten().copied().collect()
+}
+
+/// Fits a model to `views`, starting from `init`. `on_progress(iteration)` is called every
+/// iteration (progress bars, cancellation checks: return false to stop).
+pub fn fit(
+    engine: &Engine,
+    views: &[View],
+    init: Gaussians,
+    extent: f64,
+    cfg: &FitConfig,
+    on_progress: &mut dyn FnMut(usize) -> bool,
+) -> Result<(Gaussians, FitReport), String> {
+    let t0 = std::time::Instant::now();
+    let all: Vec<TrainView> = views
+        .iter()
+        .map(|v| prepare(v, cfg.downscale.max(1)))
+        .collect();
+    let (mut train, mut held) = (Vec::new(), Vec::new());
+    for (i, v) in all.into_iter().enumerate() {
+        if cfg.holdout_every > 0 && i % cfg.holdout_every == cfg.holdout_every / 2 {
+            held.push(v);
+        } else {
+            train.push(v);
+        }
+    }
+    if train.is_empty() {
+        return Err("no training views left after holding out every k-th view".into());
+    }
+    let mut g = init;
+    g.check()?;
+    let k = g.k();
+    let mut opt = Optim::new(g.len(), k);
+    let mut stats = DensifyStats::new(g.len());
+    let mut rng = SplitMix(cfg.seed ^ 0x5eed);
+    let mut curve = Vec::new();
+    let gaussians_initial = g.len();
+    let densify_until = (cfg.densify_until * cfg.iterations as f64) as usize;
+    let lr_mean0 = 1.6e-4 * extent;
+    let lr_mean1 = 1.6e-6 * extent;
+    let mut adam_t = 0u32;
+    let mut loss_acc = 0.0;
+    let mut psnr_acc = 0.0;
+    let mut acc_n = 0;
+    for it in 0..cfg.iterations {
+        if !on_progress(it) {
+            return Err("cancelled".into());
+        }
+        let v = &train[(rng.next_u64() % train.len() as u64) as usize];
+        let bg = [
+            rng.range(0.0, 1.0) as f32,
+            rng.range(0.0, 1.0) as f32,
+            rng.range(0.0, 1.0) as f32,
+        ];
+        let target = composite(v, bg);
+        let (w, h) = (v.cam.width as usize, v.cam.height as usize);
+        let npx = (w * h) as f64;
+        let mut step_loss = 0.0;
+        let mut step_psnr = 0.0;
+        let (_, gr) = engine
+            .render_then_backward(&g, &v.cam, &v.pose, bg, &mut |out| {
+                let (loss, dcol) = l1_dssim(&out.color, &target, w, h, 3, cfg.lambda_dssim);
+                let mut dl = PixelGrads {
+                    color: dcol,
+                    alpha: vec![0.0; w * h],
+                    depth: vec![0.0; w * h],
+                };
+                let mut mask_loss = 0.0;
+                for i in 0..w * h {
+                    let d = out.alpha[i] - v.mask[i] as u8 as f32;
+                    mask_loss += d.abs() as f64;
+                    dl.alpha[i] = (cfg.mask_weight * d.signum() as f64 / npx) as f32;
+                }
+                step_loss = loss + cfg.mask_weight * mask_loss / npx;
+                step_psnr = psnr(&out.color, &target, 3, None);
+                dl
+            })
+            .map_err(|e| e.to_string())?;
+        loss_acc += step_loss;
+        psnr_acc += step_psnr;
+        acc_n += 1;
+        // Adam, with the position LR decayed exponentially and inactive SH bands frozen.
+        adam_t += 1;
+        let frac = it as f64 / cfg.iterations.max(1) as f64;
+        let lr_mean = (lr_mean0.ln() * (1.0 - frac) + lr_mean1.ln() * frac).exp() as f32;
+        let mut means = flat3(&g.means);
+        adam(
+            &mut means,
+            &flat3(&gr.means),
+            &mut opt.means,
+            adam_t,
+            |_| lr_mean,
+        );
+        let mut scales = flat3(&g.log_scales);
+        adam(
+            &mut scales,
+            &flat3(&gr.log_scales),
+            &mut opt.scales,
+            adam_t,
+            |_| 5e-3,
+        );
+        let mut quats: Vec<f32> = g.quats.iter().flatten().copied().collect();
+        let gq: Vec<f32> = gr.quats.iter().flatten().copied().collect();
+        adam(&mut quats, &gq, &mut opt.quats, adam_t, |_| 1e-3);
+        adam(
+            &mut g.opacity_logits,
+            &gr.opacity_logits,
+            &mut opt.opacity,
+            adam_t,
+            |_| 5e-2,
+        );
+        // SH: DC at 2.5e-3, higher bands at a twentieth; bands above the current degree frozen.
+        let band = (it / cfg.sh_interval.max(1)).min(cfg.sh_degree as usize) as u32;
+        let active = sh_coeffs(band);
+        adam(&mut g.sh, &gr.sh, &mut opt.sh, adam_t, |j| {
+            match (j / 3) % k {
+                0 => 2.5e-3,
+                c if c < active => 2.5e-3 / 20.0,
+                _ => 0.0,
+            }
+        });
+        g.means = means.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+        g.log_scales = scales.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+        g.quats = quats.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
+        // Density control.
+        if it < densify_until {
+            stats.accumulate(&gr.mean2d_norm, &gr.radii);
+            if it >= cfg.densify_from && it % cfg.densify_every == 0 {
+                // 3DGS measures the view-space gradient in NDC units: pixels × W/2.
+                let thr = cfg.densify_grad / (0.5 * w as f64);
+                densify(
+                    &mut g,
+                    &mut opt,
+                    &stats,
+                    thr as f32,
+                    extent,
+                    cfg.max_gaussians,
+                    &mut rng,
+                );
+                stats = DensifyStats::new(g.len());
+            }
+        }
+        if it % 50 == 0 || it + 1 == cfg.iterations {
+            curve.push(CurvePoint {
+                iteration: it,
+                loss: loss_acc / acc_n.max(1) as f64,
+                psnr: psnr_acc / acc_n.max(1) as f64,
+                gaussians: g.len(),
+            });
+            loss_acc = 0.0;
+            psnr_acc = 0.0;
+            acc_n = 0;
+        }
+    }
+    let train_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t1 = std::time::Instant::now();
+    let (mut p_sum, mut s_sum) = (0.0, 0.0);
+    for v in &held {
+        let bg = [0.0; 3];
+        let out = engine
+            .render(&g, &v.cam, &v.pose, bg)
+            .map_err(|e| e.to_string())?;
+        let target = composite(v, bg);
+        p_sum += psnr(&out.color, &target, 3, None);
+        s_sum += ssim_and_grad(
+            &out.color,
+            &target,
+            v.cam.width as usize,
+            v.cam.height as usize,
+            3,
+        )
+        .0;
+    }
+    let nh = held.len().max(1) as f64;
+    let report = FitReport {
+        config: cfg.clone(),
+        device: serde_json::to_value(engine.info()).unwrap_or_default(),
+        views_train: train.len(),
+        views_heldout: held.len(),
+        hull_voxel_mm: 0.0,
+        extent_mm: extent,
+        gaussians_initial,
+        gaussians_final: g.len(),
+        curve,
+        heldout_psnr: if held.is_empty() {
+            f64::NAN
+        } else {
+            p_sum / nh
+        },
+        heldout_ssim: if held.is_empty() {
+            f64::NAN
+        } else {
+            s_sum / nh
+        },
+        iterations_per_s: cfg.iterations as f64 / (train_ms / 1e3),
+        stage_ms: [
+            ("train".to_string(), train_ms),
+            ("evaluate".to_string(), t1.elapsed().as_secs_f64() * 1e3),
+        ]
+        .into_iter()
+        .collect(),
+    };
+    Ok((g, report))
+}
+
+/// Clone (small) or split (large) Gaussians with a large mean view-space gradient; prune the
+/// nearly transparent ones. Adam moments follow their Gaussians (new ones start at zero).
+fn densify(
+    g: &mut Gaussians,
+    opt: &mut Optim,
+    stats: &DensifyStats,
+    thr: f32,
+    extent: f64,
+    cap: usize,
+    rng: &mut SplitMix,
+) {
+    let k = g.k();
+    let n = g.len();
+    let mean = stats.mean_grad();
+    let big = 0.01 * extent as f32;
+    let mut keep = vec![true; n];
+    let mut add: Vec<(usize, [f32; 3], f32)> = Vec::new(); // (source, mean, log-scale shrink)
+    for i in 0..n {
+        let op = 1.0 / (1.0 + (-g.opacity_logits[i]).exp());
+        if op < 0.005 {
+            keep[i] = false;
+            continue;
+        }
+        if mean[i] < thr || n + add.len() >= cap {
+            continue;
+        }
+        let smax = g.log_scales[i]
+            .iter()
+            .fold(f32::MIN, |a, b| a.max(*b))
+            .exp();
+        if smax <= big {
+            add.push((i, g.means[i], 0.0));
+        } else {
+            // Split into two samples of the Gaussian, each 1.6× smaller.
+            for _ in 0..2 {
+                let s = g.log_scales[i].map(f32::exp);
+                let q = g.quats[i];
+                let r = x0_kernels::splat::cpu::quat_to_mat(&q.map(|v| v as f64));
+                let z = [
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                ];
+                let mut m = g.means[i];
+                for a in 0..3 {
+                    m[a] += (0..3)
+                        .map(|b| (r[a][b] * z[b] * s[b] as f64) as f32)
+                        .sum::<f32>();
+                }
+                add.push((i, m, (1.6f32).ln()));
+            }
+            keep[i] = false;
+        }
+    }
+    let mut out = Gaussians {
+        sh_degree: g.sh_degree,
+        ..Default::default()
+    };
+    let mut o2 = Optim::new(0, k);
+    let push = |src: usize,
+                mean: [f32; 3],
+                shrink: f32,
+                moments: bool,
+                out: &mut Gaussians,
+                o2: &mut Optim| {
+        out.means.push(mean);
+        out.log_scales.push(g.log_scales[src].map(|v| v - shrink));
+        out.quats.push(g.quats[src]);
+        out.opacity_logits.push(g.opacity_logits[src]);
+        out.sh
+            .extend_from_slice(&g.sh[src * k * 3..(src + 1) * k * 3]);
+        let copy = |st: &(Vec<f32>, Vec<f32>), w: usize, dst: &mut (Vec<f32>, Vec<f32>)| {
+            for j in 0..w {
+                let (m, v) = if moments {
+                    (st.0[src * w + j], st.1[src * w + j])
+                } else {
+                    (0.0, 0.0)
+                };
+                dst.0.push(m);
+                dst.1.push(v);
+            }
+        };
+        copy(&opt.means, 3, &mut o2.means);
+        copy(&opt.scales, 3, &mut o2.scales);
+        copy(&opt.quats, 4, &mut o2.quats);
+        copy(&opt.opacity, 1, &mut o2.opacity);
+        copy(&opt.sh, k * 3, &mut o2.sh);
+    };
+    for i in 0..n {
+        if keep[i] {
+            push(i, g.means[i], 0.0, true, &mut out, &mut o2);
+        }
+    }
+    for (src, m, shrink) in add {
+        push(src, m, shrink, false, &mut out, &mut o2);
+    }
+    *g = out;
+    *opt = o2;
+}

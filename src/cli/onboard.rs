@@ -1,0 +1,78 @@
+//! `x0 onboard`: fit one object's 3DGS model outside a run (the `onboard` job does the same
+//! inside one).
+
+use std::path::PathBuf;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use x0_jobs::bop::layout::DatasetLayout;
+use x0_jobs::onboard::fit::FitConfig;
+use x0_kernels::engine::Engine;
+
+use super::devices::DeviceArgs;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// BOP dataset folder with onboarding_static/obj_XXXXXX_{up,down}/.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Object id.
+    #[arg(long)]
+    pub obj: u32,
+    /// Output folder for gaussians.ply and train.json.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = FitConfig::default().iterations)]
+    pub iterations: usize,
+    /// Train on images downscaled by this factor.
+    #[arg(long, default_value_t = 1)]
+    pub downscale: u32,
+    #[arg(long, default_value_t = 3)]
+    pub sh_degree: u32,
+    /// Hold out every k-th view for the PSNR/SSIM report.
+    #[arg(long, default_value_t = 8)]
+    pub holdout_every: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub select: DeviceArgs,
+}
+
+pub fn run(a: Args) -> anyhow::Result<u8> {
+    x0_kernels::engine::prepare_process_env();
+    let engine = Engine::open(&a.select.options())?;
+    let cfg = FitConfig {
+        iterations: a.iterations,
+        downscale: a.downscale,
+        sh_degree: a.sh_degree,
+        holdout_every: a.holdout_every,
+        seed: a.seed,
+        ..Default::default()
+    };
+    std::fs::create_dir_all(&a.out)?;
+    let pb = ProgressBar::new(cfg.iterations as u64).with_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} iterations {per_sec} eta {eta}")
+            .expect("valid template"),
+    );
+    let layout = DatasetLayout::new(&a.dataset);
+    let report =
+        x0_jobs::onboard::onboard_static(&engine, &layout, a.obj, &cfg, &a.out, &mut |it| {
+            pb.set_position(it as u64);
+            true
+        })?;
+    pb.finish_and_clear();
+    println!(
+        "object {}: {} -> {} Gaussians, held-out PSNR {:.2} dB, SSIM {:.4} ({} train / {} held-out views), {:.1} it/s on {} {}; wrote {}",
+        a.obj,
+        report.gaussians_initial,
+        report.gaussians_final,
+        report.heldout_psnr,
+        report.heldout_ssim,
+        report.views_train,
+        report.views_heldout,
+        report.iterations_per_s,
+        engine.info().backend,
+        engine.info().device,
+        a.out.join("gaussians.ply").display()
+    );
+    Ok(0)
+}
