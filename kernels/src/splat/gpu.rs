@@ -379,6 +379,63 @@ fn sh_basis_grad(k: u32, a: u32, x: f32, y: f32, z: f32) -> f32 {
     r
 }
 
+/// The SH colour of Gaussian `i` seen from the camera (before the clamp at 0) and its unit
+/// view direction `d = μ − c_o` in the object frame.
+#[derive(CubeType, Clone, Copy)]
+pub struct ShColor {
+    pub ux: f32,
+    pub uy: f32,
+    pub uz: f32,
+    /// |d| before normalisation.
+    pub dn: f32,
+    pub r: f32,
+    pub g: f32,
+    pub b: f32,
+}
+
+#[cube]
+fn sh_color(
+    means: &Array<f32>,
+    sh_r: &Array<f32>,
+    sh_g: &Array<f32>,
+    sh_b: &Array<f32>,
+    cam: &Array<f32>,
+    i: usize,
+    k: u32,
+) -> ShColor {
+    let dx = means[i * 3] - cam[20];
+    let dy = means[i * 3 + 1] - cam[21];
+    let dz = means[i * 3 + 2] - cam[22];
+    let dn = (dx * dx + dy * dy + dz * dz).sqrt();
+    let mut ux = 0.0f32;
+    let mut uy = 0.0f32;
+    let mut uz = 1.0f32;
+    if dn > 0.0 {
+        ux = dx / dn;
+        uy = dy / dn;
+        uz = dz / dn;
+    }
+    let mut r = 0.5f32;
+    let mut g = 0.5f32;
+    let mut b = 0.5f32;
+    for kk in 0..k {
+        let basis = sh_basis(kk, ux, uy, uz);
+        let idx = i * k as usize + kk as usize;
+        r += basis * sh_r[idx];
+        g += basis * sh_g[idx];
+        b += basis * sh_b[idx];
+    }
+    ShColor {
+        ux,
+        uy,
+        uz,
+        dn,
+        r,
+        g,
+        b,
+    }
+}
+
 /// One thread per Gaussian: projection, culling, SH colour, tile rectangle and tile count.
 #[cube(launch)]
 #[allow(clippy::too_many_arguments)]
@@ -437,37 +494,15 @@ pub fn project_forward(
                 rect[i * 4 + 1] = y0 as u32;
                 rect[i * 4 + 2] = x1 as u32;
                 rect[i * 4 + 3] = y1 as u32;
-                // SH colour, view direction d = μ − c_o in the object frame.
-                let dx = means[i * 3] - cam[20];
-                let dy = means[i * 3 + 1] - cam[21];
-                let dz = means[i * 3 + 2] - cam[22];
-                let dn = (dx * dx + dy * dy + dz * dz).sqrt();
-                let mut ux = 0.0f32;
-                let mut uy = 0.0f32;
-                let mut uz = 1.0f32;
-                if dn > 0.0 {
-                    ux = dx / dn;
-                    uy = dy / dn;
-                    uz = dz / dn;
-                }
-                let mut r = 0.5f32;
-                let mut g = 0.5f32;
-                let mut b = 0.5f32;
-                for kk in 0..k {
-                    let basis = sh_basis(kk, ux, uy, uz);
-                    let idx = i * k as usize + kk as usize;
-                    r += basis * sh_r[idx];
-                    g += basis * sh_g[idx];
-                    b += basis * sh_b[idx];
-                }
+                let col = sh_color(means, sh_r, sh_g, sh_b, cam, i, k);
                 proj[i * PROJ] = u;
                 proj[i * PROJ + 1] = v;
                 proj[i * PROJ + 2] = s.s11 / det;
                 proj[i * PROJ + 3] = -s.s01 / det;
                 proj[i * PROJ + 4] = s.s00 / det;
-                proj[i * PROJ + 5] = r.max(0.0);
-                proj[i * PROJ + 6] = g.max(0.0);
-                proj[i * PROJ + 7] = b.max(0.0);
+                proj[i * PROJ + 5] = col.r.max(0.0);
+                proj[i * PROJ + 6] = col.g.max(0.0);
+                proj[i * PROJ + 7] = col.b.max(0.0);
                 proj[i * PROJ + 8] = 1.0 / (1.0 + (-opac[i]).exp());
                 proj[i * PROJ + 9] = s.mcz;
                 proj[i * PROJ + 10] = radius;
@@ -847,30 +882,16 @@ pub fn project_backward(
             mean2d_norm[i] = (gx * gx + gy * gy).sqrt();
             let op = proj[i * PROJ + 8];
             g_opac[i] = sgrad[o + 8] * op * (1.0 - op);
-            // Colour → SH coefficients and view direction.
-            let dx = means[i * 3] - cam[20];
-            let dy = means[i * 3 + 1] - cam[21];
-            let dz = means[i * 3 + 2] - cam[22];
-            let dn = (dx * dx + dy * dy + dz * dz).sqrt();
-            let mut ux = 0.0f32;
-            let mut uy = 0.0f32;
-            let mut uz = 1.0f32;
-            if dn > 0.0 {
-                ux = dx / dn;
-                uy = dy / dn;
-                uz = dz / dn;
-            }
-            // Raw (unclamped) colour decides the clamp mask.
-            let mut raw_r = 0.5f32;
-            let mut raw_g = 0.5f32;
-            let mut raw_b = 0.5f32;
-            for kk in 0..k {
-                let basis = sh_basis(kk, ux, uy, uz);
-                let idx = i * k as usize + kk as usize;
-                raw_r += basis * sh_r[idx];
-                raw_g += basis * sh_g[idx];
-                raw_b += basis * sh_b[idx];
-            }
+            // Colour → SH coefficients and view direction; the raw (unclamped) colour decides
+            // the clamp mask.
+            let col = sh_color(means, sh_r, sh_g, sh_b, cam, i, k);
+            let ux = col.ux;
+            let uy = col.uy;
+            let uz = col.uz;
+            let dn = col.dn;
+            let raw_r = col.r;
+            let raw_g = col.g;
+            let raw_b = col.b;
             let mut dcr = 0.0f32;
             let mut dcg = 0.0f32;
             let mut dcb = 0.0f32;

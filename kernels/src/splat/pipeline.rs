@@ -52,25 +52,57 @@ impl DeviceGaussians {
     }
 
     pub fn download<R: Runtime>(&self, gpu: &Gpu<R>) -> Result<Gaussians, GpuError> {
-        let n = self.n;
-        let k = self.k();
-        let m = gpu.read_f32(&self.means, n * 3)?;
-        let s = gpu.read_f32(&self.log_scales, n * 3)?;
-        let q = gpu.read_f32(&self.quats, n * 4)?;
-        let planes = [
-            gpu.read_f32(&self.sh[0], n * k)?,
-            gpu.read_f32(&self.sh[1], n * k)?,
-            gpu.read_f32(&self.sh[2], n * k)?,
+        let bufs = [
+            &self.means,
+            &self.log_scales,
+            &self.quats,
+            &self.opacity_logits,
         ];
+        let (means, log_scales, quats, opacity_logits, sh) =
+            read_params(gpu, bufs, &self.sh, self.n, self.k())?;
         Ok(Gaussians {
-            means: m.chunks(3).map(|c| [c[0], c[1], c[2]]).collect(),
-            log_scales: s.chunks(3).map(|c| [c[0], c[1], c[2]]).collect(),
-            quats: q.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
-            opacity_logits: gpu.read_f32(&self.opacity_logits, n)?,
-            sh: (0..n * k * 3).map(|j| planes[j % 3][j / 3]).collect(),
+            means,
+            log_scales,
+            quats,
+            opacity_logits,
+            sh,
             sh_degree: self.sh_degree,
         })
     }
+}
+
+type Params = (
+    Vec<[f32; 3]>,
+    Vec<[f32; 3]>,
+    Vec<[f32; 4]>,
+    Vec<f32>,
+    Vec<f32>,
+);
+
+/// Reads per-Gaussian buffers (means, log-scales, quaternions, opacities, SH planes) back into
+/// the host layout (SH interleaved by channel).
+fn read_params<R: Runtime>(
+    gpu: &Gpu<R>,
+    bufs: [&Handle; 4],
+    sh: &[Handle; 3],
+    n: usize,
+    k: usize,
+) -> Result<Params, GpuError> {
+    let m = gpu.read_f32(bufs[0], n * 3)?;
+    let s = gpu.read_f32(bufs[1], n * 3)?;
+    let q = gpu.read_f32(bufs[2], n * 4)?;
+    let planes = [
+        gpu.read_f32(&sh[0], n * k)?,
+        gpu.read_f32(&sh[1], n * k)?,
+        gpu.read_f32(&sh[2], n * k)?,
+    ];
+    Ok((
+        m.chunks(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        s.chunks(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        q.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+        gpu.read_f32(bufs[3], n)?,
+        (0..n * k * 3).map(|j| planes[j % 3][j / 3]).collect(),
+    ))
 }
 
 /// The camera block the kernels read (see [`super::gpu`]).
@@ -447,22 +479,15 @@ pub fn read_grads<R: Runtime>(
     d: &DeviceGrads,
 ) -> Result<GaussianGrads, GpuError> {
     let n = g.n;
-    let k = g.k();
-    let m = gpu.read_f32(&d.means, n * 3)?;
-    let s = gpu.read_f32(&d.log_scales, n * 3)?;
-    let q = gpu.read_f32(&d.quats, n * 4)?;
-    let planes = [
-        gpu.read_f32(&d.sh[0], n * k)?,
-        gpu.read_f32(&d.sh[1], n * k)?,
-        gpu.read_f32(&d.sh[2], n * k)?,
-    ];
+    let bufs = [&d.means, &d.log_scales, &d.quats, &d.opacity_logits];
+    let (means, log_scales, quats, opacity_logits, sh) = read_params(gpu, bufs, &d.sh, n, g.k())?;
     let proj = gpu.read_f32(&f.proj, n * PROJ)?;
     Ok(GaussianGrads {
-        means: m.chunks(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        log_scales: s.chunks(3).map(|c| [c[0], c[1], c[2]]).collect(),
-        quats: q.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
-        opacity_logits: gpu.read_f32(&d.opacity_logits, n)?,
-        sh: (0..n * k * 3).map(|j| planes[j % 3][j / 3]).collect(),
+        means,
+        log_scales,
+        quats,
+        opacity_logits,
+        sh,
         pose: d.pose,
         mean2d_norm: gpu.read_f32(&d.mean2d_norm, n)?,
         radii: (0..n).map(|i| proj[i * PROJ + 10]).collect(),
