@@ -602,3 +602,24 @@ fn scaling_benchmark_runs_and_reports() {
     }
     assert_eq!(v["simulated"][0]["jobs"], 24);
 }
+
+/// A new run at the path of a deleted one must not inherit that run's queue.
+#[test]
+fn a_new_run_at_an_old_path_starts_with_its_own_queue() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = plan_compute(dir.path(), 5, 1);
+    std::fs::remove_dir_all(&run).unwrap();
+    let run = plan_compute(dir.path(), 2, 1);
+    let s = status(&run);
+    let total: i64 = ["pending", "leased", "done", "failed", "cancelled"]
+        .iter()
+        .map(|st| count(&s, st))
+        .sum();
+    assert_eq!(total, 2, "the old run's jobs leaked into the new one: {s}");
+    let aside: Vec<_> = std::fs::read_dir(dir.path().join("db"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains(".stale-"))
+        .collect();
+    assert_eq!(aside.len(), 1, "the old queue is kept aside, not deleted");
+}

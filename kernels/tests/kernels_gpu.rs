@@ -169,8 +169,12 @@ fn launches_beyond_65535_cubes_cover_every_element() {
 
 #[test]
 fn gaussians_round_trip_through_the_device() {
-    let Some(engine) = common::vulkan() else { return };
-    let x0_kernels::engine::Engine::Wgpu(gpu, _) = &engine else { panic!("expected the wgpu engine") };
+    let Some(engine) = common::vulkan() else {
+        return;
+    };
+    let x0_kernels::engine::Engine::Wgpu(gpu, _) = &engine else {
+        panic!("expected the wgpu engine")
+    };
     let (g, _) = random_scene(41, 77, 3);
     let d = x0_kernels::splat::pipeline::DeviceGaussians::upload(gpu, &g).unwrap();
     assert_eq!(d.download(gpu).unwrap(), g);

@@ -143,13 +143,31 @@ pub async fn plan(a: &PlanArgs) -> anyhow::Result<RunConfig> {
     run.ensure_token()?;
     let cfg = match run.read_config() {
         Ok(c) => c,
-        Err(_) => RunConfig {
-            dataset: a.dataset.as_ref().map(|d| d.display().to_string()),
-            split: Some(a.split.clone()),
-            task: Some(a.task.clone()),
-            db_path: a.db.clone().unwrap_or_else(|| run.default_db_path()),
-            created_at_ms: x0_coordinator::db::now_ms(),
-        },
+        Err(_) => {
+            let cfg = RunConfig {
+                dataset: a.dataset.as_ref().map(|d| d.display().to_string()),
+                split: Some(a.split.clone()),
+                task: Some(a.task.clone()),
+                db_path: a.db.clone().unwrap_or_else(|| run.default_db_path()),
+                created_at_ms: x0_coordinator::db::now_ms(),
+            };
+            // A new run whose queue path already holds a database: the leftover of an earlier
+            // run at the same path (its folder deleted). Keep it aside, never extend it.
+            if cfg.db_path.exists() {
+                let aside = cfg
+                    .db_path
+                    .with_extension(format!("db.stale-{}", cfg.created_at_ms));
+                std::fs::rename(&cfg.db_path, &aside).with_context(|| {
+                    format!("moving the stale queue {} aside", cfg.db_path.display())
+                })?;
+                eprintln!(
+                    "warning: {} held the queue of an earlier run at this path; moved it to {}",
+                    cfg.db_path.display(),
+                    aside.display()
+                );
+            }
+            cfg
+        }
     };
     let jobs = plan_jobs(a)?;
     if let Some(p) = cfg.db_path.parent() {
