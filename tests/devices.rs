@@ -132,5 +132,6 @@ fn bench_kernels_runs_and_backends_agree() {
     let r = &v["render"][0];
     assert!(r["gpu_ms"].as_f64().unwrap() > 0.0 && r["cpu_ms"].as_f64().unwrap() > 0.0);
     assert!(r["intersections"].as_u64().unwrap() > 0);
+    assert!(r["pose_grad_rel_diff"].as_f64().unwrap() < 1e-2, "{r}");
     assert_eq!(v["retrieval"]["agree"], true);
 }

@@ -57,6 +57,9 @@ struct RenderRow {
     gpu_pixels_per_s: Option<f64>,
     cpu_gaussians_per_s: f64,
     cpu_pixels_per_s: f64,
+    /// Largest difference of the pose gradients of the two backends, relative to the largest
+    /// CPU component (a check that the timed runs computed the same thing).
+    pose_grad_rel_diff: Option<f64>,
 }
 
 #[derive(Serialize)]
@@ -122,15 +125,24 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         let g64: cpu::Gaussians64 = (&g).into();
         let dl64: cpu::PixelGrads64 = (&dl).into();
         let mut isect = 0;
+        let mut cpu_pose = [0.0; 6];
         let cpu_ms = time(a.reps, || {
             let out = cpu::render64(&g64, &cam, &pose, [0.0; 3]);
             isect = out.intersections;
-            std::hint::black_box(cpu::backward64(&g64, &cam, &pose, [0.0; 3], &dl64));
+            cpu_pose = cpu::backward64(&g64, &cam, &pose, [0.0; 3], &dl64).pose;
             Ok(())
         })?;
         pb.inc(1);
         pb.set_message(format!("render {n} Gaussians: {}", engine.info().backend));
-        let gpu_ms = gpu_render(&engine, &g, &cam, &pose, &dl, a.reps)?;
+        let gpu = gpu_render(&engine, &g, &cam, &pose, &dl, a.reps)?;
+        let gpu_ms = gpu.map(|(ms, _)| ms);
+        let scale = cpu_pose.iter().fold(0f64, |m, v| m.max(v.abs())).max(1e-12);
+        let pose_grad_rel_diff = gpu.map(|(_, p)| {
+            (0..6)
+                .map(|i| (p[i] - cpu_pose[i]).abs())
+                .fold(0.0, f64::max)
+                / scale
+        });
         pb.inc(1);
         let px = cam.pixels();
         report.render.push(RenderRow {
@@ -144,6 +156,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
             gpu_pixels_per_s: gpu_ms.map(|g| px as f64 / (g / 1e3)),
             cpu_gaussians_per_s: n as f64 / (cpu_ms / 1e3),
             cpu_pixels_per_s: px as f64 / (cpu_ms / 1e3),
+            pose_grad_rel_diff,
         });
     }
     if a.bank > 0 {
@@ -201,21 +214,31 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         a.resolution, a.reps
     );
     println!(
-        "  {:>9} {:>12} {:>10} {:>10} {:>8} {:>14} {:>14}",
-        "gaussians", "intersect", "cpu ms", "gpu ms", "speedup", "gpu gauss/s", "gpu px/s"
+        "  {:>9} {:>12} {:>10} {:>10} {:>8} {:>14} {:>14} {:>10}",
+        "gaussians",
+        "intersect",
+        "cpu ms",
+        "gpu ms",
+        "speedup",
+        "gpu gauss/s",
+        "gpu px/s",
+        "pose diff"
     );
     for r in &report.render {
         let f =
             |v: Option<f64>, p: usize| v.map(|x| format!("{x:.p$}")).unwrap_or_else(|| "-".into());
         println!(
-            "  {:>9} {:>12} {:>10.1} {:>10} {:>8} {:>14} {:>14}",
+            "  {:>9} {:>12} {:>10.1} {:>10} {:>8} {:>14} {:>14} {:>10}",
             r.gaussians,
             r.intersections,
             r.cpu_ms,
             f(r.gpu_ms, 1),
             f(r.speedup, 2),
             f(r.gpu_gaussians_per_s, 0),
-            f(r.gpu_pixels_per_s, 0)
+            f(r.gpu_pixels_per_s, 0),
+            r.pose_grad_rel_diff
+                .map(|v| format!("{v:.1e}"))
+                .unwrap_or_else(|| "-".into())
         );
     }
     if let Some(r) = &report.retrieval {
@@ -259,18 +282,20 @@ fn gpu_render(
     pose: &x0_kernels::splat::Pose,
     dl: &PixelGrads,
     reps: usize,
-) -> anyhow::Result<Option<f64>> {
+) -> anyhow::Result<Option<(f64, [f64; 6])>> {
     on_gpu!(engine, gpu => {
         let d = DeviceGaussians::upload(gpu, g)?;
         let dc = gpu.upload_f32(&dl.color);
         let da = gpu.upload_f32(&dl.alpha);
         let dd = gpu.upload_f32(&dl.depth);
-        time(reps, || {
+        let mut pose_grad = [0.0; 6];
+        let ms = time(reps, || {
             let f = forward(gpu, &d, cam, pose, [0.0; 3])?;
             // The pose gradient is read back, so the timing covers all device work.
-            std::hint::black_box(backward_device(gpu, &d, &f, &dc, &da, &dd)?.pose);
+            pose_grad = backward_device(gpu, &d, &f, &dc, &da, &dd)?.pose;
             Ok(())
-        })
+        });
+        ms.map(|m| (m, pose_grad))
     })
     .transpose()
 }
