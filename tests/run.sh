@@ -9,8 +9,9 @@ log() { printf '\n== %s\n' "$*"; }
 
 # System packages the tests need (Debian names). Installed with apt-get when missing and we
 # are root; otherwise we say what to install. mesa-vulkan-drivers + libvulkan1: the kernels run
-# on Mesa lavapipe (software Vulkan); slurm-wlm + munge: the real single-node Slurm tests.
-APT_PACKAGES=(mesa-vulkan-drivers libvulkan1 slurm-wlm munge)
+# on Mesa lavapipe (software Vulkan); slurm-wlm + munge: the real single-node Slurm tests;
+# colmap: dynamic onboarding's structure from motion (tests/sfm.rs).
+APT_PACKAGES=(mesa-vulkan-drivers libvulkan1 slurm-wlm munge colmap)
 
 need_apt=()
 for p in "${APT_PACKAGES[@]}"; do

@@ -180,19 +180,20 @@ fn run_onboard(
 ) -> Result<JobOutcome, JobError> {
     let p: crate::onboard::OnboardParams = serde_json::from_value(spec.params.clone())
         .map_err(|e| JobError::new(ErrorClass::BadInput, format!("onboard job parameters: {e}")))?;
-    if p.source != "static" {
+    if p.source != "static" && p.source != "dynamic" {
         return Err(JobError::new(
-            ErrorClass::Internal,
+            ErrorClass::BadInput,
             format!(
-                "object {}: {} onboarding (SfM through COLMAP) is not implemented in this version of x0; only static onboarding is",
+                "object {}: onboarding source {:?}; expected \"static\" or \"dynamic\"",
                 p.obj_id, p.source
             ),
         ));
     }
     let cfg = p.fit.clone().unwrap_or_default();
     ctx.log(&format!(
-        "onboarding object {} from {} on {} ({} iterations)",
+        "onboarding object {} ({}) from {} on {} ({} iterations)",
         p.obj_id,
+        p.source,
         p.dataset.display(),
         engine.info().device,
         cfg.iterations
@@ -204,20 +205,40 @@ fn run_onboard(
         }
         !ctx.cancelled()
     };
-    let report = crate::onboard::onboard_static(
-        engine,
-        &layout,
-        p.obj_id,
-        &cfg,
-        &ctx.out_dir,
-        &mut progress,
-    )
-    .map_err(|e| match e {
+    let result = if p.source == "dynamic" {
+        let sfm = p.sfm.clone().unwrap_or_default();
+        ctx.log(&format!(
+            "recovering poses with COLMAP ({}, {} matcher); its log is sfm/colmap.log",
+            sfm.colmap.display(),
+            sfm.matcher
+        ));
+        crate::onboard::onboard_dynamic(
+            engine,
+            &layout,
+            p.obj_id,
+            &cfg,
+            &sfm,
+            &ctx.out_dir,
+            &|| ctx.cancelled(),
+            &mut progress,
+        )
+        .map(|(fit, s)| {
+            ctx.log(&format!(
+                "COLMAP registered {} of {} frames ({} points, {:.2} px mean reprojection error), scale {:.4} mm/unit from {} depth samples",
+                s.registered, s.frames, s.points, s.mean_reprojection_px, s.scale_mm_per_unit, s.scale_samples
+            ));
+            fit
+        })
+    } else {
+        crate::onboard::onboard_static(engine, &layout, p.obj_id, &cfg, &ctx.out_dir, &mut progress)
+    };
+    let report = result.map_err(|e| match e {
         crate::onboard::OnboardError::Fit(m) if m == "cancelled" => {
             JobError::new(ErrorClass::Interrupted, "interrupted by a drain")
         }
         crate::onboard::OnboardError::Bop(b) => JobError::new(ErrorClass::BadInput, b.to_string()),
         crate::onboard::OnboardError::BadInput(m) => JobError::new(ErrorClass::BadInput, m),
+        crate::onboard::OnboardError::Timeout(m) => JobError::new(ErrorClass::Timeout, m),
         other => JobError::new(ErrorClass::Internal, other.to_string()),
     })?;
     ctx.log(&format!(

@@ -12,13 +12,26 @@ use super::devices::DeviceArgs;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// BOP dataset folder with onboarding_static/obj_XXXXXX_{up,down}/.
+    /// BOP dataset folder with onboarding_static/obj_XXXXXX_{up,down}/ or
+    /// onboarding_dynamic/obj_XXXXXX/.
     #[arg(long)]
     pub dataset: PathBuf,
+    /// `static` (given poses, no COLMAP), `dynamic` (poses recovered with COLMAP; needs
+    /// depth for the metric scale) or `auto` (static where the dataset has it).
+    #[arg(long, default_value = "auto", value_parser = ["auto", "static", "dynamic"])]
+    pub source: String,
+    /// Dynamic: COLMAP's matcher, `sequential` (video neighbours), `exhaustive` (all pairs,
+    /// closes the loop of a full turn) or `auto` (exhaustive up to 120 frames).
+    #[arg(long, default_value = "auto", value_parser = ["auto", "sequential", "exhaustive"])]
+    pub matcher: String,
+    /// Dynamic: wall-clock limit of each COLMAP stage, seconds.
+    #[arg(long, default_value_t = 1800.0)]
+    pub colmap_timeout: f64,
     /// Object id.
     #[arg(long)]
     pub obj: u32,
-    /// Output folder for gaussians.ply and train.json.
+    /// Output folder for gaussians.ply and train.json (dynamic: also sfm.json, poses.json and
+    /// sfm/ with COLMAP's log and model).
     #[arg(long)]
     pub out: PathBuf,
     #[arg(long, default_value_t = FitConfig::default().iterations)]
@@ -54,11 +67,43 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
             .expect("valid template"),
     );
     let layout = DatasetLayout::new(&a.dataset);
-    let report =
+    let source = match a.source.as_str() {
+        "auto" => x0_jobs::onboard::default_source(&layout, a.obj)?,
+        s => s,
+    };
+    let report = if source == "dynamic" {
+        let sfm = x0_jobs::onboard::sfm::SfmConfig {
+            matcher: a.matcher.clone(),
+            stage_timeout_s: a.colmap_timeout,
+            ..Default::default()
+        };
+        pb.set_message("COLMAP");
+        let (fit, s) = x0_jobs::onboard::onboard_dynamic(
+            &engine,
+            &layout,
+            a.obj,
+            &cfg,
+            &sfm,
+            &a.out,
+            &|| false,
+            &mut |it| {
+                pb.set_position(it as u64);
+                true
+            },
+        )?;
+        pb.suspend(|| {
+            println!(
+                "object {}: COLMAP registered {} of {} frames ({} points, {:.2} px), scale {:.4} mm/unit (relative spread {:.3})",
+                a.obj, s.registered, s.frames, s.points, s.mean_reprojection_px, s.scale_mm_per_unit, s.scale_rel_mad
+            )
+        });
+        fit
+    } else {
         x0_jobs::onboard::onboard_static(&engine, &layout, a.obj, &cfg, &a.out, &mut |it| {
             pb.set_position(it as u64);
             true
-        })?;
+        })?
+    };
     pb.finish_and_clear();
     println!(
         "object {}: {} -> {} Gaussians, held-out PSNR {:.2} dB, SSIM {:.4} ({} train / {} held-out views), {:.1} it/s on {} {}; wrote {}",

@@ -9,7 +9,7 @@ use x0_coordinator::db::{Db, NewJob, QueueConfig};
 use x0_coordinator::protocol::Status;
 use x0_coordinator::rundir::{RunConfig, RunDir};
 use x0_coordinator::{CoordinatorConfig, start};
-use x0_jobs::bop::layout::{DatasetLayout, Side};
+use x0_jobs::bop::layout::DatasetLayout;
 
 #[derive(clap::Args, Clone)]
 pub struct PlanArgs {
@@ -39,6 +39,10 @@ pub struct PlanArgs {
     /// 3DGS training iterations per onboarded object.
     #[arg(long, default_value_t = x0_jobs::onboard::fit::FitConfig::default().iterations)]
     pub onboard_iterations: usize,
+    /// Onboarding source: `static` (given poses), `dynamic` (poses from COLMAP, needs depth)
+    /// or `auto` (static where the dataset has it, else dynamic).
+    #[arg(long, default_value = "auto", value_parser = ["auto", "static", "dynamic"])]
+    pub onboarding: String,
     /// Onboarding images are downscaled by this factor for training.
     #[arg(long, default_value_t = 1)]
     pub onboard_downscale: u32,
@@ -60,15 +64,9 @@ fn plan_jobs(a: &PlanArgs) -> anyhow::Result<Vec<NewJob>> {
         }
         let info = x0_jobs::bop::models::read_models_info(&info_path)?;
         for obj in info.keys() {
-            let source = if layout.onboarding_static_dir(*obj, Side::Up).is_dir() {
-                "static"
-            } else if layout.onboarding_dynamic_dir(*obj).is_dir() {
-                "dynamic"
-            } else {
-                bail!(
-                    "object {obj}: no onboarding_static/obj_{obj:06}_up/ or onboarding_dynamic/obj_{obj:06}/ in {}",
-                    ds.display()
-                );
+            let source = match a.onboarding.as_str() {
+                "auto" => x0_jobs::onboard::default_source(&layout, *obj)?,
+                s => s,
             };
             jobs.push(NewJob {
                 kind: "onboard".into(),

@@ -83,3 +83,37 @@ pub fn small_dataset() -> PathBuf {
 pub fn read(p: &Path) -> String {
     std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
+
+/// Whether a system program the test needs is present. Missing: under `CI=true` the test
+/// fails (CI installs everything `tests/run.sh` lists); elsewhere it says so and skips.
+pub fn require_program(program: &str, install_hint: &str) -> bool {
+    let found = Command::new(program)
+        .arg("-h")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok();
+    if !found {
+        let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
+        assert!(
+            !ci,
+            "`{program}` is not installed and CI=true: {install_hint} (tests/run.sh installs it)"
+        );
+        eprintln!("SKIPPED: `{program}` is not installed ({install_hint})");
+    }
+    found
+}
+
+/// Copies a folder tree.
+pub fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_tree(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), dst).unwrap();
+        }
+    }
+}

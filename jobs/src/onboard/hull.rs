@@ -51,7 +51,7 @@ impl View {
     }
 }
 
-fn to_kernel_pose(p: &crate::geom::Pose) -> Pose {
+pub(crate) fn to_kernel_pose(p: &crate::geom::Pose) -> Pose {
     Pose {
         r: [0, 1, 2].map(|i| [0, 1, 2].map(|j| p.r[(i, j)])),
         t: [p.t[0], p.t[1], p.t[2]],

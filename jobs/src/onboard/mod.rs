@@ -1,8 +1,9 @@
 //! Onboarding: 3DGS object models from onboarding images.
 //!
-//! Built so far: static onboarding (COLMAP-free): [`hull`] (visual-hull initialisation),
-//! [`fit`] (3DGS fitting), [`loss`] (L1 + D-SSIM, PSNR) and [`gsply`] (the standard 3DGS PLY).
-//! Still to come: dynamic onboarding through COLMAP, and the feature bank.
+//! Static onboarding (COLMAP-free) takes the given poses; dynamic onboarding recovers them
+//! with COLMAP ([`sfm`]) and brings them into the object frame. Both then share
+//! [`hull`] (visual-hull initialisation), [`fit`] (3DGS fitting), [`loss`] (L1 + D-SSIM, PSNR)
+//! and [`gsply`] (the standard 3DGS PLY).
 
 // Image and voxel math reads best with explicit indices.
 #![allow(clippy::needless_range_loop)]
@@ -11,6 +12,7 @@ pub mod fit;
 pub mod gsply;
 pub mod hull;
 pub mod loss;
+pub mod sfm;
 
 use std::path::Path;
 
@@ -28,6 +30,24 @@ pub struct OnboardParams {
     pub source: String,
     #[serde(default)]
     pub fit: Option<fit::FitConfig>,
+    /// How COLMAP is run (dynamic onboarding only).
+    #[serde(default)]
+    pub sfm: Option<sfm::SfmConfig>,
+}
+
+/// `static` where the dataset has static onboarding for `obj_id`, else `dynamic`.
+pub fn default_source(layout: &DatasetLayout, obj_id: u32) -> Result<&'static str, OnboardError> {
+    use crate::bop::layout::Side;
+    if layout.onboarding_static_dir(obj_id, Side::Up).is_dir() {
+        Ok("static")
+    } else if layout.onboarding_dynamic_dir(obj_id).is_dir() {
+        Ok("dynamic")
+    } else {
+        Err(OnboardError::BadInput(format!(
+            "object {obj_id}: no onboarding_static/obj_{obj_id:06}_up/ or onboarding_dynamic/obj_{obj_id:06}/ in {}",
+            layout.root.display()
+        )))
+    }
 }
 
 /// Static onboarding of one object: visual hull → initial Gaussians → fit; writes
@@ -43,8 +63,68 @@ pub fn onboard_static(
     let t = std::time::Instant::now();
     let views = hull::load_static_views(layout, obj_id)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
+    fit_and_write(engine, &views, obj_id, cfg, out_dir, load_ms, on_progress)
+}
+
+/// Dynamic onboarding of one object: COLMAP on the masked video → poses in the object frame
+/// and metric scale → the same hull and fit as static onboarding. Writes `sfm/` (COLMAP's log
+/// and text model), `sfm.json`, `poses.json` (the recovered poses in `scene_gt.json` form),
+/// `gaussians.ply` and `train.json`. `cancel` is polled while COLMAP runs.
+#[allow(clippy::too_many_arguments)] // the static entry point's plus COLMAP's settings and a cancel probe
+pub fn onboard_dynamic(
+    engine: &Engine,
+    layout: &DatasetLayout,
+    obj_id: u32,
+    cfg: &fit::FitConfig,
+    sfm_cfg: &sfm::SfmConfig,
+    out_dir: &Path,
+    cancel: &dyn Fn() -> bool,
+    on_progress: &mut dyn FnMut(usize) -> bool,
+) -> Result<(fit::FitReport, sfm::SfmReport), OnboardError> {
     let t = std::time::Instant::now();
-    let h = hull::carve(&views, cfg.hull_resolution);
+    let work = out_dir.join("sfm");
+    let (views, sreport) = sfm::recover_views(layout, obj_id, sfm_cfg, &work, cancel)?;
+    let sfm_ms = t.elapsed().as_secs_f64() * 1e3;
+    write_json_atomic(&out_dir.join("sfm.json"), &sreport)?;
+    let mut poses = crate::bop::scene::SceneGt::new();
+    for v in &views {
+        let im_id: u32 = v
+            .name
+            .rsplit('/')
+            .next()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0);
+        let p = crate::geom::Pose::new(
+            nalgebra::Matrix3::from_fn(|i, j| v.pose.r[i][j]),
+            nalgebra::Vector3::new(v.pose.t[0], v.pose.t[1], v.pose.t[2]),
+        );
+        poses.insert(im_id, vec![crate::bop::scene::GtEntry::new(obj_id, &p)]);
+    }
+    crate::bop::scene::write_scene_gt(&out_dir.join("poses.json"), &poses)?;
+    let mut report = fit_and_write(engine, &views, obj_id, cfg, out_dir, 0.0, on_progress)?;
+    report.stage_ms.insert("sfm".into(), sfm_ms);
+    write_json_atomic(&out_dir.join("train.json"), &report)?;
+    Ok((report, sreport))
+}
+
+fn write_json_atomic<T: Serialize>(path: &Path, v: &T) -> Result<(), OnboardError> {
+    let json = serde_json::to_vec_pretty(v).expect("serialisable");
+    crate::fsutil::atomic_write(path, &json)
+        .map_err(|e| OnboardError::Bop(crate::bop::BopError::io(path, e)))
+}
+
+/// Hull → initial Gaussians → fit → `gaussians.ply` and `train.json`.
+fn fit_and_write(
+    engine: &Engine,
+    views: &[hull::View],
+    obj_id: u32,
+    cfg: &fit::FitConfig,
+    out_dir: &Path,
+    load_ms: f64,
+    on_progress: &mut dyn FnMut(usize) -> bool,
+) -> Result<fit::FitReport, OnboardError> {
+    let t = std::time::Instant::now();
+    let h = hull::carve(views, cfg.hull_resolution);
     if h.centers.is_empty() {
         return Err(OnboardError::BadInput(format!(
             "object {obj_id}: the masks carve the visual hull away entirely (do the poses and masks agree?)"
@@ -54,14 +134,12 @@ pub fn onboard_static(
     let hull_ms = t.elapsed().as_secs_f64() * 1e3;
     let extent = h.half;
     let (g, mut report) =
-        fit::fit(engine, &views, init, extent, cfg, on_progress).map_err(OnboardError::Fit)?;
+        fit::fit(engine, views, init, extent, cfg, on_progress).map_err(OnboardError::Fit)?;
     report.hull_voxel_mm = h.voxel;
     report.stage_ms.insert("load".into(), load_ms);
     report.stage_ms.insert("hull".into(), hull_ms);
     gsply::write(&out_dir.join("gaussians.ply"), &g)?;
-    let json = serde_json::to_vec_pretty(&report).expect("serialisable");
-    crate::fsutil::atomic_write(&out_dir.join("train.json"), &json)
-        .map_err(|e| crate::bop::BopError::io(&out_dir.join("train.json"), e))?;
+    write_json_atomic(&out_dir.join("train.json"), &report)?;
     Ok(report)
 }
 
@@ -73,4 +151,9 @@ pub enum OnboardError {
     BadInput(String),
     #[error("fitting failed: {0}")]
     Fit(String),
+    /// COLMAP could not run or crashed (the message carries its log tail).
+    #[error("{0}")]
+    Sfm(String),
+    #[error("{0}")]
+    Timeout(String),
 }
