@@ -272,6 +272,21 @@ impl Engine {
         })
     }
 
+    /// Dense patch descriptors ([`crate::features`]) of an RGB image (0..1, interleaved).
+    pub fn describe(
+        &self,
+        rgb: &[f32],
+        mask: &[bool],
+        width: u32,
+        height: u32,
+        stride: u32,
+    ) -> Result<crate::features::DenseDescriptors, GpuError> {
+        assert_eq!(rgb.len(), (width * height * 3) as usize, "rgb size");
+        assert_eq!(mask.len(), (width * height) as usize, "mask size");
+        with_engine!(self, gpu => crate::features::describe_gpu(gpu, rgb, mask, width, height, stride),
+            cpu => Ok(crate::features::describe_cpu(rgb, mask, width, height, stride)))
+    }
+
     /// Exact cosine top-k of `queries` against `bank` (rows of `d` floats).
     pub fn topk(
         &self,

@@ -5,6 +5,7 @@
 //!   [`splat::cpu`] is the f64 reference, [`splat::gpu`] the kernels, [`splat::pipeline`] the
 //!   host side.
 //! - [`optim`]: Adam and densification statistics. [`retrieval`]: exact cosine top-k.
+//!   [`features`]: the weight-free dense patch descriptor.
 //! - [`device`]: the selection rules; [`backend`]: enumeration per backend (ash on Vulkan);
 //!   [`engine`]: the opened backend a worker computes with; [`gpu`]: buffers and launches.
 
@@ -14,6 +15,7 @@
 pub mod backend;
 pub mod device;
 pub mod engine;
+pub mod features;
 pub mod gpu;
 pub mod optim;
 pub mod retrieval;

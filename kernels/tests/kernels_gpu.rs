@@ -179,3 +179,83 @@ fn gaussians_round_trip_through_the_device() {
     let d = x0_kernels::splat::pipeline::DeviceGaussians::upload(gpu, &g).unwrap();
     assert_eq!(d.download(gpu).unwrap(), g);
 }
+
+/// A textured test image: smooth colour waves, a disc mask, a few sharp edges.
+fn descriptor_image(w: u32, h: u32) -> (Vec<f32>, Vec<bool>) {
+    let mut rgb = vec![0f32; (w * h * 3) as usize];
+    let mut mask = vec![false; (w * h) as usize];
+    for y in 0..h {
+        for x in 0..w {
+            let i = (y * w + x) as usize;
+            let (fx, fy) = (x as f32 / w as f32, y as f32 / h as f32);
+            rgb[i * 3] = 0.5 + 0.4 * (fx * 17.0 + fy * 5.0).sin();
+            rgb[i * 3 + 1] = 0.5 + 0.4 * (fy * 23.0).cos();
+            rgb[i * 3 + 2] = if (x / 9 + y / 13) % 2 == 0 { 0.9 } else { 0.1 };
+            let (dx, dy) = (fx - 0.5, fy - 0.5);
+            mask[i] = dx * dx + dy * dy < 0.16;
+        }
+    }
+    (rgb, mask)
+}
+
+#[test]
+fn dense_descriptors_match_cpu_reference() {
+    use x0_kernels::features::{DIM, describe_cpu};
+    let Some(engine) = common::vulkan() else {
+        return;
+    };
+    let (w, h, stride) = (96, 80, 8);
+    let (rgb, mask) = descriptor_image(w, h);
+    let want = describe_cpu(&rgb, &mask, w, h, stride);
+    let got = engine.describe(&rgb, &mask, w, h, stride).unwrap();
+    assert_eq!((got.grid_w, got.grid_h), (12, 10));
+    assert_eq!(got.valid, want.valid);
+    let nv = want.valid.iter().filter(|&&v| v).count();
+    assert!(nv > 30 && nv < 120, "{nv} valid patches");
+    let (e, i) = common::max_err(&got.desc, &want.desc);
+    assert!(e < 1e-4, "descriptor err {e} at {i}");
+    for (p, v) in want.valid.iter().enumerate() {
+        let d = &want.desc[p * DIM..(p + 1) * DIM];
+        let n: f32 = d.iter().map(|x| x * x).sum::<f32>().sqrt();
+        if *v {
+            assert!((n - 1.0).abs() < 1e-4, "patch {p}: norm {n}");
+            assert!(d.iter().all(|x| *x >= 0.0));
+        } else {
+            assert_eq!(n, 0.0);
+        }
+    }
+}
+
+/// The descriptor sees the image: a shifted copy of the image gives the same descriptors at
+/// the shifted patches, and different patches differ.
+#[test]
+fn dense_descriptors_follow_the_image_content() {
+    use x0_kernels::features::{DIM, describe_cpu};
+    let (w, h, stride) = (96, 80, 8);
+    let (rgb, _) = descriptor_image(w, h);
+    let full = vec![true; (w * h) as usize];
+    let a = describe_cpu(&rgb, &full, w, h, stride);
+    // Shift by one patch to the right.
+    let mut shifted = vec![0f32; rgb.len()];
+    for y in 0..h {
+        for x in 0..w {
+            let sx = x.saturating_sub(stride);
+            for c in 0..3 {
+                shifted[((y * w + x) * 3 + c) as usize] = rgb[((y * w + sx) * 3 + c) as usize];
+            }
+        }
+    }
+    let b = describe_cpu(&shifted, &full, w, h, stride);
+    let row = |d: &x0_kernels::features::DenseDescriptors, gx: u32, gy: u32| {
+        let p = (gy * d.grid_w + gx) as usize;
+        d.desc[p * DIM..(p + 1) * DIM].to_vec()
+    };
+    let dot = |u: &[f32], v: &[f32]| u.iter().zip(v).map(|(a, b)| a * b).sum::<f32>();
+    // Interior patches (away from the borders, whose clamping differs).
+    let (same, other) = (
+        dot(&row(&a, 5, 5), &row(&b, 6, 5)),
+        dot(&row(&a, 5, 5), &row(&a, 8, 2)),
+    );
+    assert!(same > 0.999, "shifted copy: cosine {same}");
+    assert!(other < 0.95, "different content: cosine {other}");
+}
