@@ -120,9 +120,14 @@ fn static_onboarding_fits_a_model_that_matches_unseen_views() {
         ..Default::default()
     };
     let obj = 1;
-    let report =
-        x0_jobs::onboard::onboard_static(&engine, &layout, obj, &cfg, out.path(), &mut |_| true)
+    let all = x0_jobs::onboard::OnboardConfig {
+        fit: cfg,
+        ..Default::default()
+    };
+    let full =
+        x0_jobs::onboard::onboard_static(&engine, &layout, obj, &all, out.path(), &mut |_| true)
             .unwrap();
+    let report = &full.fit;
     eprintln!(
         "held-out PSNR {:.2} dB SSIM {:.4}, {} -> {} Gaussians, curve {:?}",
         report.heldout_psnr,
@@ -198,4 +203,72 @@ fn static_onboarding_fits_a_model_that_matches_unseen_views() {
     eprintln!("silhouette IoU at test poses: {ious:?}");
     assert!(!ious.is_empty());
     assert!(ious.iter().all(|&i| i > 0.9), "IoU {ious:?}");
+    // The feature bank's novelty score S at test-scene crops (never seen in onboarding): the
+    // onboarded object's crops score lower (more familiar) than the other objects'.
+    let bank = x0_jobs::onboard::bank::FeatureBank::read(&out.path().join("bank.x0fb")).unwrap();
+    assert_eq!(bank.templates.len(), 42);
+    let extractor = x0_jobs::onboard::bank::GradientColour {
+        engine: &engine,
+        stride: bank.stride,
+    };
+    let (mut own, mut other) = (Vec::new(), Vec::new());
+    for (im_id, insts) in &scene.gt {
+        let img =
+            x0_jobs::bop::image::RgbImage::read(&sl.find_image("rgb", *im_id).unwrap()).unwrap();
+        for (gt_id, gi) in insts.iter().enumerate() {
+            let mask = Mask::read_png(&sl.mask_visib(*im_id, gt_id)).unwrap();
+            if mask.count() < 400 {
+                continue;
+            }
+            let (mut x0, mut y0, mut x1, mut y1) = (u32::MAX, u32::MAX, 0, 0);
+            for (i, _) in mask.data.iter().enumerate().filter(|(_, m)| **m) {
+                let (x, y) = (i as u32 % mask.width, i as u32 / mask.width);
+                (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
+            }
+            let bbox = [
+                x0 as f64,
+                y0 as f64,
+                (x1 - x0 + 1) as f64,
+                (y1 - y0 + 1) as f64,
+            ];
+            let (rgb, m, _) = x0_jobs::onboard::bank::crop_square(
+                &img.data,
+                &mask.data,
+                img.width,
+                img.height,
+                bbox,
+                bank.template_size,
+                0.8,
+            );
+            use x0_jobs::onboard::bank::FeatureExtractor;
+            let d = extractor
+                .describe(
+                    &x0_jobs::onboard::bank::Image {
+                        width: bank.template_size,
+                        height: bank.template_size,
+                        rgb: &rgb,
+                    },
+                    &m,
+                )
+                .unwrap();
+            let rows: Vec<f32> = d
+                .valid
+                .iter()
+                .enumerate()
+                .filter(|(_, v)| **v)
+                .flat_map(|(i, _)| d.desc[i * bank.dim..(i + 1) * bank.dim].to_vec())
+                .collect();
+            let score = bank.gmm.mean_nll(&rows);
+            if gi.obj_id == obj {
+                own.push(score);
+            } else {
+                other.push(score);
+            }
+        }
+    }
+    eprintln!("novelty S of object {obj}'s crops {own:?}, of the others' {other:?}");
+    assert!(!own.is_empty() && !other.is_empty());
+    let worst_own = own.iter().cloned().fold(f64::MIN, f64::max);
+    let best_other = other.iter().cloned().fold(f64::MAX, f64::min);
+    assert!(worst_own < best_other, "S own {own:?} vs others {other:?}");
 }

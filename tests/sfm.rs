@@ -10,9 +10,10 @@ use x0_jobs::bop::layout::DatasetLayout;
 use x0_jobs::bop::scene::read_scene_gt;
 use x0_jobs::exec::{DefaultRunner, ErrorClass, JobContext, JobRunner, JobSpec};
 use x0_jobs::geom::rotation_angle_between;
-use x0_jobs::onboard::OnboardError;
+use x0_jobs::onboard::bank::BankConfig;
 use x0_jobs::onboard::fit::FitConfig;
 use x0_jobs::onboard::sfm::SfmConfig;
+use x0_jobs::onboard::{OnboardConfig, OnboardError};
 use x0_kernels::engine::Engine;
 
 /// Seed 41 was not used while developing the SfM path (seeds 1–5 and 31 were).
@@ -50,6 +51,18 @@ fn small_fit() -> FitConfig {
     }
 }
 
+fn config(sfm: SfmConfig) -> OnboardConfig {
+    OnboardConfig {
+        fit: small_fit(),
+        sfm,
+        bank: BankConfig {
+            icosphere_level: 0,
+            template_size: 64,
+            ..Default::default()
+        },
+    }
+}
+
 /// Objects 1 (box) and 4 (L-prism) have no symmetry, so their poses are unique.
 #[test]
 fn dynamic_onboarding_recovers_metric_poses_in_the_object_frame() {
@@ -61,17 +74,17 @@ fn dynamic_onboarding_recovers_metric_poses_in_the_object_frame() {
     let engine = Engine::cpu("test");
     for obj in [1u32, 4] {
         let out = tempfile::tempdir().unwrap();
-        let (fit, sfm) = x0_jobs::onboard::onboard_dynamic(
+        let r = x0_jobs::onboard::onboard_dynamic(
             &engine,
             &layout,
             obj,
-            &small_fit(),
-            &SfmConfig::default(),
+            &config(SfmConfig::default()),
             out.path(),
             &|| false,
             &mut |_| true,
         )
         .unwrap();
+        let (fit, sfm) = (r.fit, r.sfm.unwrap());
         assert_eq!(sfm.frames, 48);
         assert_eq!(sfm.registered, 48, "unregistered: {:?}", sfm.unregistered);
         let est = read_scene_gt(&out.path().join("poses.json")).unwrap();
@@ -110,7 +123,13 @@ fn dynamic_onboarding_recovers_metric_poses_in_the_object_frame() {
         assert!((p0.t - gt[&sfm.first_frame][0].pose().t).norm() < 1e-6);
         // The fit ran on the recovered poses and wrote its artifacts.
         assert!(fit.heldout_psnr > 20.0, "PSNR {:.2}", fit.heldout_psnr);
-        for f in ["gaussians.ply", "train.json", "sfm.json", "sfm/colmap.log"] {
+        for f in [
+            "gaussians.ply",
+            "train.json",
+            "sfm.json",
+            "sfm/colmap.log",
+            "bank.x0fb",
+        ] {
             assert!(out.path().join(f).is_file(), "{f} missing");
         }
         assert!(
@@ -133,8 +152,7 @@ fn run_dynamic(layout: &DatasetLayout, cfg: &SfmConfig, out: &Path) -> Result<()
         &Engine::cpu("test"),
         layout,
         1,
-        &small_fit(),
-        cfg,
+        &config(cfg.clone()),
         out,
         &|| false,
         &mut |_| true,

@@ -189,14 +189,14 @@ fn run_onboard(
             ),
         ));
     }
-    let cfg = p.fit.clone().unwrap_or_default();
+    let cfg = p.config();
     ctx.log(&format!(
         "onboarding object {} ({}) from {} on {} ({} iterations)",
         p.obj_id,
         p.source,
         p.dataset.display(),
         engine.info().device,
-        cfg.iterations
+        cfg.fit.iterations
     ));
     let layout = crate::bop::layout::DatasetLayout::new(&p.dataset);
     let mut progress = |it: usize| {
@@ -206,28 +206,27 @@ fn run_onboard(
         !ctx.cancelled()
     };
     let result = if p.source == "dynamic" {
-        let sfm = p.sfm.clone().unwrap_or_default();
         ctx.log(&format!(
             "recovering poses with COLMAP ({}, {} matcher); its log is sfm/colmap.log",
-            sfm.colmap.display(),
-            sfm.matcher
+            cfg.sfm.colmap.display(),
+            cfg.sfm.matcher
         ));
         crate::onboard::onboard_dynamic(
             engine,
             &layout,
             p.obj_id,
             &cfg,
-            &sfm,
             &ctx.out_dir,
             &|| ctx.cancelled(),
             &mut progress,
         )
-        .map(|(fit, s)| {
-            ctx.log(&format!(
-                "COLMAP registered {} of {} frames ({} points, {:.2} px mean reprojection error), scale {:.4} mm/unit from {} depth samples",
-                s.registered, s.frames, s.points, s.mean_reprojection_px, s.scale_mm_per_unit, s.scale_samples
-            ));
-            fit
+        .inspect(|r| {
+            if let Some(s) = &r.sfm {
+                ctx.log(&format!(
+                    "COLMAP registered {} of {} frames ({} points, {:.2} px mean reprojection error), scale {:.4} mm/unit from {} depth samples",
+                    s.registered, s.frames, s.points, s.mean_reprojection_px, s.scale_mm_per_unit, s.scale_samples
+                ));
+            }
         })
     } else {
         crate::onboard::onboard_static(engine, &layout, p.obj_id, &cfg, &ctx.out_dir, &mut progress)
@@ -242,11 +241,15 @@ fn run_onboard(
         other => JobError::new(ErrorClass::Internal, other.to_string()),
     })?;
     ctx.log(&format!(
-        "done: {} Gaussians, held-out PSNR {:.2} dB, SSIM {:.4}",
-        report.gaussians_final, report.heldout_psnr, report.heldout_ssim
+        "done: {} Gaussians, held-out PSNR {:.2} dB, SSIM {:.4}; feature bank: {} templates, {} patches",
+        report.fit.gaussians_final,
+        report.fit.heldout_psnr,
+        report.fit.heldout_ssim,
+        report.bank.templates,
+        report.bank.patches
     ));
     Ok(JobOutcome {
-        stage_ms: report.stage_ms.clone(),
+        stage_ms: report.fit.stage_ms.clone(),
     })
 }
 

@@ -115,7 +115,8 @@ pub fn describe_cpu(rgb: &[f32], mask: &[bool], w: u32, h: u32, stride: u32) -> 
                             let (ggx, ggy) = (grad[i * 2], grad[i * 2 + 1]);
                             for k in 0..8 {
                                 let (c, sn) = direction(k);
-                                out[(s as usize * 4 + cell) * 8 + k] += (ggx * c + ggy * sn).max(0.0);
+                                out[(s as usize * 4 + cell) * 8 + k] +=
+                                    (ggx * c + ggy * sn).max(0.0);
                             }
                             if s == 0 {
                                 for ch in 0..3 {
@@ -247,7 +248,8 @@ pub fn dense_descriptors(
                                     let ggy = grad[i * 2 + 1];
                                     let o = base + ((s * 4 + cell) * 8) as usize;
                                     for k in 0..8u32 {
-                                        let a = f32::cast_from(k) * 0.785_398_2;
+                                        let a = f32::cast_from(k)
+                                            * f32::new(std::f32::consts::FRAC_PI_4);
                                         let v = ggx * a.cos() + ggy * a.sin();
                                         if v > 0.0 {
                                             desc[o + k as usize] += v;
@@ -366,6 +368,10 @@ pub fn describe_gpu<R: Runtime>(
         grid_h: gh,
         stride,
         desc: gpu.read_f32(&desc_h, n * DIM)?,
-        valid: gpu.read_u32(&valid_h, n)?.into_iter().map(|v| v != 0).collect(),
+        valid: gpu
+            .read_u32(&valid_h, n)?
+            .into_iter()
+            .map(|v| v != 0)
+            .collect(),
     })
 }

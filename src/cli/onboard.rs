@@ -5,6 +5,7 @@ use std::path::PathBuf;
 
 use indicatif::{ProgressBar, ProgressStyle};
 use x0_jobs::bop::layout::DatasetLayout;
+use x0_jobs::onboard::OnboardConfig;
 use x0_jobs::onboard::fit::FitConfig;
 use x0_kernels::engine::Engine;
 
@@ -30,7 +31,7 @@ pub struct Args {
     /// Object id.
     #[arg(long)]
     pub obj: u32,
-    /// Output folder for gaussians.ply and train.json (dynamic: also sfm.json, poses.json and
+    /// Output folder for gaussians.ply, train.json, bank.x0fb and bank.json (dynamic: also sfm.json, poses.json and
     /// sfm/ with COLMAP's log and model).
     #[arg(long)]
     pub out: PathBuf,
@@ -53,16 +54,24 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<u8> {
     x0_kernels::engine::prepare_process_env();
     let engine = Engine::open(&a.select.options())?;
-    let cfg = FitConfig {
-        iterations: a.iterations,
-        downscale: a.downscale,
-        sh_degree: a.sh_degree,
-        holdout_every: a.holdout_every,
-        seed: a.seed,
-        ..Default::default()
+    let cfg = OnboardConfig {
+        fit: FitConfig {
+            iterations: a.iterations,
+            downscale: a.downscale,
+            sh_degree: a.sh_degree,
+            holdout_every: a.holdout_every,
+            seed: a.seed,
+            ..Default::default()
+        },
+        sfm: x0_jobs::onboard::sfm::SfmConfig {
+            matcher: a.matcher.clone(),
+            stage_timeout_s: a.colmap_timeout,
+            ..Default::default()
+        },
+        bank: Default::default(),
     };
     std::fs::create_dir_all(&a.out)?;
-    let pb = ProgressBar::new(cfg.iterations as u64).with_style(
+    let pb = ProgressBar::new(cfg.fit.iterations as u64).with_style(
         ProgressStyle::with_template("{bar:30} {pos}/{len} iterations {per_sec} eta {eta}")
             .expect("valid template"),
     );
@@ -71,19 +80,13 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         "auto" => x0_jobs::onboard::default_source(&layout, a.obj)?,
         s => s,
     };
-    let report = if source == "dynamic" {
-        let sfm = x0_jobs::onboard::sfm::SfmConfig {
-            matcher: a.matcher.clone(),
-            stage_timeout_s: a.colmap_timeout,
-            ..Default::default()
-        };
+    let r = if source == "dynamic" {
         pb.set_message("COLMAP");
-        let (fit, s) = x0_jobs::onboard::onboard_dynamic(
+        let r = x0_jobs::onboard::onboard_dynamic(
             &engine,
             &layout,
             a.obj,
             &cfg,
-            &sfm,
             &a.out,
             &|| false,
             &mut |it| {
@@ -91,13 +94,14 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
                 true
             },
         )?;
+        let s = r.sfm.as_ref().expect("dynamic onboarding reports its SfM");
         pb.suspend(|| {
             println!(
                 "object {}: COLMAP registered {} of {} frames ({} points, {:.2} px), scale {:.4} mm/unit (relative spread {:.3})",
                 a.obj, s.registered, s.frames, s.points, s.mean_reprojection_px, s.scale_mm_per_unit, s.scale_rel_mad
             )
         });
-        fit
+        r
     } else {
         x0_jobs::onboard::onboard_static(&engine, &layout, a.obj, &cfg, &a.out, &mut |it| {
             pb.set_position(it as u64);
@@ -105,6 +109,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         })?
     };
     pb.finish_and_clear();
+    let report = &r.fit;
     println!(
         "object {}: {} -> {} Gaussians, held-out PSNR {:.2} dB, SSIM {:.4} ({} train / {} held-out views), {:.1} it/s on {} {}; wrote {}",
         a.obj,
@@ -118,6 +123,15 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         engine.info().backend,
         engine.info().device,
         a.out.join("gaussians.ply").display()
+    );
+    println!(
+        "object {}: feature bank of {} templates, {} patches ({}), NLL median {:.1}; wrote {}",
+        a.obj,
+        r.bank.templates,
+        r.bank.patches,
+        r.bank.extractor,
+        r.bank.nll_quantiles[0],
+        a.out.join("bank.x0fb").display()
     );
     Ok(0)
 }

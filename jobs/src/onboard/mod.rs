@@ -8,6 +8,7 @@
 // Image and voxel math reads best with explicit indices.
 #![allow(clippy::needless_range_loop)]
 
+pub mod bank;
 pub mod fit;
 pub mod gsply;
 pub mod hull;
@@ -33,6 +34,35 @@ pub struct OnboardParams {
     /// How COLMAP is run (dynamic onboarding only).
     #[serde(default)]
     pub sfm: Option<sfm::SfmConfig>,
+    #[serde(default)]
+    pub bank: Option<bank::BankConfig>,
+}
+
+impl OnboardParams {
+    pub fn config(&self) -> OnboardConfig {
+        OnboardConfig {
+            fit: self.fit.clone().unwrap_or_default(),
+            sfm: self.sfm.clone().unwrap_or_default(),
+            bank: self.bank.clone().unwrap_or_default(),
+        }
+    }
+}
+
+/// Everything an onboarding run is configured by.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct OnboardConfig {
+    pub fit: fit::FitConfig,
+    /// Dynamic onboarding only.
+    pub sfm: sfm::SfmConfig,
+    pub bank: bank::BankConfig,
+}
+
+/// What one onboarding produced (also in `train.json`, `bank.json` and `sfm.json`).
+#[derive(Clone, Debug)]
+pub struct OnboardReport {
+    pub fit: fit::FitReport,
+    pub bank: bank::BankReport,
+    pub sfm: Option<sfm::SfmReport>,
 }
 
 /// `static` where the dataset has static onboarding for `obj_id`, else `dynamic`.
@@ -50,40 +80,45 @@ pub fn default_source(layout: &DatasetLayout, obj_id: u32) -> Result<&'static st
     }
 }
 
-/// Static onboarding of one object: visual hull → initial Gaussians → fit; writes
-/// `gaussians.ply` and `train.json` into `out_dir` (each atomically).
+/// Static onboarding of one object: visual hull → initial Gaussians → fit → feature bank;
+/// writes `gaussians.ply`, `train.json`, `bank.x0fb` and `bank.json` into `out_dir` (each
+/// atomically).
 pub fn onboard_static(
     engine: &Engine,
     layout: &DatasetLayout,
     obj_id: u32,
-    cfg: &fit::FitConfig,
+    cfg: &OnboardConfig,
     out_dir: &Path,
     on_progress: &mut dyn FnMut(usize) -> bool,
-) -> Result<fit::FitReport, OnboardError> {
+) -> Result<OnboardReport, OnboardError> {
     let t = std::time::Instant::now();
     let views = hull::load_static_views(layout, obj_id)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
-    fit_and_write(engine, &views, obj_id, cfg, out_dir, load_ms, on_progress)
+    let (fit, bank) = fit_and_write(engine, &views, obj_id, cfg, out_dir, load_ms, on_progress)?;
+    Ok(OnboardReport {
+        fit,
+        bank,
+        sfm: None,
+    })
 }
 
 /// Dynamic onboarding of one object: COLMAP on the masked video → poses in the object frame
 /// and metric scale → the same hull and fit as static onboarding. Writes `sfm/` (COLMAP's log
 /// and text model), `sfm.json`, `poses.json` (the recovered poses in `scene_gt.json` form),
-/// `gaussians.ply` and `train.json`. `cancel` is polled while COLMAP runs.
-#[allow(clippy::too_many_arguments)] // the static entry point's plus COLMAP's settings and a cancel probe
+/// `gaussians.ply`, `train.json`, `bank.x0fb` and `bank.json`. `cancel` is polled while COLMAP
+/// runs.
 pub fn onboard_dynamic(
     engine: &Engine,
     layout: &DatasetLayout,
     obj_id: u32,
-    cfg: &fit::FitConfig,
-    sfm_cfg: &sfm::SfmConfig,
+    cfg: &OnboardConfig,
     out_dir: &Path,
     cancel: &dyn Fn() -> bool,
     on_progress: &mut dyn FnMut(usize) -> bool,
-) -> Result<(fit::FitReport, sfm::SfmReport), OnboardError> {
+) -> Result<OnboardReport, OnboardError> {
     let t = std::time::Instant::now();
     let work = out_dir.join("sfm");
-    let (views, sreport) = sfm::recover_views(layout, obj_id, sfm_cfg, &work, cancel)?;
+    let (views, sreport) = sfm::recover_views(layout, obj_id, &cfg.sfm, &work, cancel)?;
     let sfm_ms = t.elapsed().as_secs_f64() * 1e3;
     write_json_atomic(&out_dir.join("sfm.json"), &sreport)?;
     let mut poses = crate::bop::scene::SceneGt::new();
@@ -101,10 +136,14 @@ pub fn onboard_dynamic(
         poses.insert(im_id, vec![crate::bop::scene::GtEntry::new(obj_id, &p)]);
     }
     crate::bop::scene::write_scene_gt(&out_dir.join("poses.json"), &poses)?;
-    let mut report = fit_and_write(engine, &views, obj_id, cfg, out_dir, 0.0, on_progress)?;
+    let (mut report, bank) = fit_and_write(engine, &views, obj_id, cfg, out_dir, 0.0, on_progress)?;
     report.stage_ms.insert("sfm".into(), sfm_ms);
     write_json_atomic(&out_dir.join("train.json"), &report)?;
-    Ok((report, sreport))
+    Ok(OnboardReport {
+        fit: report,
+        bank,
+        sfm: Some(sreport),
+    })
 }
 
 fn write_json_atomic<T: Serialize>(path: &Path, v: &T) -> Result<(), OnboardError> {
@@ -113,16 +152,17 @@ fn write_json_atomic<T: Serialize>(path: &Path, v: &T) -> Result<(), OnboardErro
         .map_err(|e| OnboardError::Bop(crate::bop::BopError::io(path, e)))
 }
 
-/// Hull → initial Gaussians → fit → `gaussians.ply` and `train.json`.
+/// Hull → initial Gaussians → fit → `gaussians.ply` and `train.json` → feature bank.
 fn fit_and_write(
     engine: &Engine,
     views: &[hull::View],
     obj_id: u32,
-    cfg: &fit::FitConfig,
+    all: &OnboardConfig,
     out_dir: &Path,
     load_ms: f64,
     on_progress: &mut dyn FnMut(usize) -> bool,
-) -> Result<fit::FitReport, OnboardError> {
+) -> Result<(fit::FitReport, bank::BankReport), OnboardError> {
+    let cfg = &all.fit;
     let t = std::time::Instant::now();
     let h = hull::carve(views, cfg.hull_resolution);
     if h.centers.is_empty() {
@@ -139,8 +179,30 @@ fn fit_and_write(
     report.stage_ms.insert("load".into(), load_ms);
     report.stage_ms.insert("hull".into(), hull_ms);
     gsply::write(&out_dir.join("gaussians.ply"), &g)?;
+    let t = std::time::Instant::now();
+    let extractor = bank::GradientColour {
+        engine,
+        stride: all.bank.stride,
+    };
+    let b = bank::build(engine, &g, obj_id, &all.bank, &extractor)?;
+    let bytes = b.to_bytes();
+    crate::fsutil::atomic_write(&out_dir.join("bank.x0fb"), &bytes)
+        .map_err(|e| OnboardError::Bop(crate::bop::BopError::io(&out_dir.join("bank.x0fb"), e)))?;
+    let bank_ms = t.elapsed().as_secs_f64() * 1e3;
+    let breport = bank::BankReport {
+        extractor: b.extractor.clone(),
+        templates: b.templates.len(),
+        patches: b.len(),
+        dim: b.dim,
+        gmm_components: b.gmm.k(),
+        nll_quantiles: b.nll_quantiles,
+        bytes: bytes.len(),
+        ms: bank_ms,
+    };
+    write_json_atomic(&out_dir.join("bank.json"), &breport)?;
+    report.stage_ms.insert("bank".into(), bank_ms);
     write_json_atomic(&out_dir.join("train.json"), &report)?;
-    Ok(report)
+    Ok((report, breport))
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -156,4 +218,6 @@ pub enum OnboardError {
     Sfm(String),
     #[error("{0}")]
     Timeout(String),
+    #[error(transparent)]
+    Bank(#[from] bank::BankError),
 }
