@@ -120,8 +120,8 @@ fn the_mixture_finds_separated_clusters_and_scores_outliers_higher() {
     let mut rows = Vec::new();
     for i in 0..2000 {
         let c = &centres[i % 2];
-        for j in 0..dim {
-            rows.push(c[j] + 0.03 * r.normal() as f32);
+        for cj in c {
+            rows.push(cj + 0.03 * r.normal() as f32);
         }
     }
     let g = Gmm::fit(&rows, dim, 2, 30, 1);
