@@ -3,6 +3,7 @@
 //! helpers ([`geom`], [`rng`]). Onboarding, evaluation and metrics land here in later issues.
 
 pub mod bop;
+pub mod eval;
 pub mod exec;
 pub mod fsutil;
 pub mod geom;

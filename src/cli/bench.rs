@@ -17,6 +17,12 @@ pub enum Bench {
     /// 3DGS render forward+backward (10k/100k Gaussians at 256x256) and top-5 cosine retrieval
     /// (100k x 384 bank, 1,024 queries): the GPU backend against the CPU reference, same run.
     Kernels(super::bench_kernels::Args),
+    /// Static onboarding of one object (fit + feature bank) on the GPU backend and on the CPU
+    /// reference in the same run: seconds per object, iterations/s, Gaussians, held-out PSNR.
+    Onboard(super::bench_onboard::Args),
+    /// The RANSAC PnP solver alone: a problem file (JSONL in, JSONL out) or the synthetic
+    /// success/time table, optionally against poselib in the same run.
+    Pnp(super::bench_pnp::Args),
 }
 
 #[derive(clap::Args)]
@@ -58,6 +64,8 @@ pub fn run(b: Bench) -> anyhow::Result<u8> {
         Bench::Queue(a) => queue(a),
         Bench::Scaling(a) => scaling(a),
         Bench::Kernels(a) => super::bench_kernels::run(a),
+        Bench::Onboard(a) => super::bench_onboard::run(a),
+        Bench::Pnp(a) => super::bench_pnp::run(a),
     }
 }
 

@@ -2,6 +2,8 @@
 
 mod bench;
 mod bench_kernels;
+mod bench_onboard;
+mod bench_pnp;
 mod demo;
 mod devices;
 mod eval;
