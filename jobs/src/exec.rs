@@ -163,11 +163,10 @@ impl JobRunner for DefaultRunner {
         match spec.kind.as_str() {
             "compute" => run_compute(spec, ctx),
             "onboard" => run_onboard(&self.engine, spec, ctx),
+            "eval" => run_eval(&self.engine, spec, ctx),
             other => Err(JobError::new(
-                ErrorClass::Internal,
-                format!(
-                    "job kind `{other}` is not implemented in this version of x0 (only `compute` is)"
-                ),
+                ErrorClass::BadInput,
+                format!("job kind `{other}`: expected onboard, eval or compute"),
             )),
         }
     }
@@ -250,6 +249,41 @@ fn run_onboard(
     ));
     Ok(JobOutcome {
         stage_ms: report.fit.stage_ms.clone(),
+    })
+}
+
+fn run_eval(
+    engine: &x0_kernels::engine::Engine,
+    spec: &JobSpec,
+    ctx: &JobContext,
+) -> Result<JobOutcome, JobError> {
+    use crate::eval::scene::EvalError;
+    let p: crate::eval::scene::EvalParams = serde_json::from_value(spec.params.clone())
+        .map_err(|e| JobError::new(ErrorClass::BadInput, format!("eval job parameters: {e}")))?;
+    let onboarding = p
+        .onboarding
+        .clone()
+        .unwrap_or_else(|| ctx.run_dir.join("onboarding"));
+    let stats = crate::eval::scene::eval_scene(
+        engine,
+        &p,
+        &onboarding,
+        &ctx.out_dir,
+        &|| ctx.cancelled(),
+        &|l| ctx.log(l),
+    )
+    .map_err(|e| match e {
+        EvalError::Cancelled => JobError::new(ErrorClass::Interrupted, "interrupted by a drain"),
+        EvalError::Bop(b) => JobError::new(ErrorClass::BadInput, b.to_string()),
+        EvalError::BadInput(m) => JobError::new(ErrorClass::BadInput, m),
+        other => JobError::new(ErrorClass::Internal, other.to_string()),
+    })?;
+    ctx.log(&format!(
+        "done: {} images, {} detections, {} estimates, routes {:?}, {:.2} s/image",
+        stats.images, stats.detections, stats.estimates, stats.routes, stats.seconds_per_image
+    ));
+    Ok(JobOutcome {
+        stage_ms: stats.stage_ms.clone(),
     })
 }
 

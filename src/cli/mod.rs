@@ -8,6 +8,7 @@ mod demo;
 mod devices;
 mod eval;
 mod gt_results;
+mod localize;
 mod onboard;
 mod queue;
 mod slurm;
@@ -89,6 +90,9 @@ enum Command {
     /// Fit one object's 3DGS model from its static onboarding views (visual hull, then 3DGS
     /// training); writes gaussians.ply and train.json with held-out PSNR/SSIM.
     Onboard(onboard::Args),
+    /// Localise the objects of one test scene from their onboarding artifacts (the `eval`
+    /// job outside a run): results.csv, routes.jsonl, stats.json.
+    Localize(localize::Args),
     /// List GPU devices per backend (Vulkan through ash, CUDA, HIP) and the one the selection
     /// rules pick here. Exit 2 when the requested device cannot be opened.
     Devices(devices::Args),
@@ -139,6 +143,7 @@ pub fn main() -> ExitCode {
         Command::Bench(b) => bench::run(b),
         Command::Devices(a) => devices::run(a),
         Command::Onboard(a) => onboard::run(a),
+        Command::Localize(a) => localize::run(a),
         Command::Slurm(s) => slurm::run(s),
     };
     match result {

@@ -43,6 +43,10 @@ pub struct PlanArgs {
     /// or `auto` (static where the dataset has it, else dynamic).
     #[arg(long, default_value = "auto", value_parser = ["auto", "static", "dynamic"])]
     pub onboarding: String,
+    /// Eval jobs use the GT visible masks as detections (diagnostics; default: the dataset's
+    /// default detections).
+    #[arg(long)]
+    pub oracle_masks: bool,
     /// Onboarding images are downscaled by this factor for training.
     #[arg(long, default_value_t = 1)]
     pub onboard_downscale: u32,
@@ -109,7 +113,7 @@ fn plan_jobs(a: &PlanArgs) -> anyhow::Result<Vec<NewJob>> {
             jobs.push(NewJob {
                 kind: "eval".into(),
                 key: format!("{scene:06}"),
-                params: serde_json::json!({"dataset": ds, "split": a.split, "scene_id": scene, "task": a.task}),
+                params: serde_json::json!({"dataset": ds, "split": a.split, "scene_id": scene, "task": a.task, "oracle_masks": a.oracle_masks}),
                 max_attempts: a.max_attempts,
                 priority: 0,
                 deps: objs.iter().map(|o| ("onboard".to_string(), format!("obj_{o:06}"))).collect(),

@@ -31,7 +31,9 @@ pub struct Args {
     #[arg(long)]
     video: bool,
     /// Frames per static onboarding side (up, down); dynamic onboarding gets twice as many.
-    #[arg(long, default_value_t = 8)]
+    /// The default, 24, is a capture 3DGS generalises from (48 views); 8 per side leaves
+    /// held-out views about 4 dB worse.
+    #[arg(long, default_value_t = x0_jobs::synth::SynthConfig::default().onboarding_images)]
     onboarding_images: usize,
     /// Onboarding image size WxH (default: the test size, at most 640 wide).
     #[arg(long, value_parser = parse_size)]

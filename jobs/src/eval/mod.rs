@@ -1,4 +1,8 @@
-//! Evaluation: per-scene model-free 6D localisation. Built so far: [`pnp`] (the RANSAC PnP
-//! solver of the coarse stage).
+//! Evaluation: per-scene model-free 6D localisation. [`scene`] is the `eval` job (detections
+//! → [`coarse`] pose (Agent A) → route → [`refine`] (Agent B) → the scene's BOP CSV);
+//! [`pnp`] is its RANSAC PnP solver.
 
+pub mod coarse;
 pub mod pnp;
+pub mod refine;
+pub mod scene;

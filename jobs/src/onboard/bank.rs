@@ -813,39 +813,87 @@ pub fn crop_square(
     size: u32,
     fill: f64,
 ) -> (Vec<f32>, Vec<bool>, (f64, f64, f64)) {
-    let [bx, by, bw, bh] = bbox;
-    let side = (bw.max(bh) / fill).max(1.0);
-    let (cx, cy) = (bx + bw / 2.0, by + bh / 2.0);
-    let (x0, y0) = (cx - side / 2.0, cy - side / 2.0);
-    let scale = size as f64 / side;
-    let n = (size * size) as usize;
-    let mut out = vec![0f32; n * 3];
-    let mut m = vec![false; n];
-    let (w, h) = (width as i64, height as i64);
-    for v in 0..size {
-        for u in 0..size {
-            // Centre of template pixel (u, v) in image coordinates.
-            let xs = x0 + (u as f64 + 0.5) / scale - 0.5;
-            let ys = y0 + (v as f64 + 0.5) / scale - 0.5;
-            let o = (v * size + u) as usize;
-            let (xi, yi) = ((xs + 0.5).floor() as i64, (ys + 0.5).floor() as i64);
-            if xi >= 0 && yi >= 0 && xi < w && yi < h {
-                m[o] = mask[(yi * w + xi) as usize];
-            }
-            let (fx, fy) = (xs.floor(), ys.floor());
-            let (ax, ay) = (xs - fx, ys - fy);
-            for c in 0..3 {
-                let mut acc = 0.0;
-                for (dy, wy) in [(0i64, 1.0 - ay), (1, ay)] {
-                    for (dx, wx) in [(0i64, 1.0 - ax), (1, ax)] {
-                        let x = (fx as i64 + dx).clamp(0, w - 1);
-                        let y = (fy as i64 + dy).clamp(0, h - 1);
-                        acc += wx * wy * rgb[((y * w + x) * 3) as usize + c] as f64;
-                    }
-                }
-                out[o * 3 + c] = (acc / 255.0) as f32;
-            }
+    let c = CropFrame::around(bbox, size, fill, 0.0);
+    let (out, m) = c.sample(rgb, mask, width, height);
+    let (x0, y0) = (
+        c.centre[0] - size as f64 / 2.0 / c.scale,
+        c.centre[1] - size as f64 / 2.0 / c.scale,
+    );
+    (out, m, (c.scale, x0, y0))
+}
+
+/// A square crop frame: `size`² crop pixels over the image, centred on `centre`, `scale` crop
+/// pixels per image pixel, turned by `angle` (radians, the crop's x axis against the image's).
+#[derive(Clone, Copy, Debug)]
+pub struct CropFrame {
+    pub centre: [f64; 2],
+    pub scale: f64,
+    pub angle: f64,
+    pub size: u32,
+}
+
+impl CropFrame {
+    /// The frame whose box's longer side fills `fill` of the crop.
+    pub fn around(bbox: [f64; 4], size: u32, fill: f64, angle: f64) -> CropFrame {
+        let [bx, by, bw, bh] = bbox;
+        let side = (bw.max(bh) / fill).max(1.0);
+        CropFrame {
+            centre: [bx + bw / 2.0, by + bh / 2.0],
+            scale: size as f64 / side,
+            angle,
+            size,
         }
     }
-    (out, m, (scale, x0, y0))
+
+    /// Image point (continuous) of a crop point (continuous; pixel centres at +0.5).
+    pub fn to_image(&self, u: f64, v: f64) -> [f64; 2] {
+        let h = self.size as f64 / 2.0;
+        let (du, dv) = ((u - h) / self.scale, (v - h) / self.scale);
+        let (c, s) = (self.angle.cos(), self.angle.sin());
+        [
+            self.centre[0] + c * du - s * dv,
+            self.centre[1] + s * du + c * dv,
+        ]
+    }
+
+    /// Resamples the image (bilinear) and the mask (nearest) into the crop.
+    pub fn sample(
+        &self,
+        rgb: &[u8],
+        mask: &[bool],
+        width: u32,
+        height: u32,
+    ) -> (Vec<f32>, Vec<bool>) {
+        let size = self.size;
+        let n = (size * size) as usize;
+        let mut out = vec![0f32; n * 3];
+        let mut m = vec![false; n];
+        let (w, h) = (width as i64, height as i64);
+        for v in 0..size {
+            for u in 0..size {
+                let [xc, yc] = self.to_image(u as f64 + 0.5, v as f64 + 0.5);
+                // Array coordinates: pixel (i, j) is centred at (i + 0.5, j + 0.5).
+                let (xs, ys) = (xc - 0.5, yc - 0.5);
+                let o = (v * size + u) as usize;
+                let (xi, yi) = ((xs + 0.5).floor() as i64, (ys + 0.5).floor() as i64);
+                if xi >= 0 && yi >= 0 && xi < w && yi < h {
+                    m[o] = mask[(yi * w + xi) as usize];
+                }
+                let (fx, fy) = (xs.floor(), ys.floor());
+                let (ax, ay) = (xs - fx, ys - fy);
+                for c in 0..3 {
+                    let mut acc = 0.0;
+                    for (dy, wy) in [(0i64, 1.0 - ay), (1, ay)] {
+                        for (dx, wx) in [(0i64, 1.0 - ax), (1, ax)] {
+                            let x = (fx as i64 + dx).clamp(0, w - 1);
+                            let y = (fy as i64 + dy).clamp(0, h - 1);
+                            acc += wx * wy * rgb[((y * w + x) * 3) as usize + c] as f64;
+                        }
+                    }
+                    out[o * 3 + c] = (acc / 255.0) as f32;
+                }
+            }
+        }
+        (out, m)
+    }
 }

@@ -81,7 +81,7 @@ impl Default for SynthConfig {
             size: None,
             seed: 0,
             video: false,
-            onboarding_images: 8,
+            onboarding_images: 24,
             onboarding_size: None,
             det_miss: 0.05,
             det_false_positives: 0.3,

@@ -1,0 +1,417 @@
+//! Agent A: the coarse pose of one detection. Crop the detection at the templates' scale,
+//! describe it, retrieve the templates whose patches it matches best (cosine top-k over the
+//! bank on the engine), match patches into 2D–3D correspondences (mutual nearest neighbours
+//! with a ratio test) and solve PnP + RANSAC per retrieved template and over all of them; the
+//! candidates are verified by their rendered silhouette against the detection mask.
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+use x0_kernels::engine::Engine;
+use x0_kernels::splat::{Camera, Gaussians, Pose};
+
+use super::pnp::{RansacConfig, solve_ransac};
+use super::refine::{Target, silhouette_iou};
+use crate::onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, Image, crop_square};
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CoarseConfig {
+    /// The detection's box fills this fraction of the crop, as the object fills templates.
+    pub crop_fill: f64,
+    /// Templates retrieved per detection.
+    pub top_templates: usize,
+    /// Nearest bank patches per query patch for the template vote.
+    pub vote_k: usize,
+    /// Lowe's ratio on cosine distances.
+    pub ratio: f64,
+    /// RANSAC hypotheses per detection, shared across templates.
+    pub hypotheses: usize,
+    /// Candidates kept per detection before verification.
+    pub max_candidates: usize,
+    /// RANSAC threshold in patch strides (of the crop), converted to image pixels.
+    pub threshold_strides: f64,
+    /// In-plane turns of the crop tried against the templates (which keep the object's z up).
+    pub in_plane_steps: usize,
+}
+
+impl Default for CoarseConfig {
+    fn default() -> Self {
+        CoarseConfig {
+            crop_fill: 0.8,
+            top_templates: 4,
+            vote_k: 5,
+            ratio: 0.95,
+            hypotheses: 256,
+            max_candidates: 20,
+            threshold_strides: 1.0,
+            in_plane_steps: 8,
+        }
+    }
+}
+
+/// One detection to localise: the image, its intrinsics and the detection's mask and box.
+pub struct Detection<'a> {
+    pub rgb: &'a [u8],
+    pub width: u32,
+    pub height: u32,
+    pub k: [f64; 9],
+    pub mask: &'a [bool],
+    /// x, y, w, h (pixels).
+    pub bbox: [f64; 4],
+}
+
+/// The coarse estimate with what the router needs.
+#[derive(Clone, Debug)]
+pub struct Coarse {
+    pub pose: Pose,
+    /// Inlier ratio of the chosen candidate's correspondences.
+    pub inlier_ratio: f64,
+    pub inliers: usize,
+    pub correspondences: usize,
+    pub rms_px: f64,
+    /// Silhouette IoU of the chosen candidate against the detection mask.
+    pub iou: f64,
+    /// Spread of the good candidates: mean rotation angle (rad) to the chosen one.
+    pub spread_rad: f64,
+    pub candidates: usize,
+    /// Mean NLL of the crop's descriptors under the object's density model (novelty S).
+    pub novelty: f64,
+    /// The crop (RGB, mask, camera) the refinement compares against.
+    pub crop_rgb: Vec<f32>,
+    pub crop_mask: Vec<bool>,
+    pub crop_cam: Camera,
+    /// Where the pose came from: `pnp` or `template` (no PnP solution; template rotation and
+    /// box-based translation).
+    pub source: &'static str,
+}
+
+/// An object point (mm) and the image pixel it is seen at.
+type Correspondence = (Vector3<f64>, [f64; 2]);
+
+fn kpose(r: &Matrix3<f64>, t: &Vector3<f64>) -> Pose {
+    Pose {
+        r: [0, 1, 2].map(|i| [0, 1, 2].map(|j| r[(i, j)])),
+        t: [t.x, t.y, t.z],
+    }
+}
+
+fn template_pose(a: &[f64; 12]) -> (Matrix3<f64>, Vector3<f64>) {
+    (
+        Matrix3::from_row_slice(&a[..9]),
+        Vector3::new(a[9], a[10], a[11]),
+    )
+}
+
+fn rot_angle(a: &Pose, b: &Pose) -> f64 {
+    let mut tr = 0.0;
+    for i in 0..3 {
+        for j in 0..3 {
+            tr += a.r[i][j] * b.r[i][j];
+        }
+    }
+    ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos()
+}
+
+pub fn coarse_pose(
+    engine: &Engine,
+    model: &Gaussians,
+    bank: &FeatureBank,
+    extractor: &dyn FeatureExtractor,
+    det: &Detection,
+    cfg: &CoarseConfig,
+    seed: u64,
+) -> Result<Option<Coarse>, String> {
+    let size = bank.template_size;
+    let (crop, cmask, (scale, x0, y0)) = crop_square(
+        det.rgb,
+        det.mask,
+        det.width,
+        det.height,
+        det.bbox,
+        size,
+        cfg.crop_fill,
+    );
+    let crop_cam = Camera {
+        fx: det.k[0] * scale,
+        fy: det.k[4] * scale,
+        cx: (det.k[2] - x0) * scale,
+        cy: (det.k[5] - y0) * scale,
+        width: size,
+        height: size,
+        near: 1.0,
+        far: 1e6,
+    };
+    if bank.is_empty() {
+        return Ok(None);
+    }
+    let dim = bank.dim;
+    let nt = bank.templates.len();
+    // The crop at each in-plane angle (templates keep the object's z up, test views do not):
+    // descriptors, image pixel of each patch centre, and the template votes.
+    struct Turn {
+        queries: Vec<f32>,
+        q_px: Vec<[f64; 2]>,
+        stride: u32,
+    }
+    let steps = cfg.in_plane_steps.max(1);
+    let mut turns = Vec::with_capacity(steps);
+    let mut votes: Vec<(f64, usize, usize)> = Vec::new(); // (vote, turn, template)
+    let mut novelty = f64::NAN;
+    for a in 0..steps {
+        let frame = CropFrame::around(
+            det.bbox,
+            size,
+            cfg.crop_fill,
+            std::f64::consts::TAU * a as f64 / steps as f64,
+        );
+        let (rgb_a, mask_a) = if a == 0 {
+            (crop.clone(), cmask.clone())
+        } else {
+            frame.sample(det.rgb, det.mask, det.width, det.height)
+        };
+        let d = extractor
+            .describe(
+                &Image {
+                    width: size,
+                    height: size,
+                    rgb: &rgb_a,
+                },
+                &mask_a,
+            )
+            .map_err(|e| e.to_string())?;
+        let q_idx: Vec<usize> = (0..d.valid.len()).filter(|&i| d.valid[i]).collect();
+        if q_idx.len() < 4 {
+            turns.push(Turn {
+                queries: vec![],
+                q_px: vec![],
+                stride: d.stride,
+            });
+            continue;
+        }
+        let queries: Vec<f32> = q_idx
+            .iter()
+            .flat_map(|&i| d.desc[i * dim..(i + 1) * dim].iter().copied())
+            .collect();
+        if a == 0 {
+            novelty = bank.gmm.mean_nll(&queries);
+        }
+        let q_px: Vec<[f64; 2]> = q_idx
+            .iter()
+            .map(|&i| {
+                let (u, v) = d.centre(i);
+                frame.to_image(u, v)
+            })
+            .collect();
+        let k = cfg.vote_k.clamp(1, 64).min(bank.len());
+        let top = engine
+            .topk(&queries, &bank.desc, dim, k)
+            .map_err(|e| e.to_string())?;
+        let mut v = vec![0f64; nt];
+        for q in 0..q_idx.len() {
+            let mut seen = vec![false; nt];
+            for j in 0..k {
+                let (b, s) = (
+                    top.indices[q * k + j] as usize,
+                    top.scores[q * k + j] as f64,
+                );
+                let t = bank.template_of[b] as usize;
+                if !seen[t] {
+                    seen[t] = true;
+                    v[t] += s.max(0.0);
+                }
+            }
+        }
+        votes.extend(v.iter().enumerate().map(|(t, &s)| (s, a, t)));
+        turns.push(Turn {
+            queries,
+            q_px,
+            stride: d.stride,
+        });
+    }
+    if !novelty.is_finite() {
+        return Ok(None);
+    }
+    votes.sort_by(|x, y| y.0.total_cmp(&x.0));
+    votes.truncate(cfg.top_templates.max(1));
+    // Patches of each template.
+    let mut by_t: Vec<Vec<usize>> = vec![Vec::new(); nt];
+    for (i, &t) in bank.template_of.iter().enumerate() {
+        by_t[t as usize].push(i);
+    }
+    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>() as f64;
+    let mut per_template: Vec<(usize, Vec<Correspondence>)> = Vec::new();
+    for &(_, a, t) in &votes {
+        let (queries, q_px) = (&turns[a].queries, &turns[a].q_px);
+        let nq = q_px.len();
+        let pats = &by_t[t];
+        if pats.len() < 4 || nq < 4 {
+            continue;
+        }
+        // Similarities query × template patch.
+        let sims: Vec<Vec<f64>> = (0..nq)
+            .map(|q| {
+                let qd = &queries[q * dim..(q + 1) * dim];
+                pats.iter()
+                    .map(|&p| dot(qd, &bank.desc[p * dim..(p + 1) * dim]))
+                    .collect()
+            })
+            .collect();
+        let best_q_of_p: Vec<usize> = (0..pats.len())
+            .map(|j| {
+                (0..nq)
+                    .max_by(|&a, &b| sims[a][j].total_cmp(&sims[b][j]))
+                    .unwrap_or(0)
+            })
+            .collect();
+        let mut corr = Vec::new();
+        for q in 0..nq {
+            let (mut b1, mut b2) = ((0usize, f64::MIN), f64::MIN);
+            for (j, &s) in sims[q].iter().enumerate() {
+                if s > b1.1 {
+                    b2 = b1.1;
+                    b1 = (j, s);
+                } else if s > b2 {
+                    b2 = s;
+                }
+            }
+            let dist = |s: f64| (2.0 - 2.0 * s).max(0.0).sqrt();
+            let ratio_ok = b2 == f64::MIN || dist(b1.1) < cfg.ratio * dist(b2);
+            if best_q_of_p[b1.0] == q && ratio_ok {
+                let p = pats[b1.0];
+                let x = Vector3::new(
+                    bank.points[p * 3] as f64,
+                    bank.points[p * 3 + 1] as f64,
+                    bank.points[p * 3 + 2] as f64,
+                );
+                corr.push((x, q_px[q]));
+            }
+        }
+        per_template.push((t, corr));
+    }
+    let stride = turns.first().map_or(bank.stride, |t| t.stride);
+    let thr = (cfg.threshold_strides * stride as f64 / scale).max(1.5);
+    let budget = (cfg.hypotheses / per_template.len().max(1)).max(8);
+    let mut cands: Vec<(Pose, f64, usize, usize, f64, &'static str)> = Vec::new();
+    let solve = |corr: &[Correspondence], iters: usize, s: u64| {
+        if corr.len() < 6 {
+            return None;
+        }
+        let x: Vec<Vector3<f64>> = corr.iter().map(|c| c.0).collect();
+        let p2: Vec<[f64; 2]> = corr.iter().map(|c| c.1).collect();
+        let rc = RansacConfig {
+            threshold_px: thr,
+            max_iterations: iters,
+            min_iterations: iters.min(20),
+            seed: s,
+            ..Default::default()
+        };
+        solve_ransac(&det.k, &x, &p2, &rc).filter(|r| r.num_inliers >= 6 && r.t.z > 0.0)
+    };
+    for (i, (_, corr)) in per_template.iter().enumerate() {
+        if let Some(r) = solve(corr, budget, seed ^ i as u64) {
+            cands.push((
+                kpose(&r.r, &r.t),
+                r.num_inliers as f64 / corr.len() as f64,
+                r.num_inliers,
+                corr.len(),
+                r.rms_px,
+                "pnp",
+            ));
+        }
+    }
+    let all: Vec<Correspondence> = per_template
+        .iter()
+        .flat_map(|(_, c)| c.iter().copied())
+        .collect();
+    if let Some(r) = solve(&all, cfg.hypotheses, seed ^ 0xa11) {
+        cands.push((
+            kpose(&r.r, &r.t),
+            r.num_inliers as f64 / all.len() as f64,
+            r.num_inliers,
+            all.len(),
+            r.rms_px,
+            "pnp",
+        ));
+    }
+    // Fallback: the best template's rotation turned by its in-plane angle, translated so the
+    // model's centre lands on the box centre at the depth the box size implies.
+    if let Some(&(_, a, t)) = votes.first() {
+        let (rt, tt) = template_pose(&bank.templates[t].pose);
+        let n = model.len().max(1) as f64;
+        let c = model
+            .means
+            .iter()
+            .fold(Vector3::zeros(), |acc: Vector3<f64>, m| {
+                acc + Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64) / n
+            });
+        let zt = (rt * c + tt).z;
+        let z = zt * (det.k[0] * scale) / bank.template_k[0];
+        let th = std::f64::consts::TAU * a as f64 / steps as f64;
+        let rz = Matrix3::new(
+            th.cos(),
+            -th.sin(),
+            0.0,
+            th.sin(),
+            th.cos(),
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        );
+        let r = rz * rt;
+        let (cx, cy) = (
+            det.bbox[0] + det.bbox[2] / 2.0,
+            det.bbox[1] + det.bbox[3] / 2.0,
+        );
+        let dir = Vector3::new((cx - det.k[2]) / det.k[0], (cy - det.k[5]) / det.k[4], 1.0);
+        let t = dir * z - r * c;
+        cands.push((kpose(&r, &t), 0.0, 0, 0, f64::NAN, "template"));
+    }
+    cands.truncate(cfg.max_candidates.max(1));
+    if cands.is_empty() {
+        return Ok(None);
+    }
+    let target = Target {
+        cam: crop_cam,
+        rgb: &crop,
+        mask: &cmask,
+    };
+    let ious: Vec<f64> = cands
+        .iter()
+        .map(|c| silhouette_iou(engine, model, &target, &c.0))
+        .collect();
+    let best = (0..cands.len())
+        .max_by(|&a, &b| {
+            let sa = ious[a] + 0.25 * cands[a].1;
+            let sb = ious[b] + 0.25 * cands[b].1;
+            sa.total_cmp(&sb)
+        })
+        .expect("non-empty");
+    let good: Vec<usize> = (0..cands.len())
+        .filter(|&i| i != best && ious[i] > 0.5 * ious[best])
+        .collect();
+    let spread = if good.is_empty() {
+        0.0
+    } else {
+        good.iter()
+            .map(|&i| rot_angle(&cands[i].0, &cands[best].0))
+            .sum::<f64>()
+            / good.len() as f64
+    };
+    let c = &cands[best];
+    Ok(Some(Coarse {
+        pose: c.0,
+        inlier_ratio: c.1,
+        inliers: c.2,
+        correspondences: c.3,
+        rms_px: c.4,
+        iou: ious[best],
+        spread_rad: spread,
+        candidates: cands.len(),
+        novelty,
+        crop_rgb: crop,
+        crop_mask: cmask,
+        crop_cam,
+        source: c.5,
+    }))
+}

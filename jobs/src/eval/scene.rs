@@ -1,0 +1,520 @@
+//! The `eval` job: one test scene. Per target image and detection: the coarse pose (Agent A,
+//! [`super::coarse`]), the signals C (confidence: silhouette IoU of the coarse pose, halved
+//! without a PnP solution), U (spread of the good candidates' rotations) and S (novelty: the
+//! crop's mean descriptor NLL above the bank's own 90th percentile), the route of Algorithm 1
+//! (fast if C ≥ ε and U ≤ η; refine if S ≤ τ_s; else keep the coarse pose and flag it), and the
+//! refinement (Agent B, [`super::refine`]). Writes the scene's BOP CSV (`results.csv`, the
+//! image's wall time on every row), `routes.jsonl` and `stats.json`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use x0_kernels::engine::Engine;
+use x0_kernels::splat::Gaussians;
+
+use super::coarse::{CoarseConfig, Detection, coarse_pose};
+use super::refine::{RefineConfig, Target, refine};
+use crate::bop::image::{Mask, RgbImage};
+use crate::bop::layout::{DatasetLayout, SceneLayout};
+use crate::bop::results::Estimate;
+use crate::bop::scene::{SceneAnnotations, camera_k};
+use crate::onboard::bank::{FeatureBank, GradientColour};
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default)]
+pub struct EvalConfig {
+    pub coarse: CoarseConfig,
+    pub refine: RefineConfig,
+    /// `adaptive` (Algorithm 1), `always` (refine every detection) or `never` (coarse only).
+    pub route: String,
+    /// ε: confidence needed for the fast path.
+    pub eps_c: f64,
+    /// η: candidate spread (rad) allowed on the fast path.
+    pub eta_u: f64,
+    /// τ_s: novelty (NLL above the bank's 90th percentile) up to which refinement is trusted.
+    pub tau_s: f64,
+    /// Detections kept per target object and image: inst_count + this many extra.
+    pub extra_detections: usize,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            coarse: CoarseConfig::default(),
+            refine: RefineConfig::default(),
+            route: "adaptive".into(),
+            eps_c: 0.85,
+            eta_u: 0.35,
+            tau_s: 25.0,
+            extra_detections: 1,
+        }
+    }
+}
+
+/// Parameters of an `eval` job (as planned by `x0 plan`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EvalParams {
+    pub dataset: PathBuf,
+    #[serde(default = "default_split")]
+    pub split: String,
+    pub scene_id: u32,
+    /// `bop19` (localisation: the targets' objects and instance counts) or `bop24`
+    /// (detection: every detection).
+    #[serde(default = "default_task")]
+    pub task: String,
+    /// Detections JSON (COCO-style, BOP default detections); default: the dataset's
+    /// `default_detections/*_{split}.json`.
+    #[serde(default)]
+    pub detections: Option<PathBuf>,
+    /// Use the GT visible masks as detections (diagnostics only).
+    #[serde(default)]
+    pub oracle_masks: bool,
+    /// Where the objects' `onboard` artifacts are (default `RUN/onboarding`).
+    #[serde(default)]
+    pub onboarding: Option<PathBuf>,
+    #[serde(default)]
+    pub config: Option<EvalConfig>,
+}
+
+fn default_split() -> String {
+    "test".into()
+}
+fn default_task() -> String {
+    "bop19".into()
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Bop(#[from] crate::bop::BopError),
+    #[error("{0}")]
+    BadInput(String),
+    #[error("{0}")]
+    Missing(String),
+    #[error("{0}")]
+    Compute(String),
+    #[error("cancelled")]
+    Cancelled,
+}
+
+/// One route record (`routes.jsonl`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RouteRecord {
+    pub scene_id: u32,
+    pub im_id: u32,
+    pub obj_id: u32,
+    pub det_score: f64,
+    pub confidence: f64,
+    pub uncertainty: f64,
+    pub novelty: f64,
+    /// `fast`, `refine`, `flag` (kept coarse), or `none` (no pose).
+    pub route: String,
+    pub source: String,
+    pub inliers: usize,
+    pub correspondences: usize,
+    pub iou_coarse: f64,
+    pub iou_final: f64,
+    pub refine_iterations: usize,
+    pub score: f64,
+    pub ms: BTreeMap<String, f64>,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct SceneStats {
+    pub scene_id: u32,
+    pub images: usize,
+    pub detections: usize,
+    pub estimates: usize,
+    pub routes: BTreeMap<String, usize>,
+    pub seconds_per_image: f64,
+    pub stage_ms: BTreeMap<String, f64>,
+}
+
+struct ObjectModel {
+    gaussians: Gaussians,
+    bank: FeatureBank,
+}
+
+fn load_object(dir: &Path, obj_id: u32) -> Result<ObjectModel, EvalError> {
+    let d = dir.join(format!("obj_{obj_id:06}"));
+    let ply = d.join("gaussians.ply");
+    let bank = d.join("bank.x0fb");
+    if !ply.is_file() || !bank.is_file() {
+        return Err(EvalError::Missing(format!(
+            "object {obj_id}: no onboarding artifacts in {} (expected gaussians.ply and bank.x0fb from its `onboard` job)",
+            d.display()
+        )));
+    }
+    let gaussians =
+        crate::onboard::gsply::read(&ply).map_err(|e| EvalError::Missing(e.to_string()))?;
+    let bank = FeatureBank::read(&bank).map_err(|e| EvalError::Missing(e.to_string()))?;
+    if bank.obj_id != obj_id {
+        return Err(EvalError::Missing(format!(
+            "{}: the bank is of object {}, expected {obj_id}",
+            d.display(),
+            bank.obj_id
+        )));
+    }
+    Ok(ObjectModel { gaussians, bank })
+}
+
+/// A detection with its mask, before localisation.
+struct Det {
+    obj_id: u32,
+    score: f64,
+    bbox: [f64; 4],
+    mask: Vec<bool>,
+}
+
+fn mask_bbox(mask: &[bool], w: u32) -> Option<[f64; 4]> {
+    let (mut x0, mut y0, mut x1, mut y1) = (u32::MAX, u32::MAX, 0u32, 0u32);
+    for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
+        let (x, y) = (i as u32 % w, i as u32 / w);
+        (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
+    }
+    (x0 <= x1).then(|| {
+        [
+            x0 as f64,
+            y0 as f64,
+            (x1 - x0 + 1) as f64,
+            (y1 - y0 + 1) as f64,
+        ]
+    })
+}
+
+/// The default detections file of `split`, e.g. `default_detections/..._test.json`.
+pub fn default_detections(layout: &DatasetLayout, split: &str) -> Result<PathBuf, EvalError> {
+    let dir = layout.default_detections_dir();
+    let mut found: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .map_err(|e| {
+            EvalError::BadInput(format!(
+                "{}: {e}; give the detections file explicitly, or use oracle masks",
+                dir.display()
+            ))
+        })?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension().is_some_and(|x| x == "json")
+                && p.file_stem()
+                    .is_some_and(|s| s.to_string_lossy().ends_with(&format!("-{split}")))
+        })
+        .collect();
+    found.sort();
+    found.into_iter().next().ok_or_else(|| {
+        EvalError::BadInput(format!(
+            "{}: no detections file ending in -{split}.json",
+            dir.display()
+        ))
+    })
+}
+
+/// Runs one scene; writes `results.csv`, `routes.jsonl` and `stats.json` into `out_dir`.
+pub fn eval_scene(
+    engine: &Engine,
+    p: &EvalParams,
+    onboarding_dir: &Path,
+    out_dir: &Path,
+    cancel: &dyn Fn() -> bool,
+    log: &dyn Fn(&str),
+) -> Result<SceneStats, EvalError> {
+    let cfg = p.config.clone().unwrap_or_default();
+    if !["adaptive", "always", "never"].contains(&cfg.route.as_str()) {
+        return Err(EvalError::BadInput(format!(
+            "route {:?}: expected adaptive, always or never",
+            cfg.route
+        )));
+    }
+    let layout = DatasetLayout::new(&p.dataset);
+    let scene_dir = layout.scene_dir(&p.split, p.scene_id);
+    let scene = SceneAnnotations::load(&scene_dir)?;
+    let sl = SceneLayout::new(&scene_dir);
+    // Targets of this scene: image → (object → instance count).
+    let mut targets: BTreeMap<u32, BTreeMap<u32, u32>> = BTreeMap::new();
+    match p.task.as_str() {
+        "bop19" => {
+            for t in crate::bop::scene::read_targets_bop19(&layout.targets_bop19_path())? {
+                if t.scene_id == p.scene_id {
+                    targets
+                        .entry(t.im_id)
+                        .or_default()
+                        .insert(t.obj_id, t.inst_count);
+                }
+            }
+        }
+        "bop24" => {
+            for t in crate::bop::scene::read_targets_bop24(&layout.targets_bop24_path())? {
+                if t.scene_id == p.scene_id {
+                    targets.entry(t.im_id).or_default();
+                }
+            }
+        }
+        other => {
+            return Err(EvalError::BadInput(format!(
+                "task {other:?}: expected bop19 or bop24"
+            )));
+        }
+    }
+    // Detections per image.
+    let mut dets: BTreeMap<u32, Vec<Det>> = BTreeMap::new();
+    if p.oracle_masks {
+        for (im_id, insts) in &scene.gt {
+            if !targets.contains_key(im_id) {
+                continue;
+            }
+            for (gt_id, g) in insts.iter().enumerate() {
+                let mp = sl.mask_visib(*im_id, gt_id);
+                let m = Mask::read_png(&mp)?;
+                if let Some(bbox) = mask_bbox(&m.data, m.width) {
+                    dets.entry(*im_id).or_default().push(Det {
+                        obj_id: g.obj_id,
+                        score: 1.0,
+                        bbox,
+                        mask: m.data,
+                    });
+                }
+            }
+        }
+    } else {
+        let path = match &p.detections {
+            Some(d) => d.clone(),
+            None => default_detections(&layout, &p.split)?,
+        };
+        for (i, d) in crate::bop::detections::read_detections(&path)?
+            .into_iter()
+            .enumerate()
+        {
+            if d.scene_id != p.scene_id || !targets.contains_key(&d.image_id) {
+                continue;
+            }
+            let Some(seg) = &d.segmentation else {
+                return Err(EvalError::BadInput(format!(
+                    "{}: [{i}] has no segmentation; x0 needs detection masks",
+                    path.display()
+                )));
+            };
+            let mask = seg
+                .decode()
+                .map_err(|m| EvalError::BadInput(format!("{}: [{i}]: {m}", path.display())))?;
+            dets.entry(d.image_id).or_default().push(Det {
+                obj_id: d.category_id,
+                score: d.score,
+                bbox: d.bbox,
+                mask,
+            });
+        }
+    }
+    // Keep, per image and target object, the best inst_count + extra detections.
+    let mut needed_objs = std::collections::BTreeSet::new();
+    for (im_id, list) in dets.iter_mut() {
+        let want = &targets[im_id];
+        list.sort_by(|a, b| b.score.total_cmp(&a.score));
+        let mut kept: BTreeMap<u32, usize> = BTreeMap::new();
+        list.retain(|d| {
+            let limit = match p.task.as_str() {
+                "bop19" => match want.get(&d.obj_id) {
+                    Some(n) => *n as usize + cfg.extra_detections,
+                    None => 0,
+                },
+                _ => usize::MAX,
+            };
+            let c = kept.entry(d.obj_id).or_default();
+            *c += 1;
+            *c <= limit
+        });
+        needed_objs.extend(list.iter().map(|d| d.obj_id));
+    }
+    let mut models = BTreeMap::new();
+    for &o in &needed_objs {
+        models.insert(o, load_object(onboarding_dir, o)?);
+    }
+    log(&format!(
+        "scene {}: {} images, {} detections of {} objects ({})",
+        p.scene_id,
+        targets.len(),
+        dets.values().map(Vec::len).sum::<usize>(),
+        needed_objs.len(),
+        if p.oracle_masks {
+            "oracle masks"
+        } else {
+            "detections file"
+        }
+    ));
+    let mut estimates = Vec::new();
+    let mut routes = Vec::new();
+    let mut stats = SceneStats {
+        scene_id: p.scene_id,
+        ..Default::default()
+    };
+    let t_scene = Instant::now();
+    for &im_id in targets.keys() {
+        if cancel() {
+            return Err(EvalError::Cancelled);
+        }
+        let t_img = Instant::now();
+        let list = dets.remove(&im_id).unwrap_or_default();
+        stats.images += 1;
+        if list.is_empty() {
+            continue;
+        }
+        let img = RgbImage::read(&sl.find_image("rgb", im_id)?)?;
+        let k = camera_k(&sl.scene_camera(), &scene.camera, im_id)?;
+        let mut img_est = Vec::new();
+        for (di, d) in list.iter().enumerate() {
+            if d.mask.len() != (img.width * img.height) as usize {
+                return Err(EvalError::BadInput(format!(
+                    "scene {} image {im_id}: a detection mask of {} pixels for a {}x{} image",
+                    p.scene_id,
+                    d.mask.len(),
+                    img.width,
+                    img.height
+                )));
+            }
+            stats.detections += 1;
+            let model = &models[&d.obj_id];
+            let extractor = GradientColour {
+                engine,
+                stride: model.bank.stride,
+            };
+            let mut ms = BTreeMap::new();
+            let t = Instant::now();
+            let coarse = coarse_pose(
+                engine,
+                &model.gaussians,
+                &model.bank,
+                &extractor,
+                &Detection {
+                    rgb: &img.data,
+                    width: img.width,
+                    height: img.height,
+                    k,
+                    mask: &d.mask,
+                    bbox: d.bbox,
+                },
+                &cfg.coarse,
+                (p.scene_id as u64) << 32 | (im_id as u64) << 8 | di as u64,
+            )
+            .map_err(EvalError::Compute)?;
+            ms.insert("coarse".to_string(), t.elapsed().as_secs_f64() * 1e3);
+            let Some(c) = coarse else {
+                routes.push(RouteRecord {
+                    scene_id: p.scene_id,
+                    im_id,
+                    obj_id: d.obj_id,
+                    det_score: d.score,
+                    confidence: 0.0,
+                    uncertainty: f64::NAN,
+                    novelty: f64::NAN,
+                    route: "none".into(),
+                    source: "none".into(),
+                    inliers: 0,
+                    correspondences: 0,
+                    iou_coarse: 0.0,
+                    iou_final: 0.0,
+                    refine_iterations: 0,
+                    score: 0.0,
+                    ms,
+                });
+                continue;
+            };
+            let confidence = if c.source == "pnp" {
+                c.iou
+            } else {
+                0.5 * c.iou
+            };
+            let uncertainty = c.spread_rad;
+            let novelty = c.novelty - model.bank.nll_quantiles[1] as f64;
+            let route = match cfg.route.as_str() {
+                "never" => "flag",
+                "always" => "refine",
+                _ if confidence >= cfg.eps_c && uncertainty <= cfg.eta_u => "fast",
+                _ if novelty <= cfg.tau_s => "refine",
+                _ => "flag",
+            };
+            let (mut pose, mut iou_final, mut iters) = (c.pose, c.iou, 0);
+            if route == "refine" {
+                let t = Instant::now();
+                let target = Target {
+                    cam: c.crop_cam,
+                    rgb: &c.crop_rgb,
+                    mask: &c.crop_mask,
+                };
+                let (p2, rep) = refine(engine, &model.gaussians, &target, &c.pose, &cfg.refine)
+                    .map_err(EvalError::Compute)?;
+                pose = p2;
+                iters = rep.iterations;
+                if rep.improved {
+                    iou_final = rep.iou;
+                }
+                ms.insert("refine".to_string(), t.elapsed().as_secs_f64() * 1e3);
+            }
+            let finite = pose
+                .r
+                .iter()
+                .flatten()
+                .chain(&pose.t)
+                .all(|v| v.is_finite());
+            let score = d.score * (0.25 + 0.75 * iou_final);
+            if finite && pose.t[2] > 0.0 {
+                let r = nalgebra::Matrix3::from_fn(|i, j| pose.r[i][j]);
+                let (r, _) = crate::geom::nearest_rotation(&r);
+                img_est.push(Estimate {
+                    scene_id: p.scene_id,
+                    im_id,
+                    obj_id: d.obj_id,
+                    score,
+                    r: std::array::from_fn(|i| r[(i / 3, i % 3)]),
+                    t: pose.t,
+                    time: 0.0,
+                });
+            }
+            *stats.routes.entry(route.to_string()).or_default() += 1;
+            routes.push(RouteRecord {
+                scene_id: p.scene_id,
+                im_id,
+                obj_id: d.obj_id,
+                det_score: d.score,
+                confidence,
+                uncertainty,
+                novelty,
+                route: route.into(),
+                source: c.source.into(),
+                inliers: c.inliers,
+                correspondences: c.correspondences,
+                iou_coarse: c.iou,
+                iou_final,
+                refine_iterations: iters,
+                score,
+                ms,
+            });
+        }
+        let secs = t_img.elapsed().as_secs_f64();
+        for e in &mut img_est {
+            e.time = secs;
+        }
+        estimates.extend(img_est);
+    }
+    stats.estimates = estimates.len();
+    stats.seconds_per_image = t_scene.elapsed().as_secs_f64() / stats.images.max(1) as f64;
+    for r in &routes {
+        for (k, v) in &r.ms {
+            *stats.stage_ms.entry(k.clone()).or_default() += v;
+        }
+    }
+    crate::bop::results::write_results(&out_dir.join("results.csv"), &estimates)?;
+    let mut jl = String::new();
+    for r in &routes {
+        jl.push_str(&serde_json::to_string(r).expect("serialisable"));
+        jl.push('\n');
+    }
+    let io = |p: &Path, e: std::io::Error| EvalError::Bop(crate::bop::BopError::io(p, e));
+    crate::fsutil::atomic_write(&out_dir.join("routes.jsonl"), jl.as_bytes())
+        .map_err(|e| io(&out_dir.join("routes.jsonl"), e))?;
+    crate::fsutil::atomic_write(
+        &out_dir.join("stats.json"),
+        &serde_json::to_vec_pretty(&stats).expect("serialisable"),
+    )
+    .map_err(|e| io(&out_dir.join("stats.json"), e))?;
+    Ok(stats)
+}
