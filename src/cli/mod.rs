@@ -1,5 +1,6 @@
 //! Subcommands. Each returns the process exit code; errors are printed with their cause chain.
 
+mod bank;
 mod bench;
 mod bench_kernels;
 mod bench_onboard;
@@ -93,6 +94,9 @@ enum Command {
     /// Localise the objects of one test scene from their onboarding artifacts (the `eval`
     /// job outside a run): results.csv, routes.jsonl, stats.json.
     Localize(localize::Args),
+    /// Build an object's feature bank from a fitted gaussians.ply (templates over an
+    /// icosphere, dense descriptors with 3D points, the novelty mixture).
+    Bank(bank::Args),
     /// List GPU devices per backend (Vulkan through ash, CUDA, HIP) and the one the selection
     /// rules pick here. Exit 2 when the requested device cannot be opened.
     Devices(devices::Args),
@@ -144,6 +148,7 @@ pub fn main() -> ExitCode {
         Command::Devices(a) => devices::run(a),
         Command::Onboard(a) => onboard::run(a),
         Command::Localize(a) => localize::run(a),
+        Command::Bank(a) => bank::run(a),
         Command::Slurm(s) => slurm::run(s),
     };
     match result {
