@@ -10,7 +10,7 @@ use x0_kernels::engine::Engine;
 use x0_kernels::splat::{Camera, Gaussians, Pose};
 
 use super::pnp::{RansacConfig, solve_ransac};
-use super::refine::{Target, silhouette_iou};
+use super::refine::{Target, render_score};
 use crate::onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, Image, crop_square};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -100,6 +100,22 @@ fn template_pose(a: &[f64; 12]) -> (Matrix3<f64>, Vector3<f64>) {
         Matrix3::from_row_slice(&a[..9]),
         Vector3::new(a[9], a[10], a[11]),
     )
+}
+
+fn bbox_of(mask: &[bool], w: u32) -> Option<[f64; 4]> {
+    let (mut x0, mut y0, mut x1, mut y1) = (u32::MAX, u32::MAX, 0u32, 0u32);
+    for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
+        let (x, y) = (i as u32 % w, i as u32 / w);
+        (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
+    }
+    (x0 <= x1).then(|| {
+        [
+            x0 as f64,
+            y0 as f64,
+            (x1 - x0 + 1) as f64,
+            (y1 - y0 + 1) as f64,
+        ]
+    })
 }
 
 fn rot_angle(a: &Pose, b: &Pose) -> f64 {
@@ -333,38 +349,51 @@ pub fn coarse_pose(
             "pnp",
         ));
     }
-    // Fallback: the best template's rotation turned by its in-plane angle, translated so the
-    // model's centre lands on the box centre at the depth the box size implies.
-    if let Some(&(_, a, t)) = votes.first() {
-        let (rt, tt) = template_pose(&bank.templates[t].pose);
-        let n = model.len().max(1) as f64;
-        let c = model
-            .means
-            .iter()
-            .fold(Vector3::zeros(), |acc: Vector3<f64>, m| {
-                acc + Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64) / n
-            });
-        let zt = (rt * c + tt).z;
-        let z = zt * (det.k[0] * scale) / bank.template_k[0];
+    // Template candidates (and the fallback where PnP finds nothing): each retrieved
+    // template's rotation turned by its in-plane angle; depth from the ratio of the template's
+    // silhouette box to the detection's, and the model centre placed where the template's
+    // silhouette box puts it relative to the detection's box.
+    let n = model.len().max(1) as f64;
+    let centre = model
+        .means
+        .iter()
+        .fold(Vector3::zeros(), |acc: Vector3<f64>, m| {
+            acc + Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64) / n
+        });
+    let q_side = det.bbox[2].max(det.bbox[3]).max(1.0);
+    let q_centre = [
+        det.bbox[0] + det.bbox[2] / 2.0,
+        det.bbox[1] + det.bbox[3] / 2.0,
+    ];
+    for &(_, a, t) in &votes {
+        let tpl = &bank.templates[t];
+        let (rt, tt) = template_pose(&tpl.pose);
+        let mask: Vec<bool> = tpl.mask.iter().map(|&m| m == 1).collect();
+        let Some([bx, by, bw, bh]) = bbox_of(&mask, size) else {
+            continue;
+        };
+        let t_side = bw.max(bh);
+        let pc = rt * centre + tt;
+        // Model centre in the template, relative to its silhouette box centre, in box units.
+        let (fu, fv) = (bank.template_k[0], bank.template_k[1]);
+        let (uc, vc) = (
+            fu * pc.x / pc.z + bank.template_k[2],
+            fv * pc.y / pc.z + bank.template_k[3],
+        );
+        let (ou, ov) = (
+            (uc - (bx + bw / 2.0)) / t_side,
+            (vc - (by + bh / 2.0)) / t_side,
+        );
+        let z = pc.z * (t_side / fu) * (det.k[0] / q_side);
         let th = std::f64::consts::TAU * a as f64 / steps as f64;
-        let rz = Matrix3::new(
-            th.cos(),
-            -th.sin(),
-            0.0,
-            th.sin(),
-            th.cos(),
-            0.0,
-            0.0,
-            0.0,
-            1.0,
-        );
+        let (c, s) = (th.cos(), th.sin());
+        let rz = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0);
         let r = rz * rt;
-        let (cx, cy) = (
-            det.bbox[0] + det.bbox[2] / 2.0,
-            det.bbox[1] + det.bbox[3] / 2.0,
-        );
-        let dir = Vector3::new((cx - det.k[2]) / det.k[0], (cy - det.k[5]) / det.k[4], 1.0);
-        let t = dir * z - r * c;
+        // The crop at angle θ maps crop offsets to image offsets turned by θ.
+        let (du, dv) = (ou * q_side, ov * q_side);
+        let (u, v) = (q_centre[0] + c * du - s * dv, q_centre[1] + s * du + c * dv);
+        let dir = Vector3::new((u - det.k[2]) / det.k[0], (v - det.k[5]) / det.k[4], 1.0);
+        let t = dir * z - r * centre;
         cands.push((kpose(&r, &t), 0.0, 0, 0, f64::NAN, "template"));
     }
     cands.truncate(cfg.max_candidates.max(1));
@@ -376,16 +405,15 @@ pub fn coarse_pose(
         rgb: &crop,
         mask: &cmask,
     };
-    let ious: Vec<f64> = cands
+    // Verification: the render-and-compare loss (colour tells apart what the silhouette
+    // cannot, e.g. the flips of a box).
+    let scored: Vec<(f64, f64)> = cands
         .iter()
-        .map(|c| silhouette_iou(engine, model, &target, &c.0))
+        .map(|c| render_score(engine, model, &target, &c.0, 1.0))
         .collect();
+    let ious: Vec<f64> = scored.iter().map(|s| s.1).collect();
     let best = (0..cands.len())
-        .max_by(|&a, &b| {
-            let sa = ious[a] + 0.25 * cands[a].1;
-            let sb = ious[b] + 0.25 * cands[b].1;
-            sa.total_cmp(&sb)
-        })
+        .min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0))
         .expect("non-empty");
     let good: Vec<usize> = (0..cands.len())
         .filter(|&i| i != best && ious[i] > 0.5 * ious[best])

@@ -83,11 +83,22 @@ fn loss_and_grads(
     (loss, dl, inter as f64 / union.max(1) as f64)
 }
 
-/// Silhouette IoU of `g` at `pose` against the target mask (a cheap verification score).
-pub fn silhouette_iou(engine: &Engine, g: &Gaussians, t: &Target, pose: &Pose) -> f64 {
+/// The render-and-compare loss of `g` at `pose` (L1 of the colour on the mask plus
+/// `mask_weight` × L1 of the silhouette) and the silhouette IoU: the verification score of a
+/// candidate pose. A failed render scores (∞, 0).
+pub fn render_score(
+    engine: &Engine,
+    g: &Gaussians,
+    t: &Target,
+    pose: &Pose,
+    mask_weight: f64,
+) -> (f64, f64) {
     match engine.render(g, &t.cam, pose, [0.0; 3]) {
-        Ok(out) => loss_and_grads(&out, t, 1.0).2,
-        Err(_) => 0.0,
+        Ok(out) => {
+            let (l, _, iou) = loss_and_grads(&out, t, mask_weight);
+            (l, iou)
+        }
+        Err(_) => (f64::INFINITY, 0.0),
     }
 }
 
