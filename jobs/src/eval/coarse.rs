@@ -102,7 +102,9 @@ fn template_pose(a: &[f64; 12]) -> (Matrix3<f64>, Vector3<f64>) {
     )
 }
 
-fn bbox_of(mask: &[bool], w: u32) -> Option<[f64; 4]> {
+/// `[x, y, w, h]` of a row-major mask `w` pixels wide (w = x_max − x_min + 1), if any pixel
+/// is set.
+pub fn bbox_of(mask: &[bool], w: u32) -> Option<[f64; 4]> {
     let (mut x0, mut y0, mut x1, mut y1) = (u32::MAX, u32::MAX, 0u32, 0u32);
     for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
         let (x, y) = (i as u32 % w, i as u32 / w);

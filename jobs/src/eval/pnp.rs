@@ -725,17 +725,7 @@ pub fn synthetic_problem(rng: &mut Rng, n: usize, outlier_ratio: f64) -> Synthet
             k,
             points3d: idx.iter().map(|&i| p3[i]).collect(),
             points2d: idx.iter().map(|&i| p2[i]).collect(),
-            r_gt: [
-                r[(0, 0)],
-                r[(0, 1)],
-                r[(0, 2)],
-                r[(1, 0)],
-                r[(1, 1)],
-                r[(1, 2)],
-                r[(2, 0)],
-                r[(2, 1)],
-                r[(2, 2)],
-            ],
+            r_gt: crate::geom::Pose::new(r, t).r_row_major(),
             t_gt: [t.x, t.y, t.z],
             outlier_ratio,
         };

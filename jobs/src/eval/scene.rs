@@ -168,22 +168,6 @@ struct Det {
     mask: Vec<bool>,
 }
 
-fn mask_bbox(mask: &[bool], w: u32) -> Option<[f64; 4]> {
-    let (mut x0, mut y0, mut x1, mut y1) = (u32::MAX, u32::MAX, 0u32, 0u32);
-    for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
-        let (x, y) = (i as u32 % w, i as u32 / w);
-        (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
-    }
-    (x0 <= x1).then(|| {
-        [
-            x0 as f64,
-            y0 as f64,
-            (x1 - x0 + 1) as f64,
-            (y1 - y0 + 1) as f64,
-        ]
-    })
-}
-
 /// The default detections file of `split`, e.g. `default_detections/..._test.json`.
 pub fn default_detections(layout: &DatasetLayout, split: &str) -> Result<PathBuf, EvalError> {
     let dir = layout.default_detections_dir();
@@ -266,7 +250,7 @@ pub fn eval_scene(
             for (gt_id, g) in insts.iter().enumerate() {
                 let mp = sl.mask_visib(*im_id, gt_id);
                 let m = Mask::read_png(&mp)?;
-                if let Some(bbox) = mask_bbox(&m.data, m.width) {
+                if let Some(bbox) = super::coarse::bbox_of(&m.data, m.width) {
                     dets.entry(*im_id).or_default().push(Det {
                         obj_id: g.obj_id,
                         score: 1.0,
