@@ -89,10 +89,7 @@ pub struct Coarse {
 type Correspondence = (Vector3<f64>, [f64; 2]);
 
 fn kpose(r: &Matrix3<f64>, t: &Vector3<f64>) -> Pose {
-    Pose {
-        r: [0, 1, 2].map(|i| [0, 1, 2].map(|j| r[(i, j)])),
-        t: [t.x, t.y, t.z],
-    }
+    crate::onboard::hull::to_kernel_pose(&crate::geom::Pose::new(*r, *t))
 }
 
 fn template_pose(a: &[f64; 12]) -> (Matrix3<f64>, Vector3<f64>) {
@@ -257,7 +254,7 @@ pub fn coarse_pose(
         by_t[t as usize].push(i);
     }
     let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>() as f64;
-    let mut per_template: Vec<(usize, Vec<Correspondence>)> = Vec::new();
+    let mut per_template: Vec<Vec<Correspondence>> = Vec::new();
     for &(_, a, t) in &votes {
         let (queries, q_px) = (&turns[a].queries, &turns[a].q_px);
         let nq = q_px.len();
@@ -304,7 +301,7 @@ pub fn coarse_pose(
                 corr.push((x, q_px[q]));
             }
         }
-        per_template.push((t, corr));
+        per_template.push(corr);
     }
     let stride = turns.first().map_or(bank.stride, |t| t.stride);
     let thr = (cfg.threshold_strides * stride as f64 / scale).max(1.5);
@@ -323,34 +320,24 @@ pub fn coarse_pose(
             seed: s,
             ..Default::default()
         };
-        solve_ransac(&det.k, &x, &p2, &rc).filter(|r| r.num_inliers >= 6 && r.t.z > 0.0)
+        solve_ransac(&det.k, &x, &p2, &rc)
+            .filter(|r| r.num_inliers >= 6 && r.t.z > 0.0)
+            .map(|r| {
+                (
+                    kpose(&r.r, &r.t),
+                    r.num_inliers as f64 / corr.len() as f64,
+                    r.num_inliers,
+                    corr.len(),
+                    r.rms_px,
+                    "pnp",
+                )
+            })
     };
-    for (i, (_, corr)) in per_template.iter().enumerate() {
-        if let Some(r) = solve(corr, budget, seed ^ i as u64) {
-            cands.push((
-                kpose(&r.r, &r.t),
-                r.num_inliers as f64 / corr.len() as f64,
-                r.num_inliers,
-                corr.len(),
-                r.rms_px,
-                "pnp",
-            ));
-        }
+    for (i, corr) in per_template.iter().enumerate() {
+        cands.extend(solve(corr, budget, seed ^ i as u64));
     }
-    let all: Vec<Correspondence> = per_template
-        .iter()
-        .flat_map(|(_, c)| c.iter().copied())
-        .collect();
-    if let Some(r) = solve(&all, cfg.hypotheses, seed ^ 0xa11) {
-        cands.push((
-            kpose(&r.r, &r.t),
-            r.num_inliers as f64 / all.len() as f64,
-            r.num_inliers,
-            all.len(),
-            r.rms_px,
-            "pnp",
-        ));
-    }
+    let all: Vec<Correspondence> = per_template.concat();
+    cands.extend(solve(&all, cfg.hypotheses, seed ^ 0xa11));
     // Template candidates (and the fallback where PnP finds nothing): each retrieved
     // template's rotation turned by its in-plane angle; depth from the ratio of the template's
     // silhouette box to the detection's, and the model centre placed where the template's

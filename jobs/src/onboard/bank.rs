@@ -464,10 +464,7 @@ pub fn build(
             Vector3::new(0.0, 0.0, 1.0)
         };
         let p = look_at(eye, c, up);
-        let pose = Pose {
-            r: [0, 1, 2].map(|i| [0, 1, 2].map(|j| p.r[(i, j)])),
-            t: [p.t[0], p.t[1], p.t[2]],
-        };
+        let pose = super::hull::to_kernel_pose(&p);
         let out = engine
             .render(g, &cam, &pose, [0.0; 3])
             .map_err(|e| BankError::Render(e.to_string()))?;

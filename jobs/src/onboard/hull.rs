@@ -51,6 +51,34 @@ impl View {
     }
 }
 
+/// The visible mask of instance `gt_id` where the dataset has one, else the full mask.
+pub(crate) fn object_mask_path(l: &SceneLayout, im_id: u32, gt_id: usize) -> std::path::PathBuf {
+    if l.mask_visib(im_id, gt_id).is_file() {
+        l.mask_visib(im_id, gt_id)
+    } else {
+        l.mask(im_id, gt_id)
+    }
+}
+
+/// `what` read from `path` must have the image's size.
+pub(crate) fn check_image_size(
+    path: &std::path::Path,
+    what: &str,
+    got: (u32, u32),
+    want: (u32, u32),
+) -> Result<()> {
+    if got != want {
+        return Err(BopError::invalid(
+            path,
+            format!(
+                "{what} is {}x{}, expected the image size {}x{}",
+                got.0, got.1, want.0, want.1
+            ),
+        ));
+    }
+    Ok(())
+}
+
 pub(crate) fn to_kernel_pose(p: &crate::geom::Pose) -> Pose {
     Pose {
         r: [0, 1, 2].map(|i| [0, 1, 2].map(|j| p.r[(i, j)])),
@@ -77,21 +105,14 @@ pub fn load_static_views(layout: &DatasetLayout, obj_id: u32) -> Result<Vec<View
                 .expect("checked by StaticOnboarding::load");
             let k = camera_k(&l.scene_camera(), &on.scene.camera, *im_id)?;
             let rgb = RgbImage::read(&l.find_image("rgb", *im_id)?)?;
-            let mp = if l.mask_visib(*im_id, gt_id).is_file() {
-                l.mask_visib(*im_id, gt_id)
-            } else {
-                l.mask(*im_id, gt_id)
-            };
+            let mp = object_mask_path(&l, *im_id, gt_id);
             let mask = Mask::read_png(&mp)?;
-            if (mask.width, mask.height) != (rgb.width, rgb.height) {
-                return Err(BopError::invalid(
-                    &mp,
-                    format!(
-                        "mask is {}x{}, expected the image size {}x{}",
-                        mask.width, mask.height, rgb.width, rgb.height
-                    ),
-                ));
-            }
+            check_image_size(
+                &mp,
+                "mask",
+                (mask.width, mask.height),
+                (rgb.width, rgb.height),
+            )?;
             views.push(View {
                 k,
                 pose: to_kernel_pose(&g.pose()),

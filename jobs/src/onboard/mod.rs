@@ -118,23 +118,9 @@ pub fn onboard_dynamic(
 ) -> Result<OnboardReport, OnboardError> {
     let t = std::time::Instant::now();
     let work = out_dir.join("sfm");
-    let (views, sreport) = sfm::recover_views(layout, obj_id, &cfg.sfm, &work, cancel)?;
+    let (views, poses, sreport) = sfm::recover_views(layout, obj_id, &cfg.sfm, &work, cancel)?;
     let sfm_ms = t.elapsed().as_secs_f64() * 1e3;
     write_json_atomic(&out_dir.join("sfm.json"), &sreport)?;
-    let mut poses = crate::bop::scene::SceneGt::new();
-    for v in &views {
-        let im_id: u32 = v
-            .name
-            .rsplit('/')
-            .next()
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(0);
-        let p = crate::geom::Pose::new(
-            nalgebra::Matrix3::from_fn(|i, j| v.pose.r[i][j]),
-            nalgebra::Vector3::new(v.pose.t[0], v.pose.t[1], v.pose.t[2]),
-        );
-        poses.insert(im_id, vec![crate::bop::scene::GtEntry::new(obj_id, &p)]);
-    }
     crate::bop::scene::write_scene_gt(&out_dir.join("poses.json"), &poses)?;
     let (mut report, bank) = fit_and_write(engine, &views, obj_id, cfg, out_dir, 0.0, on_progress)?;
     report.stage_ms.insert("sfm".into(), sfm_ms);

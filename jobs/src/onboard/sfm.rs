@@ -23,7 +23,7 @@ use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::OnboardError;
-use super::hull::{View, to_kernel_pose};
+use super::hull::{View, check_image_size, object_mask_path, to_kernel_pose};
 use crate::bop::image::{Gray16Image, Mask, RgbImage};
 use crate::bop::layout::{DatasetLayout, SceneLayout};
 use crate::bop::scene::{DynamicOnboarding, camera_k};
@@ -213,22 +213,10 @@ fn load_frames(on: &DynamicOnboarding) -> Result<Vec<Frame>, OnboardError> {
     for &im_id in &on.frames {
         let k = camera_k(&l.scene_camera(), &on.camera, im_id)?;
         let rgb = RgbImage::read(&l.find_image("rgb", im_id)?)?;
-        let mp = if l.mask_visib(im_id, 0).is_file() {
-            l.mask_visib(im_id, 0)
-        } else {
-            l.mask(im_id, 0)
-        };
+        let mp = object_mask_path(&l, im_id, 0);
         let mask = Mask::read_png(&mp)?;
-        if (mask.width, mask.height) != (rgb.width, rgb.height) {
-            return Err(crate::bop::BopError::invalid(
-                &mp,
-                format!(
-                    "mask is {}x{}, expected the image size {}x{}",
-                    mask.width, mask.height, rgb.width, rgb.height
-                ),
-            )
-            .into());
-        }
+        let size = (rgb.width, rgb.height);
+        check_image_size(&mp, "mask", (mask.width, mask.height), size)?;
         let dp = l.depth(im_id);
         let depth_mm = if dp.is_file() {
             let scale = on
@@ -237,16 +225,7 @@ fn load_frames(on: &DynamicOnboarding) -> Result<Vec<Frame>, OnboardError> {
                 .and_then(|c| c.depth_scale)
                 .unwrap_or(1.0);
             let d = Gray16Image::read_png(&dp)?;
-            if (d.width, d.height) != (rgb.width, rgb.height) {
-                return Err(crate::bop::BopError::invalid(
-                    &dp,
-                    format!(
-                        "depth is {}x{}, expected the image size {}x{}",
-                        d.width, d.height, rgb.width, rgb.height
-                    ),
-                )
-                .into());
-            }
+            check_image_size(&dp, "depth", (d.width, d.height), size)?;
             Some(d.data.iter().map(|&v| (v as f64 * scale) as f32).collect())
         } else {
             None
@@ -343,7 +322,7 @@ fn image_name(im_id: u32) -> String {
 }
 
 /// Recovers object-to-camera poses (object frame, mm) of every frame COLMAP registers, and
-/// returns them as posed views ready for the fit. `work` is where COLMAP's files go; on
+/// returns them as posed views ready for the fit and in `scene_gt.json` form. `work` is where COLMAP's files go; on
 /// success the images, masks and database are removed and `colmap.log` plus the text model
 /// stay.
 pub fn recover_views(
@@ -352,7 +331,7 @@ pub fn recover_views(
     cfg: &SfmConfig,
     work: &Path,
     cancel: &dyn Fn() -> bool,
-) -> Result<(Vec<View>, SfmReport), OnboardError> {
+) -> Result<(Vec<View>, crate::bop::scene::SceneGt, SfmReport), OnboardError> {
     let on = DynamicOnboarding::load(layout, obj_id)?;
     let frames = load_frames(&on)?;
     let n = frames.len();
@@ -631,6 +610,7 @@ pub fn recover_views(
     let gt = &on.first_pose;
     let p0 = &images[&want].pose;
     let mut views = Vec::new();
+    let mut poses = crate::bop::scene::SceneGt::new();
     let mut unregistered = Vec::new();
     for f in frames {
         let Some(im) = images.get(&image_name(f.im_id)) else {
@@ -639,6 +619,10 @@ pub fn recover_views(
         };
         let rk0: Matrix3<f64> = im.pose.r * p0.r.transpose();
         let pose = Pose::new(rk0 * gt.r, rk0 * gt.t + sigma * (im.pose.t - rk0 * p0.t));
+        poses.insert(
+            f.im_id,
+            vec![crate::bop::scene::GtEntry::new(obj_id, &pose)],
+        );
         views.push(View {
             k: f.k,
             pose: to_kernel_pose(&pose),
@@ -672,5 +656,5 @@ pub fn recover_views(
         let _ = std::fs::remove_dir_all(d);
     }
     let _ = std::fs::remove_file(&db);
-    Ok((views, report))
+    Ok((views, poses, report))
 }
