@@ -113,6 +113,11 @@ impl Db {
         Ok(Db { pool, cfg })
     }
 
+    /// The connection pool, for read-only queries elsewhere in this crate (`records`).
+    pub(crate) fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
     pub async fn close(&self) {
         self.pool.close().await;
     }

@@ -8,7 +8,10 @@
 
 pub mod api;
 pub mod db;
+pub mod merge;
 pub mod protocol;
+pub mod records;
+pub mod report;
 pub mod rundir;
 
 use db::{Db, QueueConfig};

@@ -11,6 +11,7 @@ mod eval;
 mod gt_results;
 mod localize;
 mod onboard;
+mod outputs;
 mod queue;
 mod slurm;
 mod synth;
@@ -32,7 +33,8 @@ pub mod exit {
 const AFTER_HELP: &str = "\
 Exit codes:
   0  success (validate: the results file is valid)
-  1  the check failed (validate: invalid file, or --project refused rows)
+  1  the check failed (validate: invalid file, or --project refused rows; merge: coverage
+     below 95% without --allow-partial, or the merged rows do not validate; run: jobs failed)
   2  usage error, unreadable or malformed input, or an I/O error
   3  (worker) configuration error: bad token or run folder; do not retry
   4  (worker) the coordinator stayed unreachable; transient
@@ -84,6 +86,13 @@ enum Command {
     Resume(queue::ResumeArgs),
     /// Job counts by state, per kind, failures, ETA.
     Status(queue::StatusArgs),
+    /// Merge the run's recorded per-scene results into RUN/results/METHOD_DATASET-SPLIT.csv
+    /// (checksums verified, sorted, deduplicated, strictly validated, atomic) with a sidecar
+    /// JSON. Exit 1 when refused: coverage below 95% (without --allow-partial) or invalid rows.
+    Merge(outputs::MergeArgs),
+    /// Write the run's report: a self-contained index.html with SVG plots (time by stage,
+    /// images/s, worker timeline, routes, queue wait, scaling), report.json and per_scene.csv.
+    Report(outputs::ReportArgs),
     /// Put one failed job back to pending.
     Retry(queue::RetryArgs),
     /// Print a job attempt's log.
@@ -143,6 +152,8 @@ pub fn main() -> ExitCode {
         Command::Resume(a) => queue::run_resume(a),
         Command::Status(a) => queue::run_status(a),
         Command::Retry(a) => queue::run_retry(a),
+        Command::Merge(a) => outputs::run_merge(a),
+        Command::Report(a) => outputs::run_report(a),
         Command::Logs(a) => queue::run_logs(a),
         Command::Bench(b) => bench::run(b),
         Command::Devices(a) => devices::run(a),
