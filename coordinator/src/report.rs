@@ -47,6 +47,7 @@ struct SceneStats {
 pub struct SceneRow {
     pub scene_id: String,
     pub state: String,
+    /// Attempts recorded (retries, expiries and preemptions included).
     pub attempts: i64,
     pub worker: Option<String>,
     pub images: usize,
@@ -225,7 +226,10 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
         per_scene.push(SceneRow {
             scene_id: job.key.clone(),
             state: job.state.clone(),
-            attempts: job.attempts_used,
+            attempts: attempts
+                .iter()
+                .filter(|a| a.kind == "eval" && a.key == job.key)
+                .count() as i64,
             worker: done.map(|a| a.worker_id.clone()),
             images,
             detections: stats.detections,
@@ -635,8 +639,15 @@ fn scaling_plot(v: &serde_json::Value) -> Result<String, Box<dyn std::error::Err
             .map(|p| p.1)
             .fold(1e-3, f64::max)
             * 1.5;
+        let tmin = real
+            .iter()
+            .chain(&sim)
+            .map(|p| p.1)
+            .filter(|&t| t > 0.0)
+            .fold(tmax, f64::min)
+            / 2.0;
         for (area, title, pick, ymin, ymax, ydesc) in [
-            (&left, "Throughput", 1usize, 1e-3f64, tmax, "jobs/s"),
+            (&left, "Throughput", 1usize, tmin, tmax, "jobs/s"),
             (&right, "Efficiency", 2usize, 0.0, 1.1, "speedup / workers"),
         ] {
             let sel = |p: &(f64, f64, f64)| if pick == 1 { p.1 } else { p.2 };
@@ -648,7 +659,7 @@ fn scaling_plot(v: &serde_json::Value) -> Result<String, Box<dyn std::error::Err
                     .y_label_area_size(60)
                     .build_cartesian_2d(
                         (0.8f64..xmax).log_scale(),
-                        (ymin.max(tmax / 1e5)..ymax).log_scale(),
+                        (ymin..ymax).log_scale(),
                     )?;
                 chart
                     .configure_mesh()
@@ -674,6 +685,11 @@ fn scaling_plot(v: &serde_json::Value) -> Result<String, Box<dyn std::error::Err
         root.present()?;
     }
     Ok(svg)
+}
+
+/// The scaling plot of `x0 bench scaling` numbers, as an SVG document.
+pub fn scaling_svg(v: &serde_json::Value) -> Result<String, ReportError> {
+    scaling_plot(v).map_err(plot_err("scaling"))
 }
 
 fn draw_lines<'a, DB: DrawingBackend + 'a, CT: plotters::coord::CoordTranslate<From = (f64, f64)>>(
@@ -807,7 +823,7 @@ fn plots(records: &RunRecords, r: &Report) -> Result<Vec<(String, String)>, Repo
         out.push((
             "Queue wait".to_string(),
             histogram(
-                "Queue wait (ready or re-queued → leased)",
+                "Queue wait: planned or re-queued → leased (includes waiting for dependencies)",
                 "seconds",
                 &waits,
             )

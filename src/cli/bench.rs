@@ -42,6 +42,10 @@ pub struct ScalingArgs {
     /// Simulated job length.
     #[arg(long, default_value_t = 1000)]
     simulate_job_ms: u64,
+    /// Also write DIR/scaling.json and DIR/scaling.svg (throughput and efficiency against the
+    /// worker count); `x0 report RUN` plots RUN/scaling.json when present.
+    #[arg(long)]
+    out: Option<std::path::PathBuf>,
     #[arg(long)]
     json: bool,
 }
@@ -308,6 +312,13 @@ fn scaling(a: ScalingArgs) -> anyhow::Result<u8> {
     let _ = std::fs::remove_dir_all(&base);
     let out =
         serde_json::json!({"jobs": a.jobs, "job_ms": a.job_ms, "runs": rows, "simulated": sim});
+    if let Some(dir) = &a.out {
+        let json = serde_json::to_string_pretty(&out)? + "\n";
+        x0_jobs::fsutil::atomic_write(&dir.join("scaling.json"), json.as_bytes())?;
+        let svg = x0_coordinator::report::scaling_svg(&out)?;
+        x0_jobs::fsutil::atomic_write(&dir.join("scaling.svg"), svg.as_bytes())?;
+        eprintln!("wrote {0}/scaling.json and {0}/scaling.svg", dir.display());
+    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(super::exit::OK);
