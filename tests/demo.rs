@@ -1,4 +1,5 @@
-//! The README's first command, `x0 demo`, runs end to end and is re-runnable.
+//! The README's first command, `x0 demo`, runs the whole pipeline end to end (synth → run →
+//! merge → eval → report) and is re-runnable. CI runs it at a smaller size than the default.
 
 mod common;
 
@@ -9,18 +10,52 @@ fn demo_runs_and_reruns() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("demo");
     for _ in 0..2 {
-        let o = run(&["demo", "--out", out.to_str().unwrap()]);
+        let o = run(&[
+            "demo",
+            "--out",
+            out.to_str().unwrap(),
+            "--scenes",
+            "1",
+            "--images",
+            "2",
+            "--onboard-iterations",
+            "60",
+            "--backend",
+            "cpu",
+        ]);
         assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
         let s = stdout(&o);
-        assert!(
-            s.contains("3/4") && s.contains("VALID") && s.contains("4/4 x0 eval"),
-            "{s}"
-        );
+        for step in [
+            "1/5 x0 synth",
+            "2/5 x0 run",
+            "3/5 x0 merge",
+            "4/5 x0 eval (bop19): AR ",
+            "5/5 x0 report",
+        ] {
+            assert!(s.contains(step), "missing {step:?}:\n{s}");
+        }
+        assert!(s.contains("coverage 100.0%"), "{s}");
     }
-    assert!(out.join("x0gt_synth-test.csv").is_file());
+    let run = out.join("run");
+    let merged = run.join("results/x0_synth-test.csv");
+    assert!(merged.is_file());
+    assert!(run.join("scores/x0_synth-test/scores_bop19.json").is_file());
+    assert!(run.join("report/index.html").is_file());
+    let o = common::run(&[
+        "validate",
+        merged.to_str().unwrap(),
+        "--dataset",
+        out.join("synth").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stdout(&o));
+    // A folder the demo did not make is never deleted.
+    let other = tmp.path().join("other");
+    std::fs::create_dir_all(other.join("synth")).unwrap();
+    let o = common::run(&["demo", "--out", other.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
     assert!(
-        out.join("scores/x0gt_synth-test/scores_bop19.json")
-            .is_file()
+        stderr(&o).contains("was not made by x0 demo"),
+        "{}",
+        stderr(&o)
     );
-    assert!(out.join("synth/test/000001/scene_gt.json").is_file());
 }

@@ -112,7 +112,12 @@ fn merge_and_report_a_real_run() {
         "--dataset",
         ds.to_str().unwrap(),
     ]);
-    x0_ok(&["eval", csv.to_str().unwrap(), "--dataset", ds.to_str().unwrap()]);
+    x0_ok(&[
+        "eval",
+        csv.to_str().unwrap(),
+        "--dataset",
+        ds.to_str().unwrap(),
+    ]);
     // Re-running gives the same bytes.
     x0_ok(&["merge", r]);
     assert_eq!(
@@ -212,7 +217,12 @@ fn merge_refuses_a_compute_run_and_report_plots_scaling() {
     let sc = read_json(&runp.join("scaling.json"));
     assert_eq!(sc["runs"].as_array().unwrap().len(), 2);
     assert!(common::read(&runp.join("scaling.svg")).contains("<svg"));
-    x0_ok(&["report", r, "--out", tmp.path().join("rep").to_str().unwrap()]);
+    x0_ok(&[
+        "report",
+        r,
+        "--out",
+        tmp.path().join("rep").to_str().unwrap(),
+    ]);
     let html = common::read(&tmp.path().join("rep/index.html"));
     assert!(html.contains("<h2>Scaling</h2>"));
     assert!(html.contains("<h2>Worker timeline</h2>"));

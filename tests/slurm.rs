@@ -1,5 +1,6 @@
-//! The Slurm launcher on a real single-node Slurm (slurm-wlm + munge, fake GPUs): a run with two
-//! GPU workers does every job exactly once, and a run requeued mid-way through USR1 (the
+//! The Slurm launcher on a real single-node Slurm (slurm-wlm + munge, fake GPUs): a run of a
+//! small synthetic dataset (onboarding + eval jobs) with two GPU workers does every job exactly
+//! once and merges into a results CSV that validates, and a run requeued mid-way through USR1 (the
 //! pre-time-limit signal) resumes and finishes with nothing lost or duplicated.
 
 mod common;
@@ -151,7 +152,13 @@ fn check_exactly_once(run: &Path, n: usize) -> Vec<Option<String>> {
     }
     assert_eq!(done.len(), n);
     assert!(done.values().all(|&c| c == 1), "a job completed twice");
-    assert_eq!(rt.block_on(db.artifacts()).unwrap().len(), n);
+    let arts = rt.block_on(db.artifacts()).unwrap();
+    for k in done.keys() {
+        assert!(
+            arts.iter().any(|a| &a.0 == k),
+            "job {k} recorded no artifact"
+        );
+    }
     attempts.into_iter().map(|a| a.2).collect()
 }
 
@@ -181,16 +188,34 @@ fn slurm_run_and_requeue() {
     };
     let tmp = tempfile::tempdir().unwrap();
 
-    // 1. Two GPU workers in one allocation: every job exactly once.
+    // 1. A synthetic dataset's run, two GPU workers in one allocation: every job exactly once,
+    // and the merged results validate.
+    let ds = cached_dataset(
+        "slurm2",
+        &[
+            "--seed",
+            "29",
+            "--objects",
+            "2",
+            "--scenes",
+            "2",
+            "--images",
+            "2",
+            "--onboarding-images",
+            "8",
+        ],
+    );
     let run = tmp.path().join("run1");
     let o = common::run(&[
         "plan",
         "--run",
         run.to_str().unwrap(),
-        "--compute",
-        "16",
-        "--compute-ms",
-        "100",
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--onboard-iterations",
+        "60",
+        "--onboard-downscale",
+        "2",
         "--db",
         tmp.path().join("plan1.db").to_str().unwrap(),
     ]);
@@ -203,9 +228,22 @@ fn slurm_run_and_requeue() {
     );
     let out = slurm_out(&run);
     assert_eq!(st, "COMPLETED", "{out}");
-    check_exactly_once(&run, 16);
+    check_exactly_once(&run, 4);
     // Both workers ran, each with its own fake GPU.
     assert!(out.matches("queue drained").count() >= 2, "{out}");
+    let o = common::run(&["merge", run.to_str().unwrap()]);
+    assert!(o.status.success(), "x0 merge: {}", stderr(&o));
+    assert!(stdout(&o).contains("coverage 100.0%"), "{}", stdout(&o));
+    let merged = run.join("results/x0_slurm2-test.csv");
+    let o = common::run(&[
+        "validate",
+        merged.to_str().unwrap(),
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--targets",
+        ds.join("test_targets_bop19.json").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stdout(&o));
 
     // 2. USR1 mid-run (as before the time limit): drain, snapshot, requeue, resume.
     let run = tmp.path().join("run2");

@@ -143,8 +143,16 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
             root.display()
         )));
     }
-    let split = records.config.split.clone().unwrap_or_else(|| "test".into());
-    let task = records.config.task.clone().unwrap_or_else(|| "bop19".into());
+    let split = records
+        .config
+        .split
+        .clone()
+        .unwrap_or_else(|| "test".into());
+    let task = records
+        .config
+        .task
+        .clone()
+        .unwrap_or_else(|| "bop19".into());
     let targets_path = match task.as_str() {
         "bop24" => layout.targets_bop24_path(),
         _ => layout.targets_bop19_path(),
@@ -167,10 +175,7 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
     }
     for job in records.jobs.iter().filter(|j| j.kind == "eval") {
         let scene_id: u32 = job.key.parse().map_err(|_| {
-            MergeError::Invalid(format!(
-                "eval job key {:?}: expected a scene id",
-                job.key
-            ))
+            MergeError::Invalid(format!("eval job key {:?}: expected a scene id", job.key))
         })?;
         let entry = scenes.entry(scene_id).or_insert_with(|| SceneMerge {
             scene_id,
@@ -182,12 +187,10 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
             error: None,
         });
         entry.state = job.state.clone();
-        entry.error = job.error_message.as_ref().map(|m| {
-            format!(
-                "{}: {m}",
-                job.error_class.as_deref().unwrap_or("error")
-            )
-        });
+        entry.error = job
+            .error_message
+            .as_ref()
+            .map(|m| format!("{}: {m}", job.error_class.as_deref().unwrap_or("error")));
         if job.state != "done" {
             continue;
         }
@@ -217,9 +220,8 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
                 job.key
             )));
         }
-        let text = String::from_utf8(bytes).map_err(|_| {
-            MergeError::Invalid(format!("{}: not UTF-8 text", path.display()))
-        })?;
+        let text = String::from_utf8(bytes)
+            .map_err(|_| MergeError::Invalid(format!("{}: not UTF-8 text", path.display())))?;
         let parsed = parse_results(&text);
         if let Some(e) = parsed.errors.first() {
             return Err(MergeError::Invalid(format!(
@@ -263,7 +265,9 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
     let covered: BTreeSet<(u32, u32)> = rows.iter().map(|e| (e.scene_id, e.im_id)).collect();
     let mut missing_images = Vec::new();
     for &(s, im) in &targets {
-        let sc = scenes.get_mut(&s).expect("every target scene is in the map");
+        let sc = scenes
+            .get_mut(&s)
+            .expect("every target scene is in the map");
         sc.target_images += 1;
         if covered.contains(&(s, im)) {
             sc.covered_images += 1;

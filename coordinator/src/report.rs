@@ -207,9 +207,9 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
             Some(a) => read_json(&records.artifact_path(a))?,
             None => SceneStats::default(),
         };
-        let done = attempts
-            .iter()
-            .rfind(|a| a.key == job.key && a.kind == "eval" && a.outcome.as_deref() == Some("done"));
+        let done = attempts.iter().rfind(|a| {
+            a.key == job.key && a.kind == "eval" && a.outcome.as_deref() == Some("done")
+        });
         let job_s = done
             .and_then(|a| a.ended_at.map(|e| secs(e - a.started_at)))
             .unwrap_or(0.0);
@@ -431,27 +431,26 @@ fn stacked_bars(
             .x_desc("scene")
             .x_labels(categories.len().min(48))
             .x_label_formatter(&|v| match v {
-                SegmentValue::CenterOf(i) if (*i as usize) % label_every == 0 => categories
-                    .get(*i as usize)
-                    .cloned()
-                    .unwrap_or_default(),
+                SegmentValue::CenterOf(i) if (*i as usize) % label_every == 0 => {
+                    categories.get(*i as usize).cloned().unwrap_or_default()
+                }
                 _ => String::new(),
             })
             .draw()?;
         for (s, (_, c)) in series.iter().enumerate() {
             let c = *c;
             chart.draw_series(values.iter().enumerate().map(|(i, v)| {
-                    let base: f64 = v[..s].iter().sum();
-                    let mut r = Rectangle::new(
-                        [
-                            (SegmentValue::Exact(i as u32), base),
-                            (SegmentValue::Exact(i as u32 + 1), base + v[s]),
-                        ],
-                        c.filled(),
-                    );
-                    r.set_margin(0, 0, 3, 3);
-                    r
-                }))?;
+                let base: f64 = v[..s].iter().sum();
+                let mut r = Rectangle::new(
+                    [
+                        (SegmentValue::Exact(i as u32), base),
+                        (SegmentValue::Exact(i as u32 + 1), base + v[s]),
+                    ],
+                    c.filled(),
+                );
+                r.set_margin(0, 0, 3, 3);
+                r
+            }))?;
         }
         root.present()?;
     }
@@ -563,7 +562,11 @@ fn gantt(records: &RunRecords) -> Result<String, Box<dyn std::error::Error>> {
     Ok(svg)
 }
 
-fn histogram(title: &str, x_desc: &str, values: &[f64]) -> Result<String, Box<dyn std::error::Error>> {
+fn histogram(
+    title: &str,
+    x_desc: &str,
+    values: &[f64],
+) -> Result<String, Box<dyn std::error::Error>> {
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (900, 320)).into_drawing_area();
@@ -620,25 +623,21 @@ fn scaling_plot(v: &serde_json::Value) -> Result<String, Box<dyn std::error::Err
         .as_array()
         .into_iter()
         .flatten()
-        .map(|r| (get(r, "workers"), get(r, "jobs_per_s"), get(r, "efficiency")))
+        .map(|r| {
+            (
+                get(r, "workers"),
+                get(r, "jobs_per_s"),
+                get(r, "efficiency"),
+            )
+        })
         .collect();
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (900, 340)).into_drawing_area();
         root.fill(&WHITE)?;
         let (left, right) = root.split_horizontally(450);
-        let xmax = real
-            .iter()
-            .chain(&sim)
-            .map(|p| p.0)
-            .fold(1.0, f64::max)
-            * 1.5;
-        let tmax = real
-            .iter()
-            .chain(&sim)
-            .map(|p| p.1)
-            .fold(1e-3, f64::max)
-            * 1.5;
+        let xmax = real.iter().chain(&sim).map(|p| p.0).fold(1.0, f64::max) * 1.5;
+        let tmax = real.iter().chain(&sim).map(|p| p.1).fold(1e-3, f64::max) * 1.5;
         let tmin = real
             .iter()
             .chain(&sim)
@@ -657,10 +656,7 @@ fn scaling_plot(v: &serde_json::Value) -> Result<String, Box<dyn std::error::Err
                     .margin(12)
                     .x_label_area_size(40)
                     .y_label_area_size(60)
-                    .build_cartesian_2d(
-                        (0.8f64..xmax).log_scale(),
-                        (ymin..ymax).log_scale(),
-                    )?;
+                    .build_cartesian_2d((0.8f64..xmax).log_scale(), (ymin..ymax).log_scale())?;
                 chart
                     .configure_mesh()
                     .x_desc("workers")
@@ -845,21 +841,68 @@ fn html(r: &Report, plots: &[(String, String)]) -> String {
     h.push_str("<!doctype html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">\n");
     h.push_str(&format!("<title>x0 report: {}</title>\n", esc(&r.run)));
     h.push_str("<style>body{font-family:sans-serif;max-width:960px;margin:2em auto;color:#222}table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#f3f3f3}td.l,th.l{text-align:left}svg{max-width:100%;height:auto}.bad{color:#b00}</style>\n</head><body>\n");
-    h.push_str(&format!("<h1>x0 run report</h1>\n<p>Run <code>{}</code>, read from <code>{}</code>.</p>\n", esc(&r.run), esc(&r.database)));
+    h.push_str(&format!(
+        "<h1>x0 run report</h1>\n<p>Run <code>{}</code>, read from <code>{}</code>.</p>\n",
+        esc(&r.run),
+        esc(&r.database)
+    ));
     h.push_str("<h2>Summary</h2>\n<table>\n");
     let state = |k: &str| s.jobs_by_state.get(k).copied().unwrap_or(0);
     let rows: Vec<(&str, String)> = vec![
-        ("jobs", format!("{} ({} done, {} failed, {} cancelled, {} pending, {} leased)", s.jobs, state("done"), state("failed"), state("cancelled"), state("pending"), state("leased"))),
-        ("jobs by kind", s.jobs_by_kind.iter().map(|(k, n)| format!("{k} {n}")).collect::<Vec<_>>().join(", ")),
-        ("attempts", format!("{} ({} retries, {} preempted/drained, {} expired, {} failed)", s.attempts, s.retries, s.preemptions, s.expired, s.failed_attempts)),
+        (
+            "jobs",
+            format!(
+                "{} ({} done, {} failed, {} cancelled, {} pending, {} leased)",
+                s.jobs,
+                state("done"),
+                state("failed"),
+                state("cancelled"),
+                state("pending"),
+                state("leased")
+            ),
+        ),
+        (
+            "jobs by kind",
+            s.jobs_by_kind
+                .iter()
+                .map(|(k, n)| format!("{k} {n}"))
+                .collect::<Vec<_>>()
+                .join(", "),
+        ),
+        (
+            "attempts",
+            format!(
+                "{} ({} retries, {} preempted/drained, {} expired, {} failed)",
+                s.attempts, s.retries, s.preemptions, s.expired, s.failed_attempts
+            ),
+        ),
         ("workers", s.workers.to_string()),
         ("makespan", format!("{:.1} s", s.makespan_s)),
-        ("worker efficiency (busy / workers × makespan)", format!("{:.3}", s.efficiency)),
-        ("images", format!("{} ({:.2} images/s over the makespan)", s.images, s.images_per_s)),
-        ("queue wait p50 / p90 / max", format!("{:.2} / {:.2} / {:.2} s", s.queue_wait_p50_s, s.queue_wait_p90_s, s.queue_wait_max_s)),
+        (
+            "worker efficiency (busy / workers × makespan)",
+            format!("{:.3}", s.efficiency),
+        ),
+        (
+            "images",
+            format!(
+                "{} ({:.2} images/s over the makespan)",
+                s.images, s.images_per_s
+            ),
+        ),
+        (
+            "queue wait p50 / p90 / max",
+            format!(
+                "{:.2} / {:.2} / {:.2} s",
+                s.queue_wait_p50_s, s.queue_wait_p90_s, s.queue_wait_max_s
+            ),
+        ),
     ];
     for (k, v) in rows {
-        h.push_str(&format!("<tr><th class=\"l\">{}</th><td class=\"l\">{}</td></tr>\n", esc(k), esc(&v)));
+        h.push_str(&format!(
+            "<tr><th class=\"l\">{}</th><td class=\"l\">{}</td></tr>\n",
+            esc(k),
+            esc(&v)
+        ));
     }
     if let Some(m) = &r.merge {
         let f = |k: &str| m.get(k).map(|v| v.to_string()).unwrap_or_default();
@@ -881,7 +924,12 @@ fn html(r: &Report, plots: &[(String, String)]) -> String {
     if !r.per_scene.is_empty() {
         h.push_str("<h2>Scenes</h2>\n<table>\n<tr><th class=\"l\">scene</th><th class=\"l\">state</th><th>attempts</th><th>images</th><th>detections</th><th>estimates</th><th>s/image</th><th>images/s</th><th>queue wait s</th><th class=\"l\">routes</th><th class=\"l\">error</th></tr>\n");
         for sc in &r.per_scene {
-            let routes = sc.routes.iter().map(|(k, n)| format!("{k} {n}")).collect::<Vec<_>>().join(", ");
+            let routes = sc
+                .routes
+                .iter()
+                .map(|(k, n)| format!("{k} {n}"))
+                .collect::<Vec<_>>()
+                .join(", ");
             h.push_str(&format!(
                 "<tr><td class=\"l\">{}</td><td class=\"l{}\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td><td>{:.2}</td><td class=\"l\">{}</td><td class=\"l\">{}</td></tr>\n",
                 esc(&sc.scene_id),

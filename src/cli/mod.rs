@@ -59,8 +59,9 @@ enum LogFormat {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Run the embedded demo: generate a synthetic BOP dataset, write a results file from its
-    /// ground truth (with noise), validate it and score it with the BOP metrics.
+    /// Run the whole pipeline on the embedded default: generate a synthetic BOP dataset, plan
+    /// and run it with local workers (onboarding + evaluation), merge, score with the BOP
+    /// metrics and write the report. Exit 1 when a job failed.
     Demo(demo::Args),
     /// Generate a synthetic BOP dataset (models, test scenes, targets, default detections,
     /// onboarding).
