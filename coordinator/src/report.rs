@@ -431,7 +431,7 @@ fn stacked_bars(
             .x_desc("scene")
             .x_labels(categories.len().min(48))
             .x_label_formatter(&|v| match v {
-                SegmentValue::CenterOf(i) if (*i as usize) % label_every == 0 => {
+                SegmentValue::CenterOf(i) if (*i as usize).is_multiple_of(label_every) => {
                     categories.get(*i as usize).cloned().unwrap_or_default()
                 }
                 _ => String::new(),
@@ -520,7 +520,7 @@ fn gantt(records: &RunRecords) -> Result<String, Box<dyn std::error::Error>> {
             .x_desc("seconds since the first attempt")
             .y_labels(names.len().min(60))
             .y_label_formatter(&|v| match v {
-                SegmentValue::CenterOf(i) if (*i as usize) % label_every == 0 => {
+                SegmentValue::CenterOf(i) if (*i as usize).is_multiple_of(label_every) => {
                     names.get(*i as usize).cloned().unwrap_or_default()
                 }
                 _ => String::new(),

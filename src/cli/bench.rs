@@ -30,7 +30,17 @@ pub struct ScalingArgs {
     /// Worker counts for the real-process runs.
     #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
     workers: Vec<usize>,
-    /// Jobs per run.
+    /// Use this dataset's real workload (its onboard and eval jobs, planned afresh for each
+    /// worker count) instead of `--jobs` compute jobs.
+    #[arg(long)]
+    dataset: Option<std::path::PathBuf>,
+    /// With --dataset: 3DGS iterations per object.
+    #[arg(long, default_value_t = 1000)]
+    onboard_iterations: usize,
+    /// With --dataset: onboarding image downscale.
+    #[arg(long, default_value_t = 2)]
+    onboard_downscale: u32,
+    /// Jobs per run (compute jobs that wait `--job-ms`, standing for GPU time).
     #[arg(long, default_value_t = 64)]
     jobs: usize,
     /// Simulated GPU time per job.
@@ -251,7 +261,8 @@ fn queue(a: QueueArgs) -> anyhow::Result<u8> {
 }
 
 /// Makespan of a finished run from its attempts: first start to last end, seconds.
-async fn makespan(db_path: &std::path::Path) -> anyhow::Result<f64> {
+/// (makespan in s, jobs) of a finished run.
+async fn makespan(db_path: &std::path::Path) -> anyhow::Result<(f64, usize)> {
     let db = Db::open(db_path, false, QueueConfig::default()).await?;
     let st = db.status().await?;
     anyhow::ensure!(
@@ -261,7 +272,7 @@ async fn makespan(db_path: &std::path::Path) -> anyhow::Result<f64> {
     );
     let (a, b) = db.done_span_ms().await?;
     db.close().await;
-    Ok((b - a) as f64 / 1000.0)
+    Ok(((b - a) as f64 / 1000.0, st.total as usize))
 }
 
 fn scaling(a: ScalingArgs) -> anyhow::Result<u8> {
@@ -277,20 +288,25 @@ fn scaling(a: ScalingArgs) -> anyhow::Result<u8> {
         let run = base.join(format!("run-w{w}"));
         let db = base.join(format!("db-w{w}/queue.db"));
         let t = Instant::now();
-        let o = std::process::Command::new(&exe)
-            .args(["run", "--run"])
-            .arg(&run)
-            .args(["--db"])
-            .arg(&db)
-            .args([
+        let mut cmd = std::process::Command::new(&exe);
+        cmd.args(["run", "--run"]).arg(&run).args(["--db"]).arg(&db);
+        match &a.dataset {
+            Some(ds) => cmd.arg("--dataset").arg(ds).args([
+                "--onboard-iterations",
+                &a.onboard_iterations.to_string(),
+                "--onboard-downscale",
+                &a.onboard_downscale.to_string(),
+            ]),
+            None => cmd.args([
                 "--compute",
                 &a.jobs.to_string(),
                 "--compute-ms",
                 &a.job_ms.to_string(),
                 "--compute-sleep",
-                "--workers",
-                &w.to_string(),
-            ])
+            ]),
+        };
+        let o = cmd
+            .args(["--workers", &w.to_string()])
             .env("RUST_LOG", "error")
             .output()?;
         anyhow::ensure!(
@@ -299,19 +315,31 @@ fn scaling(a: ScalingArgs) -> anyhow::Result<u8> {
             String::from_utf8_lossy(&o.stderr)
         );
         let wall = t.elapsed().as_secs_f64();
-        let span = rt.block_on(makespan(&db))?;
-        let ideal = (a.jobs as f64 / w as f64).ceil() * a.job_ms as f64 / 1000.0;
+        let (span, jobs) = rt.block_on(makespan(&db))?;
+        // The ideal makespan is known for equal compute jobs only.
+        let ideal = a
+            .dataset
+            .is_none()
+            .then(|| (a.jobs as f64 / w as f64).ceil() * a.job_ms as f64 / 1000.0);
+        // Speedup against the first worker count, scaled as if it were one worker.
         let t_one = *t1.get_or_insert(span * w as f64);
         let speedup = t_one / span;
-        rows.push(serde_json::json!({"workers": w, "makespan_s": span, "wall_s": wall, "ideal_s": ideal, "speedup": speedup, "efficiency": speedup / w as f64, "efficiency_vs_ideal": ideal / span}));
+        rows.push(serde_json::json!({"workers": w, "jobs": jobs, "makespan_s": span, "wall_s": wall, "ideal_s": ideal, "speedup": speedup, "efficiency": speedup / w as f64, "efficiency_vs_ideal": ideal.map(|i| i / span)}));
     }
     let mut sim = Vec::new();
     for &k in a.simulate.iter().filter(|&&k| k > 0) {
         sim.push(rt.block_on(simulate(k, a.simulate_job_ms))?);
     }
     let _ = std::fs::remove_dir_all(&base);
-    let out =
-        serde_json::json!({"jobs": a.jobs, "job_ms": a.job_ms, "runs": rows, "simulated": sim});
+    let jobs = rows
+        .first()
+        .and_then(|r| r["jobs"].as_u64())
+        .unwrap_or(a.jobs as u64);
+    let workload = match &a.dataset {
+        Some(d) => format!("dataset {}", d.display()),
+        None => format!("{} compute jobs of {} ms", a.jobs, a.job_ms),
+    };
+    let out = serde_json::json!({"workload": workload, "jobs": jobs, "job_ms": a.dataset.is_none().then_some(a.job_ms), "runs": rows, "simulated": sim});
     if let Some(dir) = &a.out {
         let json = serde_json::to_string_pretty(&out)? + "\n";
         x0_jobs::fsutil::atomic_write(&dir.join("scaling.json"), json.as_bytes())?;
@@ -323,10 +351,7 @@ fn scaling(a: ScalingArgs) -> anyhow::Result<u8> {
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(super::exit::OK);
     }
-    println!(
-        "{} jobs of {} ms (simulated GPU time), real worker processes:",
-        a.jobs, a.job_ms
-    );
+    println!("{workload} ({jobs} jobs), real worker processes:");
     println!(
         "  {:>7} {:>10} {:>9} {:>8} {:>10} {:>10}",
         "workers", "makespan s", "ideal s", "speedup", "efficiency", "vs ideal"
@@ -336,10 +361,10 @@ fn scaling(a: ScalingArgs) -> anyhow::Result<u8> {
             "  {:>7} {:>10.2} {:>9.2} {:>8.2} {:>10.3} {:>10.3}",
             r["workers"],
             r["makespan_s"].as_f64().unwrap(),
-            r["ideal_s"].as_f64().unwrap(),
+            r["ideal_s"].as_f64().unwrap_or(f64::NAN),
             r["speedup"].as_f64().unwrap(),
             r["efficiency"].as_f64().unwrap(),
-            r["efficiency_vs_ideal"].as_f64().unwrap()
+            r["efficiency_vs_ideal"].as_f64().unwrap_or(f64::NAN)
         );
     }
     if !sim.is_empty() {
