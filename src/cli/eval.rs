@@ -35,6 +35,11 @@ pub struct Args {
     /// Print the full report as JSON on stdout.
     #[arg(long)]
     json: bool,
+    /// Also measure jitter over consecutive frames (video scenes): the mean frame-to-frame
+    /// acceleration of the estimated pose against the GT's, translation (mm) and rotation
+    /// (deg); written to jitter.json beside the scores.
+    #[arg(long)]
+    jitter: bool,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -87,6 +92,14 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
             .join(&report.result_name)
     });
     let written = write_report(&out, &report)?;
+    let jitter = if args.jitter {
+        let j = x0_jobs::metrics::jitter::jitter(&args.results, &args.dataset, &report.split)?;
+        let text = serde_json::to_string_pretty(&j)? + "\n";
+        x0_jobs::fsutil::atomic_write(&out.join("jitter.json"), text.as_bytes())?;
+        Some(j)
+    } else {
+        None
+    };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(super::exit::OK);
@@ -130,6 +143,12 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
     }
     for (k, v) in &report.scores {
         println!("  {k} = {v}");
+    }
+    if let Some(j) = &jitter {
+        println!(
+            "  jitter over {} frame triples: translation {:.3} mm/frame², rotation {:.3} deg/frame² (the GT's own acceleration: {:.3} mm, {:.3} deg)",
+            j.triples, j.translation_mm, j.rotation_deg, j.gt_translation_mm, j.gt_rotation_deg
+        );
     }
     if args.per_object {
         for e in &report.errors {

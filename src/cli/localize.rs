@@ -33,6 +33,9 @@ pub struct Args {
     /// Routing: adaptive (Algorithm 1), always (refine all) or never (coarse only).
     #[arg(long, default_value = "adaptive", value_parser = ["adaptive", "always", "never"])]
     pub route: String,
+    /// The temporal block: auto (on for video scenes, `x0 synth --video`), on or off.
+    #[arg(long, default_value = "auto", value_parser = ["auto", "on", "off"])]
+    pub temporal: String,
     /// Refinement iterations.
     #[arg(long, default_value_t = x0_jobs::eval::refine::RefineConfig::default().iterations)]
     pub refine_iterations: usize,
@@ -48,6 +51,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         ..Default::default()
     };
     cfg.refine.iterations = a.refine_iterations;
+    cfg.temporal.mode = a.temporal.clone();
     let p = EvalParams {
         dataset: a.dataset.clone(),
         split: a.split.clone(),

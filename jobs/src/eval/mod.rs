@@ -6,3 +6,4 @@ pub mod coarse;
 pub mod pnp;
 pub mod refine;
 pub mod scene;
+pub mod temporal;

@@ -37,6 +37,8 @@ pub struct EvalConfig {
     pub tau_s: f64,
     /// Detections kept per target object and image: inst_count + this many extra.
     pub extra_detections: usize,
+    /// The temporal block (video scenes).
+    pub temporal: super::temporal::TemporalConfig,
 }
 
 impl Default for EvalConfig {
@@ -49,6 +51,7 @@ impl Default for EvalConfig {
             eta_u: 0.35,
             tau_s: 25.0,
             extra_detections: 1,
+            temporal: Default::default(),
         }
     }
 }
@@ -76,6 +79,15 @@ pub struct EvalParams {
     pub onboarding: Option<PathBuf>,
     #[serde(default)]
     pub config: Option<EvalConfig>,
+}
+
+/// A video scene: `x0 synth --video` datasets say so in `x0_synth.json`.
+fn is_video(layout: &DatasetLayout) -> bool {
+    std::fs::read_to_string(layout.root.join("x0_synth.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["config"]["video"].as_bool())
+        .unwrap_or(false)
 }
 
 fn default_split() -> String {
@@ -118,6 +130,12 @@ pub struct RouteRecord {
     pub iou_final: f64,
     pub refine_iterations: usize,
     pub score: f64,
+    /// The temporal block's action (`fused`, `replaced`, `restart`, `new`), when it is on.
+    #[serde(default)]
+    pub temporal: Option<String>,
+    /// Rotation angle (rad) between the coarse pose and the temporal prediction.
+    #[serde(default)]
+    pub prediction_disagreement: Option<f64>,
     pub ms: BTreeMap<String, f64>,
 }
 
@@ -331,6 +349,17 @@ pub fn eval_scene(
         scene_id: p.scene_id,
         ..Default::default()
     };
+    let temporal_on = match cfg.temporal.mode.as_str() {
+        "on" => true,
+        "off" => false,
+        "auto" => is_video(&layout),
+        m => {
+            return Err(EvalError::BadInput(format!(
+                "temporal mode {m:?}: expected auto, on or off"
+            )));
+        }
+    };
+    let mut temporal = super::temporal::Temporal::new(cfg.temporal.clone());
     let t_scene = Instant::now();
     for &im_id in targets.keys() {
         if cancel() {
@@ -345,6 +374,7 @@ pub fn eval_scene(
         let img = RgbImage::read(&sl.find_image("rgb", im_id)?)?;
         let k = camera_k(&sl.scene_camera(), &scene.camera, im_id)?;
         let mut img_est = Vec::new();
+        let mut taken: Vec<usize> = Vec::new();
         for (di, d) in list.iter().enumerate() {
             if d.mask.len() != (img.width * img.height) as usize {
                 return Err(EvalError::BadInput(format!(
@@ -398,16 +428,34 @@ pub fn eval_scene(
                     iou_final: 0.0,
                     refine_iterations: 0,
                     score: 0.0,
+                    temporal: None,
+                    prediction_disagreement: None,
                     ms,
                 });
                 continue;
             };
+            // The temporal prediction for this instance (nearest track of the object).
+            let to_na = |p: &x0_kernels::splat::Pose| {
+                (
+                    nalgebra::Matrix3::from_fn(|i, j| p.r[i][j]),
+                    nalgebra::Vector3::new(p.t[0], p.t[1], p.t[2]),
+                )
+            };
+            let (cr, ct) = to_na(&c.pose);
+            let track = temporal_on
+                .then(|| temporal.associate(d.obj_id, &ct, &taken))
+                .flatten();
+            let prediction = track.and_then(|i| temporal.predict(i, im_id as f64));
+            let disagreement = prediction
+                .as_ref()
+                .map(|pr| super::temporal::angle(&cr, &pr.r));
             let confidence = if c.source == "pnp" {
                 c.iou
             } else {
                 0.5 * c.iou
             };
-            let uncertainty = c.spread_rad;
+            // U: the spread of the hypotheses, and the disagreement with the prediction.
+            let uncertainty = c.spread_rad.max(disagreement.unwrap_or(0.0));
             let novelty = c.novelty - model.bank.nll_quantiles[1] as f64;
             let route = match cfg.route.as_str() {
                 "never" => "flag",
@@ -432,6 +480,16 @@ pub fn eval_scene(
                     iou_final = rep.iou;
                 }
                 ms.insert("refine".to_string(), t.elapsed().as_secs_f64() * 1e3);
+            }
+            let mut temporal_action = None;
+            if temporal_on {
+                let (r, t) = to_na(&pose);
+                let conf = confidence.max(iou_final);
+                let (idx, f) = temporal.update(d.obj_id, track, im_id as f64, r, t, conf);
+                taken.push(idx);
+                pose.r = f.r;
+                pose.t = f.t;
+                temporal_action = Some(f.action.to_string());
             }
             let finite = pose
                 .r
@@ -470,6 +528,8 @@ pub fn eval_scene(
                 iou_final,
                 refine_iterations: iters,
                 score,
+                temporal: temporal_action,
+                prediction_disagreement: disagreement,
                 ms,
             });
         }

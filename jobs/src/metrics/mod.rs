@@ -2,6 +2,7 @@
 //! VSD errors, 6D localization recall and AR (bop19), 6D detection AP (bop24), with the
 //! toolkit's target handling, top-n and top-100 rules, matching and quirks.
 
+pub mod jitter;
 pub mod pose_error;
 pub mod score;
 
