@@ -362,3 +362,64 @@ const GOLDEN_24: [f64; 4] = [
     0.11007850501579537,
     0.4295101005008025,
 ];
+
+/// Jitter over consecutive video frames: zero for the GT itself, positive for noisy poses, and
+/// switching between symmetric equivalents does not count.
+#[test]
+fn jitter_of_video_results() {
+    let ds = cached_dataset(
+        "video",
+        &[
+            "--seed",
+            "3",
+            "--objects",
+            "2",
+            "--scenes",
+            "1",
+            "--images",
+            "6",
+            "--onboarding-images",
+            "1",
+            "--video",
+        ],
+    );
+    let tmp = tempfile::tempdir().unwrap();
+    let mut jit = Vec::new();
+    for noise in ["0", "2"] {
+        let out = tmp.path().join(format!("x0n{noise}_video-test.csv"));
+        let o = run(&[
+            "gt-results",
+            "--dataset",
+            ds.to_str().unwrap(),
+            "--rot-noise-deg",
+            noise,
+            "--t-noise-mm",
+            noise,
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let o = run(&[
+            "eval",
+            out.to_str().unwrap(),
+            "--dataset",
+            ds.to_str().unwrap(),
+            "--jitter",
+            "--errors",
+            "mssd",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let j: serde_json::Value = serde_json::from_str(&read(
+            &tmp.path()
+                .join(format!("scores/x0n{noise}_video-test/jitter.json")),
+        ))
+        .unwrap();
+        assert!(j["triples"].as_u64().unwrap() >= 4, "{j}");
+        jit.push((
+            j["translation_mm"].as_f64().unwrap(),
+            j["rotation_deg"].as_f64().unwrap(),
+        ));
+    }
+    assert!(jit[0].0 < 1e-6 && jit[0].1 < 1e-4, "{jit:?}");
+    assert!(jit[1].0 > 0.5 && jit[1].1 > 0.3, "{jit:?}");
+}

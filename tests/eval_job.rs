@@ -81,12 +81,14 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
     let onb = tmp.path().join("onboarding");
     onboard_all(&root, &onb);
     let engine = Engine::cpu("test");
-    for route in ["never", "always"] {
-        let out = tmp.path().join(route);
+    for (route, temporal) in [("never", "off"), ("always", "off"), ("never", "on")] {
+        let out = tmp.path().join(format!("{route}-{temporal}"));
         std::fs::create_dir_all(&out).unwrap();
+        let mut p = params(&root, route);
+        p.config.as_mut().unwrap().temporal.mode = temporal.into();
         let stats = eval_scene(
             &engine,
-            &params(&root, route),
+            &p,
             &onb,
             &out,
             &|| false,
@@ -109,9 +111,23 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
         for r in &routes {
             assert!(r["route"] == want || r["route"] == "none", "{r}");
             assert!(r["ms"]["coarse"].as_f64().unwrap() > 0.0);
+            // The temporal block reports what it did with every pose, and only when on.
+            if temporal == "on" && r["route"] != "none" {
+                let a = r["temporal"].as_str().unwrap();
+                assert!(["new", "fused", "replaced", "restart"].contains(&a), "{r}");
+            } else {
+                assert!(r["temporal"].is_null(), "{r}");
+            }
+        }
+        if temporal == "on" {
+            // Each object's first pose starts its track.
+            assert!(routes.iter().any(|r| r["temporal"] == "new"));
         }
         // The CSV passes the strict validator against the dataset and its targets.
-        let name = format!("x0{route}_{}-test.csv", DatasetLayout::new(&root).name());
+        let name = format!(
+            "x0{route}{temporal}_{}-test.csv",
+            DatasetLayout::new(&root).name()
+        );
         std::fs::copy(out.join("results.csv"), out.join(&name)).unwrap();
         let report = x0_jobs::bop::validate::validate_file(
             &out.join(&name),
