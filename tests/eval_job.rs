@@ -86,15 +86,7 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
         std::fs::create_dir_all(&out).unwrap();
         let mut p = params(&root, route);
         p.config.as_mut().unwrap().temporal.mode = temporal.into();
-        let stats = eval_scene(
-            &engine,
-            &p,
-            &onb,
-            &out,
-            &|| false,
-            &|_| {},
-        )
-        .unwrap();
+        let stats = eval_scene(&engine, &p, &onb, &out, &|| false, &|_| {}).unwrap();
         assert_eq!(stats.images, 2);
         assert!(stats.detections >= 2, "{stats:?}");
         assert!(

@@ -34,6 +34,11 @@ pub struct TemporalConfig {
     /// Floor of the prediction's noise: rotation (rad) and translation (fraction of depth).
     pub floor_rot: f64,
     pub floor_t_rel: f64,
+    /// Observations closer than this (rad) to a window's anchor support it; the fit uses the
+    /// best-supported anchor's supporters only (flips of a box are ~π away).
+    pub consensus_rad: f64,
+    /// Consecutive mutually consistent outliers that restart a track.
+    pub restart_after: usize,
 }
 
 impl Default for TemporalConfig {
@@ -49,6 +54,8 @@ impl Default for TemporalConfig {
             meas_t_rel: 0.01,
             floor_rot: 0.3f64.to_radians(),
             floor_t_rel: 0.002,
+            consensus_rad: 45f64.to_radians(),
+            restart_after: 3,
         }
     }
 }
@@ -76,6 +83,8 @@ struct Obs {
 #[derive(Clone, Debug, Default)]
 pub struct Track {
     obs: VecDeque<Obs>,
+    /// Consecutive outliers, kept to restart the track when they agree among themselves.
+    pending: Vec<Obs>,
 }
 
 /// Conjugate gradients on a symmetric positive definite system; `n` steps reach the exact
@@ -110,6 +119,61 @@ fn exp_so3(w: &Vector3<f64>) -> Matrix3<f64> {
     *Rotation3::from_scaled_axis(*w).matrix()
 }
 
+/// Decayed polynomial least squares of a 3-vector over `set` (normal equations solved by
+/// conjugate gradients), evaluated at `tau`; with the standard deviation of that mean (the
+/// weighted residual RMS times the square root of the prediction point's leverage).
+fn fit(
+    set: &[&Obs],
+    tau_last: f64,
+    tau: f64,
+    cfg: &TemporalConfig,
+    y: impl Fn(&Obs) -> Vector3<f64>,
+) -> Option<(Vector3<f64>, f64)> {
+    if set.is_empty() {
+        return None;
+    }
+    let p = (cfg.order + 1).min(set.len());
+    let basis = |tk: f64| DVector::from_fn(p, |i, _| (tk - tau_last).powi(i as i32));
+    let mut a = DMatrix::<f64>::zeros(p, p);
+    let mut b = DMatrix::<f64>::zeros(p, 3);
+    let mut wsum = 0.0;
+    let obs: Vec<(DVector<f64>, Vector3<f64>, f64)> = set
+        .iter()
+        .map(|o| {
+            let w = cfg.decay.powf(tau_last - o.tau) * o.confidence.max(0.05);
+            (basis(o.tau), y(o), w)
+        })
+        .collect();
+    for (phi, yk, w) in &obs {
+        a += *w * phi * phi.transpose();
+        for j in 0..3 {
+            for i in 0..p {
+                b[(i, j)] += w * phi[i] * yk[j];
+            }
+        }
+        wsum += w;
+    }
+    // A tiny ridge keeps the normal matrix positive definite with repeated time stamps.
+    for i in 0..p {
+        a[(i, i)] += 1e-9 * wsum.max(1.0);
+    }
+    let coef: Vec<DVector<f64>> = (0..3)
+        .map(|j| conjugate_gradient(&a, &b.column(j).into_owned(), 1e-12))
+        .collect();
+    let phi = basis(tau);
+    let pred = Vector3::new(coef[0].dot(&phi), coef[1].dot(&phi), coef[2].dot(&phi));
+    let mut r2 = 0.0;
+    for (ph, yk, w) in &obs {
+        let f = Vector3::new(coef[0].dot(ph), coef[1].dot(ph), coef[2].dot(ph));
+        r2 += w * (yk - f).norm_squared();
+    }
+    let n = obs.len() as f64;
+    let dof = (n - p as f64).max(1.0);
+    let s = (r2 / wsum * n / dof / 3.0).sqrt();
+    let h = phi.dot(&conjugate_gradient(&a, &phi, 1e-12)) * (wsum / n);
+    Some((pred, s * h.max(0.0).sqrt()))
+}
+
 impl Track {
     pub fn len(&self) -> usize {
         self.obs.len()
@@ -119,76 +183,47 @@ impl Track {
         self.obs.is_empty()
     }
 
-    /// The decayed least-squares fit over the window, evaluated at `tau`.
+    /// The decayed least-squares fit over the window, evaluated at `tau`: translation over
+    /// every observation, rotation over the consensus (the observations that agree with the
+    /// best-supported one; ties go to the most recent).
     pub fn predict(&self, tau: f64, cfg: &TemporalConfig) -> Option<Prediction> {
         if self.obs.len() < cfg.min_context.max(1) {
             return None;
         }
         let last = self.obs.back()?;
-        let r_ref = last.r;
-        let p = (cfg.order + 1).min(self.obs.len());
-        let basis = |tau_k: f64| -> DVector<f64> {
-            let s = tau_k - last.tau;
-            DVector::from_fn(p, |i, _| s.powi(i as i32))
+        let support = |j: usize| -> f64 {
+            let rj = &self.obs[j].r;
+            self.obs
+                .iter()
+                .filter(|o| angle(&o.r, rj) < cfg.consensus_rad)
+                .map(|o| o.confidence.max(0.05))
+                .sum()
         };
-        let mut a = DMatrix::<f64>::zeros(p, p);
-        let mut b = DMatrix::<f64>::zeros(p, 6);
-        let mut wsum = 0.0;
-        let ys: Vec<(f64, [f64; 6], f64)> = self
+        let anchor = (0..self.obs.len())
+            .map(|j| (j, support(j)))
+            .fold(
+                (0, f64::NEG_INFINITY),
+                |b, (j, s)| if s >= b.1 { (j, s) } else { b },
+            )
+            .0;
+        let rot_set: Vec<&Obs> = self
             .obs
             .iter()
-            .map(|o| {
-                let w = cfg.decay.powf(last.tau - o.tau) * o.confidence.max(0.05);
-                let rot = log_so3(&(o.r * r_ref.transpose()));
-                (
-                    o.tau,
-                    [rot[0], rot[1], rot[2], o.t[0], o.t[1], o.t[2]],
-                    w,
-                )
-            })
+            .filter(|o| angle(&o.r, &self.obs[anchor].r) < cfg.consensus_rad)
             .collect();
-        for (tk, y, w) in &ys {
-            let phi = basis(*tk);
-            a += *w * &phi * phi.transpose();
-            for j in 0..6 {
-                for i in 0..p {
-                    b[(i, j)] += w * phi[i] * y[j];
-                }
-            }
-            wsum += w;
-        }
-        // A tiny ridge keeps the normal matrix positive definite with repeated time stamps.
-        for i in 0..p {
-            a[(i, i)] += 1e-9 * wsum.max(1.0);
-        }
-        let coef: Vec<DVector<f64>> = (0..6)
-            .map(|j| conjugate_gradient(&a, &b.column(j).into_owned(), 1e-12))
-            .collect();
-        let phi = basis(tau);
-        let y: Vec<f64> = coef.iter().map(|c| c.dot(&phi)).collect();
-        // Weighted residual variances of the fit, per group.
-        let (mut rot2, mut t2) = (0.0, 0.0);
-        for (tk, yk, w) in &ys {
-            let ph = basis(*tk);
-            let f: Vec<f64> = coef.iter().map(|c| c.dot(&ph)).collect();
-            rot2 += w * (0..3).map(|j| (yk[j] - f[j]).powi(2)).sum::<f64>();
-            t2 += w * (3..6).map(|j| (yk[j] - f[j]).powi(2)).sum::<f64>();
-        }
-        let dof = (ys.len() as f64 - p as f64).max(1.0);
-        let wmean = wsum / ys.len() as f64;
-        // Leverage of the prediction point: φᵀ A⁻¹ φ (in units of one mean-weight observation).
-        let h = phi.dot(&conjugate_gradient(&a, &phi, 1e-12)) * wmean;
+        let all: Vec<&Obs> = self.obs.iter().collect();
+        let r_ref = rot_set.last()?.r;
+        let (rot, s_rot) = fit(&rot_set, last.tau, tau, cfg, |o| {
+            log_so3(&(o.r * r_ref.transpose()))
+        })?;
+        let (t, s_t) = fit(&all, last.tau, tau, cfg, |o| o.t)?;
         let depth = last.t.norm().max(1.0);
-        let s_rot = (rot2 / wsum * ys.len() as f64 / dof / 3.0).sqrt();
-        let s_t = (t2 / wsum * ys.len() as f64 / dof / 3.0).sqrt();
-        let sigma_rot = (s_rot * h.max(0.0).sqrt()).hypot(cfg.floor_rot);
-        let sigma_t = (s_t * h.max(0.0).sqrt()).hypot(cfg.floor_t_rel * depth);
         Some(Prediction {
-            r: exp_so3(&Vector3::new(y[0], y[1], y[2])) * r_ref,
-            t: Vector3::new(y[3], y[4], y[5]),
-            sigma_rot,
-            sigma_t,
-            frames: ys.len(),
+            r: exp_so3(&rot) * r_ref,
+            t,
+            sigma_rot: s_rot.hypot(cfg.floor_rot),
+            sigma_t: s_t.hypot(cfg.floor_t_rel * depth),
+            frames: all.len(),
         })
     }
 
@@ -286,41 +321,53 @@ impl Temporal {
         let pred = self.tracks[idx].1.predict(tau, &cfg);
         let depth = t.norm().max(1.0);
         let (out_r, out_t, action, dis) = match pred {
-            None => (r, t, "new", 0.0),
+            None => {
+                self.tracks[idx].1.push(tau, r, t, conf, cfg.context);
+                (r, t, "new", 0.0)
+            }
             Some(p) => {
                 let m_rot = cfg.meas_rot / conf;
                 let m_t = cfg.meas_t_rel * depth / conf;
                 let dis = angle(&r, &p.r);
-                let dt = (t - p.t).norm();
-                let gate_r = cfg.gate_sigma * p.sigma_rot.hypot(cfg.meas_rot);
-                let gate_t = cfg.gate_sigma * p.sigma_t.hypot(cfg.meas_t_rel * depth);
-                if dis > gate_r || dt > gate_t {
-                    let mean_conf = self.tracks[idx].1.obs.iter().map(|o| o.confidence).sum::<f64>()
-                        / self.tracks[idx].1.len().max(1) as f64;
-                    if conf < mean_conf {
-                        (p.r, p.t, "replaced", dis)
-                    } else {
-                        self.tracks[idx].1 = Track::default();
+                let rot_out = dis > cfg.gate_sigma * p.sigma_rot.hypot(cfg.meas_rot);
+                let t_out =
+                    (t - p.t).norm() > cfg.gate_sigma * p.sigma_t.hypot(cfg.meas_t_rel * depth);
+                let tr = &mut self.tracks[idx].1;
+                if t_out {
+                    // The instance jumped, or this is another one: restart after a few
+                    // consecutive measurements that agree among themselves.
+                    tr.pending.push(Obs {
+                        tau,
+                        r,
+                        t,
+                        confidence: conf,
+                    });
+                    if !tr.pending.iter().all(|o| (o.t - t).norm() < 0.1 * depth) {
+                        tr.pending = vec![tr.pending.pop().expect("just pushed")];
+                    }
+                    if tr.pending.len() >= cfg.restart_after.max(1) {
+                        tr.obs = tr.pending.drain(..).collect();
                         (r, t, "restart", dis)
+                    } else {
+                        (p.r, p.t, "replaced", dis)
                     }
                 } else {
-                    let wr = p.sigma_rot.powi(2) / (p.sigma_rot.powi(2) + m_rot.powi(2));
+                    tr.pending.clear();
+                    // The window keeps every measurement, rotation outliers included: the
+                    // consensus decides which rotations the fit follows.
+                    tr.push(tau, r, t, conf, cfg.context);
                     let wt = p.sigma_t.powi(2) / (p.sigma_t.powi(2) + m_t.powi(2));
-                    let d = log_so3(&(r * p.r.transpose()));
-                    (
-                        exp_so3(&(wr * d)) * p.r,
-                        p.t + wt * (t - p.t),
-                        "fused",
-                        dis,
-                    )
+                    let out_t = p.t + wt * (t - p.t);
+                    if rot_out {
+                        (p.r, out_t, "replaced", dis)
+                    } else {
+                        let wr = p.sigma_rot.powi(2) / (p.sigma_rot.powi(2) + m_rot.powi(2));
+                        let d = log_so3(&(r * p.r.transpose()));
+                        (exp_so3(&(wr * d)) * p.r, out_t, "fused", dis)
+                    }
                 }
             }
         };
-        // The window holds the measurements (the least-squares fit is the smoother; feeding
-        // it its own output would make it overconfident); a replaced outlier is left out.
-        if action != "replaced" {
-            self.tracks[idx].1.push(tau, r, t, conf, cfg.context);
-        }
         let rr = out_r;
         (
             idx,
@@ -380,11 +427,12 @@ mod tests {
         for k in 0..30 {
             let (r, t) = pose_at(k as f64);
             let noise = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 3.0;
-            let mut rm = exp_so3(&(Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.01)) * r;
+            let mut rm =
+                exp_so3(&(Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.01)) * r;
             let mut conf = 0.9;
             if k == 20 {
                 // A flip: 180° about the object's z, with a low confidence.
-                rm = rm * exp_so3(&Vector3::new(0.0, 0.0, std::f64::consts::PI));
+                rm *= exp_so3(&Vector3::new(0.0, 0.0, std::f64::consts::PI));
                 conf = 0.3;
             }
             let tm = t + noise;

@@ -29,6 +29,11 @@ pub struct JitterReport {
     pub gt_rotation_deg: f64,
 }
 
+/// A rotation and a translation (mm).
+type Rt = (Matrix3<f64>, Vector3<f64>);
+/// A score with its pose.
+type Scored = (f64, Matrix3<f64>, Vector3<f64>);
+
 fn log(r: &Matrix3<f64>) -> Vector3<f64> {
     Rotation3::from_matrix_unchecked(*r).scaled_axis()
 }
@@ -58,8 +63,7 @@ pub fn jitter(
         })
         .collect();
     // Best-scored estimate per (scene, object, image).
-    let mut best: BTreeMap<(u32, u32), BTreeMap<u32, (f64, Matrix3<f64>, Vector3<f64>)>> =
-        BTreeMap::new();
+    let mut best: BTreeMap<(u32, u32), BTreeMap<u32, Scored>> = BTreeMap::new();
     for e in read_results(results)? {
         let slot = best.entry((e.scene_id, e.obj_id)).or_default();
         let cur = slot.get(&e.im_id).map(|b| b.0).unwrap_or(f64::NEG_INFINITY);
@@ -84,7 +88,7 @@ pub fn jitter(
             );
         }
         let scene = &scenes[scene_id];
-        let gt_of = |im: u32| -> Option<(Matrix3<f64>, Vector3<f64>)> {
+        let gt_of = |im: u32| -> Option<Rt> {
             let list = scene.gt.get(&im)?;
             let mut it = list.iter().filter(|g| g.obj_id == *obj_id);
             let g = it.next()?;
@@ -94,10 +98,12 @@ pub fn jitter(
             let p = g.pose();
             Some((p.r, p.t))
         };
-        let sym = syms.get(obj_id).cloned().unwrap_or_else(|| vec![Matrix3::identity()]);
+        let sym = syms
+            .get(obj_id)
+            .cloned()
+            .unwrap_or_else(|| vec![Matrix3::identity()]);
         // Symmetry-resolved estimates and their GT, per image.
-        let mut seq: BTreeMap<u32, ((Matrix3<f64>, Vector3<f64>), (Matrix3<f64>, Vector3<f64>))> =
-            BTreeMap::new();
+        let mut seq: BTreeMap<u32, (Rt, Rt)> = BTreeMap::new();
         for (im, (_, r, t)) in per_im {
             let Some(g) = gt_of(*im) else { continue };
             let r_best = sym
@@ -119,9 +125,7 @@ pub fn jitter(
             if k == 0 {
                 continue;
             }
-            let acc = |p: &(Matrix3<f64>, Vector3<f64>),
-                       c: &(Matrix3<f64>, Vector3<f64>),
-                       n: &(Matrix3<f64>, Vector3<f64>)| {
+            let acc = |p: &Rt, c: &Rt, n: &Rt| {
                 (
                     n.1 - 2.0 * c.1 + p.1,
                     log(&(n.0 * c.0.transpose())) - log(&(c.0 * p.0.transpose())),
