@@ -106,7 +106,10 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
             // The temporal block reports what it did with every pose, and only when on.
             if temporal == "on" && r["route"] != "none" {
                 let a = r["temporal"].as_str().unwrap();
-                assert!(["new", "fused", "replaced", "restart"].contains(&a), "{r}");
+                assert!(
+                    ["new", "fused", "replaced", "kept", "restart"].contains(&a),
+                    "{r}"
+                );
             } else {
                 assert!(r["temporal"].is_null(), "{r}");
             }

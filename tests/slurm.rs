@@ -326,4 +326,16 @@ fn slurm_run_and_requeue() {
         "the drained jobs were released: {outcomes:?}"
     );
     assert!(!outcomes.iter().any(|o| o.as_deref() == Some("failed")));
+    // The report marks the drained attempts as preemptions on the timeline.
+    let o = common::run(&["report", run.to_str().unwrap()]);
+    assert!(o.status.success(), "x0 report: {}", stderr(&o));
+    let rep: serde_json::Value =
+        serde_json::from_str(&read(&run.join("report/report.json"))).unwrap();
+    let released = outcomes
+        .iter()
+        .filter(|o| o.as_deref() == Some("released"))
+        .count();
+    assert_eq!(rep["summary"]["preemptions"], released as u64);
+    assert_eq!(rep["summary"]["jobs_by_state"]["done"], 20);
+    assert!(read(&run.join("report/index.html")).contains("released (preempted)"));
 }

@@ -130,7 +130,8 @@ pub struct RouteRecord {
     pub iou_final: f64,
     pub refine_iterations: usize,
     pub score: f64,
-    /// The temporal block's action (`fused`, `replaced`, `restart`, `new`), when it is on.
+    /// The temporal block's action (`fused`, `replaced`, `kept` (an outlier the prediction
+    /// explained worse), `restart`, `new`), when it is on.
     #[serde(default)]
     pub temporal: Option<String>,
     /// Rotation angle (rad) between the coarse pose and the temporal prediction.
@@ -487,9 +488,28 @@ pub fn eval_scene(
                 let conf = confidence.max(iou_final);
                 let (idx, f) = temporal.update(d.obj_id, track, im_id as f64, r, t, conf);
                 taken.push(idx);
-                pose.r = f.r;
-                pose.t = f.t;
-                temporal_action = Some(f.action.to_string());
+                let mut action = f.action;
+                let predicted = x0_kernels::splat::Pose { r: f.r, t: f.t };
+                // An outlier is replaced only when the prediction also explains this frame
+                // better (render-and-compare on the crop): the track may be the one that is
+                // wrong (a box's flip can win the window's majority).
+                if action == "replaced" {
+                    let target = Target {
+                        cam: c.crop_cam,
+                        rgb: &c.crop_rgb,
+                        mask: &c.crop_mask,
+                    };
+                    let g = &model.gaussians;
+                    let l_meas = super::refine::render_score(engine, g, &target, &pose, 1.0).0;
+                    let l_pred = super::refine::render_score(engine, g, &target, &predicted, 1.0).0;
+                    if l_meas <= l_pred {
+                        action = "kept";
+                    }
+                }
+                if action != "kept" {
+                    pose = predicted;
+                }
+                temporal_action = Some(action.to_string());
             }
             let finite = pose
                 .r
