@@ -367,22 +367,7 @@ const GOLDEN_24: [f64; 4] = [
 /// switching between symmetric equivalents does not count.
 #[test]
 fn jitter_of_video_results() {
-    let ds = cached_dataset(
-        "video",
-        &[
-            "--seed",
-            "3",
-            "--objects",
-            "2",
-            "--scenes",
-            "1",
-            "--images",
-            "6",
-            "--onboarding-images",
-            "1",
-            "--video",
-        ],
-    );
+    let ds = video_dataset();
     let tmp = tempfile::tempdir().unwrap();
     let mut jit = Vec::new();
     for noise in ["0", "2"] {

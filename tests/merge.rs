@@ -27,21 +27,7 @@ fn read_json(p: &Path) -> serde_json::Value {
 
 #[test]
 fn merge_and_report_a_real_run() {
-    let cached = common::cached_dataset(
-        "merge2",
-        &[
-            "--seed",
-            "23",
-            "--objects",
-            "2",
-            "--scenes",
-            "2",
-            "--images",
-            "2",
-            "--onboarding-images",
-            "8",
-        ],
-    );
+    let cached = common::run_dataset("merge2", "23");
     let tmp = tempfile::tempdir().unwrap();
     let ds = tmp.path().join("merge2");
     common::copy_tree(&cached, &ds);

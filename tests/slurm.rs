@@ -190,21 +190,7 @@ fn slurm_run_and_requeue() {
 
     // 1. A synthetic dataset's run, two GPU workers in one allocation: every job exactly once,
     // and the merged results validate.
-    let ds = cached_dataset(
-        "slurm2",
-        &[
-            "--seed",
-            "29",
-            "--objects",
-            "2",
-            "--scenes",
-            "2",
-            "--images",
-            "2",
-            "--onboarding-images",
-            "8",
-        ],
-    );
+    let ds = run_dataset("slurm2", "29");
     let run = tmp.path().join("run1");
     let o = common::run(&[
         "plan",

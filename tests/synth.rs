@@ -528,24 +528,7 @@ fn like_takes_the_registry_names_ids_and_size() {
 
 #[test]
 fn video_scenes_are_smooth_trajectories() {
-    let ds = cached_dataset(
-        "video",
-        &[
-            "--seed",
-            "3",
-            "--objects",
-            "2",
-            "--scenes",
-            "1",
-            "--images",
-            "6",
-            "--onboarding-images",
-            "1",
-            "--video",
-            "--size",
-            "160x120",
-        ],
-    );
+    let ds = video_dataset();
     let a = SceneAnnotations::load(&DatasetLayout::new(&ds).scene_dir("test", 1)).unwrap();
     let poses: Vec<Pose> = a
         .camera

@@ -205,11 +205,7 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
             path: path.clone(),
             source,
         })?;
-        let sha = {
-            use sha2::Digest;
-            let h = sha2::Sha256::digest(&bytes);
-            h.iter().map(|b| format!("{b:02x}")).collect::<String>()
-        };
+        let sha = x0_jobs::fsutil::sha256_hex(&bytes);
         if bytes.len() as i64 != art.size || sha != art.sha256 {
             return Err(MergeError::Invalid(format!(
                 "{}: {} bytes with SHA-256 {sha}, but the coordinator recorded {} bytes with SHA-256 {}; the file changed after its job finished. Restore it or re-run the scene (`x0 retry RUN --job {}` after marking it failed)",
@@ -341,13 +337,7 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
         }
         return Err(MergeError::NotValid(problems));
     }
-    let sha256 = {
-        use sha2::Digest;
-        sha2::Sha256::digest(text.as_bytes())
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect()
-    };
+    let sha256 = x0_jobs::fsutil::sha256_hex(text.as_bytes());
     let sidecar_path = csv_path.with_extension("json");
     let out = MergeReport {
         file,

@@ -3,12 +3,14 @@
 //! run's records (attempts, workers) and the recorded artifacts of its eval jobs
 //! (`stats.json`); the scaling plot from a `x0 bench scaling --out` file when there is one.
 
+use crate::records::AttemptRecord;
 use crate::records::{RecordsError, RunRecords};
 use plotters::coord::ranged1d::SegmentValue;
 use plotters::prelude::*;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use x0_jobs::eval::scene::SceneStats;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -23,23 +25,6 @@ pub enum ReportError {
     Invalid { path: PathBuf, message: String },
     #[error("drawing the {0} plot: {1}")]
     Plot(&'static str, String),
-}
-
-/// The parts of an eval job's `stats.json` the report reads.
-#[derive(Clone, Debug, Default, Deserialize)]
-struct SceneStats {
-    #[serde(default)]
-    images: usize,
-    #[serde(default)]
-    detections: usize,
-    #[serde(default)]
-    estimates: usize,
-    #[serde(default)]
-    routes: BTreeMap<String, usize>,
-    #[serde(default)]
-    seconds_per_image: f64,
-    #[serde(default)]
-    stage_ms: BTreeMap<String, f64>,
 }
 
 /// One scene's row of `per_scene.csv`.
@@ -126,6 +111,36 @@ fn secs(ms: i64) -> f64 {
     ms as f64 / 1000.0
 }
 
+/// Seconds an attempt waited in the queue (planned or re-queued → leased).
+fn queue_wait(a: &AttemptRecord) -> Option<f64> {
+    a.queued_at.map(|q| secs((a.started_at - q).max(0)))
+}
+
+/// Per attempt (in record order): does it follow a failed or expired attempt of its job?
+fn retry_flags(attempts: &[AttemptRecord]) -> Vec<bool> {
+    let mut last: BTreeMap<(&str, &str), &str> = BTreeMap::new();
+    attempts
+        .iter()
+        .map(|a| {
+            let k = (a.kind.as_str(), a.key.as_str());
+            let retry = matches!(last.get(&k), Some(&"failed") | Some(&"expired"));
+            last.insert(k, a.outcome.as_deref().unwrap_or("running"));
+            retry
+        })
+        .collect()
+}
+
+/// An axis label formatter for categories on a segmented axis: at most about `max` labels.
+fn category_labels(names: &[String], max: usize) -> impl Fn(&SegmentValue<u32>) -> String + '_ {
+    let every = (names.len() / max.max(1)).max(1);
+    move |v| match v {
+        SegmentValue::CenterOf(i) if (*i as usize).is_multiple_of(every) => {
+            names.get(*i as usize).cloned().unwrap_or_default()
+        }
+        _ => String::new(),
+    }
+}
+
 fn percentile(v: &[f64], q: f64) -> f64 {
     if v.is_empty() {
         return 0.0;
@@ -156,10 +171,7 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
         .max()
         .unwrap_or(t0);
     let makespan_s = secs(t1 - t0);
-    let waits: Vec<f64> = attempts
-        .iter()
-        .filter_map(|a| a.queued_at.map(|q| secs((a.started_at - q).max(0))))
-        .collect();
+    let waits: Vec<f64> = attempts.iter().filter_map(queue_wait).collect();
 
     let mut workers = Vec::new();
     for w in &records.workers {
@@ -241,9 +253,7 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
             } else {
                 0.0
             },
-            queue_wait_s: done
-                .and_then(|a| a.queued_at.map(|q| secs((a.started_at - q).max(0))))
-                .unwrap_or(0.0),
+            queue_wait_s: done.and_then(queue_wait).unwrap_or(0.0),
             stage_s_per_image: stage,
             routes: stats.routes,
             error: job
@@ -271,7 +281,7 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
         jobs_by_state,
         jobs_by_kind,
         attempts: attempts.len(),
-        retries: retries(records),
+        retries: retry_flags(attempts).iter().filter(|&&r| r).count(),
         preemptions: outcome("released"),
         expired: outcome("expired"),
         failed_attempts: outcome("failed"),
@@ -321,20 +331,6 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
         merge,
         scaling,
     })
-}
-
-/// Attempts that follow a failed or expired attempt of the same job.
-fn retries(records: &RunRecords) -> usize {
-    let mut last: BTreeMap<(&str, &str), &str> = BTreeMap::new();
-    let mut n = 0;
-    for a in &records.attempts {
-        let k = (a.kind.as_str(), a.key.as_str());
-        if matches!(last.get(&k), Some(&"failed") | Some(&"expired")) {
-            n += 1;
-        }
-        last.insert(k, a.outcome.as_deref().unwrap_or("running"));
-    }
-    n
 }
 
 const STAGE_COLOURS: [RGBColor; 8] = [
@@ -423,19 +419,14 @@ fn stacked_bars(
             .x_label_area_size(40)
             .y_label_area_size(60)
             .build_cartesian_2d((0u32..n).into_segmented(), 0f64..ymax)?;
-        let label_every = (categories.len() / 24).max(1);
+        let labels = category_labels(categories, 24);
         chart
             .configure_mesh()
             .disable_x_mesh()
             .y_desc(y_desc)
             .x_desc("scene")
             .x_labels(categories.len().min(48))
-            .x_label_formatter(&|v| match v {
-                SegmentValue::CenterOf(i) if (*i as usize).is_multiple_of(label_every) => {
-                    categories.get(*i as usize).cloned().unwrap_or_default()
-                }
-                _ => String::new(),
-            })
+            .x_label_formatter(&labels)
             .draw()?;
         for (s, (_, c)) in series.iter().enumerate() {
             let c = *c;
@@ -508,37 +499,28 @@ fn gantt(records: &RunRecords) -> Result<String, Box<dyn std::error::Error>> {
         let names: Vec<String> = records
             .workers
             .iter()
-            .map(|w| {
-                let id: String = w.id.chars().take(22).collect();
-                id
-            })
+            .map(|w| w.id.chars().take(22).collect())
             .collect();
-        let label_every = (names.len() / 40).max(1);
+        let labels = category_labels(&names, 40);
         chart
             .configure_mesh()
             .disable_y_mesh()
             .x_desc("seconds since the first attempt")
             .y_labels(names.len().min(60))
-            .y_label_formatter(&|v| match v {
-                SegmentValue::CenterOf(i) if (*i as usize).is_multiple_of(label_every) => {
-                    names.get(*i as usize).cloned().unwrap_or_default()
-                }
-                _ => String::new(),
-            })
+            .y_label_formatter(&labels)
             .draw()?;
-        let mut last: BTreeMap<(&str, &str), &str> = BTreeMap::new();
+        let retry = retry_flags(&records.attempts);
         let mut retry_marks = Vec::new();
         let bars: Vec<_> = records
             .attempts
             .iter()
-            .filter_map(|a| {
+            .zip(&retry)
+            .filter_map(|(a, &is_retry)| {
                 let w = *index.get(a.worker_id.as_str())?;
-                let k = (a.kind.as_str(), a.key.as_str());
                 let x0 = secs(a.started_at - t0);
-                if matches!(last.get(&k), Some(&"failed") | Some(&"expired")) {
+                if is_retry {
                     retry_marks.push((x0, w));
                 }
-                last.insert(k, a.outcome.as_deref().unwrap_or("running"));
                 let x1 = secs(a.ended_at.unwrap_or(t1) - t0).max(x0 + 1e-3);
                 let mut r = Rectangle::new(
                     [
@@ -811,11 +793,7 @@ fn plots(records: &RunRecords, r: &Report) -> Result<Vec<(String, String)>, Repo
             "Worker timeline".to_string(),
             gantt(records).map_err(plot_err("timeline"))?,
         ));
-        let waits: Vec<f64> = records
-            .attempts
-            .iter()
-            .filter_map(|a| a.queued_at.map(|q| secs((a.started_at - q).max(0))))
-            .collect();
+        let waits: Vec<f64> = records.attempts.iter().filter_map(queue_wait).collect();
         out.push((
             "Queue wait".to_string(),
             histogram(

@@ -107,6 +107,16 @@ pub fn axis_angle(axis: Vector3<f64>, angle: f64) -> Matrix3<f64> {
     Rotation3::from_axis_angle(&Unit::new_normalize(axis), angle).into_inner()
 }
 
+/// The rotation vector (axis × angle, radians) of `r`: SO(3)'s logarithm.
+pub fn so3_log(r: &Matrix3<f64>) -> Vector3<f64> {
+    Rotation3::from_matrix_unchecked(*r).scaled_axis()
+}
+
+/// The rotation of rotation vector `w`: SO(3)'s exponential.
+pub fn so3_exp(w: &Vector3<f64>) -> Matrix3<f64> {
+    Rotation3::from_scaled_axis(*w).into_inner()
+}
+
 /// Angle of the rotation `a⁻¹·b` in radians.
 pub fn rotation_angle_between(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
     let m = a.transpose() * b;

@@ -586,31 +586,10 @@ async fn fetch_status(run: &Path) -> anyhow::Result<Status> {
             return Ok(resp.json().await?);
         }
     }
-    let cfg = rd
-        .read_config()
-        .with_context(|| format!("{} is not a run folder", run.display()))?;
     // The newer of this host's database and the newest snapshot (the coordinator may have run
     // on another node).
-    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
-    let path = match (
-        cfg.db_path.exists().then(|| cfg.db_path.clone()),
-        rd.newest_snapshot(),
-    ) {
-        (Some(db), Some(snap)) => {
-            if mtime(&snap) > mtime(&db) {
-                snap
-            } else {
-                db
-            }
-        }
-        (Some(db), None) => db,
-        (None, Some(snap)) => snap,
-        (None, None) => bail!(
-            "no database at {} and no snapshot in {}",
-            cfg.db_path.display(),
-            rd.snapshots_dir().display()
-        ),
-    };
+    let (_, path) = x0_coordinator::records::database_path(run)
+        .with_context(|| format!("{} is not a run folder", run.display()))?;
     let db = Db::open(&path, false, QueueConfig::default()).await?;
     let s = db.status().await?;
     db.close().await;

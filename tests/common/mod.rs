@@ -61,6 +61,49 @@ fn dataset_name(key: &str, extra_args: &[&str]) -> String {
     }
 }
 
+/// A video dataset (seed 3: 2 objects, one scene of 6 frames on a smooth trajectory, 160x120).
+/// One cache key, one set of arguments: every test that wants it calls this.
+pub fn video_dataset() -> PathBuf {
+    cached_dataset(
+        "video",
+        &[
+            "--seed",
+            "3",
+            "--objects",
+            "2",
+            "--scenes",
+            "1",
+            "--images",
+            "6",
+            "--onboarding-images",
+            "1",
+            "--video",
+            "--size",
+            "160x120",
+        ],
+    )
+}
+
+/// A dataset small enough to onboard and evaluate in a test run: 2 objects, 2 scenes of 2
+/// images, 8 onboarding images per side.
+pub fn run_dataset(key: &str, seed: &str) -> PathBuf {
+    cached_dataset(
+        key,
+        &[
+            "--seed",
+            seed,
+            "--objects",
+            "2",
+            "--scenes",
+            "2",
+            "--images",
+            "2",
+            "--onboarding-images",
+            "8",
+        ],
+    )
+}
+
 /// The small default dataset (seed 11).
 pub fn small_dataset() -> PathBuf {
     cached_dataset(

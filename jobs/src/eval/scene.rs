@@ -449,7 +449,7 @@ pub fn eval_scene(
             let prediction = track.and_then(|i| temporal.predict(i, im_id as f64));
             let disagreement = prediction
                 .as_ref()
-                .map(|pr| super::temporal::angle(&cr, &pr.r));
+                .map(|pr| crate::geom::rotation_angle_between(&cr, &pr.r));
             let confidence = if c.source == "pnp" {
                 c.iou
             } else {

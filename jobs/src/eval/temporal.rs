@@ -9,7 +9,8 @@
 //! Pose parametrisation: rotations as so(3) vectors relative to the track's latest rotation
 //! (`log(R_k R_refᵀ)`), translations in mm; time τ is the image id (gaps are allowed).
 
-use nalgebra::{DMatrix, DVector, Matrix3, Rotation3, Vector3};
+use crate::geom::{rotation_angle_between, so3_exp, so3_log};
+use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 
@@ -68,7 +69,6 @@ pub struct Prediction {
     /// Standard deviation of the predicted rotation (rad) and translation (mm).
     pub sigma_rot: f64,
     pub sigma_t: f64,
-    pub frames: usize,
 }
 
 #[derive(Clone, Debug)]
@@ -109,14 +109,6 @@ pub fn conjugate_gradient(a: &DMatrix<f64>, b: &DVector<f64>, tol: f64) -> DVect
         rr = rr2;
     }
     x
-}
-
-fn log_so3(r: &Matrix3<f64>) -> Vector3<f64> {
-    Rotation3::from_matrix_unchecked(*r).scaled_axis()
-}
-
-fn exp_so3(w: &Vector3<f64>) -> Matrix3<f64> {
-    *Rotation3::from_scaled_axis(*w).matrix()
 }
 
 /// Decayed polynomial least squares of a 3-vector over `set` (normal equations solved by
@@ -175,10 +167,6 @@ fn fit(
 }
 
 impl Track {
-    pub fn len(&self) -> usize {
-        self.obs.len()
-    }
-
     pub fn is_empty(&self) -> bool {
         self.obs.is_empty()
     }
@@ -195,7 +183,7 @@ impl Track {
             let rj = &self.obs[j].r;
             self.obs
                 .iter()
-                .filter(|o| angle(&o.r, rj) < cfg.consensus_rad)
+                .filter(|o| rotation_angle_between(&o.r, rj) < cfg.consensus_rad)
                 .map(|o| o.confidence.max(0.05))
                 .sum()
         };
@@ -209,21 +197,20 @@ impl Track {
         let rot_set: Vec<&Obs> = self
             .obs
             .iter()
-            .filter(|o| angle(&o.r, &self.obs[anchor].r) < cfg.consensus_rad)
+            .filter(|o| rotation_angle_between(&o.r, &self.obs[anchor].r) < cfg.consensus_rad)
             .collect();
         let all: Vec<&Obs> = self.obs.iter().collect();
         let r_ref = rot_set.last()?.r;
         let (rot, s_rot) = fit(&rot_set, last.tau, tau, cfg, |o| {
-            log_so3(&(o.r * r_ref.transpose()))
+            so3_log(&(o.r * r_ref.transpose()))
         })?;
         let (t, s_t) = fit(&all, last.tau, tau, cfg, |o| o.t)?;
         let depth = last.t.norm().max(1.0);
         Some(Prediction {
-            r: exp_so3(&rot) * r_ref,
+            r: so3_exp(&rot) * r_ref,
             t,
             sigma_rot: s_rot.hypot(cfg.floor_rot),
             sigma_t: s_t.hypot(cfg.floor_t_rel * depth),
-            frames: all.len(),
         })
     }
 
@@ -249,18 +236,9 @@ impl Track {
 pub struct Fused {
     pub r: [[f64; 3]; 3],
     pub t: [f64; 3],
-    /// `fused`, `replaced` (an outlier replaced by the prediction), `restart` (a confident
-    /// outlier restarted the track), `new` (no prediction yet).
+    /// `fused`, `replaced` (an outlier replaced by the prediction), `restart` (consistent
+    /// outliers restarted the track), `new` (no prediction yet).
     pub action: &'static str,
-    /// Rotation angle (rad) between the measurement and the prediction.
-    pub disagreement_rad: f64,
-}
-
-/// Rotation angle between two rotation matrices.
-pub fn angle(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
-    (((a * b.transpose()).trace() - 1.0) / 2.0)
-        .clamp(-1.0, 1.0)
-        .acos()
 }
 
 /// The tracks of one scene.
@@ -320,15 +298,15 @@ impl Temporal {
         };
         let pred = self.tracks[idx].1.predict(tau, &cfg);
         let depth = t.norm().max(1.0);
-        let (out_r, out_t, action, dis) = match pred {
+        let (out_r, out_t, action) = match pred {
             None => {
                 self.tracks[idx].1.push(tau, r, t, conf, cfg.context);
-                (r, t, "new", 0.0)
+                (r, t, "new")
             }
             Some(p) => {
                 let m_rot = cfg.meas_rot / conf;
                 let m_t = cfg.meas_t_rel * depth / conf;
-                let dis = angle(&r, &p.r);
+                let dis = rotation_angle_between(&r, &p.r);
                 let rot_out = dis > cfg.gate_sigma * p.sigma_rot.hypot(cfg.meas_rot);
                 let t_out =
                     (t - p.t).norm() > cfg.gate_sigma * p.sigma_t.hypot(cfg.meas_t_rel * depth);
@@ -347,9 +325,9 @@ impl Temporal {
                     }
                     if tr.pending.len() >= cfg.restart_after.max(1) {
                         tr.obs = tr.pending.drain(..).collect();
-                        (r, t, "restart", dis)
+                        (r, t, "restart")
                     } else {
-                        (p.r, p.t, "replaced", dis)
+                        (p.r, p.t, "replaced")
                     }
                 } else {
                     tr.pending.clear();
@@ -359,11 +337,11 @@ impl Temporal {
                     let wt = p.sigma_t.powi(2) / (p.sigma_t.powi(2) + m_t.powi(2));
                     let out_t = p.t + wt * (t - p.t);
                     if rot_out {
-                        (p.r, out_t, "replaced", dis)
+                        (p.r, out_t, "replaced")
                     } else {
                         let wr = p.sigma_rot.powi(2) / (p.sigma_rot.powi(2) + m_rot.powi(2));
-                        let d = log_so3(&(r * p.r.transpose()));
-                        (exp_so3(&(wr * d)) * p.r, out_t, "fused", dis)
+                        let d = so3_log(&(r * p.r.transpose()));
+                        (so3_exp(&(wr * d)) * p.r, out_t, "fused")
                     }
                 }
             }
@@ -375,7 +353,6 @@ impl Temporal {
                 r: std::array::from_fn(|i| std::array::from_fn(|j| rr[(i, j)])),
                 t: [out_t[0], out_t[1], out_t[2]],
                 action,
-                disagreement_rad: dis,
             },
         )
     }
@@ -397,7 +374,7 @@ mod tests {
     fn pose_at(k: f64) -> (Matrix3<f64>, Vector3<f64>) {
         let w = Vector3::new(0.02 * k, 0.5 + 0.01 * k, -0.03 * k);
         (
-            exp_so3(&w),
+            so3_exp(&w),
             Vector3::new(10.0 + 2.0 * k, -5.0 + 0.5 * k, 600.0 + 1.0 * k),
         )
     }
@@ -414,7 +391,11 @@ mod tests {
         let (r, t) = pose_at(6.0);
         assert!((p.t - t).norm() < 1e-4, "{} vs {}", p.t, t);
         // Rotations composed with a constant increment are only nearly linear in log space.
-        assert!(angle(&p.r, &r) < 2e-3, "{}", angle(&p.r, &r));
+        assert!(
+            rotation_angle_between(&p.r, &r) < 2e-3,
+            "{}",
+            rotation_angle_between(&p.r, &r)
+        );
         assert!(p.sigma_t < 0.01 * 610.0);
     }
 
@@ -428,11 +409,11 @@ mod tests {
             let (r, t) = pose_at(k as f64);
             let noise = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 3.0;
             let mut rm =
-                exp_so3(&(Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.01)) * r;
+                so3_exp(&(Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.01)) * r;
             let mut conf = 0.9;
             if k == 20 {
                 // A flip: 180° about the object's z, with a low confidence.
-                rm *= exp_so3(&Vector3::new(0.0, 0.0, std::f64::consts::PI));
+                rm *= so3_exp(&Vector3::new(0.0, 0.0, std::f64::consts::PI));
                 conf = 0.3;
             }
             let tm = t + noise;
@@ -441,7 +422,11 @@ mod tests {
             if k == 20 {
                 assert_eq!(f.action, "replaced");
                 let rf = Matrix3::from_fn(|a, b| f.r[a][b]);
-                assert!(angle(&rf, &r) < 0.05, "{}", angle(&rf, &r));
+                assert!(
+                    rotation_angle_between(&rf, &r) < 0.05,
+                    "{}",
+                    rotation_angle_between(&rf, &r)
+                );
             }
             if k >= 5 {
                 err_raw += (tm - t).norm();

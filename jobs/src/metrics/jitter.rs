@@ -11,7 +11,8 @@ use crate::bop::layout::DatasetLayout;
 use crate::bop::models::read_models_info;
 use crate::bop::results::read_results;
 use crate::bop::scene::SceneAnnotations;
-use nalgebra::{Matrix3, Rotation3, Vector3};
+use crate::geom::so3_log;
+use nalgebra::{Matrix3, Vector3};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -33,10 +34,6 @@ pub struct JitterReport {
 type Rt = (Matrix3<f64>, Vector3<f64>);
 /// A score with its pose.
 type Scored = (f64, Matrix3<f64>, Vector3<f64>);
-
-fn log(r: &Matrix3<f64>) -> Vector3<f64> {
-    Rotation3::from_matrix_unchecked(*r).scaled_axis()
-}
 
 /// Jitter of `results` against the dataset's GT (`split` folder).
 pub fn jitter(
@@ -128,7 +125,7 @@ pub fn jitter(
             let acc = |p: &Rt, c: &Rt, n: &Rt| {
                 (
                     n.1 - 2.0 * c.1 + p.1,
-                    log(&(n.0 * c.0.transpose())) - log(&(c.0 * p.0.transpose())),
+                    so3_log(&(n.0 * c.0.transpose())) - so3_log(&(c.0 * p.0.transpose())),
                 )
             };
             let (ae, be) = acc(&prev.0, &cur.0, &next.0);
