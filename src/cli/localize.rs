@@ -30,15 +30,24 @@ pub struct Args {
     /// Use the GT visible masks as detections (diagnostics).
     #[arg(long)]
     pub oracle_masks: bool,
-    /// Routing: adaptive (Algorithm 1), always (refine all) or never (coarse only).
-    #[arg(long, default_value = "adaptive", value_parser = ["adaptive", "always", "never"])]
-    pub route: String,
-    /// The temporal block: auto (on for video scenes, `x0 synth --video`), on or off.
-    #[arg(long, default_value = "auto", value_parser = ["auto", "on", "off"])]
-    pub temporal: String,
-    /// Refinement iterations.
-    #[arg(long, default_value_t = x0_jobs::eval::refine::RefineConfig::default().iterations)]
-    pub refine_iterations: usize,
+    /// Routing: adaptive (Algorithm 1; the default), always (refine all) or never (coarse
+    /// only).
+    #[arg(long, value_parser = ["adaptive", "always", "never"])]
+    pub route: Option<String>,
+    /// The temporal block: auto (the default: on for video scenes, `x0 synth --video`), on or
+    /// off.
+    #[arg(long, value_parser = ["auto", "on", "off"])]
+    pub temporal: Option<String>,
+    /// The eval job's settings as JSON (`EvalConfig`: coarse, refine, routing thresholds,
+    /// temporal; missing fields take their defaults). The flags below override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Ignore the scene's depth images (RGB only: translation from the silhouette's scale).
+    #[arg(long)]
+    pub no_depth: bool,
+    /// Refinement iterations (default 30).
+    #[arg(long)]
+    pub refine_iterations: Option<usize>,
     #[command(flatten)]
     pub select: DeviceArgs,
 }
@@ -46,12 +55,32 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<u8> {
     x0_kernels::engine::prepare_process_env();
     let engine = Engine::open(&a.select.options())?;
-    let mut cfg = EvalConfig {
-        route: a.route.clone(),
-        ..Default::default()
+    let mut cfg: EvalConfig = match &a.config {
+        Some(p) => {
+            let text =
+                std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            serde_json::from_str(&text).map_err(|e| {
+                anyhow::anyhow!(
+                    "{}: not an eval config ({e}); expected JSON such as \
+                     {{\"coarse\": {{\"turn_seeds\": 3}}, \"eps_c\": 0.85}}",
+                    p.display()
+                )
+            })?
+        }
+        None => EvalConfig::default(),
     };
-    cfg.refine.iterations = a.refine_iterations;
-    cfg.temporal.mode = a.temporal.clone();
+    if let Some(r) = &a.route {
+        cfg.route = r.clone();
+    }
+    if let Some(n) = a.refine_iterations {
+        cfg.refine.iterations = n;
+    }
+    if let Some(t) = &a.temporal {
+        cfg.temporal.mode = t.clone();
+    }
+    if a.no_depth {
+        cfg.use_depth = false;
+    }
     let p = EvalParams {
         dataset: a.dataset.clone(),
         split: a.split.clone(),

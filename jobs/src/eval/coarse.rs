@@ -2,7 +2,9 @@
 //! describe it, retrieve the templates whose patches it matches best (cosine top-k over the
 //! bank on the engine), match patches into 2D–3D correspondences (mutual nearest neighbours
 //! with a ratio test) and solve PnP + RANSAC per retrieved template and over all of them; the
-//! candidates are verified by their rendered silhouette against the detection mask.
+//! candidates are verified by render-and-compare against the crop (colour, silhouette, and
+//! depth where the scene has it). With depth, every candidate is first moved along its viewing
+//! ray to meet the observed depth, which fixes the translation a silhouette leaves uncertain.
 
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -10,7 +12,7 @@ use x0_kernels::engine::Engine;
 use x0_kernels::splat::{Camera, Gaussians, Pose};
 
 use super::pnp::{RansacConfig, solve_ransac};
-use super::refine::{Target, render_score};
+use super::refine::{Target, TargetDepth, align_depth, render_score};
 use crate::onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, Image, crop_square};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -32,6 +34,20 @@ pub struct CoarseConfig {
     pub threshold_strides: f64,
     /// In-plane turns of the crop tried against the templates (which keep the object's z up).
     pub in_plane_steps: usize,
+    /// The depth error that costs as much as the colour's full range, as a fraction of the
+    /// object's diameter (render-and-compare with depth).
+    pub depth_scale_rel: f64,
+    /// Weight of (1 − NCC) of the colour in the verification score.
+    pub ncc_weight: f64,
+    /// The best this many distinct candidates are also tried turned by the shape's
+    /// self-similar turns ([`shape_turns`]), which a silhouette and depth cannot tell apart.
+    pub turn_seeds: usize,
+    /// The best this many distinct candidates (turned ones included) are polished by this
+    /// many refinement iterations before the final comparison: a correct pose 15° off scores
+    /// about as well as an exactly fitted wrong half-turn, a polished one clearly better.
+    pub polish_seeds: usize,
+
+    pub polish_iterations: usize,
 }
 
 impl Default for CoarseConfig {
@@ -45,6 +61,12 @@ impl Default for CoarseConfig {
             max_candidates: 20,
             threshold_strides: 1.0,
             in_plane_steps: 8,
+            depth_scale_rel: 0.2,
+            ncc_weight: 0.2,
+            turn_seeds: 3,
+            polish_seeds: 2,
+
+            polish_iterations: 10,
         }
     }
 }
@@ -58,6 +80,8 @@ pub struct Detection<'a> {
     pub mask: &'a [bool],
     /// x, y, w, h (pixels).
     pub bbox: [f64; 4],
+    /// The image's depth (mm, 0 = no reading), where the scene has depth.
+    pub depth: Option<&'a [f32]>,
 }
 
 /// The coarse estimate with what the router needs.
@@ -80,9 +104,28 @@ pub struct Coarse {
     pub crop_rgb: Vec<f32>,
     pub crop_mask: Vec<bool>,
     pub crop_cam: Camera,
-    /// Where the pose came from: `pnp` or `template` (no PnP solution; template rotation and
-    /// box-based translation).
+    /// The crop's depth (mm, 0 = no reading; empty without depth) and its cost scale (mm).
+    pub crop_depth: Vec<f32>,
+    pub depth_scale_mm: f64,
+    /// Where the pose came from: `pnp`, `template` (template rotation and box-based
+    /// translation) or `turn` (a better candidate turned by one of the shape's self-similar
+    /// turns, [`shape_turns`]).
     pub source: &'static str,
+}
+
+impl Coarse {
+    /// The crop as a render-and-compare target.
+    pub fn target(&self) -> Target<'_> {
+        Target {
+            cam: self.crop_cam,
+            rgb: &self.crop_rgb,
+            mask: &self.crop_mask,
+            depth: (!self.crop_depth.is_empty()).then_some(TargetDepth {
+                mm: &self.crop_depth,
+                scale_mm: self.depth_scale_mm,
+            }),
+        }
+    }
 }
 
 /// An object point (mm) and the image pixel it is seen at.
@@ -115,6 +158,32 @@ pub fn bbox_of(mask: &[bool], w: u32) -> Option<[f64; 4]> {
             (y1 - y0 + 1) as f64,
         ]
     })
+}
+
+/// The turns (object frame, about `centre`) that map a box-like shape of the model's
+/// Gaussian centres onto itself or close to it: the half-turns and the two quarter-turns about
+/// each of its three principal axes (9 rotations). A silhouette and depth can hardly tell
+/// these apart; colour can, once the pose is close.
+pub fn shape_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<Matrix3<f64>> {
+    let n = model.len().max(1) as f64;
+    let mut cov = Matrix3::zeros();
+    for m in &model.means {
+        let d = Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64) - centre;
+        cov += d * d.transpose() / n;
+    }
+    let eig = nalgebra::SymmetricEigen::new(cov);
+    let mut turns = Vec::new();
+    for i in 0..3 {
+        let a = nalgebra::Unit::new_normalize(eig.eigenvectors.column(i).into_owned());
+        for angle in [
+            std::f64::consts::PI,
+            std::f64::consts::FRAC_PI_2,
+            -std::f64::consts::FRAC_PI_2,
+        ] {
+            turns.push(*nalgebra::Rotation3::from_axis_angle(&a, angle).matrix());
+        }
+    }
+    turns
 }
 
 fn rot_angle(a: &Pose, b: &Pose) -> f64 {
@@ -389,22 +458,108 @@ pub fn coarse_pose(
     if cands.is_empty() {
         return Ok(None);
     }
+    let crop_depth = det.depth.map_or_else(Vec::new, |d| {
+        CropFrame::around(det.bbox, size, cfg.crop_fill, 0.0).sample_depth(d, det.width, det.height)
+    });
+    let diameter = 2.0
+        * model
+            .means
+            .iter()
+            .map(|m| (Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64) - centre).norm())
+            .fold(0.0, f64::max);
+    let depth_scale_mm = (cfg.depth_scale_rel * diameter).max(1.0);
     let target = Target {
         cam: crop_cam,
         rgb: &crop,
         mask: &cmask,
+        depth: (!crop_depth.is_empty()).then_some(TargetDepth {
+            mm: &crop_depth,
+            scale_mm: depth_scale_mm,
+        }),
     };
+    if target.depth.is_some() {
+        for c in &mut cands {
+            if let Some(p) = align_depth(engine, model, &target, &c.0) {
+                c.0 = p;
+            }
+        }
+    }
     // Verification: the render-and-compare loss (colour tells apart what the silhouette
     // cannot, e.g. the flips of a box).
-    let scored: Vec<(f64, f64)> = cands
-        .iter()
-        .map(|c| render_score(engine, model, &target, &c.0, 1.0))
-        .collect();
+    let verify = |p: &Pose| render_score(engine, model, &target, p, 1.0, cfg.ncc_weight);
+    let mut scored: Vec<(f64, f64)> = cands.iter().map(|c| verify(&c.0)).collect();
+    // The best distinct candidates turned by the shape's self-similar turns: the right one of
+    // a box's half-turns may be missing from what the correspondences proposed.
+    let proposed = cands.len();
+    if cfg.turn_seeds > 0 {
+        let turns = shape_turns(model, &centre);
+        let mut order: Vec<usize> = (0..proposed).collect();
+        order.sort_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0));
+        let mut seeds: Vec<usize> = Vec::new();
+        for &i in &order {
+            if seeds.len() < cfg.turn_seeds
+                && scored[i].0.is_finite()
+                && seeds
+                    .iter()
+                    .all(|&j| rot_angle(&cands[i].0, &cands[j].0) > 0.35)
+            {
+                seeds.push(i);
+            }
+        }
+        for &i in &seeds {
+            let c = cands[i];
+            let r = Matrix3::from_fn(|a, b| c.0.r[a][b]);
+            let t = Vector3::new(c.0.t[0], c.0.t[1], c.0.t[2]);
+            for f in &turns {
+                let mut p = kpose(&(r * f), &(t + r * (centre - f * centre)));
+                if target.depth.is_some()
+                    && let Some(q) = align_depth(engine, model, &target, &p)
+                {
+                    p = q;
+                }
+                scored.push(verify(&p));
+                cands.push((p, c.1, c.2, c.3, c.4, "turn"));
+            }
+        }
+    }
+    if cfg.polish_seeds > 0 && cfg.polish_iterations > 0 {
+        let rc = super::refine::RefineConfig {
+            iterations: cfg.polish_iterations,
+            ..Default::default()
+        };
+        let mut order: Vec<usize> = (0..cands.len()).collect();
+        order.sort_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0));
+        let mut seeds: Vec<usize> = Vec::new();
+        for &i in &order {
+            if seeds.len() < cfg.polish_seeds
+                && scored[i].0.is_finite()
+                && seeds
+                    .iter()
+                    .all(|&j| rot_angle(&cands[i].0, &cands[j].0) > 0.35)
+            {
+                seeds.push(i);
+            }
+        }
+        for &i in &seeds {
+            let (p, rep) = super::refine::refine(engine, model, &target, &cands[i].0, &rc)?;
+            if rep.improved {
+                let s = verify(&p);
+                if s.0 < scored[i].0 {
+                    cands[i].0 = p;
+                    scored[i] = s;
+                }
+            }
+        }
+    }
+    for (c, sc) in cands.iter().zip(&scored) {
+        tracing::trace!(source = c.5, score = sc.0, iou = sc.1, r = ?c.0.r, t = ?c.0.t, "candidate");
+    }
     let ious: Vec<f64> = scored.iter().map(|s| s.1).collect();
     let best = (0..cands.len())
         .min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0))
         .expect("non-empty");
-    let good: Vec<usize> = (0..cands.len())
+    // The spread is over what the correspondences proposed, not the turned copies.
+    let good: Vec<usize> = (0..proposed)
         .filter(|&i| i != best && ious[i] > 0.5 * ious[best])
         .collect();
     let spread = if good.is_empty() {
@@ -429,6 +584,8 @@ pub fn coarse_pose(
         crop_rgb: crop,
         crop_mask: cmask,
         crop_cam,
+        crop_depth,
+        depth_scale_mm,
         source: c.5,
     }))
 }

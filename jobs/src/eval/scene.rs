@@ -15,8 +15,8 @@ use x0_kernels::engine::Engine;
 use x0_kernels::splat::Gaussians;
 
 use super::coarse::{CoarseConfig, Detection, coarse_pose};
-use super::refine::{RefineConfig, Target, refine};
-use crate::bop::image::{Mask, RgbImage};
+use super::refine::{RefineConfig, refine};
+use crate::bop::image::{Gray16Image, Mask, RgbImage};
 use crate::bop::layout::{DatasetLayout, SceneLayout};
 use crate::bop::results::Estimate;
 use crate::bop::scene::{SceneAnnotations, camera_k};
@@ -39,6 +39,8 @@ pub struct EvalConfig {
     pub extra_detections: usize,
     /// The temporal block (video scenes).
     pub temporal: super::temporal::TemporalConfig,
+    /// Use the scene's depth images where it has them (translation and verification).
+    pub use_depth: bool,
 }
 
 impl Default for EvalConfig {
@@ -52,6 +54,7 @@ impl Default for EvalConfig {
             tau_s: 25.0,
             extra_detections: 1,
             temporal: Default::default(),
+            use_depth: true,
         }
     }
 }
@@ -214,6 +217,39 @@ pub fn default_detections(layout: &DatasetLayout, split: &str) -> Result<PathBuf
 }
 
 /// Runs one scene; writes `results.csv`, `routes.jsonl` and `stats.json` into `out_dir`.
+/// The image's depth in mm (0 = no reading) if the scene has a depth image for it: the raw
+/// 16-bit values times the image's `depth_scale` from scene_camera.json.
+fn read_depth(
+    sl: &SceneLayout,
+    scene: &SceneAnnotations,
+    im_id: u32,
+    width: u32,
+    height: u32,
+) -> Result<Option<Vec<f32>>, EvalError> {
+    let Ok(path) = sl.find_image("depth", im_id) else {
+        return Ok(None);
+    };
+    let d = Gray16Image::read_png(&path)?;
+    if (d.width, d.height) != (width, height) {
+        return Err(EvalError::BadInput(format!(
+            "{}: a {}x{} depth image for a {width}x{height} RGB image",
+            path.display(),
+            d.width,
+            d.height
+        )));
+    }
+    let Some(scale) = scene.camera.get(&im_id).and_then(|c| c.depth_scale) else {
+        return Err(EvalError::BadInput(format!(
+            "{}: image {im_id} has a depth image but no depth_scale (expected a positive \
+             number, mm per depth unit)",
+            sl.scene_camera().display()
+        )));
+    };
+    Ok(Some(
+        d.data.iter().map(|&v| (v as f64 * scale) as f32).collect(),
+    ))
+}
+
 pub fn eval_scene(
     engine: &Engine,
     p: &EvalParams,
@@ -374,6 +410,11 @@ pub fn eval_scene(
         }
         let img = RgbImage::read(&sl.find_image("rgb", im_id)?)?;
         let k = camera_k(&sl.scene_camera(), &scene.camera, im_id)?;
+        let depth = if cfg.use_depth {
+            read_depth(&sl, &scene, im_id, img.width, img.height)?
+        } else {
+            None
+        };
         let mut img_est = Vec::new();
         let mut taken: Vec<usize> = Vec::new();
         for (di, d) in list.iter().enumerate() {
@@ -406,6 +447,7 @@ pub fn eval_scene(
                     k,
                     mask: &d.mask,
                     bbox: d.bbox,
+                    depth: depth.as_deref(),
                 },
                 &cfg.coarse,
                 (p.scene_id as u64) << 32 | (im_id as u64) << 8 | di as u64,
@@ -468,12 +510,7 @@ pub fn eval_scene(
             let (mut pose, mut iou_final, mut iters) = (c.pose, c.iou, 0);
             if route == "refine" {
                 let t = Instant::now();
-                let target = Target {
-                    cam: c.crop_cam,
-                    rgb: &c.crop_rgb,
-                    mask: &c.crop_mask,
-                };
-                let (p2, rep) = refine(engine, &model.gaussians, &target, &c.pose, &cfg.refine)
+                let (p2, rep) = refine(engine, &model.gaussians, &c.target(), &c.pose, &cfg.refine)
                     .map_err(EvalError::Compute)?;
                 pose = p2;
                 iters = rep.iterations;
@@ -494,14 +531,13 @@ pub fn eval_scene(
                 // better (render-and-compare on the crop): the track may be the one that is
                 // wrong (a box's flip can win the window's majority).
                 if action == "replaced" {
-                    let target = Target {
-                        cam: c.crop_cam,
-                        rgb: &c.crop_rgb,
-                        mask: &c.crop_mask,
-                    };
+                    let target = c.target();
                     let g = &model.gaussians;
-                    let l_meas = super::refine::render_score(engine, g, &target, &pose, 1.0).0;
-                    let l_pred = super::refine::render_score(engine, g, &target, &predicted, 1.0).0;
+                    let ncc_w = cfg.coarse.ncc_weight;
+                    let l_meas =
+                        super::refine::render_score(engine, g, &target, &pose, 1.0, ncc_w).0;
+                    let l_pred =
+                        super::refine::render_score(engine, g, &target, &predicted, 1.0, ncc_w).0;
                     if l_meas <= l_pred {
                         action = "kept";
                     }

@@ -855,6 +855,24 @@ impl CropFrame {
         ]
     }
 
+    /// Resamples a depth map (mm, 0 = no reading; nearest, so that no depth is invented across
+    /// an edge) into the crop.
+    pub fn sample_depth(&self, depth: &[f32], width: u32, height: u32) -> Vec<f32> {
+        let size = self.size;
+        let mut out = vec![0f32; (size * size) as usize];
+        let (w, h) = (width as i64, height as i64);
+        for v in 0..size {
+            for u in 0..size {
+                let [xc, yc] = self.to_image(u as f64 + 0.5, v as f64 + 0.5);
+                let (xi, yi) = (xc.floor() as i64, yc.floor() as i64);
+                if xi >= 0 && yi >= 0 && xi < w && yi < h {
+                    out[(v * size + u) as usize] = depth[(yi * w + xi) as usize];
+                }
+            }
+        }
+        out
+    }
+
     /// Resamples the image (bilinear) and the mask (nearest) into the crop.
     pub fn sample(
         &self,
