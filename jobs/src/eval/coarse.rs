@@ -48,6 +48,12 @@ pub struct CoarseConfig {
     pub polish_seeds: usize,
 
     pub polish_iterations: usize,
+    /// Candidates whose verification score is within this fraction of the best's count
+    /// towards the spread U.
+    pub spread_margin: f64,
+    /// Two renders whose mean colour difference over their silhouettes is below this are
+    /// the same view (a symmetry), not an ambiguity.
+    pub twin_difference: f64,
 }
 
 impl Default for CoarseConfig {
@@ -67,6 +73,8 @@ impl Default for CoarseConfig {
             polish_seeds: 2,
 
             polish_iterations: 10,
+            spread_margin: 0.15,
+            twin_difference: 0.04,
         }
     }
 }
@@ -95,8 +103,11 @@ pub struct Coarse {
     pub rms_px: f64,
     /// Silhouette IoU of the chosen candidate against the detection mask.
     pub iou: f64,
-    /// Spread of the good candidates: mean rotation angle (rad) to the chosen one.
+    /// Spread of the hypotheses: the largest rotation angle (rad) from the chosen candidate
+    /// to any candidate whose verification score is within `spread_margin` of its score.
     pub spread_rad: f64,
+    /// The chosen candidate's colour NCC against the crop.
+    pub ncc: f64,
     pub candidates: usize,
     /// Mean NLL of the crop's descriptors under the object's density model (novelty S).
     pub novelty: f64,
@@ -184,6 +195,24 @@ pub fn shape_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<Matrix3<f64>
         }
     }
     turns
+}
+
+/// Mean absolute colour difference (premultiplied, per channel) of two renders over the
+/// pixels either covers (alpha > 0.5); 1 where neither covers any.
+fn render_difference(
+    a: &x0_kernels::splat::RenderOutput,
+    b: &x0_kernels::splat::RenderOutput,
+) -> f64 {
+    let (mut sum, mut n) = (0.0, 0usize);
+    for i in 0..a.alpha.len() {
+        if a.alpha[i] > 0.5 || b.alpha[i] > 0.5 {
+            n += 1;
+            for c in 0..3 {
+                sum += (a.color[i * 3 + c] - b.color[i * 3 + c]).abs() as f64 / 3.0;
+            }
+        }
+    }
+    if n == 0 { 1.0 } else { sum / n as f64 }
 }
 
 fn rot_angle(a: &Pose, b: &Pose) -> f64 {
@@ -558,18 +587,31 @@ pub fn coarse_pose(
     let best = (0..cands.len())
         .min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0))
         .expect("non-empty");
-    // The spread is over what the correspondences proposed, not the turned copies.
-    let good: Vec<usize> = (0..proposed)
-        .filter(|&i| i != best && ious[i] > 0.5 * ious[best])
-        .collect();
-    let spread = if good.is_empty() {
-        0.0
-    } else {
-        good.iter()
-            .map(|&i| rot_angle(&cands[i].0, &cands[best].0))
-            .sum::<f64>()
-            / good.len() as f64
-    };
+    // The spread: how far the candidates that verify about as well as the best are from it.
+    // A candidate that renders the same as the best (a symmetry of the object) is no
+    // ambiguity: no metric or refinement tells the two apart.
+    let close = scored[best].0 + cfg.spread_margin * scored[best].0.abs();
+    let best_render = engine
+        .render(model, &target.cam, &cands[best].0, [0.0; 3])
+        .ok();
+    let ncc = best_render
+        .as_ref()
+        .map_or(-1.0, |out| super::refine::colour_ncc(out, &target));
+    let spread = (0..cands.len())
+        .filter(|&i| i != best && scored[i].0 <= close)
+        .map(|i| (i, rot_angle(&cands[i].0, &cands[best].0)))
+        .filter(|&(i, angle)| {
+            angle < 0.35
+                || match (
+                    &best_render,
+                    engine.render(model, &target.cam, &cands[i].0, [0.0; 3]),
+                ) {
+                    (Some(a), Ok(b)) => render_difference(a, &b) > cfg.twin_difference,
+                    _ => true,
+                }
+        })
+        .map(|(_, angle)| angle)
+        .fold(0.0, f64::max);
     let c = &cands[best];
     Ok(Some(Coarse {
         pose: c.0,
@@ -579,6 +621,7 @@ pub fn coarse_pose(
         rms_px: c.4,
         iou: ious[best],
         spread_rad: spread,
+        ncc,
         candidates: cands.len(),
         novelty,
         crop_rgb: crop,
@@ -588,4 +631,41 @@ pub fn coarse_pose(
         depth_scale_mm,
         source: c.5,
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_half_turns_of_a_box_map_it_onto_itself() {
+        let g = super::super::refine::tests::textured_box();
+        let centre = Vector3::zeros();
+        let turns = shape_turns(&g, &centre);
+        assert_eq!(turns.len(), 9);
+        let pts: Vec<Vector3<f64>> = g
+            .means
+            .iter()
+            .map(|m| Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64))
+            .collect();
+        // The largest distance from a turned centre to the nearest original one.
+        let mismatch = |f: &Matrix3<f64>| {
+            pts.iter()
+                .map(|p| {
+                    let q = f * p;
+                    pts.iter().map(|o| (q - o).norm()).fold(f64::MAX, f64::min)
+                })
+                .fold(0.0, f64::max)
+        };
+        let mut fits: Vec<f64> = turns.iter().map(mismatch).collect();
+        fits.sort_by(f64::total_cmp);
+        // Three half-turns fit (within the 2.5 mm grid); the box's sides differ, so no
+        // quarter-turn does.
+        assert!(fits[2] < 1.0, "{fits:?}");
+        assert!(fits[3] > 4.0, "{fits:?}");
+        for f in &turns {
+            assert!((f.determinant() - 1.0).abs() < 1e-9);
+            assert!((f * f.transpose() - Matrix3::identity()).norm() < 1e-9);
+        }
+    }
 }

@@ -432,3 +432,211 @@ fn report(iterations: usize, start: f64, end: f64, iou: f64, improved: bool) -> 
         improved,
     }
 }
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A 60 x 40 x 30 mm box of small Gaussians on its faces, with a colour that depends on
+    /// where on the surface a Gaussian is (no symmetry in the texture).
+    pub(crate) fn textured_box() -> Gaussians {
+        let half = [30.0f32, 20.0, 15.0];
+        let step = 2.5f32;
+        let mut means = Vec::new();
+        for axis in 0..3 {
+            for sign in [-1.0f32, 1.0] {
+                let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
+                let nu = (2.0 * half[u] / step) as i32;
+                let nv = (2.0 * half[v] / step) as i32;
+                for i in 0..=nu {
+                    for j in 0..=nv {
+                        let mut p = [0f32; 3];
+                        p[axis] = sign * half[axis];
+                        p[u] = -half[u] + i as f32 * step;
+                        p[v] = -half[v] + j as f32 * step;
+                        means.push(p);
+                    }
+                }
+            }
+        }
+        let n = means.len();
+        let sh = means
+            .iter()
+            .flat_map(|p| {
+                let c = [
+                    0.5 + 0.45 * (p[0] * 0.11 + p[1] * 0.05).sin(),
+                    0.5 + 0.45 * (p[1] * 0.13 - p[2] * 0.07).cos(),
+                    0.5 + 0.45 * (p[2] * 0.09 + p[0] * 0.03 + 1.0).sin(),
+                ];
+                c.map(|v| (v - 0.5) / 0.282_094_8)
+            })
+            .collect();
+        Gaussians {
+            means,
+            log_scales: vec![[1.6f32.ln(); 3]; n],
+            quats: vec![[1.0, 0.0, 0.0, 0.0]; n],
+            opacity_logits: vec![3.0; n],
+            sh,
+            sh_degree: 0,
+        }
+    }
+
+    pub(crate) fn camera() -> Camera {
+        Camera {
+            fx: 300.0,
+            fy: 300.0,
+            cx: 64.0,
+            cy: 64.0,
+            width: 128,
+            height: 128,
+            near: 1.0,
+            far: 1e6,
+        }
+    }
+
+    /// A pose 400 mm in front of the camera, turned so that three faces show.
+    pub(crate) fn gt_pose() -> Pose {
+        let r = nalgebra::Rotation3::from_euler_angles(0.5, -0.6, 0.3);
+        Pose {
+            r: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])),
+            t: [5.0, -8.0, 400.0],
+        }
+    }
+
+    /// The crop the model renders at `pose`: colour, mask and depth.
+    pub(crate) fn observe(g: &Gaussians, pose: &Pose) -> (Vec<f32>, Vec<bool>, Vec<f32>) {
+        let out = x0_kernels::splat::cpu::render(g, &camera(), pose, [0.0; 3]);
+        let mask: Vec<bool> = out.alpha.iter().map(|&a| a > 0.5).collect();
+        let depth = (0..mask.len())
+            .map(|i| {
+                if mask[i] {
+                    out.depth[i] / out.alpha[i]
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        (out.color, mask, depth)
+    }
+
+    fn angle(a: &Pose, b: &Pose) -> f64 {
+        let tr: f64 = (0..3)
+            .flat_map(|i| (0..3).map(move |j| (i, j)))
+            .map(|(i, j)| a.r[i][j] * b.r[i][j])
+            .sum();
+        ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees()
+    }
+
+    fn turned(p: &Pose, deg: f64, shift: [f64; 3]) -> Pose {
+        // About the object's centre (the origin of the box): R' = Rz·R, t' = t + shift.
+        let rz =
+            nalgebra::Rotation3::from_euler_angles(0.0, 0.4 * deg.to_radians(), deg.to_radians());
+        let r = nalgebra::Matrix3::from_fn(|i, j| p.r[i][j]);
+        let r2 = rz.matrix() * r;
+        Pose {
+            r: std::array::from_fn(|i| std::array::from_fn(|j| r2[(i, j)])),
+            t: std::array::from_fn(|i| p.t[i] + shift[i]),
+        }
+    }
+
+    #[test]
+    fn the_blur_is_its_own_adjoint() {
+        let mut rng = crate::rng::Rng::new(3);
+        let x: Vec<f32> = (0..32 * 32 * 3)
+            .map(|_| rng.range(0.0, 1.0) as f32)
+            .collect();
+        let y: Vec<f32> = (0..32 * 32 * 3)
+            .map(|_| rng.range(0.0, 1.0) as f32)
+            .collect();
+        let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(p, q)| (p * q) as f64).sum::<f64>();
+        let bx = gaussian_blur(&x, 32, 3, 2.0);
+        let by = gaussian_blur(&y, 32, 3, 2.0);
+        let (l, r) = (dot(&bx, &y), dot(&x, &by));
+        assert!((l - r).abs() < 1e-4 * l.abs(), "{l} vs {r}");
+        // It smooths: the variance drops.
+        let var = |a: &[f32]| {
+            let m = a.iter().map(|&v| v as f64).sum::<f64>() / a.len() as f64;
+            a.iter().map(|&v| (v as f64 - m).powi(2)).sum::<f64>() / a.len() as f64
+        };
+        assert!(var(&bx) < 0.5 * var(&x));
+    }
+
+    #[test]
+    fn ncc_ignores_gain_and_offset_and_sees_a_turn() {
+        let g = textured_box();
+        let gt = gt_pose();
+        let (rgb, mask, _) = observe(&g, &gt);
+        let dimmed: Vec<f32> = rgb.iter().map(|&v| 0.6 * v + 0.1).collect();
+        let t = Target {
+            cam: camera(),
+            rgb: &dimmed,
+            mask: &mask,
+            depth: None,
+        };
+        let at = |p: &Pose| {
+            colour_ncc(
+                &x0_kernels::splat::cpu::render(&g, &camera(), p, [0.0; 3]),
+                &t,
+            )
+        };
+        let same = at(&gt);
+        assert!(same > 0.97, "{same}");
+        let off = at(&turned(&gt, 25.0, [0.0; 3]));
+        assert!(off < same - 0.2, "{off} vs {same}");
+    }
+
+    #[test]
+    fn depth_alignment_finds_the_distance() {
+        let engine = Engine::cpu("test");
+        let g = textured_box();
+        let gt = gt_pose();
+        let (rgb, mask, depth) = observe(&g, &gt);
+        let t = Target {
+            cam: camera(),
+            rgb: &rgb,
+            mask: &mask,
+            depth: Some(TargetDepth {
+                mm: &depth,
+                scale_mm: 15.0,
+            }),
+        };
+        // 10% too close, as a silhouette's scale might put it.
+        let mut near = gt;
+        near.t = gt.t.map(|v| v * 0.9);
+        let p = align_depth(&engine, &g, &t, &near).expect("overlap");
+        let err = (0..3)
+            .map(|i| (p.t[i] - gt.t[i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(err < 3.0, "{err} mm from {:?}", p.t);
+        let none = Target { depth: None, ..t };
+        assert!(align_depth(&engine, &g, &none, &near).is_none());
+    }
+
+    #[test]
+    fn refinement_turns_about_the_centre_back_to_the_pose() {
+        let engine = Engine::cpu("test");
+        let g = textured_box();
+        let gt = gt_pose();
+        let (rgb, mask, depth) = observe(&g, &gt);
+        let t = Target {
+            cam: camera(),
+            rgb: &rgb,
+            mask: &mask,
+            depth: Some(TargetDepth {
+                mm: &depth,
+                scale_mm: 15.0,
+            }),
+        };
+        let start = turned(&gt, 15.0, [4.0, -3.0, 10.0]);
+        let (p, rep) = refine(&engine, &g, &t, &start, &RefineConfig::default()).unwrap();
+        assert!(rep.improved && rep.loss_end < rep.loss_start, "{rep:?}");
+        let (a0, a1) = (angle(&start, &gt), angle(&p, &gt));
+        let te = (0..3)
+            .map(|i| (p.t[i] - gt.t[i]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(a1 < 3.0 && a1 < 0.3 * a0, "rotation {a0:.1}° → {a1:.1}°");
+        assert!(te < 4.0, "translation error {te:.1} mm");
+    }
+}

@@ -1,6 +1,7 @@
 //! The `eval` job: one test scene. Per target image and detection: the coarse pose (Agent A,
-//! [`super::coarse`]), the signals C (confidence: silhouette IoU of the coarse pose, halved
-//! without a PnP solution), U (spread of the good candidates' rotations) and S (novelty: the
+//! [`super::coarse`]), the signals C (confidence: silhouette IoU of the coarse pose times the
+//! square root of its colour NCC), U (spread of the candidates that verify about as well as
+//! the chosen one, and the disagreement with the temporal prediction) and S (novelty: the
 //! crop's mean descriptor NLL above the bank's own 90th percentile), the route of Algorithm 1
 //! (fast if C ≥ ε and U ≤ η; refine if S ≤ τ_s; else keep the coarse pose and flag it), and the
 //! refinement (Agent B, [`super::refine`]). Writes the scene's BOP CSV (`results.csv`, the
@@ -129,6 +130,9 @@ pub struct RouteRecord {
     pub source: String,
     pub inliers: usize,
     pub correspondences: usize,
+    /// Colour NCC of the coarse pose's render against the crop.
+    #[serde(default)]
+    pub ncc_coarse: f64,
     pub iou_coarse: f64,
     pub iou_final: f64,
     pub refine_iterations: usize,
@@ -467,6 +471,7 @@ pub fn eval_scene(
                     source: "none".into(),
                     inliers: 0,
                     correspondences: 0,
+                    ncc_coarse: 0.0,
                     iou_coarse: 0.0,
                     iou_final: 0.0,
                     refine_iterations: 0,
@@ -492,11 +497,9 @@ pub fn eval_scene(
             let disagreement = prediction
                 .as_ref()
                 .map(|pr| crate::geom::rotation_angle_between(&cr, &pr.r));
-            let confidence = if c.source == "pnp" {
-                c.iou
-            } else {
-                0.5 * c.iou
-            };
+            // C: how well the verified pose explains the crop: its silhouette IoU, lowered
+            // when its colour does not correlate with the crop's.
+            let confidence = c.iou * c.ncc.clamp(0.0, 1.0).sqrt();
             // U: the spread of the hypotheses, and the disagreement with the prediction.
             let uncertainty = c.spread_rad.max(disagreement.unwrap_or(0.0));
             let novelty = c.novelty - model.bank.nll_quantiles[1] as f64;
@@ -580,6 +583,7 @@ pub fn eval_scene(
                 source: c.source.into(),
                 inliers: c.inliers,
                 correspondences: c.correspondences,
+                ncc_coarse: c.ncc,
                 iou_coarse: c.iou,
                 iou_final,
                 refine_iterations: iters,
