@@ -143,6 +143,19 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
             assert!(mean("iou_final") >= mean("iou_coarse") - 1e-9);
         }
     }
+    // A challenge-style test split: no scene_gt.json, no depth; the default detections.
+    let bare = tmp.path().join("bare");
+    common::copy_tree(&root, &bare);
+    let scene = bare.join("test/000001");
+    std::fs::remove_file(scene.join("scene_gt.json")).unwrap();
+    std::fs::remove_file(scene.join("scene_gt_info.json")).unwrap();
+    std::fs::remove_dir_all(scene.join("depth")).unwrap();
+    let mut p = params(&bare, "never");
+    p.oracle_masks = false;
+    let out = tmp.path().join("bare-out");
+    std::fs::create_dir_all(&out).unwrap();
+    let stats = eval_scene(&engine, &p, &onb, &out, &|| false, &|_| {}).unwrap();
+    assert!(stats.estimates >= 1, "{stats:?}");
 }
 
 #[test]

@@ -20,7 +20,7 @@ use super::refine::{RefineConfig, refine};
 use crate::bop::image::{Gray16Image, Mask, RgbImage};
 use crate::bop::layout::{DatasetLayout, SceneLayout};
 use crate::bop::results::Estimate;
-use crate::bop::scene::{SceneAnnotations, camera_k};
+use crate::bop::scene::{SceneCamera, camera_k, read_scene_camera, read_scene_gt};
 use crate::onboard::bank::{FeatureBank, GradientColour};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -225,7 +225,7 @@ pub fn default_detections(layout: &DatasetLayout, split: &str) -> Result<PathBuf
 /// 16-bit values times the image's `depth_scale` from scene_camera.json.
 fn read_depth(
     sl: &SceneLayout,
-    scene: &SceneAnnotations,
+    camera: &SceneCamera,
     im_id: u32,
     width: u32,
     height: u32,
@@ -242,7 +242,7 @@ fn read_depth(
             d.height
         )));
     }
-    let Some(scale) = scene.camera.get(&im_id).and_then(|c| c.depth_scale) else {
+    let Some(scale) = camera.get(&im_id).and_then(|c| c.depth_scale) else {
         return Err(EvalError::BadInput(format!(
             "{}: image {im_id} has a depth image but no depth_scale (expected a positive \
              number, mm per depth unit)",
@@ -271,8 +271,10 @@ pub fn eval_scene(
     }
     let layout = DatasetLayout::new(&p.dataset);
     let scene_dir = layout.scene_dir(&p.split, p.scene_id);
-    let scene = SceneAnnotations::load(&scene_dir)?;
     let sl = SceneLayout::new(&scene_dir);
+    // Only the cameras: a challenge test split has no scene_gt.json. The GT is read for the
+    // oracle masks alone.
+    let camera = read_scene_camera(&sl.scene_camera())?;
     // Targets of this scene: image → (object → instance count).
     let mut targets: BTreeMap<u32, BTreeMap<u32, u32>> = BTreeMap::new();
     match p.task.as_str() {
@@ -302,7 +304,7 @@ pub fn eval_scene(
     // Detections per image.
     let mut dets: BTreeMap<u32, Vec<Det>> = BTreeMap::new();
     if p.oracle_masks {
-        for (im_id, insts) in &scene.gt {
+        for (im_id, insts) in &read_scene_gt(&sl.scene_gt())? {
             if !targets.contains_key(im_id) {
                 continue;
             }
@@ -413,9 +415,9 @@ pub fn eval_scene(
             continue;
         }
         let img = RgbImage::read(&sl.find_image("rgb", im_id)?)?;
-        let k = camera_k(&sl.scene_camera(), &scene.camera, im_id)?;
+        let k = camera_k(&sl.scene_camera(), &camera, im_id)?;
         let depth = if cfg.use_depth {
-            read_depth(&sl, &scene, im_id, img.width, img.height)?
+            read_depth(&sl, &camera, im_id, img.width, img.height)?
         } else {
             None
         };
