@@ -215,6 +215,25 @@ fn render_difference(
     if n == 0 { 1.0 } else { sum / n as f64 }
 }
 
+/// The indices of the `k` best-scoring poses (lowest score first) that are at least 20° of
+/// rotation apart from each other; unscored (infinite) ones are skipped.
+fn distinct_best(poses: &[Pose], scored: &[(f64, f64)], k: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..poses.len()).collect();
+    order.sort_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0));
+    let mut seeds: Vec<usize> = Vec::new();
+    for i in order {
+        if seeds.len() < k
+            && scored[i].0.is_finite()
+            && seeds
+                .iter()
+                .all(|&j| rot_angle(&poses[i], &poses[j]) > 0.35)
+        {
+            seeds.push(i);
+        }
+    }
+    seeds
+}
+
 fn rot_angle(a: &Pose, b: &Pose) -> f64 {
     let mut tr = 0.0;
     for i in 0..3 {
@@ -522,19 +541,8 @@ pub fn coarse_pose(
     let proposed = cands.len();
     if cfg.turn_seeds > 0 {
         let turns = shape_turns(model, &centre);
-        let mut order: Vec<usize> = (0..proposed).collect();
-        order.sort_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0));
-        let mut seeds: Vec<usize> = Vec::new();
-        for &i in &order {
-            if seeds.len() < cfg.turn_seeds
-                && scored[i].0.is_finite()
-                && seeds
-                    .iter()
-                    .all(|&j| rot_angle(&cands[i].0, &cands[j].0) > 0.35)
-            {
-                seeds.push(i);
-            }
-        }
+        let poses: Vec<Pose> = cands[..proposed].iter().map(|c| c.0).collect();
+        let seeds = distinct_best(&poses, &scored[..proposed], cfg.turn_seeds);
         for &i in &seeds {
             let c = cands[i];
             let r = Matrix3::from_fn(|a, b| c.0.r[a][b]);
@@ -556,19 +564,8 @@ pub fn coarse_pose(
             iterations: cfg.polish_iterations,
             ..Default::default()
         };
-        let mut order: Vec<usize> = (0..cands.len()).collect();
-        order.sort_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0));
-        let mut seeds: Vec<usize> = Vec::new();
-        for &i in &order {
-            if seeds.len() < cfg.polish_seeds
-                && scored[i].0.is_finite()
-                && seeds
-                    .iter()
-                    .all(|&j| rot_angle(&cands[i].0, &cands[j].0) > 0.35)
-            {
-                seeds.push(i);
-            }
-        }
+        let poses: Vec<Pose> = cands.iter().map(|c| c.0).collect();
+        let seeds = distinct_best(&poses, &scored, cfg.polish_seeds);
         for &i in &seeds {
             let (p, rep) = super::refine::refine(engine, model, &target, &cands[i].0, &rc)?;
             if rep.improved {
