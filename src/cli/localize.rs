@@ -39,7 +39,8 @@ pub struct Args {
     #[arg(long, value_parser = ["auto", "on", "off"])]
     pub temporal: Option<String>,
     /// The eval job's settings as JSON (`EvalConfig`: coarse, refine, routing thresholds,
-    /// temporal; missing fields take their defaults). The flags below override it.
+    /// temporal; missing fields take their defaults). --route, --temporal, --no-depth and
+    /// --refine-iterations override it where given.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Ignore the scene's depth images (RGB only: translation from the silhouette's scale).
