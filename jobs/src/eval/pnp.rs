@@ -24,6 +24,9 @@ pub struct RansacConfig {
     pub max_iterations: usize,
     /// Levenberg–Marquardt iterations of the final polish.
     pub polish_iterations: usize,
+    /// Scale (px) of the Cauchy loss of the final polish (None: least squares). It weighs
+    /// down the inliers near the threshold, where an outlier that landed close hides.
+    pub polish_cauchy_px: Option<f64>,
     pub seed: u64,
 }
 
@@ -35,6 +38,7 @@ impl Default for RansacConfig {
             min_iterations: 20,
             max_iterations: 10_000,
             polish_iterations: 25,
+            polish_cauchy_px: Some(2.0),
             seed: 0,
         }
     }
@@ -486,9 +490,15 @@ impl Problem<'_> {
         mut t: Vector3<f64>,
         idx: &[usize],
         iters: usize,
+        cauchy_px: Option<f64>,
     ) -> (Matrix3<f64>, Vector3<f64>) {
+        // Least squares, or the Cauchy loss s² log(1 + e²/s²) by reweighting.
+        let rho = |e2: f64| match cauchy_px {
+            Some(s) => s * s * (e2 / (s * s)).ln_1p(),
+            None => e2,
+        };
         let cost = |r: &Matrix3<f64>, t: &Vector3<f64>| -> f64 {
-            idx.iter().map(|&i| self.sq_err(r, t, i)).sum()
+            idx.iter().map(|&i| rho(self.sq_err(r, t, i))).sum()
         };
         let mut c = cost(&r, &t);
         let mut lambda = 1e-3;
@@ -522,8 +532,12 @@ impl Problem<'_> {
                     p.z * dv.x - p.x * dv.z,
                     p.x * dv.y - p.y * dv.x,
                 );
-                jtj += ju * ju.transpose() + jv * jv.transpose();
-                jtr += ju * ru + jv * rv;
+                let w = match cauchy_px {
+                    Some(s) => 1.0 / (1.0 + (ru * ru + rv * rv) * self.f * self.f / (s * s)),
+                    None => 1.0,
+                };
+                jtj += w * (ju * ju.transpose() + jv * jv.transpose());
+                jtr += w * (ju * ru + jv * rv);
             }
             let mut improved = false;
             for _ in 0..6 {
@@ -614,7 +628,7 @@ pub fn solve_ransac(
                 if ni >= 6 {
                     let idx: Vec<usize> =
                         (0..n).filter(|&i| prob.sq_err(&r, &t, i) < thr2).collect();
-                    let (r2, t2) = prob.refine(r, t, &idx, 4);
+                    let (r2, t2) = prob.refine(r, t, &idx, 4, None);
                     let (s2, n2) = prob.score(&r2, &t2, thr2);
                     if s2 < s {
                         (r, t, s, ni) = (r2, t2, s2, n2);
@@ -640,7 +654,7 @@ pub fn solve_ransac(
         if idx.len() < 4 {
             return None;
         }
-        (r, t) = prob.refine(r, t, &idx, cfg.polish_iterations);
+        (r, t) = prob.refine(r, t, &idx, cfg.polish_iterations, cfg.polish_cauchy_px);
     }
     let inliers: Vec<bool> = (0..n).map(|i| prob.sq_err(&r, &t, i) < thr2).collect();
     let num_inliers = inliers.iter().filter(|&&b| b).count();
