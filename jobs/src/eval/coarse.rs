@@ -46,7 +46,7 @@ pub struct CoarseConfig {
     /// many refinement iterations before the final comparison: a correct pose 15° off scores
     /// about as well as an exactly fitted wrong half-turn, a polished one clearly better.
     pub polish_seeds: usize,
-
+    /// Refinement iterations of that polish.
     pub polish_iterations: usize,
     /// Candidates whose verification score is within this fraction of the best's count
     /// towards the spread U.
@@ -71,7 +71,6 @@ impl Default for CoarseConfig {
             ncc_weight: 0.2,
             turn_seeds: 3,
             polish_seeds: 2,
-
             polish_iterations: 10,
             spread_margin: 0.15,
             twin_difference: 0.04,
@@ -459,13 +458,7 @@ pub fn coarse_pose(
     // template's rotation turned by its in-plane angle; depth from the ratio of the template's
     // silhouette box to the detection's, and the model centre placed where the template's
     // silhouette box puts it relative to the detection's box.
-    let n = model.len().max(1) as f64;
-    let centre = model
-        .means
-        .iter()
-        .fold(Vector3::zeros(), |acc: Vector3<f64>, m| {
-            acc + Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64) / n
-        });
+    let centre = super::refine::model_centre(model);
     let q_side = det.bbox[2].max(det.bbox[3]).max(1.0);
     let q_centre = [
         det.bbox[0] + det.bbox[2] / 2.0,

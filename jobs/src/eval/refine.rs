@@ -294,6 +294,15 @@ pub fn align_depth(engine: &Engine, g: &Gaussians, t: &Target, pose: &Pose) -> O
     Some(p)
 }
 
+/// The mean of the model's Gaussian centres (object frame): the point a refinement turns the
+/// object about and the coarse stage places and turns it by.
+pub fn model_centre(g: &Gaussians) -> nalgebra::Vector3<f64> {
+    let n = g.len().max(1) as f64;
+    g.means.iter().fold(nalgebra::Vector3::zeros(), |acc, m| {
+        acc + nalgebra::Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64) / n
+    })
+}
+
 /// Refines `start` by Adam, coarse to fine. The step is a rotation ω about the object's own
 /// centre and a shift δ of that centre (the kernels' left-perturbation gradient, which
 /// rotates about the camera, is mapped to it: g_δ = g_ρ, g_ω = g_φ − p_c × g_ρ), so that
@@ -332,14 +341,8 @@ pub fn refine(
         let (l, _, iou) = loss_and_grads(&out, target, cfg.mask_weight, None);
         Ok((l, iou))
     };
-    let (loss_start, _) = full_loss(start)?;
-    let nm = g.len().max(1) as f64;
-    let centre = g.means.iter().fold([0.0f64; 3], |mut acc, m| {
-        for k in 0..3 {
-            acc[k] += m[k] as f64 / nm;
-        }
-        acc
-    });
+    let (loss_start, iou_start) = full_loss(start)?;
+    let centre: [f64; 3] = model_centre(g).into();
     // Camera-space centre of the object at `p`.
     let p_c = |p: &Pose| -> [f64; 3] {
         std::array::from_fn(|i| (0..3).map(|j| p.r[i][j] * centre[j]).sum::<f64>() + p.t[i])
@@ -417,8 +420,7 @@ pub fn refine(
     }
     let (loss_end, iou) = full_loss(&pose)?;
     if loss_end >= loss_start {
-        let (_, iou0) = full_loss(start)?;
-        return Ok((*start, report(it, loss_start, loss_start, iou0, false)));
+        return Ok((*start, report(it, loss_start, loss_start, iou_start, false)));
     }
     Ok((pose, report(it, loss_start, loss_end, iou, true)))
 }
@@ -506,17 +508,21 @@ pub(crate) mod tests {
     /// The crop the model renders at `pose`: colour, mask and depth.
     pub(crate) fn observe(g: &Gaussians, pose: &Pose) -> (Vec<f32>, Vec<bool>, Vec<f32>) {
         let out = x0_kernels::splat::cpu::render(g, &camera(), pose, [0.0; 3]);
-        let mask: Vec<bool> = out.alpha.iter().map(|&a| a > 0.5).collect();
-        let depth = (0..mask.len())
-            .map(|i| {
-                if mask[i] {
-                    out.depth[i] / out.alpha[i]
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        let (mask, depth) = out.silhouette_and_depth();
         (out.color, mask, depth)
+    }
+
+    /// The observed crop as a target with depth (15 mm cost scale).
+    fn depth_target<'a>(rgb: &'a [f32], mask: &'a [bool], depth: &'a [f32]) -> Target<'a> {
+        Target {
+            cam: camera(),
+            rgb,
+            mask,
+            depth: Some(TargetDepth {
+                mm: depth,
+                scale_mm: 15.0,
+            }),
+        }
     }
 
     fn angle(a: &Pose, b: &Pose) -> f64 {
@@ -591,15 +597,7 @@ pub(crate) mod tests {
         let g = textured_box();
         let gt = gt_pose();
         let (rgb, mask, depth) = observe(&g, &gt);
-        let t = Target {
-            cam: camera(),
-            rgb: &rgb,
-            mask: &mask,
-            depth: Some(TargetDepth {
-                mm: &depth,
-                scale_mm: 15.0,
-            }),
-        };
+        let t = depth_target(&rgb, &mask, &depth);
         // 10% too close, as a silhouette's scale might put it.
         let mut near = gt;
         near.t = gt.t.map(|v| v * 0.9);
@@ -619,15 +617,7 @@ pub(crate) mod tests {
         let g = textured_box();
         let gt = gt_pose();
         let (rgb, mask, depth) = observe(&g, &gt);
-        let t = Target {
-            cam: camera(),
-            rgb: &rgb,
-            mask: &mask,
-            depth: Some(TargetDepth {
-                mm: &depth,
-                scale_mm: 15.0,
-            }),
-        };
+        let t = depth_target(&rgb, &mask, &depth);
         let start = turned(&gt, 15.0, [4.0, -3.0, 10.0]);
         let (p, rep) = refine(&engine, &g, &t, &start, &RefineConfig::default()).unwrap();
         assert!(rep.improved && rep.loss_end < rep.loss_start, "{rep:?}");

@@ -468,17 +468,7 @@ pub fn build(
         let out = engine
             .render(g, &cam, &pose, [0.0; 3])
             .map_err(|e| BankError::Render(e.to_string()))?;
-        let npx = (size * size) as usize;
-        let mask: Vec<bool> = out.alpha.iter().map(|&a| a > 0.5).collect();
-        let depth: Vec<f32> = (0..npx)
-            .map(|i| {
-                if mask[i] {
-                    out.depth[i] / out.alpha[i]
-                } else {
-                    0.0
-                }
-            })
-            .collect();
+        let (mask, depth) = out.silhouette_and_depth();
         let d = extractor.describe(
             &Image {
                 width: size,

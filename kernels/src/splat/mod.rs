@@ -254,6 +254,23 @@ pub struct RenderOutput {
     pub intersections: usize,
 }
 
+impl RenderOutput {
+    /// The silhouette (alpha > 0.5) and, on it, the expected depth `D / α` (0 elsewhere).
+    pub fn silhouette_and_depth(&self) -> (Vec<bool>, Vec<f32>) {
+        let mask: Vec<bool> = self.alpha.iter().map(|&a| a > 0.5).collect();
+        let depth = (0..mask.len())
+            .map(|i| {
+                if mask[i] {
+                    self.depth[i] / self.alpha[i]
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        (mask, depth)
+    }
+}
+
 /// Per-pixel loss gradients fed to the backward pass.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct PixelGrads {
