@@ -54,6 +54,12 @@ pub struct CoarseConfig {
     /// Two renders whose mean colour difference over their silhouettes is below this are
     /// the same view (a symmetry), not an ambiguity.
     pub twin_difference: f64,
+    /// A shape turn whose renders of the model differ by less than this (mean over template
+    /// views, [`turn_differences`]) is a symmetry of the object ([`Symmetry`]).
+    pub symmetry_difference: f64,
+    /// Adaptive routing's fast path (ε, η), set by the eval job: see [`coarse_pose`].
+    #[serde(skip)]
+    pub early_exit: Option<(f64, f64)>,
 }
 
 impl Default for CoarseConfig {
@@ -74,6 +80,8 @@ impl Default for CoarseConfig {
             polish_iterations: 10,
             spread_margin: 0.15,
             twin_difference: 0.04,
+            symmetry_difference: 0.09,
+            early_exit: None,
         }
     }
 }
@@ -121,6 +129,15 @@ pub struct Coarse {
     /// translation) or `turn` (a better candidate turned by one of the shape's self-similar
     /// turns, [`shape_turns`]).
     pub source: &'static str,
+    /// The best proposed candidate (before the turns and the polish) and its confidence
+    /// IoU·√NCC: what the stage knew after verifying what the correspondences proposed.
+    pub initial_pose: Pose,
+    pub initial_confidence: f64,
+    /// The stage stopped there (adaptive routing's fast path, see [`coarse_pose`]).
+    pub early_exit: bool,
+    /// Wall time of the stage's steps (ms): `match` (describe, retrieve, match, PnP),
+    /// `verify` (depth alignment and scoring of the proposed candidates), `turns`, `polish`.
+    pub stage_ms: Vec<(&'static str, f64)>,
 }
 
 impl Coarse {
@@ -196,6 +213,124 @@ pub fn shape_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<Matrix3<f64>
     turns
 }
 
+/// The model's own symmetries among its shape's turns ([`shape_turns`]), found by rendering
+/// ([`turn_differences`]): a turn whose renders differ by less than `symmetry_difference`.
+#[derive(Clone, Debug, Default)]
+pub struct Symmetry {
+    /// Object-frame turns about the model centre that render the model the same.
+    pub turns: Vec<Matrix3<f64>>,
+    /// Object-frame axes whose half- and quarter-turns are all symmetries: every turn about
+    /// them is taken for one (a solid of revolution).
+    pub axes: Vec<Vector3<f64>>,
+}
+
+impl Symmetry {
+    pub fn of_model(
+        engine: &Engine,
+        model: &Gaussians,
+        bank: &FeatureBank,
+        cfg: &CoarseConfig,
+    ) -> Symmetry {
+        let turns = shape_turns(model, &super::refine::model_centre(model));
+        let diffs = turn_differences(engine, model, bank, &turns);
+        tracing::debug!(?diffs, "turn differences");
+        let sym: Vec<bool> = diffs.iter().map(|&d| d < cfg.symmetry_difference).collect();
+        let axes = (0..turns.len() / 3)
+            .filter(|&i| sym[3 * i] && sym[3 * i + 1] && sym[3 * i + 2])
+            .map(|i| crate::geom::so3_log(&turns[3 * i + 1]).normalize())
+            .collect();
+        Symmetry {
+            turns: turns
+                .into_iter()
+                .zip(sym)
+                .filter_map(|(f, s)| s.then_some(f))
+                .collect(),
+            axes,
+        }
+    }
+
+    /// Whether rotation `b` is rotation `a` followed by one of the symmetries (within `tol`
+    /// rad): the two poses render the same.
+    pub fn is_twin(&self, a: &Matrix3<f64>, b: &Matrix3<f64>, tol: f64) -> bool {
+        let rel = a.transpose() * b;
+        self.turns
+            .iter()
+            .any(|f| crate::geom::rotation_angle_between(&rel, f) < tol)
+            || self
+                .axes
+                .iter()
+                .any(|ax| (rel * ax).dot(ax).clamp(-1.0, 1.0).acos() < tol)
+    }
+
+    /// `r`, or `r` followed by the symmetric turn that brings it nearest to `anchor`.
+    pub fn nearest(&self, r: &Matrix3<f64>, anchor: &Matrix3<f64>) -> Matrix3<f64> {
+        self.turns
+            .iter()
+            .map(|f| r * f)
+            .chain(std::iter::once(*r))
+            .min_by(|x, y| {
+                crate::geom::rotation_angle_between(x, anchor)
+                    .total_cmp(&crate::geom::rotation_angle_between(y, anchor))
+            })
+            .unwrap_or(*r)
+    }
+}
+
+/// What the coarse stage needs of one object: its 3DGS model, its feature bank and its
+/// symmetries.
+pub struct CoarseObject<'a> {
+    pub model: &'a Gaussians,
+    pub bank: &'a FeatureBank,
+    pub symmetry: &'a Symmetry,
+}
+
+/// How far each of the shape's turns ([`shape_turns`]) is from being a symmetry of the
+/// model itself: the mean [`render_difference`] between the model seen from up to 8 of its
+/// bank's template views and seen turned, from the same views. A symmetry's turn renders the
+/// same (differences of the fit's own asymmetry, a few hundredths); any other turn shows the
+/// texture moved.
+pub fn turn_differences(
+    engine: &Engine,
+    model: &Gaussians,
+    bank: &FeatureBank,
+    turns: &[Matrix3<f64>],
+) -> Vec<f64> {
+    let centre = super::refine::model_centre(model);
+    let size = bank.template_size;
+    let cam = Camera {
+        fx: bank.template_k[0],
+        fy: bank.template_k[1],
+        cx: bank.template_k[2],
+        cy: bank.template_k[3],
+        width: size,
+        height: size,
+        near: 1.0,
+        far: 1e6,
+    };
+    let n = bank.templates.len();
+    let views: Vec<(Matrix3<f64>, Vector3<f64>)> = (0..n.min(8))
+        .map(|i| template_pose(&bank.templates[i * n / n.min(8)].pose))
+        .collect();
+    let renders: Vec<_> = views
+        .iter()
+        .map(|(r, t)| engine.render(model, &cam, &kpose(r, t), [0.0; 3]).ok())
+        .collect();
+    turns
+        .iter()
+        .map(|f| {
+            let (mut sum, mut k) = (0.0, 0usize);
+            for ((r, t), base) in views.iter().zip(&renders) {
+                let turned = kpose(&(r * f), &(t + r * (centre - f * centre)));
+                if let (Some(a), Ok(b)) = (base, engine.render(model, &cam, &turned, [0.0; 3])) {
+                    sum += render_difference(a, &b);
+                    k += 1;
+                }
+            }
+            if k == 0 { 1.0 } else { sum / k as f64 }
+        })
+        .collect()
+}
+
 /// Mean absolute colour difference (premultiplied, per channel) of two renders over the
 /// pixels either covers (alpha > 0.5); 1 where neither covers any.
 fn render_difference(
@@ -243,15 +378,69 @@ fn rot_angle(a: &Pose, b: &Pose) -> f64 {
     ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos()
 }
 
+/// The spread of the candidates around `best`: the largest rotation (rad) to a candidate whose
+/// verification score is within `spread_margin` of the best's, a candidate that renders the
+/// same as the best (a symmetry of the object: no metric or refinement tells the two apart)
+/// excepted; with the best's colour NCC against the target.
+fn spread_around(
+    engine: &Engine,
+    object: &CoarseObject,
+    target: &Target,
+    poses: &[Pose],
+    scored: &[(f64, f64)],
+    best: usize,
+    cfg: &CoarseConfig,
+) -> (f64, f64) {
+    let (model, symmetry) = (object.model, object.symmetry);
+    let close = scored[best].0 + cfg.spread_margin * scored[best].0.abs();
+    let best_render = engine
+        .render(model, &target.cam, &poses[best], [0.0; 3])
+        .ok();
+    let ncc = best_render
+        .as_ref()
+        .map_or(-1.0, |out| super::refine::colour_ncc(out, target));
+    let spread = (0..poses.len())
+        .filter(|&i| i != best && scored[i].0 <= close)
+        .map(|i| (i, rot_angle(&poses[i], &poses[best])))
+        .filter(|&(i, angle)| {
+            let rot = |p: &Pose| Matrix3::from_fn(|a, b| p.r[a][b]);
+            if angle >= 0.35 && symmetry.is_twin(&rot(&poses[best]), &rot(&poses[i]), 0.35) {
+                return false;
+            }
+            angle < 0.35
+                || match (
+                    &best_render,
+                    engine.render(model, &target.cam, &poses[i], [0.0; 3]),
+                ) {
+                    (Some(a), Ok(b)) => render_difference(a, &b) > cfg.twin_difference,
+                    _ => true,
+                }
+        })
+        .map(|(_, angle)| angle)
+        .fold(0.0, f64::max);
+    (spread, ncc)
+}
+
+/// The coarse pose of one detection. With `cfg.early_exit = Some((ε, η))` (adaptive routing's
+/// fast path), the stage stops after verifying what the correspondences proposed when the
+/// best of those already has confidence IoU·√NCC ≥ ε and spread ≤ η: the turns and the polish
+/// are for the detections whose answer is in doubt.
 pub fn coarse_pose(
     engine: &Engine,
-    model: &Gaussians,
-    bank: &FeatureBank,
+    object: &CoarseObject,
     extractor: &dyn FeatureExtractor,
     det: &Detection,
     cfg: &CoarseConfig,
     seed: u64,
 ) -> Result<Option<Coarse>, String> {
+    let early_exit = cfg.early_exit;
+    let (model, bank, symmetry) = (object.model, object.bank, object.symmetry);
+    let mut clock = std::time::Instant::now();
+    let mut stage_ms: Vec<(&'static str, f64)> = Vec::new();
+    let mut lap = |name: &'static str| {
+        stage_ms.push((name, clock.elapsed().as_secs_f64() * 1e3));
+        clock = std::time::Instant::now();
+    };
     let size = bank.template_size;
     let (crop, cmask, (scale, x0, y0)) = crop_square(
         det.rgb,
@@ -499,6 +688,7 @@ pub fn coarse_pose(
     if cands.is_empty() {
         return Ok(None);
     }
+    lap("match");
     let crop_depth = det.depth.map_or_else(Vec::new, |d| {
         CropFrame::around(det.bbox, size, cfg.crop_fill, 0.0).sample_depth(d, det.width, det.height)
     });
@@ -529,11 +719,24 @@ pub fn coarse_pose(
     // cannot, e.g. the flips of a box).
     let verify = |p: &Pose| render_score(engine, model, &target, p, 1.0, cfg.ncc_weight);
     let mut scored: Vec<(f64, f64)> = cands.iter().map(|c| verify(&c.0)).collect();
+    let best0 = (0..cands.len())
+        .min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0))
+        .expect("non-empty");
+    let initial_pose = cands[best0].0;
+    let poses: Vec<Pose> = cands.iter().map(|c| c.0).collect();
+    let (spread0, ncc0) = spread_around(engine, object, &target, &poses, &scored, best0, cfg);
+    let initial_confidence = scored[best0].1 * ncc0.clamp(0.0, 1.0).sqrt();
+    lap("verify");
+    let exit_now = early_exit.is_some_and(|(eps, eta)| initial_confidence >= eps && spread0 <= eta);
     // The best distinct candidates turned by the shape's self-similar turns: the right one of
     // a box's half-turns may be missing from what the correspondences proposed.
     let proposed = cands.len();
-    if cfg.turn_seeds > 0 {
-        let turns = shape_turns(model, &centre);
+    if cfg.turn_seeds > 0 && !exit_now {
+        // A symmetric turn would only propose a twin.
+        let turns: Vec<Matrix3<f64>> = shape_turns(model, &centre)
+            .into_iter()
+            .filter(|f| !symmetry.is_twin(&Matrix3::identity(), f, 0.1))
+            .collect();
         let poses: Vec<Pose> = cands[..proposed].iter().map(|c| c.0).collect();
         let seeds = distinct_best(&poses, &scored[..proposed], cfg.turn_seeds);
         for &i in &seeds {
@@ -552,7 +755,8 @@ pub fn coarse_pose(
             }
         }
     }
-    if cfg.polish_seeds > 0 && cfg.polish_iterations > 0 {
+    lap("turns");
+    if cfg.polish_seeds > 0 && cfg.polish_iterations > 0 && !exit_now {
         let rc = super::refine::RefineConfig {
             iterations: cfg.polish_iterations,
             ..Default::default()
@@ -570,6 +774,7 @@ pub fn coarse_pose(
             }
         }
     }
+    lap("polish");
     for (c, sc) in cands.iter().zip(&scored) {
         tracing::trace!(source = c.5, score = sc.0, iou = sc.1, r = ?c.0.r, t = ?c.0.t, "candidate");
     }
@@ -578,30 +783,12 @@ pub fn coarse_pose(
         .min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0))
         .expect("non-empty");
     // The spread: how far the candidates that verify about as well as the best are from it.
-    // A candidate that renders the same as the best (a symmetry of the object) is no
-    // ambiguity: no metric or refinement tells the two apart.
-    let close = scored[best].0 + cfg.spread_margin * scored[best].0.abs();
-    let best_render = engine
-        .render(model, &target.cam, &cands[best].0, [0.0; 3])
-        .ok();
-    let ncc = best_render
-        .as_ref()
-        .map_or(-1.0, |out| super::refine::colour_ncc(out, &target));
-    let spread = (0..cands.len())
-        .filter(|&i| i != best && scored[i].0 <= close)
-        .map(|i| (i, rot_angle(&cands[i].0, &cands[best].0)))
-        .filter(|&(i, angle)| {
-            angle < 0.35
-                || match (
-                    &best_render,
-                    engine.render(model, &target.cam, &cands[i].0, [0.0; 3]),
-                ) {
-                    (Some(a), Ok(b)) => render_difference(a, &b) > cfg.twin_difference,
-                    _ => true,
-                }
-        })
-        .map(|(_, angle)| angle)
-        .fold(0.0, f64::max);
+    let (spread, ncc) = if exit_now {
+        (spread0, ncc0)
+    } else {
+        let poses: Vec<Pose> = cands.iter().map(|c| c.0).collect();
+        spread_around(engine, object, &target, &poses, &scored, best, cfg)
+    };
     let c = &cands[best];
     Ok(Some(Coarse {
         pose: c.0,
@@ -620,6 +807,10 @@ pub fn coarse_pose(
         crop_depth,
         depth_scale_mm,
         source: c.5,
+        initial_pose,
+        initial_confidence,
+        early_exit: exit_now,
+        stage_ms,
     }))
 }
 

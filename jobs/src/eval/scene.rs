@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use x0_kernels::engine::Engine;
 use x0_kernels::splat::Gaussians;
 
-use super::coarse::{CoarseConfig, Detection, coarse_pose};
+use super::coarse::{Coarse, CoarseConfig, CoarseObject, Detection, Symmetry, coarse_pose};
 use super::refine::{RefineConfig, refine};
 use crate::bop::image::{Gray16Image, Mask, RgbImage};
 use crate::bop::layout::{DatasetLayout, SceneLayout};
@@ -38,6 +38,10 @@ pub struct EvalConfig {
     pub tau_s: f64,
     /// Detections kept per target object and image: inst_count + this many extra.
     pub extra_detections: usize,
+    /// Adaptive routing's fast path starts in the coarse stage: a detection whose best
+    /// proposed candidate already has C ≥ ε and U ≤ η skips the turns, the polish and the
+    /// refinement (off: only the refinement is skipped).
+    pub early_exit: bool,
     /// The temporal block (video scenes).
     pub temporal: super::temporal::TemporalConfig,
     /// Use the scene's depth images where it has them (translation and verification).
@@ -54,6 +58,7 @@ impl Default for EvalConfig {
             eta_u: 0.35,
             tau_s: 25.0,
             extra_detections: 1,
+            early_exit: true,
             temporal: Default::default(),
             use_depth: true,
         }
@@ -145,6 +150,16 @@ pub struct RouteRecord {
     #[serde(default)]
     pub prediction_disagreement: Option<f64>,
     pub ms: BTreeMap<String, f64>,
+    /// The coarse stage's steps (ms): `match`, `verify`, `turns`, `polish` (their sum is
+    /// `ms.coarse`, less the crop).
+    #[serde(default)]
+    pub coarse_ms: BTreeMap<String, f64>,
+    /// IoU·√NCC of the best proposed candidate, before the turns and the polish, and the
+    /// rotation (deg) from it to the coarse pose.
+    #[serde(default)]
+    pub confidence_initial: f64,
+    #[serde(default)]
+    pub initial_change_deg: f64,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -156,11 +171,16 @@ pub struct SceneStats {
     pub routes: BTreeMap<String, usize>,
     pub seconds_per_image: f64,
     pub stage_ms: BTreeMap<String, f64>,
+    /// The temporal closing pass: estimates whose smoothed pose was kept, of those tracked.
+    #[serde(default)]
+    pub smoothed: Option<(usize, usize)>,
 }
 
 struct ObjectModel {
     gaussians: Gaussians,
     bank: FeatureBank,
+    /// Found by rendering when the scene loads the object.
+    symmetry: Symmetry,
 }
 
 fn load_object(dir: &Path, obj_id: u32) -> Result<ObjectModel, EvalError> {
@@ -183,7 +203,11 @@ fn load_object(dir: &Path, obj_id: u32) -> Result<ObjectModel, EvalError> {
             bank.obj_id
         )));
     }
-    Ok(ObjectModel { gaussians, bank })
+    Ok(ObjectModel {
+        gaussians,
+        bank,
+        symmetry: Symmetry::default(),
+    })
 }
 
 /// A detection with its mask, before localisation.
@@ -372,7 +396,15 @@ pub fn eval_scene(
     }
     let mut models = BTreeMap::new();
     for &o in &needed_objs {
-        models.insert(o, load_object(onboarding_dir, o)?);
+        let mut m = load_object(onboarding_dir, o)?;
+        m.symmetry = Symmetry::of_model(engine, &m.gaussians, &m.bank, &cfg.coarse);
+        tracing::info!(
+            obj = o,
+            turns = m.symmetry.turns.len(),
+            axes = m.symmetry.axes.len(),
+            "symmetries of the model"
+        );
+        models.insert(o, m);
     }
     log(&format!(
         "scene {}: {} images, {} detections of {} objects ({})",
@@ -403,6 +435,13 @@ pub fn eval_scene(
         }
     };
     let mut temporal = super::temporal::Temporal::new(cfg.temporal.clone());
+    // For the closing smoothing pass: each tracked estimate's frame, its index in
+    // `estimates`, and its detection's coarse result (the crop it is checked against).
+    let mut track_frames: Vec<(super::temporal::TrackFrame, usize, Coarse, u32)> = Vec::new();
+    let coarse_cfg = CoarseConfig {
+        early_exit: (cfg.route == "adaptive" && cfg.early_exit).then_some((cfg.eps_c, cfg.eta_u)),
+        ..cfg.coarse.clone()
+    };
     let t_scene = Instant::now();
     for &im_id in targets.keys() {
         if cancel() {
@@ -443,8 +482,11 @@ pub fn eval_scene(
             let t = Instant::now();
             let coarse = coarse_pose(
                 engine,
-                &model.gaussians,
-                &model.bank,
+                &CoarseObject {
+                    model: &model.gaussians,
+                    bank: &model.bank,
+                    symmetry: &model.symmetry,
+                },
                 &extractor,
                 &Detection {
                     rgb: &img.data,
@@ -455,7 +497,7 @@ pub fn eval_scene(
                     bbox: d.bbox,
                     depth: depth.as_deref(),
                 },
-                &cfg.coarse,
+                &coarse_cfg,
                 (p.scene_id as u64) << 32 | (im_id as u64) << 8 | di as u64,
             )
             .map_err(EvalError::Compute)?;
@@ -481,6 +523,9 @@ pub fn eval_scene(
                     temporal: None,
                     prediction_disagreement: None,
                     ms,
+                    coarse_ms: BTreeMap::new(),
+                    confidence_initial: 0.0,
+                    initial_change_deg: 0.0,
                 });
                 continue;
             };
@@ -508,6 +553,7 @@ pub fn eval_scene(
             let route = match cfg.route.as_str() {
                 "never" => "flag",
                 "always" => "refine",
+                _ if c.early_exit => "fast",
                 _ if confidence >= cfg.eps_c && uncertainty <= cfg.eta_u => "fast",
                 _ if novelty <= cfg.tau_s => "refine",
                 _ => "flag",
@@ -525,10 +571,13 @@ pub fn eval_scene(
                 ms.insert("refine".to_string(), t.elapsed().as_secs_f64() * 1e3);
             }
             let mut temporal_action = None;
+            let mut tracked = None;
             if temporal_on {
                 let (r, t) = to_na(&pose);
                 let conf = confidence.max(iou_final);
-                let (idx, f) = temporal.update(d.obj_id, track, im_id as f64, r, t, conf);
+                let (idx, f) =
+                    temporal.update(d.obj_id, track, im_id as f64, (r, t), conf, &model.symmetry);
+                tracked = Some((idx, r, t, conf));
                 taken.push(idx);
                 let mut action = f.action;
                 let predicted = x0_kernels::splat::Pose { r: f.r, t: f.t };
@@ -562,6 +611,21 @@ pub fn eval_scene(
             if finite && pose.t[2] > 0.0 {
                 let r = nalgebra::Matrix3::from_fn(|i, j| pose.r[i][j]);
                 let (r, _) = crate::geom::nearest_rotation(&r);
+                if let Some((track, mr, mt, confidence)) = tracked
+                    && cfg.temporal.smooth
+                {
+                    let frame = super::temporal::TrackFrame {
+                        track,
+                        tau: im_id as f64,
+                        r: mr,
+                        t: mt,
+                        confidence,
+                        anchor_r: r,
+                        symmetry: model.symmetry.clone(),
+                    };
+                    let index = estimates.len() + img_est.len();
+                    track_frames.push((frame, index, c.clone(), d.obj_id));
+                }
                 img_est.push(Estimate {
                     scene_id: p.scene_id,
                     im_id,
@@ -593,6 +657,17 @@ pub fn eval_scene(
                 temporal: temporal_action,
                 prediction_disagreement: disagreement,
                 ms,
+                coarse_ms: c
+                    .stage_ms
+                    .iter()
+                    .map(|(k, v)| (k.to_string(), *v))
+                    .collect(),
+                confidence_initial: c.initial_confidence,
+                initial_change_deg: crate::geom::rotation_angle_between(
+                    &to_na(&c.initial_pose).0,
+                    &cr,
+                )
+                .to_degrees(),
             });
         }
         let secs = t_img.elapsed().as_secs_f64();
@@ -600,6 +675,43 @@ pub fn eval_scene(
             e.time = secs;
         }
         estimates.extend(img_est);
+    }
+    if !track_frames.is_empty() {
+        // The closing pass: each tracked frame's pose from its track's past and future
+        // measurements, kept where it explains the frame's crop about as well.
+        let frames: Vec<_> = track_frames.iter().map(|f| f.0.clone()).collect();
+        let smoothed = super::temporal::smooth(&frames, &cfg.temporal);
+        let mut extra_s: BTreeMap<u32, f64> = BTreeMap::new();
+        let (mut kept, mut total) = (0usize, 0usize);
+        for ((frame, index, c, obj_id), (r, t)) in track_frames.iter().zip(smoothed) {
+            let t0 = Instant::now();
+            let g = &models[obj_id].gaussians;
+            let e = &mut estimates[*index];
+            let current = x0_kernels::splat::Pose {
+                r: std::array::from_fn(|i| std::array::from_fn(|j| e.r[i * 3 + j])),
+                t: e.t,
+            };
+            let candidate = x0_kernels::splat::Pose {
+                r: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])),
+                t: [t[0], t[1], t[2]],
+            };
+            let target = c.target();
+            let w = cfg.coarse.ncc_weight;
+            let l_cur = super::refine::render_score(engine, g, &target, &current, 1.0, w).0;
+            let l_new = super::refine::render_score(engine, g, &target, &candidate, 1.0, w).0;
+            total += 1;
+            if l_new.is_finite() && l_new <= l_cur + cfg.temporal.smooth_margin * l_cur.abs() {
+                let (r, _) = crate::geom::nearest_rotation(&r);
+                e.r = std::array::from_fn(|i| r[(i / 3, i % 3)]);
+                e.t = candidate.t;
+                kept += 1;
+            }
+            *extra_s.entry(frame.tau as u32).or_default() += t0.elapsed().as_secs_f64();
+        }
+        for e in &mut estimates {
+            e.time += extra_s.get(&e.im_id).copied().unwrap_or(0.0);
+        }
+        stats.smoothed = Some((kept, total));
     }
     stats.estimates = estimates.len();
     stats.seconds_per_image = t_scene.elapsed().as_secs_f64() / stats.images.max(1) as f64;

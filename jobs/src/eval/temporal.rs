@@ -9,6 +9,7 @@
 //! Pose parametrisation: rotations as so(3) vectors relative to the track's latest rotation
 //! (`log(R_k R_refᵀ)`), translations in mm; time τ is the image id (gaps are allowed).
 
+use super::coarse::Symmetry;
 use crate::geom::{rotation_angle_between, so3_exp, so3_log};
 use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -40,6 +41,16 @@ pub struct TemporalConfig {
     pub consensus_rad: f64,
     /// Consecutive mutually consistent outliers that restart a track.
     pub restart_after: usize,
+    /// The scene's closing pass: every frame's pose re-fitted from its track's measurements
+    /// before and after it ([`smooth`]); the causal model above only sees the past.
+    pub smooth: bool,
+    /// Frames on each side of the smoothed frame in its fit.
+    pub smooth_half_window: usize,
+    /// Polynomial order in τ of the smoothing fit.
+    pub smooth_order: usize,
+    /// A smoothed pose replaces the frame's pose only where its render-and-compare loss on
+    /// the frame's crop is at most this fraction worse than that pose's.
+    pub smooth_margin: f64,
 }
 
 impl Default for TemporalConfig {
@@ -57,6 +68,10 @@ impl Default for TemporalConfig {
             floor_t_rel: 0.002,
             consensus_rad: 45f64.to_radians(),
             restart_after: 3,
+            smooth: true,
+            smooth_half_window: 4,
+            smooth_order: 1,
+            smooth_margin: 0.02,
         }
     }
 }
@@ -248,6 +263,117 @@ pub struct Temporal {
     tracks: Vec<(u32, Track)>,
 }
 
+/// One frame of a track for the closing smoothing pass: the measured pose (after refinement)
+/// and the pose the causal block emitted, which anchors the frame's rotation consensus.
+#[derive(Clone, Debug)]
+pub struct TrackFrame {
+    pub track: usize,
+    pub tau: f64,
+    pub r: Matrix3<f64>,
+    pub t: Vector3<f64>,
+    pub confidence: f64,
+    pub anchor_r: Matrix3<f64>,
+    /// The object's symmetries: each neighbour's rotation enters the frame's fit as its twin
+    /// nearest to the anchor.
+    pub symmetry: Symmetry,
+}
+
+/// Weighted polynomial least squares of 3-vectors `ys` at times `taus` (basis centred at
+/// `centre`; normal equations solved by conjugate gradients), evaluated at `centre`.
+fn local_fit(
+    taus: &[f64],
+    ys: &[Vector3<f64>],
+    ws: &[f64],
+    centre: f64,
+    order: usize,
+) -> Vector3<f64> {
+    let distinct = {
+        let mut v: Vec<i64> = taus.iter().map(|t| (t * 1e3).round() as i64).collect();
+        v.sort_unstable();
+        v.dedup();
+        v.len()
+    };
+    let p = (order + 1).min(distinct).max(1);
+    let mut a = DMatrix::<f64>::zeros(p, p);
+    let mut b = DMatrix::<f64>::zeros(p, 3);
+    let mut wsum = 0.0;
+    for ((tk, y), w) in taus.iter().zip(ys).zip(ws) {
+        let phi = DVector::from_fn(p, |i, _| (tk - centre).powi(i as i32));
+        a += *w * &phi * phi.transpose();
+        for j in 0..3 {
+            for i in 0..p {
+                b[(i, j)] += w * phi[i] * y[j];
+            }
+        }
+        wsum += w;
+    }
+    for i in 0..p {
+        a[(i, i)] += 1e-9 * wsum.max(1.0);
+    }
+    // The basis is 1 at the centre for i = 0 and 0 beyond: the value there is coefficient 0.
+    Vector3::from_fn(|j, _| conjugate_gradient(&a, &b.column(j).into_owned(), 1e-12)[0])
+}
+
+/// The scene's closing pass (a fixed-interval smoother): each frame's pose re-fitted by a
+/// decayed local polynomial over its track's measurements within `smooth_half_window`
+/// frames on both sides. The rotation fit uses the frames whose measured rotation is within
+/// `consensus_rad` of the frame's anchor (the causal block's pose: a flipped frame neither
+/// pulls its neighbours nor is pulled by them); both fits down-weight residual outliers
+/// (Cauchy weights, three reweighting rounds). Returns one pose per input frame, in order.
+pub fn smooth(frames: &[TrackFrame], cfg: &TemporalConfig) -> Vec<(Matrix3<f64>, Vector3<f64>)> {
+    let h = cfg.smooth_half_window as f64;
+    frames
+        .iter()
+        .map(|f| {
+            let near: Vec<&TrackFrame> = frames
+                .iter()
+                .filter(|g| g.track == f.track && (g.tau - f.tau).abs() <= h + 1e-9)
+                .collect();
+            let base: Vec<f64> = near
+                .iter()
+                .map(|g| cfg.decay.powf((g.tau - f.tau).abs()) * g.confidence.clamp(0.05, 1.0))
+                .collect();
+            let depth = f.t.norm().max(1.0);
+            let robust = |set: &[usize], ys: &[Vector3<f64>], floor: f64| -> Vector3<f64> {
+                let taus: Vec<f64> = set.iter().map(|&i| near[i].tau).collect();
+                let mut ws: Vec<f64> = set.iter().map(|&i| base[i]).collect();
+                let mut est = local_fit(&taus, ys, &ws, f.tau, cfg.smooth_order);
+                for _ in 0..3 {
+                    let res: Vec<f64> = ys.iter().map(|y| (y - est).norm()).collect();
+                    let mut sorted = res.clone();
+                    sorted.sort_by(f64::total_cmp);
+                    let scale = (1.4826 * sorted[sorted.len() / 2]).max(floor);
+                    for (k, &i) in set.iter().enumerate() {
+                        ws[k] = base[i] / (1.0 + (res[k] / (2.5 * scale)).powi(2));
+                    }
+                    est = local_fit(&taus, ys, &ws, f.tau, cfg.smooth_order);
+                }
+                est
+            };
+            let all: Vec<usize> = (0..near.len()).collect();
+            let ts: Vec<Vector3<f64>> = near.iter().map(|g| g.t).collect();
+            let t = robust(&all, &ts, cfg.floor_t_rel * depth);
+            let rs: Vec<Matrix3<f64>> = near
+                .iter()
+                .map(|g| f.symmetry.nearest(&g.r, &f.anchor_r))
+                .collect();
+            let rot_set: Vec<usize> = (0..near.len())
+                .filter(|&i| rotation_angle_between(&rs[i], &f.anchor_r) < cfg.consensus_rad)
+                .collect();
+            let r = if rot_set.is_empty() {
+                f.anchor_r
+            } else {
+                let ys: Vec<Vector3<f64>> = rot_set
+                    .iter()
+                    .map(|&i| so3_log(&(rs[i] * f.anchor_r.transpose())))
+                    .collect();
+                so3_exp(&robust(&rot_set, &ys, cfg.floor_rot)) * f.anchor_r
+            };
+            (r, t)
+        })
+        .collect()
+}
+
 impl Temporal {
     pub fn new(cfg: TemporalConfig) -> Self {
         Temporal {
@@ -276,16 +402,16 @@ impl Temporal {
         self.tracks.get(track)?.1.predict(tau, &self.cfg)
     }
 
-    /// Fuse a measurement (pose, confidence in [0, 1]) of object `obj_id` at `tau` into the
+    /// Fuse a measurement (pose (R, t), confidence in [0, 1]) of object `obj_id` at `tau` into the
     /// track `track` (or a new one), and return the pose to emit.
     pub fn update(
         &mut self,
         obj_id: u32,
         track: Option<usize>,
         tau: f64,
-        r: Matrix3<f64>,
-        t: Vector3<f64>,
+        (r, t): (Matrix3<f64>, Vector3<f64>),
         confidence: f64,
+        symmetry: &Symmetry,
     ) -> (usize, Fused) {
         let cfg = self.cfg.clone();
         let conf = confidence.clamp(0.05, 1.0);
@@ -297,6 +423,8 @@ impl Temporal {
             }
         };
         let pred = self.tracks[idx].1.predict(tau, &cfg);
+        // A symmetric twin of the prediction is the same pose: follow the track's one.
+        let r = pred.as_ref().map_or(r, |p| symmetry.nearest(&r, &p.r));
         let depth = t.norm().max(1.0);
         let (out_r, out_t, action) = match pred {
             None => {
@@ -417,7 +545,7 @@ mod tests {
                 conf = 0.3;
             }
             let tm = t + noise;
-            let (i, f) = tmp.update(1, track, k as f64, rm, tm, conf);
+            let (i, f) = tmp.update(1, track, k as f64, (rm, tm), conf, &Symmetry::default());
             track = Some(i);
             if k == 20 {
                 assert_eq!(f.action, "replaced");
@@ -434,5 +562,74 @@ mod tests {
             }
         }
         assert!(err_out < 0.8 * err_raw, "{err_out} vs {err_raw}");
+    }
+
+    #[test]
+    fn smoothing_removes_noise_and_leaves_a_flip_alone() {
+        let mut rng = crate::rng::Rng::new(11);
+        let cfg = TemporalConfig::default();
+        let flip = so3_exp(&Vector3::new(0.0, 0.0, std::f64::consts::PI));
+        let mut frames = Vec::new();
+        let mut truth = Vec::new();
+        for k in 0..30 {
+            let (r, t) = pose_at(k as f64);
+            let mut rm =
+                so3_exp(&(Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.01)) * r;
+            if k == 20 {
+                rm *= flip;
+            }
+            let tm = t + Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 3.0;
+            frames.push(TrackFrame {
+                track: 0,
+                tau: k as f64,
+                r: rm,
+                t: tm,
+                confidence: 0.9,
+                anchor_r: rm,
+                symmetry: Symmetry::default(),
+            });
+            truth.push((r, t));
+        }
+        // A second track far away must not mix in.
+        frames.push(TrackFrame {
+            track: 1,
+            tau: 10.0,
+            r: Matrix3::identity(),
+            t: Vector3::new(500.0, 0.0, 900.0),
+            confidence: 1.0,
+            anchor_r: Matrix3::identity(),
+            symmetry: Symmetry::default(),
+        });
+        let out = smooth(&frames, &cfg);
+        assert_eq!(out.len(), frames.len());
+        assert!(
+            (out[30].1 - frames[30].t).norm() < 1e-3,
+            "{} vs {}",
+            out[30].1,
+            frames[30].t
+        );
+        let accel = |p: &dyn Fn(usize) -> Vector3<f64>, k: usize| p(k + 1) - 2.0 * p(k) + p(k - 1);
+        let (mut e_raw, mut e_s, mut a_raw, mut a_s, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        for k in 1..29 {
+            let gt = |i: usize| truth[i].1;
+            e_raw += (frames[k].t - truth[k].1).norm();
+            e_s += (out[k].1 - truth[k].1).norm();
+            a_raw += (accel(&|i| frames[i].t, k) - accel(&gt, k)).norm();
+            a_s += (accel(&|i| out[i].1, k) - accel(&gt, k)).norm();
+            n += 1.0;
+        }
+        assert!(e_s < 0.6 * e_raw, "error {} vs {}", e_s / n, e_raw / n);
+        assert!(
+            a_s < 0.3 * a_raw,
+            "acceleration {} vs {}",
+            a_s / n,
+            a_raw / n
+        );
+        // The flipped frame stays flipped (its anchor), its neighbours stay right.
+        assert!(rotation_angle_between(&out[20].0, &(truth[20].0 * flip)) < 0.05);
+        for k in [18, 19, 21, 22] {
+            let e = rotation_angle_between(&out[k].0, &truth[k].0);
+            assert!(e < 0.012, "frame {k}: {e}");
+        }
     }
 }
