@@ -232,7 +232,22 @@ impl Symmetry {
         cfg: &CoarseConfig,
     ) -> Symmetry {
         let turns = shape_turns(model, &super::refine::model_centre(model));
-        let diffs = turn_differences(engine, model, bank, &turns);
+        let size = bank.template_size;
+        let cam = Camera {
+            fx: bank.template_k[0],
+            fy: bank.template_k[1],
+            cx: bank.template_k[2],
+            cy: bank.template_k[3],
+            width: size,
+            height: size,
+            near: 1.0,
+            far: 1e6,
+        };
+        let n = bank.templates.len();
+        let views: Vec<(Matrix3<f64>, Vector3<f64>)> = (0..n.min(8))
+            .map(|i| template_pose(&bank.templates[i * n / n.min(8)].pose))
+            .collect();
+        let diffs = turn_differences(engine, model, &cam, &views, &turns);
         tracing::debug!(?diffs, "turn differences");
         let sym: Vec<bool> = diffs.iter().map(|&d| d < cfg.symmetry_difference).collect();
         let axes = (0..turns.len() / 3)
@@ -284,36 +299,22 @@ pub struct CoarseObject<'a> {
     pub symmetry: &'a Symmetry,
 }
 
-/// How far each of the shape's turns ([`shape_turns`]) is from being a symmetry of the
-/// model itself: the mean [`render_difference`] between the model seen from up to 8 of its
-/// bank's template views and seen turned, from the same views. A symmetry's turn renders the
-/// same (differences of the fit's own asymmetry, a few hundredths); any other turn shows the
-/// texture moved.
+/// How far each of `turns` (object frame, about the model centre) is from being a symmetry of
+/// the model itself: the mean [`render_difference`] between the model seen from `views` and
+/// seen turned, from the same views ([`Symmetry::of_model`] takes up to 8 of the bank's
+/// template views). A symmetry's turn renders the same (differences of the fit's own
+/// asymmetry, a few hundredths); any other turn shows the texture or the outline moved.
 pub fn turn_differences(
     engine: &Engine,
     model: &Gaussians,
-    bank: &FeatureBank,
+    cam: &Camera,
+    views: &[(Matrix3<f64>, Vector3<f64>)],
     turns: &[Matrix3<f64>],
 ) -> Vec<f64> {
     let centre = super::refine::model_centre(model);
-    let size = bank.template_size;
-    let cam = Camera {
-        fx: bank.template_k[0],
-        fy: bank.template_k[1],
-        cx: bank.template_k[2],
-        cy: bank.template_k[3],
-        width: size,
-        height: size,
-        near: 1.0,
-        far: 1e6,
-    };
-    let n = bank.templates.len();
-    let views: Vec<(Matrix3<f64>, Vector3<f64>)> = (0..n.min(8))
-        .map(|i| template_pose(&bank.templates[i * n / n.min(8)].pose))
-        .collect();
     let renders: Vec<_> = views
         .iter()
-        .map(|(r, t)| engine.render(model, &cam, &kpose(r, t), [0.0; 3]).ok())
+        .map(|(r, t)| engine.render(model, cam, &kpose(r, t), [0.0; 3]).ok())
         .collect();
     turns
         .iter()
@@ -321,7 +322,7 @@ pub fn turn_differences(
             let (mut sum, mut k) = (0.0, 0usize);
             for ((r, t), base) in views.iter().zip(&renders) {
                 let turned = kpose(&(r * f), &(t + r * (centre - f * centre)));
-                if let (Some(a), Ok(b)) = (base, engine.render(model, &cam, &turned, [0.0; 3])) {
+                if let (Some(a), Ok(b)) = (base, engine.render(model, cam, &turned, [0.0; 3])) {
                     sum += render_difference(a, &b);
                     k += 1;
                 }
@@ -848,5 +849,72 @@ mod tests {
             assert!((f.determinant() - 1.0).abs() < 1e-9);
             assert!((f * f.transpose() - Matrix3::identity()).norm() < 1e-9);
         }
+    }
+
+    #[test]
+    fn symmetries_are_found_by_rendering() {
+        let engine = Engine::cpu("test");
+        let textured = super::super::refine::tests::textured_box();
+        let mut plain = textured.clone();
+        let k = plain.sh.len() / plain.len() / 3;
+        for n in 0..plain.len() {
+            for c in 0..3 {
+                plain.sh[(n * k) * 3 + c] = 0.8;
+                for j in 1..k {
+                    plain.sh[(n * k + j) * 3 + c] = 0.0;
+                }
+            }
+        }
+        let cam = super::super::refine::tests::camera();
+        let views: Vec<(Matrix3<f64>, Vector3<f64>)> =
+            [(0.5, -0.6, 0.3), (2.0, 0.4, -1.0), (-1.2, 1.1, 2.5)]
+                .iter()
+                .map(|&(a, b, c)| {
+                    (
+                        *nalgebra::Rotation3::from_euler_angles(a, b, c).matrix(),
+                        Vector3::new(0.0, 0.0, 400.0),
+                    )
+                })
+                .collect();
+        let turns = shape_turns(&textured, &Vector3::zeros());
+        let cfg = CoarseConfig::default();
+        let d_tex = turn_differences(&engine, &textured, &cam, &views, &turns);
+        let d_plain = turn_differences(&engine, &plain, &cam, &views, &turns);
+        // The texture moves under every turn; a plain box looks the same after its three
+        // half-turns, and no quarter-turn fits its outline.
+        assert!(
+            d_tex.iter().all(|&d| d > cfg.symmetry_difference),
+            "{d_tex:?}"
+        );
+        let sym: Vec<usize> = (0..9)
+            .filter(|&i| d_plain[i] < cfg.symmetry_difference)
+            .collect();
+        assert_eq!(sym, vec![0, 3, 6], "{d_plain:?}");
+    }
+
+    #[test]
+    fn twins_are_the_symmetric_turns_and_the_axes() {
+        let half_z =
+            *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI)
+                .matrix();
+        let quarter_x =
+            *nalgebra::Rotation3::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2)
+                .matrix();
+        let r = *nalgebra::Rotation3::from_euler_angles(0.3, -1.0, 2.0).matrix();
+        let s = Symmetry {
+            turns: vec![half_z],
+            axes: vec![],
+        };
+        assert!(s.is_twin(&r, &(r * half_z), 0.1));
+        assert!(!s.is_twin(&r, &(r * quarter_x), 0.1));
+        assert!(crate::geom::rotation_angle_between(&s.nearest(&(r * half_z), &r), &r) < 1e-9);
+        // A solid of revolution about y: any turn about y is a twin, a turn about x is not.
+        let rev = Symmetry {
+            turns: vec![],
+            axes: vec![Vector3::y()],
+        };
+        let about_y = *nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), 0.7).matrix();
+        assert!(rev.is_twin(&r, &(r * about_y), 0.1));
+        assert!(!rev.is_twin(&r, &(r * quarter_x), 0.1));
     }
 }

@@ -56,7 +56,7 @@ impl Default for EvalConfig {
             route: "adaptive".into(),
             eps_c: 0.85,
             eta_u: 0.35,
-            tau_s: 25.0,
+            tau_s: 200.0,
             extra_detections: 1,
             early_exit: true,
             temporal: Default::default(),
@@ -160,6 +160,9 @@ pub struct RouteRecord {
     pub confidence_initial: f64,
     #[serde(default)]
     pub initial_change_deg: f64,
+    /// The coarse stage stopped after its first verification (adaptive routing's fast path).
+    #[serde(default)]
+    pub early_exit: bool,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -526,6 +529,7 @@ pub fn eval_scene(
                     coarse_ms: BTreeMap::new(),
                     confidence_initial: 0.0,
                     initial_change_deg: 0.0,
+                    early_exit: false,
                 });
                 continue;
             };
@@ -541,9 +545,10 @@ pub fn eval_scene(
                 .then(|| temporal.associate(d.obj_id, &ct, &taken))
                 .flatten();
             let prediction = track.and_then(|i| temporal.predict(i, im_id as f64));
-            let disagreement = prediction
-                .as_ref()
-                .map(|pr| crate::geom::rotation_angle_between(&cr, &pr.r));
+            // A symmetric twin of the prediction agrees with it.
+            let disagreement = prediction.as_ref().map(|pr| {
+                crate::geom::rotation_angle_between(&model.symmetry.nearest(&cr, &pr.r), &pr.r)
+            });
             // C: how well the verified pose explains the crop: its silhouette IoU, lowered
             // when its colour does not correlate with the crop's.
             let confidence = c.iou * c.ncc.clamp(0.0, 1.0).sqrt();
@@ -553,7 +558,6 @@ pub fn eval_scene(
             let route = match cfg.route.as_str() {
                 "never" => "flag",
                 "always" => "refine",
-                _ if c.early_exit => "fast",
                 _ if confidence >= cfg.eps_c && uncertainty <= cfg.eta_u => "fast",
                 _ if novelty <= cfg.tau_s => "refine",
                 _ => "flag",
@@ -668,6 +672,7 @@ pub fn eval_scene(
                     &cr,
                 )
                 .to_degrees(),
+                early_exit: c.early_exit,
             });
         }
         let secs = t_img.elapsed().as_secs_f64();
