@@ -103,6 +103,13 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
         for r in &routes {
             assert!(r["route"] == want || r["route"] == "none", "{r}");
             assert!(r["ms"]["coarse"].as_f64().unwrap() > 0.0);
+            if r["route"] != "none" {
+                // The coarse stage's own steps; nothing stops it early outside adaptive routing.
+                for step in ["match", "verify", "turns", "polish"] {
+                    assert!(r["coarse_ms"][step].as_f64().unwrap() >= 0.0, "{r}");
+                }
+                assert_eq!(r["early_exit"], false, "{r}");
+            }
             // The temporal block reports what it did with every pose, and only when on.
             if temporal == "on" && r["route"] != "none" {
                 let a = r["temporal"].as_str().unwrap();
@@ -115,8 +122,13 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
             }
         }
         if temporal == "on" {
-            // Each object's first pose starts its track.
+            // Each object's first pose starts its track, and the closing pass checks every
+            // tracked pose.
             assert!(routes.iter().any(|r| r["temporal"] == "new"));
+            let (kept, total) = stats.smoothed.expect("the closing pass ran");
+            assert!(kept <= total && total == stats.estimates, "{stats:?}");
+        } else {
+            assert!(stats.smoothed.is_none());
         }
         // The CSV passes the strict validator against the dataset and its targets.
         let name = format!(

@@ -222,6 +222,8 @@ pub struct Symmetry {
     /// Object-frame axes whose half- and quarter-turns are all symmetries: every turn about
     /// them is taken for one (a solid of revolution).
     pub axes: Vec<Vector3<f64>>,
+    /// The model centre the turns are about (object frame, mm).
+    pub centre: Vector3<f64>,
 }
 
 impl Symmetry {
@@ -231,7 +233,8 @@ impl Symmetry {
         bank: &FeatureBank,
         cfg: &CoarseConfig,
     ) -> Symmetry {
-        let turns = shape_turns(model, &super::refine::model_centre(model));
+        let centre = super::refine::model_centre(model);
+        let turns = shape_turns(model, &centre);
         let size = bank.template_size;
         let cam = Camera {
             fx: bank.template_k[0],
@@ -261,6 +264,7 @@ impl Symmetry {
                 .filter_map(|(f, s)| s.then_some(f))
                 .collect(),
             axes,
+            centre,
         }
     }
 
@@ -275,6 +279,26 @@ impl Symmetry {
                 .axes
                 .iter()
                 .any(|ax| (rel * ax).dot(ax).clamp(-1.0, 1.0).acos() < tol)
+    }
+
+    /// The pose (R, t), or its twin by the symmetric turn that brings its rotation nearest to
+    /// `anchor`: R f and t + R (c − f c), the same object seen the same.
+    pub fn nearest_pose(
+        &self,
+        r: &Matrix3<f64>,
+        t: &Vector3<f64>,
+        anchor: &Matrix3<f64>,
+    ) -> (Matrix3<f64>, Vector3<f64>) {
+        let c = self.centre;
+        self.turns
+            .iter()
+            .map(|f| (r * f, t + r * (c - f * c)))
+            .chain(std::iter::once((*r, *t)))
+            .min_by(|x, y| {
+                crate::geom::rotation_angle_between(&x.0, anchor)
+                    .total_cmp(&crate::geom::rotation_angle_between(&y.0, anchor))
+            })
+            .unwrap_or((*r, *t))
     }
 
     /// `r`, or `r` followed by the symmetric turn that brings it nearest to `anchor`.
@@ -904,14 +928,21 @@ mod tests {
         let s = Symmetry {
             turns: vec![half_z],
             axes: vec![],
+            centre: Vector3::new(0.0, 0.0, 10.0),
         };
         assert!(s.is_twin(&r, &(r * half_z), 0.1));
         assert!(!s.is_twin(&r, &(r * quarter_x), 0.1));
         assert!(crate::geom::rotation_angle_between(&s.nearest(&(r * half_z), &r), &r) < 1e-9);
+        // The twin of a pose about the centre keeps the centre where it was.
+        let t = Vector3::new(5.0, -3.0, 400.0);
+        let (r2, t2) = s.nearest_pose(&r, &t, &(r * half_z));
+        assert!(crate::geom::rotation_angle_between(&r2, &(r * half_z)) < 1e-9);
+        assert!((r2 * s.centre + t2 - (r * s.centre + t)).norm() < 1e-9);
         // A solid of revolution about y: any turn about y is a twin, a turn about x is not.
         let rev = Symmetry {
             turns: vec![],
             axes: vec![Vector3::y()],
+            centre: Vector3::zeros(),
         };
         let about_y = *nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), 0.7).matrix();
         assert!(rev.is_twin(&r, &(r * about_y), 0.1));

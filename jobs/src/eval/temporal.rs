@@ -350,16 +350,22 @@ pub fn smooth(frames: &[TrackFrame], cfg: &TemporalConfig) -> Vec<(Matrix3<f64>,
                 }
                 est
             };
-            let all: Vec<usize> = (0..near.len()).collect();
-            let ts: Vec<Vector3<f64>> = near.iter().map(|g| g.t).collect();
-            let t = robust(&all, &ts, cfg.floor_t_rel * depth);
-            let rs: Vec<Matrix3<f64>> = near
+            let (rs, ts): (Vec<Matrix3<f64>>, Vec<Vector3<f64>>) = near
                 .iter()
-                .map(|g| f.symmetry.nearest(&g.r, &f.anchor_r))
-                .collect();
+                .map(|g| f.symmetry.nearest_pose(&g.r, &g.t, &f.anchor_r))
+                .unzip();
             let rot_set: Vec<usize> = (0..near.len())
                 .filter(|&i| rotation_angle_between(&rs[i], &f.anchor_r) < cfg.consensus_rad)
                 .collect();
+            // A pose's translation belongs to its rotation (a twin about a centre off the
+            // origin, or a wrong turn, moves it too): the same consensus for both.
+            let t_set: Vec<usize> = if rot_set.is_empty() {
+                (0..near.len()).collect()
+            } else {
+                rot_set.clone()
+            };
+            let t_ys: Vec<Vector3<f64>> = t_set.iter().map(|&i| ts[i]).collect();
+            let t = robust(&t_set, &t_ys, cfg.floor_t_rel * depth);
             let r = if rot_set.is_empty() {
                 f.anchor_r
             } else {
@@ -424,7 +430,9 @@ impl Temporal {
         };
         let pred = self.tracks[idx].1.predict(tau, &cfg);
         // A symmetric twin of the prediction is the same pose: follow the track's one.
-        let r = pred.as_ref().map_or(r, |p| symmetry.nearest(&r, &p.r));
+        let (r, t) = pred
+            .as_ref()
+            .map_or((r, t), |p| symmetry.nearest_pose(&r, &t, &p.r));
         let depth = t.norm().max(1.0);
         let (out_r, out_t, action) = match pred {
             None => {
@@ -465,7 +473,8 @@ impl Temporal {
                     let wt = p.sigma_t.powi(2) / (p.sigma_t.powi(2) + m_t.powi(2));
                     let out_t = p.t + wt * (t - p.t);
                     if rot_out {
-                        (p.r, out_t, "replaced")
+                        // The measured translation belongs to the rejected rotation.
+                        (p.r, p.t, "replaced")
                     } else {
                         let wr = p.sigma_rot.powi(2) / (p.sigma_rot.powi(2) + m_rot.powi(2));
                         let d = so3_log(&(r * p.r.transpose()));
