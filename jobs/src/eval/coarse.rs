@@ -250,7 +250,7 @@ impl Symmetry {
         let views: Vec<(Matrix3<f64>, Vector3<f64>)> = (0..n.min(8))
             .map(|i| template_pose(&bank.templates[i * n / n.min(8)].pose))
             .collect();
-        let diffs = turn_differences(engine, model, &cam, &views, &turns);
+        let diffs = turn_differences(engine, model, &centre, &cam, &views, &turns);
         tracing::debug!(?diffs, "turn differences");
         let sym: Vec<bool> = diffs.iter().map(|&d| d < cfg.symmetry_difference).collect();
         let axes = (0..turns.len() / 3)
@@ -303,15 +303,7 @@ impl Symmetry {
 
     /// `r`, or `r` followed by the symmetric turn that brings it nearest to `anchor`.
     pub fn nearest(&self, r: &Matrix3<f64>, anchor: &Matrix3<f64>) -> Matrix3<f64> {
-        self.turns
-            .iter()
-            .map(|f| r * f)
-            .chain(std::iter::once(*r))
-            .min_by(|x, y| {
-                crate::geom::rotation_angle_between(x, anchor)
-                    .total_cmp(&crate::geom::rotation_angle_between(y, anchor))
-            })
-            .unwrap_or(*r)
+        self.nearest_pose(r, &Vector3::zeros(), anchor).0
     }
 }
 
@@ -323,7 +315,7 @@ pub struct CoarseObject<'a> {
     pub symmetry: &'a Symmetry,
 }
 
-/// How far each of `turns` (object frame, about the model centre) is from being a symmetry of
+/// How far each of `turns` (object frame, about `centre`) is from being a symmetry of
 /// the model itself: the mean [`render_difference`] between the model seen from `views` and
 /// seen turned, from the same views ([`Symmetry::of_model`] takes up to 8 of the bank's
 /// template views). A symmetry's turn renders the same (differences of the fit's own
@@ -331,11 +323,11 @@ pub struct CoarseObject<'a> {
 pub fn turn_differences(
     engine: &Engine,
     model: &Gaussians,
+    centre: &Vector3<f64>,
     cam: &Camera,
     views: &[(Matrix3<f64>, Vector3<f64>)],
     turns: &[Matrix3<f64>],
 ) -> Vec<f64> {
-    let centre = super::refine::model_centre(model);
     let renders: Vec<_> = views
         .iter()
         .map(|(r, t)| engine.render(model, cam, &kpose(r, t), [0.0; 3]).ok())
@@ -428,18 +420,20 @@ fn spread_around(
         .filter(|&i| i != best && scored[i].0 <= close)
         .map(|i| (i, rot_angle(&poses[i], &poses[best])))
         .filter(|&(i, angle)| {
+            if angle < 0.35 {
+                return true;
+            }
             let rot = |p: &Pose| Matrix3::from_fn(|a, b| p.r[a][b]);
-            if angle >= 0.35 && symmetry.is_twin(&rot(&poses[best]), &rot(&poses[i]), 0.35) {
+            if symmetry.is_twin(&rot(&poses[best]), &rot(&poses[i]), 0.35) {
                 return false;
             }
-            angle < 0.35
-                || match (
-                    &best_render,
-                    engine.render(model, &target.cam, &poses[i], [0.0; 3]),
-                ) {
-                    (Some(a), Ok(b)) => render_difference(a, &b) > cfg.twin_difference,
-                    _ => true,
-                }
+            match (
+                &best_render,
+                engine.render(model, &target.cam, &poses[i], [0.0; 3]),
+            ) {
+                (Some(a), Ok(b)) => render_difference(a, &b) > cfg.twin_difference,
+                _ => true,
+            }
         })
         .map(|(_, angle)| angle)
         .fold(0.0, f64::max);
@@ -747,8 +741,9 @@ pub fn coarse_pose(
     let best0 = (0..cands.len())
         .min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0))
         .expect("non-empty");
-    let initial_pose = cands[best0].0;
+    // The proposed candidates' poses (the turns and the polish add to and change `cands`).
     let poses: Vec<Pose> = cands.iter().map(|c| c.0).collect();
+    let initial_pose = poses[best0];
     let (spread0, ncc0) = spread_around(engine, object, &target, &poses, &scored, best0, cfg);
     let initial_confidence = scored[best0].1 * ncc0.clamp(0.0, 1.0).sqrt();
     lap("verify");
@@ -762,7 +757,6 @@ pub fn coarse_pose(
             .into_iter()
             .filter(|f| !symmetry.is_twin(&Matrix3::identity(), f, 0.1))
             .collect();
-        let poses: Vec<Pose> = cands[..proposed].iter().map(|c| c.0).collect();
         let seeds = distinct_best(&poses, &scored[..proposed], cfg.turn_seeds);
         for &i in &seeds {
             let c = cands[i];
@@ -902,8 +896,9 @@ mod tests {
                 .collect();
         let turns = shape_turns(&textured, &Vector3::zeros());
         let cfg = CoarseConfig::default();
-        let d_tex = turn_differences(&engine, &textured, &cam, &views, &turns);
-        let d_plain = turn_differences(&engine, &plain, &cam, &views, &turns);
+        let centre = super::super::refine::model_centre(&textured);
+        let d_tex = turn_differences(&engine, &textured, &centre, &cam, &views, &turns);
+        let d_plain = turn_differences(&engine, &plain, &centre, &cam, &views, &turns);
         // The texture moves under every turn; a plain box looks the same after its three
         // half-turns, and no quarter-turn fits its outline.
         assert!(

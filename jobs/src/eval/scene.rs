@@ -625,7 +625,7 @@ pub fn eval_scene(
                         t: mt,
                         confidence,
                         anchor_r: r,
-                        symmetry: model.symmetry.clone(),
+                        symmetry: &model.symmetry,
                     };
                     let index = estimates.len() + img_est.len();
                     track_frames.push((frame, index, c.clone(), d.obj_id));

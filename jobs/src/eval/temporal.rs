@@ -126,6 +126,31 @@ pub fn conjugate_gradient(a: &DMatrix<f64>, b: &DVector<f64>, tol: f64) -> DVect
     x
 }
 
+/// Normal equations of a weighted least-squares fit of 3-vectors: Σ w φφᵀ and Σ w φ yᵀ over
+/// `obs` = (basis φ, y, w), with the sum of weights; a tiny ridge keeps the matrix positive
+/// definite with repeated time stamps.
+fn normal_equations(
+    obs: &[(DVector<f64>, Vector3<f64>, f64)],
+    p: usize,
+) -> (DMatrix<f64>, DMatrix<f64>, f64) {
+    let mut a = DMatrix::<f64>::zeros(p, p);
+    let mut b = DMatrix::<f64>::zeros(p, 3);
+    let mut wsum = 0.0;
+    for (phi, yk, w) in obs {
+        a += *w * phi * phi.transpose();
+        for j in 0..3 {
+            for i in 0..p {
+                b[(i, j)] += w * phi[i] * yk[j];
+            }
+        }
+        wsum += w;
+    }
+    for i in 0..p {
+        a[(i, i)] += 1e-9 * wsum.max(1.0);
+    }
+    (a, b, wsum)
+}
+
 /// Decayed polynomial least squares of a 3-vector over `set` (normal equations solved by
 /// conjugate gradients), evaluated at `tau`; with the standard deviation of that mean (the
 /// weighted residual RMS times the square root of the prediction point's leverage).
@@ -141,9 +166,6 @@ fn fit(
     }
     let p = (cfg.order + 1).min(set.len());
     let basis = |tk: f64| DVector::from_fn(p, |i, _| (tk - tau_last).powi(i as i32));
-    let mut a = DMatrix::<f64>::zeros(p, p);
-    let mut b = DMatrix::<f64>::zeros(p, 3);
-    let mut wsum = 0.0;
     let obs: Vec<(DVector<f64>, Vector3<f64>, f64)> = set
         .iter()
         .map(|o| {
@@ -151,19 +173,7 @@ fn fit(
             (basis(o.tau), y(o), w)
         })
         .collect();
-    for (phi, yk, w) in &obs {
-        a += *w * phi * phi.transpose();
-        for j in 0..3 {
-            for i in 0..p {
-                b[(i, j)] += w * phi[i] * yk[j];
-            }
-        }
-        wsum += w;
-    }
-    // A tiny ridge keeps the normal matrix positive definite with repeated time stamps.
-    for i in 0..p {
-        a[(i, i)] += 1e-9 * wsum.max(1.0);
-    }
+    let (a, b, wsum) = normal_equations(&obs, p);
     let coef: Vec<DVector<f64>> = (0..3)
         .map(|j| conjugate_gradient(&a, &b.column(j).into_owned(), 1e-12))
         .collect();
@@ -266,7 +276,7 @@ pub struct Temporal {
 /// One frame of a track for the closing smoothing pass: the measured pose (after refinement)
 /// and the pose the causal block emitted, which anchors the frame's rotation consensus.
 #[derive(Clone, Debug)]
-pub struct TrackFrame {
+pub struct TrackFrame<'a> {
     pub track: usize,
     pub tau: f64,
     pub r: Matrix3<f64>,
@@ -275,7 +285,7 @@ pub struct TrackFrame {
     pub anchor_r: Matrix3<f64>,
     /// The object's symmetries: each neighbour's rotation enters the frame's fit as its twin
     /// nearest to the anchor.
-    pub symmetry: Symmetry,
+    pub symmetry: &'a Symmetry,
 }
 
 /// Weighted polynomial least squares of 3-vectors `ys` at times `taus` (basis centred at
@@ -294,22 +304,19 @@ fn local_fit(
         v.len()
     };
     let p = (order + 1).min(distinct).max(1);
-    let mut a = DMatrix::<f64>::zeros(p, p);
-    let mut b = DMatrix::<f64>::zeros(p, 3);
-    let mut wsum = 0.0;
-    for ((tk, y), w) in taus.iter().zip(ys).zip(ws) {
-        let phi = DVector::from_fn(p, |i, _| (tk - centre).powi(i as i32));
-        a += *w * &phi * phi.transpose();
-        for j in 0..3 {
-            for i in 0..p {
-                b[(i, j)] += w * phi[i] * y[j];
-            }
-        }
-        wsum += w;
-    }
-    for i in 0..p {
-        a[(i, i)] += 1e-9 * wsum.max(1.0);
-    }
+    let obs: Vec<(DVector<f64>, Vector3<f64>, f64)> = taus
+        .iter()
+        .zip(ys)
+        .zip(ws)
+        .map(|((tk, y), w)| {
+            (
+                DVector::from_fn(p, |i, _| (tk - centre).powi(i as i32)),
+                *y,
+                *w,
+            )
+        })
+        .collect();
+    let (a, b, _) = normal_equations(&obs, p);
     // The basis is 1 at the centre for i = 0 and 0 beyond: the value there is coefficient 0.
     Vector3::from_fn(|j, _| conjugate_gradient(&a, &b.column(j).into_owned(), 1e-12)[0])
 }
@@ -578,6 +585,7 @@ mod tests {
         let mut rng = crate::rng::Rng::new(11);
         let cfg = TemporalConfig::default();
         let flip = so3_exp(&Vector3::new(0.0, 0.0, std::f64::consts::PI));
+        let none = Symmetry::default();
         let mut frames = Vec::new();
         let mut truth = Vec::new();
         for k in 0..30 {
@@ -595,7 +603,7 @@ mod tests {
                 t: tm,
                 confidence: 0.9,
                 anchor_r: rm,
-                symmetry: Symmetry::default(),
+                symmetry: &none,
             });
             truth.push((r, t));
         }
@@ -607,7 +615,7 @@ mod tests {
             t: Vector3::new(500.0, 0.0, 900.0),
             confidence: 1.0,
             anchor_r: Matrix3::identity(),
-            symmetry: Symmetry::default(),
+            symmetry: &none,
         });
         let out = smooth(&frames, &cfg);
         assert_eq!(out.len(), frames.len());
