@@ -207,10 +207,12 @@ fn slurm_run_and_requeue() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let id = submit(&slurm, &run, "30");
+    // A liveness deadline, not a speed check: the batch job onboards and evaluates for real,
+    // and under the whole suite's load on 2 cores it can take over two minutes.
     let st = slurm.wait_state(
         &id,
         &["COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"],
-        Duration::from_secs(120),
+        Duration::from_secs(300),
     );
     let out = slurm_out(&run);
     assert_eq!(st, "COMPLETED", "{out}");
