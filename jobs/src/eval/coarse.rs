@@ -187,11 +187,9 @@ pub fn bbox_of(mask: &[bool], w: u32) -> Option<[f64; 4]> {
     })
 }
 
-/// The turns (object frame, about `centre`) that map a box-like shape of the model's
-/// Gaussian centres onto itself or close to it: the half-turns and the two quarter-turns about
-/// each of its three principal axes (9 rotations). A silhouette and depth can hardly tell
-/// these apart; colour can, once the pose is close.
-pub fn shape_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<Matrix3<f64>> {
+/// The principal axes of the model's Gaussian centres about `centre`: the variances along
+/// them and the axes (columns).
+fn principal_axes(model: &Gaussians, centre: &Vector3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
     let n = model.len().max(1) as f64;
     let mut cov = Matrix3::zeros();
     for m in &model.means {
@@ -199,16 +197,57 @@ pub fn shape_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<Matrix3<f64>
         cov += d * d.transpose() / n;
     }
     let eig = nalgebra::SymmetricEigen::new(cov);
-    let mut turns = Vec::new();
+    (eig.eigenvalues, eig.eigenvectors)
+}
+
+/// The turns (object frame, about `centre`) that map a box-like shape of the model's
+/// Gaussian centres onto itself or close to it: the half-turns and the two quarter-turns about
+/// each of its three principal axes (9 rotations). A silhouette and depth can hardly tell
+/// these apart; colour can, once the pose is close.
+pub fn shape_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<Matrix3<f64>> {
+    symmetry_turns(model, centre)
+        .into_iter()
+        .take(9)
+        .map(|(_, f)| f)
+        .collect()
+}
+
+/// How close the two variances across a principal axis must be (relative) for the shape to
+/// count as round about it.
+const ROUND_REL: f64 = 0.2;
+
+/// The turns tried as symmetries, each with the index of its principal axis: the 9
+/// [`shape_turns`] first (three per axis), then, about each axis across which the shape is
+/// round (its two other variances within [`ROUND_REL`]), the turns of 3-, 5- and 6-fold
+/// symmetry. An n-fold symmetry with n ≥ 3 makes the covariance across its axis isotropic,
+/// so no other axis can have one: a regular n-gon prism's twins, which half- and
+/// quarter-turns miss for n = 3, 5, 6.
+pub fn symmetry_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<(usize, Matrix3<f64>)> {
+    use std::f64::consts::{FRAC_PI_2, PI, TAU};
+    let (var, axes) = principal_axes(model, centre);
+    let axis = |i: usize| nalgebra::Unit::new_normalize(axes.column(i).into_owned());
+    let turn =
+        |i: usize, angle: f64| *nalgebra::Rotation3::from_axis_angle(&axis(i), angle).matrix();
+    let mut turns: Vec<(usize, Matrix3<f64>)> = (0..3)
+        .flat_map(|i| [PI, FRAC_PI_2, -FRAC_PI_2].map(|a| (i, turn(i, a))))
+        .collect();
     for i in 0..3 {
-        let a = nalgebra::Unit::new_normalize(eig.eigenvectors.column(i).into_owned());
-        for angle in [
-            std::f64::consts::PI,
-            std::f64::consts::FRAC_PI_2,
-            -std::f64::consts::FRAC_PI_2,
-        ] {
-            turns.push(*nalgebra::Rotation3::from_axis_angle(&a, angle).matrix());
+        let (a, b) = (var[(i + 1) % 3], var[(i + 2) % 3]);
+        if (a - b).abs() > ROUND_REL * a.max(b) {
+            continue;
         }
+        let mut angles: Vec<f64> = Vec::new();
+        for n in [3u32, 5, 6] {
+            for k in 1..n {
+                let a = TAU * k as f64 / n as f64;
+                let a = if a > PI { a - TAU } else { a };
+                let quarter = (a / FRAC_PI_2 - (a / FRAC_PI_2).round()).abs() < 1e-9;
+                if !quarter && !angles.iter().any(|&b| (a - b).abs() < 1e-9) {
+                    angles.push(a);
+                }
+            }
+        }
+        turns.extend(angles.into_iter().map(|a| (i, turn(i, a))));
     }
     turns
 }
@@ -234,7 +273,7 @@ impl Symmetry {
         cfg: &CoarseConfig,
     ) -> Symmetry {
         let centre = super::refine::model_centre(model);
-        let turns = shape_turns(model, &centre);
+        let turns = symmetry_turns(model, &centre);
         let size = bank.template_size;
         let cam = Camera {
             fx: bank.template_k[0],
@@ -250,18 +289,39 @@ impl Symmetry {
         let views: Vec<(Matrix3<f64>, Vector3<f64>)> = (0..n.min(8))
             .map(|i| template_pose(&bank.templates[i * n / n.min(8)].pose))
             .collect();
-        let diffs = turn_differences(engine, model, &centre, &cam, &views, &turns);
+        let fs: Vec<Matrix3<f64>> = turns.iter().map(|(_, f)| *f).collect();
+        let diffs = turn_differences(engine, model, &centre, &cam, &views, &fs);
         tracing::debug!(?diffs, "turn differences");
-        let sym: Vec<bool> = diffs.iter().map(|&d| d < cfg.symmetry_difference).collect();
-        let axes = (0..turns.len() / 3)
-            .filter(|&i| sym[3 * i] && sym[3 * i + 1] && sym[3 * i + 2])
-            .map(|i| crate::geom::so3_log(&turns[3 * i + 1]).normalize())
+        Symmetry::from_differences(&turns, &diffs, cfg.symmetry_difference, centre)
+    }
+
+    /// The symmetries among `turns` (each with its axis index, as [`symmetry_turns`] gives
+    /// them) whose render differences are under `threshold`. An axis all of whose turns are
+    /// symmetries (its half- and quarter-turns and, where the shape is round about it, its
+    /// 3-, 5- and 6-fold turns) is a solid of revolution's: every turn about it is.
+    pub fn from_differences(
+        turns: &[(usize, Matrix3<f64>)],
+        diffs: &[f64],
+        threshold: f64,
+        centre: Vector3<f64>,
+    ) -> Symmetry {
+        let sym: Vec<bool> = diffs.iter().map(|&d| d < threshold).collect();
+        let axes = (0..3)
+            .filter(|&i| {
+                let on: Vec<usize> = (0..turns.len()).filter(|&k| turns[k].0 == i).collect();
+                !on.is_empty() && on.iter().all(|&k| sym[k])
+            })
+            .filter_map(|i| {
+                // The axis from a turn off the half-turn, where the log is well defined.
+                let (_, f) = turns.iter().filter(|(a, _)| *a == i).nth(1)?;
+                Some(crate::geom::so3_log(f).normalize())
+            })
             .collect();
         Symmetry {
             turns: turns
-                .into_iter()
+                .iter()
                 .zip(sym)
-                .filter_map(|(f, s)| s.then_some(f))
+                .filter_map(|((_, f), s)| s.then_some(*f))
                 .collect(),
             axes,
             centre,
@@ -909,6 +969,112 @@ mod tests {
             .filter(|&i| d_plain[i] < cfg.symmetry_difference)
             .collect();
         assert_eq!(sym, vec![0, 3, 6], "{d_plain:?}");
+    }
+
+    /// A regular `n`-gon prism (circumradius 40 mm, height 110 mm) of small Gaussians on its
+    /// faces, every side and every cap sector coloured alike: n-fold symmetric in shape and
+    /// texture, and nothing more (the colour is asymmetric within a side).
+    fn nfold_prism(n: usize) -> Gaussians {
+        let (r, h, step) = (40.0f64, 110.0f64, 2.5f64);
+        let corner = |k: usize| {
+            let a = std::f64::consts::TAU * k as f64 / n as f64;
+            Vector3::new(r * a.cos(), r * a.sin(), 0.0)
+        };
+        let side = (corner(0) - corner(1)).norm();
+        let colour = |u: f64, v: f64, cap: f64| {
+            [
+                0.5 + 0.45 * (u * 7.0 + v * 2.0 + cap).sin(),
+                0.5 + 0.45 * (u * 3.0 - v * 5.0).cos(),
+                0.5 + 0.45 * (v * 4.0 + u * u * 6.0 + 2.0 * cap).sin(),
+            ]
+        };
+        let (mut means, mut colours) = (Vec::new(), Vec::new());
+        for k in 0..n {
+            let (a, b) = (corner(k), corner(k + 1));
+            let (nu, nv) = ((side / step) as usize, (h / step) as usize);
+            for i in 0..=nu {
+                for j in 0..=nv {
+                    let (u, v) = (i as f64 / nu as f64, j as f64 / nv as f64);
+                    let p = a + (b - a) * u + Vector3::new(0.0, 0.0, (v - 0.5) * h);
+                    means.push([p.x as f32, p.y as f32, p.z as f32]);
+                    colours.push(colour(u, v, 0.0));
+                }
+            }
+            for cap in [-1.0, 1.0] {
+                let m = (r / step) as usize;
+                for i in 0..=m {
+                    for j in 0..=(m - i) {
+                        let (u, v) = (i as f64 / m as f64, j as f64 / m as f64);
+                        let p = a * u + b * v + Vector3::new(0.0, 0.0, cap * h / 2.0);
+                        means.push([p.x as f32, p.y as f32, p.z as f32]);
+                        colours.push(colour(u, v, cap));
+                    }
+                }
+            }
+        }
+        let count = means.len();
+        Gaussians {
+            means,
+            log_scales: vec![[1.6f32.ln(); 3]; count],
+            quats: vec![[1.0, 0.0, 0.0, 0.0]; count],
+            opacity_logits: vec![3.0; count],
+            sh: colours
+                .iter()
+                .flat_map(|c| c.map(|v| ((v - 0.5) / 0.282_094_8) as f32))
+                .collect(),
+            sh_degree: 0,
+        }
+    }
+
+    #[test]
+    fn the_turns_of_a_triangular_prism_are_found() {
+        let engine = Engine::cpu("test");
+        let g = nfold_prism(3);
+        let centre = super::super::refine::model_centre(&g);
+        let turns = symmetry_turns(&g, &centre);
+        // Round about its axis alone: the 9 shape turns and 8 more about the prism's axis.
+        assert_eq!(turns.len(), 17);
+        let cam = super::super::refine::tests::camera();
+        let views: Vec<(Matrix3<f64>, Vector3<f64>)> =
+            [(0.5, -0.6, 0.3), (2.0, 0.4, -1.0), (-1.2, 1.1, 2.5)]
+                .iter()
+                .map(|&(a, b, c)| {
+                    (
+                        *nalgebra::Rotation3::from_euler_angles(a, b, c).matrix(),
+                        Vector3::new(0.0, 0.0, 500.0),
+                    )
+                })
+                .collect();
+        let fs: Vec<Matrix3<f64>> = turns.iter().map(|(_, f)| *f).collect();
+        let diffs = turn_differences(&engine, &g, &centre, &cam, &views, &fs);
+        let cfg = CoarseConfig::default();
+        let s = Symmetry::from_differences(&turns, &diffs, cfg.symmetry_difference, centre);
+        // Exactly the two thirds of a turn about z; no axis of revolution.
+        assert_eq!(s.turns.len(), 2, "{diffs:?}");
+        for f in &s.turns {
+            let w = crate::geom::so3_log(f);
+            assert!((w.norm() - std::f64::consts::TAU / 3.0).abs() < 1e-6, "{w}");
+            assert!(w.normalize().z.abs() > 0.999, "{w}");
+        }
+        assert!(s.axes.is_empty());
+        // A solid of revolution's axis takes every turn about it.
+        let all = vec![0.0; turns.len()];
+        let rev = Symmetry::from_differences(&turns, &all, cfg.symmetry_difference, centre);
+        assert_eq!(rev.axes.len(), 3);
+        let only_z: Vec<f64> = turns
+            .iter()
+            .map(|(_, f)| {
+                let w = crate::geom::so3_log(f);
+                if w.normalize().z.abs() > 0.999 {
+                    0.0
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let rev_z = Symmetry::from_differences(&turns, &only_z, cfg.symmetry_difference, centre);
+        assert_eq!(rev_z.axes.len(), 1);
+        assert!(rev_z.axes[0].z.abs() > 0.999);
     }
 
     #[test]

@@ -42,6 +42,14 @@ pub struct EvalConfig {
     /// proposed candidate already has C ≥ ε and U ≤ η skips the turns, the polish and the
     /// refinement (off: only the refinement is skipped).
     pub early_exit: bool,
+    /// The fast path's confidence bar per object, calibrated in the scene: once an object has
+    /// `calibration_min` detections that went the whole coarse path, its ε is
+    /// min(ε, `eps_relative` × their median C). C depends on the object and on how well it was
+    /// onboarded (a correct pose's C is 0.8–0.95), so one absolute ε lets one object's
+    /// detections through and holds another's back. `None`: ε alone.
+    pub eps_relative: Option<f64>,
+    /// Full-path detections of an object before its ε is calibrated.
+    pub calibration_min: usize,
     /// The temporal block (video scenes).
     pub temporal: super::temporal::TemporalConfig,
     /// Use the scene's depth images where it has them (translation and verification).
@@ -59,6 +67,8 @@ impl Default for EvalConfig {
             tau_s: 200.0,
             extra_detections: 1,
             early_exit: true,
+            eps_relative: Some(0.97),
+            calibration_min: 3,
             temporal: Default::default(),
             use_depth: true,
         }
@@ -163,6 +173,13 @@ pub struct RouteRecord {
     /// The coarse stage stopped after its first verification (adaptive routing's fast path).
     #[serde(default)]
     pub early_exit: bool,
+    /// It had stopped early, but the track's prediction contradicted it: it ran again, whole.
+    #[serde(default)]
+    pub early_exit_retracted: bool,
+    /// The fast path's confidence bar this detection met or missed (ε, or its object's
+    /// calibrated one: `EvalConfig.eps_relative`).
+    #[serde(default)]
+    pub eps: f64,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
@@ -177,6 +194,9 @@ pub struct SceneStats {
     /// The temporal closing pass: estimates whose smoothed pose was kept, of those tracked.
     #[serde(default)]
     pub smoothed: Option<(usize, usize)>,
+    /// Of those, the frames whose own rotation the window's majority overruled: kept, of
+    /// those proposed.
+    pub overruled: Option<(usize, usize)>,
 }
 
 struct ObjectModel {
@@ -441,9 +461,18 @@ pub fn eval_scene(
     // For the closing smoothing pass: each tracked estimate's frame, its index in
     // `estimates`, and its detection's coarse result (the crop it is checked against).
     let mut track_frames: Vec<(super::temporal::TrackFrame, usize, Coarse, u32)> = Vec::new();
-    let coarse_cfg = CoarseConfig {
-        early_exit: (cfg.route == "adaptive" && cfg.early_exit).then_some((cfg.eps_c, cfg.eta_u)),
-        ..cfg.coarse.clone()
+    let early_exit = cfg.route == "adaptive" && cfg.early_exit;
+    // Per object: the C of its detections that went the whole coarse path (ε's calibration).
+    let mut full_path_c: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
+    let eps_of = |full: &BTreeMap<u32, Vec<f64>>, obj_id: u32| -> f64 {
+        match (cfg.eps_relative, full.get(&obj_id)) {
+            (Some(rel), Some(v)) if v.len() >= cfg.calibration_min.max(1) => {
+                let mut v = v.clone();
+                v.sort_by(f64::total_cmp);
+                cfg.eps_c.min(rel * v[v.len() / 2])
+            }
+            _ => cfg.eps_c,
+        }
     };
     let t_scene = Instant::now();
     for &im_id in targets.keys() {
@@ -483,27 +512,58 @@ pub fn eval_scene(
             };
             let mut ms = BTreeMap::new();
             let t = Instant::now();
-            let coarse = coarse_pose(
-                engine,
-                &CoarseObject {
-                    model: &model.gaussians,
-                    bank: &model.bank,
-                    symmetry: &model.symmetry,
-                },
-                &extractor,
-                &Detection {
-                    rgb: &img.data,
-                    width: img.width,
-                    height: img.height,
-                    k,
-                    mask: &d.mask,
-                    bbox: d.bbox,
-                    depth: depth.as_deref(),
-                },
-                &coarse_cfg,
-                (p.scene_id as u64) << 32 | (im_id as u64) << 8 | di as u64,
-            )
-            .map_err(EvalError::Compute)?;
+            let eps = eps_of(&full_path_c, d.obj_id);
+            let run_coarse = |exit: Option<(f64, f64)>| {
+                coarse_pose(
+                    engine,
+                    &CoarseObject {
+                        model: &model.gaussians,
+                        bank: &model.bank,
+                        symmetry: &model.symmetry,
+                    },
+                    &extractor,
+                    &Detection {
+                        rgb: &img.data,
+                        width: img.width,
+                        height: img.height,
+                        k,
+                        mask: &d.mask,
+                        bbox: d.bbox,
+                        depth: depth.as_deref(),
+                    },
+                    &CoarseConfig {
+                        early_exit: exit,
+                        ..cfg.coarse.clone()
+                    },
+                    (p.scene_id as u64) << 32 | (im_id as u64) << 8 | di as u64,
+                )
+                .map_err(EvalError::Compute)
+            };
+            let mut coarse = run_coarse(early_exit.then_some((eps, cfg.eta_u)))?;
+            // A fast answer that the track's prediction contradicts (up to symmetry) goes the
+            // whole coarse path after all: the early exit never saw the turned candidates.
+            let mut retracted = false;
+            if temporal_on && let Some(c) = coarse.as_ref().filter(|c| c.early_exit) {
+                let r = nalgebra::Matrix3::from_fn(|i, j| c.pose.r[i][j]);
+                let t = nalgebra::Vector3::new(c.pose.t[0], c.pose.t[1], c.pose.t[2]);
+                let contradicted = temporal
+                    .associate(d.obj_id, &t, &taken)
+                    .and_then(|i| temporal.predict(i, im_id as f64))
+                    .is_some_and(|pr| {
+                        let twin = model.symmetry.nearest(&r, &pr.r);
+                        crate::geom::rotation_angle_between(&twin, &pr.r) > cfg.eta_u
+                    });
+                if contradicted {
+                    coarse = run_coarse(None)?;
+                    retracted = true;
+                }
+            }
+            if let Some(c) = coarse.as_ref().filter(|c| !c.early_exit) {
+                full_path_c
+                    .entry(d.obj_id)
+                    .or_default()
+                    .push(c.iou * c.ncc.clamp(0.0, 1.0).sqrt());
+            }
             ms.insert("coarse".to_string(), t.elapsed().as_secs_f64() * 1e3);
             let Some(c) = coarse else {
                 routes.push(RouteRecord {
@@ -530,6 +590,8 @@ pub fn eval_scene(
                     confidence_initial: 0.0,
                     initial_change_deg: 0.0,
                     early_exit: false,
+                    early_exit_retracted: retracted,
+                    eps,
                 });
                 continue;
             };
@@ -558,7 +620,7 @@ pub fn eval_scene(
             let route = match cfg.route.as_str() {
                 "never" => "flag",
                 "always" => "refine",
-                _ if confidence >= cfg.eps_c && uncertainty <= cfg.eta_u => "fast",
+                _ if confidence >= eps && uncertainty <= cfg.eta_u => "fast",
                 _ if novelty <= cfg.tau_s => "refine",
                 _ => "flag",
             };
@@ -673,6 +735,8 @@ pub fn eval_scene(
                 )
                 .to_degrees(),
                 early_exit: c.early_exit,
+                early_exit_retracted: retracted,
+                eps,
             });
         }
         let secs = t_img.elapsed().as_secs_f64();
@@ -688,7 +752,9 @@ pub fn eval_scene(
         let smoothed = super::temporal::smooth(&frames, &cfg.temporal);
         let mut extra_s: BTreeMap<u32, f64> = BTreeMap::new();
         let (mut kept, mut total) = (0usize, 0usize);
-        for ((frame, index, c, obj_id), (r, t)) in track_frames.iter().zip(smoothed) {
+        let (mut overruled, mut overrules) = (0usize, 0usize);
+        for ((frame, index, c, obj_id), sm) in track_frames.iter().zip(smoothed) {
+            let (r, t) = (sm.r, sm.t);
             let t0 = Instant::now();
             let g = &models[obj_id].gaussians;
             let e = &mut estimates[*index];
@@ -705,7 +771,22 @@ pub fn eval_scene(
             let l_cur = super::refine::render_score(engine, g, &target, &current, 1.0, w).0;
             let l_new = super::refine::render_score(engine, g, &target, &candidate, 1.0, w).0;
             total += 1;
-            if l_new.is_finite() && l_new <= l_cur + cfg.temporal.smooth_margin * l_cur.abs() {
+            overrules += usize::from(sm.overruled);
+            let margin = if sm.overruled {
+                cfg.temporal.smooth_overrule_margin
+            } else {
+                cfg.temporal.smooth_margin
+            };
+            tracing::debug!(
+                im_id = frame.tau,
+                obj_id,
+                overruled = sm.overruled,
+                l_cur,
+                l_new,
+                "closing pass"
+            );
+            if l_new.is_finite() && l_new <= l_cur + margin * l_cur.abs() {
+                overruled += usize::from(sm.overruled);
                 let (r, _) = crate::geom::nearest_rotation(&r);
                 e.r = std::array::from_fn(|i| r[(i / 3, i % 3)]);
                 e.t = candidate.t;
@@ -717,6 +798,7 @@ pub fn eval_scene(
             e.time += extra_s.get(&e.im_id).copied().unwrap_or(0.0);
         }
         stats.smoothed = Some((kept, total));
+        stats.overruled = Some((overruled, overrules));
     }
     stats.estimates = estimates.len();
     stats.seconds_per_image = t_scene.elapsed().as_secs_f64() / stats.images.max(1) as f64;

@@ -51,6 +51,14 @@ pub struct TemporalConfig {
     /// A smoothed pose replaces the frame's pose only where its render-and-compare loss on
     /// the frame's crop is at most this fraction worse than that pose's.
     pub smooth_margin: f64,
+    /// The closing pass overrules a frame's own rotation where at least this many frames of
+    /// its window (itself not counted) agree among themselves and not with it, and carry
+    /// more than twice its weight ([`smooth`]).
+    pub smooth_overrule_support: usize,
+    /// An overruling pose replaces the frame's pose where its render-and-compare loss is at
+    /// most this fraction worse: the window's majority against one frame's slightly better
+    /// render of a near-symmetric shape.
+    pub smooth_overrule_margin: f64,
 }
 
 impl Default for TemporalConfig {
@@ -72,6 +80,8 @@ impl Default for TemporalConfig {
             smooth_half_window: 4,
             smooth_order: 1,
             smooth_margin: 0.02,
+            smooth_overrule_support: 4,
+            smooth_overrule_margin: 0.10,
         }
     }
 }
@@ -321,13 +331,26 @@ fn local_fit(
     Vector3::from_fn(|j, _| conjugate_gradient(&a, &b.column(j).into_owned(), 1e-12)[0])
 }
 
+/// A frame's pose from the closing pass ([`smooth`]).
+#[derive(Clone, Debug)]
+pub struct Smoothed {
+    pub r: Matrix3<f64>,
+    pub t: Vector3<f64>,
+    /// Whether the window's majority overruled the frame's own rotation.
+    pub overruled: bool,
+}
+
 /// The scene's closing pass (a fixed-interval smoother): each frame's pose re-fitted by a
 /// decayed local polynomial over its track's measurements within `smooth_half_window`
 /// frames on both sides. The rotation fit uses the frames whose measured rotation is within
-/// `consensus_rad` of the frame's anchor (the causal block's pose: a flipped frame neither
-/// pulls its neighbours nor is pulled by them); both fits down-weight residual outliers
-/// (Cauchy weights, three reweighting rounds). Returns one pose per input frame, in order.
-pub fn smooth(frames: &[TrackFrame], cfg: &TemporalConfig) -> Vec<(Matrix3<f64>, Vector3<f64>)> {
+/// `consensus_rad` of the frame's anchor (up to the object's symmetries): the causal
+/// block's pose, so that a flipped frame neither pulls its neighbours nor is pulled by
+/// them, unless at least `smooth_overrule_support` other frames of the window agree among
+/// themselves and not with it and carry more than twice its weight; their rotation is then
+/// the anchor, and the result is marked `overruled`. Both fits down-weight residual
+/// outliers (Cauchy weights, three reweighting rounds). Returns one pose per input frame,
+/// in order.
+pub fn smooth(frames: &[TrackFrame], cfg: &TemporalConfig) -> Vec<Smoothed> {
     let h = cfg.smooth_half_window as f64;
     frames
         .iter()
@@ -357,12 +380,35 @@ pub fn smooth(frames: &[TrackFrame], cfg: &TemporalConfig) -> Vec<(Matrix3<f64>,
                 }
                 est
             };
+            // The frames that agree with a rotation, up to symmetry, and their weight.
+            let support = |anchor: &Matrix3<f64>| -> (Vec<usize>, f64) {
+                let set: Vec<usize> = (0..near.len())
+                    .filter(|&i| {
+                        let r = f.symmetry.nearest(&near[i].r, anchor);
+                        rotation_angle_between(&r, anchor) < cfg.consensus_rad
+                    })
+                    .collect();
+                let w = set.iter().map(|&i| base[i]).sum();
+                (set, w)
+            };
+            let (own_set, own_w) = support(&f.anchor_r);
+            let majority = near
+                .iter()
+                .map(|g| (g.r, support(&g.r)))
+                .filter(|(_, (set, _))| {
+                    set.iter().filter(|&&i| !own_set.contains(&i)).count()
+                        >= cfg.smooth_overrule_support.max(1)
+                        && set.iter().all(|i| !own_set.contains(i))
+                })
+                .max_by(|a, b| a.1.1.total_cmp(&b.1.1))
+                .filter(|(_, (_, w))| *w > 2.0 * own_w);
+            let (anchor, overruled) = majority.map_or((f.anchor_r, false), |(r, _)| (r, true));
             let (rs, ts): (Vec<Matrix3<f64>>, Vec<Vector3<f64>>) = near
                 .iter()
-                .map(|g| f.symmetry.nearest_pose(&g.r, &g.t, &f.anchor_r))
+                .map(|g| f.symmetry.nearest_pose(&g.r, &g.t, &anchor))
                 .unzip();
             let rot_set: Vec<usize> = (0..near.len())
-                .filter(|&i| rotation_angle_between(&rs[i], &f.anchor_r) < cfg.consensus_rad)
+                .filter(|&i| rotation_angle_between(&rs[i], &anchor) < cfg.consensus_rad)
                 .collect();
             // A pose's translation belongs to its rotation (a twin about a centre off the
             // origin, or a wrong turn, moves it too): the same consensus for both.
@@ -374,15 +420,15 @@ pub fn smooth(frames: &[TrackFrame], cfg: &TemporalConfig) -> Vec<(Matrix3<f64>,
             let t_ys: Vec<Vector3<f64>> = t_set.iter().map(|&i| ts[i]).collect();
             let t = robust(&t_set, &t_ys, cfg.floor_t_rel * depth);
             let r = if rot_set.is_empty() {
-                f.anchor_r
+                anchor
             } else {
                 let ys: Vec<Vector3<f64>> = rot_set
                     .iter()
-                    .map(|&i| so3_log(&(rs[i] * f.anchor_r.transpose())))
+                    .map(|&i| so3_log(&(rs[i] * anchor.transpose())))
                     .collect();
-                so3_exp(&robust(&rot_set, &ys, cfg.floor_rot)) * f.anchor_r
+                so3_exp(&robust(&rot_set, &ys, cfg.floor_rot)) * anchor
             };
-            (r, t)
+            Smoothed { r, t, overruled }
         })
         .collect()
 }
@@ -581,7 +627,7 @@ mod tests {
     }
 
     #[test]
-    fn smoothing_removes_noise_and_leaves_a_flip_alone() {
+    fn smoothing_removes_noise_and_overrules_a_lone_flip() {
         let mut rng = crate::rng::Rng::new(11);
         let cfg = TemporalConfig::default();
         let flip = so3_exp(&Vector3::new(0.0, 0.0, std::f64::consts::PI));
@@ -592,7 +638,7 @@ mod tests {
             let (r, t) = pose_at(k as f64);
             let mut rm =
                 so3_exp(&(Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 0.01)) * r;
-            if k == 20 {
+            if k == 0 || k == 20 {
                 rm *= flip;
             }
             let tm = t + Vector3::new(rng.normal(), rng.normal(), rng.normal()) * 3.0;
@@ -620,9 +666,9 @@ mod tests {
         let out = smooth(&frames, &cfg);
         assert_eq!(out.len(), frames.len());
         assert!(
-            (out[30].1 - frames[30].t).norm() < 1e-3,
+            (out[30].t - frames[30].t).norm() < 1e-3,
             "{} vs {}",
-            out[30].1,
+            out[30].t,
             frames[30].t
         );
         let accel = |p: &dyn Fn(usize) -> Vector3<f64>, k: usize| p(k + 1) - 2.0 * p(k) + p(k - 1);
@@ -630,9 +676,9 @@ mod tests {
         for k in 1..29 {
             let gt = |i: usize| truth[i].1;
             e_raw += (frames[k].t - truth[k].1).norm();
-            e_s += (out[k].1 - truth[k].1).norm();
+            e_s += (out[k].t - truth[k].1).norm();
             a_raw += (accel(&|i| frames[i].t, k) - accel(&gt, k)).norm();
-            a_s += (accel(&|i| out[i].1, k) - accel(&gt, k)).norm();
+            a_s += (accel(&|i| out[i].t, k) - accel(&gt, k)).norm();
             n += 1.0;
         }
         assert!(e_s < 0.6 * e_raw, "error {} vs {}", e_s / n, e_raw / n);
@@ -642,11 +688,67 @@ mod tests {
             a_s / n,
             a_raw / n
         );
-        // The flipped frame stays flipped (its anchor), its neighbours stay right.
-        assert!(rotation_angle_between(&out[20].0, &(truth[20].0 * flip)) < 0.05);
+        // A lone flipped frame, mid-track or where the track starts, is overruled by the
+        // frames around it; its neighbours are neither pulled nor overruled.
+        // (Frame 0's fit extrapolates from frames 1 to 4, so it is the noisier.)
+        for (k, tol) in [(0, 0.05), (20, 0.012)] {
+            assert!(out[k].overruled, "frame {k}");
+            let e = rotation_angle_between(&out[k].r, &truth[k].0);
+            assert!(e < tol, "frame {k}: {e}");
+        }
+        for k in [1, 2, 18, 19, 21, 22] {
+            assert!(!out[k].overruled, "frame {k}");
+        }
         for k in [18, 19, 21, 22] {
-            let e = rotation_angle_between(&out[k].0, &truth[k].0);
+            let e = rotation_angle_between(&out[k].r, &truth[k].0);
             assert!(e < 0.012, "frame {k}: {e}");
         }
+    }
+
+    #[test]
+    fn three_agreeing_frames_are_not_overruled() {
+        let cfg = TemporalConfig::default();
+        let flip = so3_exp(&Vector3::new(0.0, 0.0, std::f64::consts::PI));
+        let none = Symmetry::default();
+        // A run of three flipped frames mid-track: not outweighed twice by the window's
+        // other frames, so it stays as it is (it may be the track that is wrong).
+        let frames: Vec<TrackFrame> = (0..20)
+            .map(|k| {
+                let (mut r, t) = pose_at(k as f64);
+                if (9..12).contains(&k) {
+                    r *= flip;
+                }
+                TrackFrame {
+                    track: 0,
+                    tau: k as f64,
+                    r,
+                    t,
+                    confidence: 0.9,
+                    anchor_r: r,
+                    symmetry: &none,
+                }
+            })
+            .collect();
+        let out = smooth(&frames, &cfg);
+        for k in 9..12 {
+            assert!(!out[k].overruled, "frame {k}");
+            assert!(rotation_angle_between(&out[k].r, &frames[k].r) < 0.01);
+        }
+        // The frames beside the run see only three frames that disagree.
+        assert!(!out[8].overruled && !out[12].overruled);
+        // With the flip a symmetry of the object, nothing disagrees.
+        let half = Symmetry {
+            turns: vec![flip],
+            axes: vec![],
+            centre: Vector3::zeros(),
+        };
+        let frames: Vec<TrackFrame> = frames
+            .into_iter()
+            .map(|f| TrackFrame {
+                symmetry: &half,
+                ..f
+            })
+            .collect();
+        assert!(smooth(&frames, &cfg).iter().all(|s| !s.overruled));
     }
 }
