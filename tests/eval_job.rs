@@ -109,6 +109,10 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
                     assert!(r["coarse_ms"][step].as_f64().unwrap() >= 0.0, "{r}");
                 }
                 assert_eq!(r["early_exit"], false, "{r}");
+                assert_eq!(r["early_exit_retracted"], false, "{r}");
+                // The fast path's bar: ε, or lower where the object's calibration says so.
+                let eps = r["eps"].as_f64().unwrap();
+                assert!(eps > 0.0 && eps <= 0.85, "{r}");
             }
             // The temporal block reports what it did with every pose, and only when on.
             if temporal == "on" && r["route"] != "none" {
@@ -127,8 +131,10 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
             assert!(routes.iter().any(|r| r["temporal"] == "new"));
             let (kept, total) = stats.smoothed.expect("the closing pass ran");
             assert!(kept <= total && total == stats.estimates, "{stats:?}");
+            let (overruled, proposed) = stats.overruled.expect("the closing pass ran");
+            assert!(overruled <= proposed && overruled <= kept, "{stats:?}");
         } else {
-            assert!(stats.smoothed.is_none());
+            assert!(stats.smoothed.is_none() && stats.overruled.is_none());
         }
         // The CSV passes the strict validator against the dataset and its targets.
         let name = format!(

@@ -100,6 +100,19 @@ pub struct EvalParams {
     pub config: Option<EvalConfig>,
 }
 
+/// The fast path's confidence bar for an object whose detections that went the whole coarse
+/// path so far had confidences `full_path_c` ([`EvalConfig::eps_relative`]).
+pub fn calibrated_eps(cfg: &EvalConfig, full_path_c: &[f64]) -> f64 {
+    match cfg.eps_relative {
+        Some(rel) if full_path_c.len() >= cfg.calibration_min.max(1) => {
+            let mut v = full_path_c.to_vec();
+            v.sort_by(f64::total_cmp);
+            cfg.eps_c.min(rel * v[v.len() / 2])
+        }
+        _ => cfg.eps_c,
+    }
+}
+
 /// A video scene: `x0 synth --video` datasets say so in `x0_synth.json`.
 fn is_video(layout: &DatasetLayout) -> bool {
     std::fs::read_to_string(layout.root.join("x0_synth.json"))
@@ -464,15 +477,8 @@ pub fn eval_scene(
     let early_exit = cfg.route == "adaptive" && cfg.early_exit;
     // Per object: the C of its detections that went the whole coarse path (ε's calibration).
     let mut full_path_c: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
-    let eps_of = |full: &BTreeMap<u32, Vec<f64>>, obj_id: u32| -> f64 {
-        match (cfg.eps_relative, full.get(&obj_id)) {
-            (Some(rel), Some(v)) if v.len() >= cfg.calibration_min.max(1) => {
-                let mut v = v.clone();
-                v.sort_by(f64::total_cmp);
-                cfg.eps_c.min(rel * v[v.len() / 2])
-            }
-            _ => cfg.eps_c,
-        }
+    let eps_of = |full: &BTreeMap<u32, Vec<f64>>, obj_id: u32| {
+        calibrated_eps(&cfg, full.get(&obj_id).map_or(&[], |v| v.as_slice()))
     };
     let t_scene = Instant::now();
     for &im_id in targets.keys() {
@@ -822,4 +828,26 @@ pub fn eval_scene(
     )
     .map_err(|e| io(&out_dir.join("stats.json"), e))?;
     Ok(stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_fast_path_bar_follows_the_object_once_calibrated() {
+        let cfg = EvalConfig::default();
+        // Too few full-path detections: ε itself.
+        assert_eq!(calibrated_eps(&cfg, &[0.8, 0.81]), cfg.eps_c);
+        // An object whose correct poses reach C ≈ 0.82: 0.97 of its median.
+        let e = calibrated_eps(&cfg, &[0.83, 0.2, 0.82, 0.81]);
+        assert!((e - 0.97 * 0.82).abs() < 1e-12, "{e}");
+        // One that reaches more keeps ε: calibration never raises the bar.
+        assert_eq!(calibrated_eps(&cfg, &[0.95, 0.96, 0.94]), cfg.eps_c);
+        let off = EvalConfig {
+            eps_relative: None,
+            ..Default::default()
+        };
+        assert_eq!(calibrated_eps(&off, &[0.5, 0.5, 0.5]), cfg.eps_c);
+    }
 }
