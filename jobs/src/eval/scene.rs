@@ -44,10 +44,15 @@ pub struct EvalConfig {
     pub early_exit: bool,
     /// The fast path's confidence bar per object, calibrated in the scene: once an object has
     /// `calibration_min` detections that went the whole coarse path, its ε is
-    /// min(ε, `eps_relative` × their median C). C depends on the object and on how well it was
-    /// onboarded (a correct pose's C is 0.8–0.95), so one absolute ε lets one object's
-    /// detections through and holds another's back. `None`: ε alone.
+    /// `eps_relative` × their median C, within [`eps_min`, ε]. C depends on the object and on
+    /// how well it was onboarded (a correct pose's C is 0.8–0.95), so one absolute ε lets one
+    /// object's detections through and holds another's back. `None`: ε alone.
+    ///
+    /// [`eps_min`]: EvalConfig::eps_min
     pub eps_relative: Option<f64>,
+    /// The calibrated ε never goes below this: an object whose detections reach only a low C
+    /// (occluded, poorly onboarded) is the one that needs the refinement.
+    pub eps_min: f64,
     /// Full-path detections of an object before its ε is calibrated.
     pub calibration_min: usize,
     /// The temporal block (video scenes).
@@ -68,6 +73,7 @@ impl Default for EvalConfig {
             extra_detections: 1,
             early_exit: true,
             eps_relative: Some(0.97),
+            eps_min: 0.7,
             calibration_min: 3,
             temporal: Default::default(),
             use_depth: true,
@@ -107,7 +113,7 @@ pub fn calibrated_eps(cfg: &EvalConfig, full_path_c: &[f64]) -> f64 {
         Some(rel) if full_path_c.len() >= cfg.calibration_min.max(1) => {
             let mut v = full_path_c.to_vec();
             v.sort_by(f64::total_cmp);
-            cfg.eps_c.min(rel * v[v.len() / 2])
+            (rel * v[v.len() / 2]).clamp(cfg.eps_min.min(cfg.eps_c), cfg.eps_c)
         }
         _ => cfg.eps_c,
     }
@@ -844,6 +850,8 @@ mod tests {
         assert!((e - 0.97 * 0.82).abs() < 1e-12, "{e}");
         // One that reaches more keeps ε: calibration never raises the bar.
         assert_eq!(calibrated_eps(&cfg, &[0.95, 0.96, 0.94]), cfg.eps_c);
+        // One that reaches little is held to the floor.
+        assert_eq!(calibrated_eps(&cfg, &[0.36, 0.6, 0.35]), cfg.eps_min);
         let off = EvalConfig {
             eps_relative: None,
             ..Default::default()
