@@ -141,6 +141,12 @@ pub struct Coarse {
 }
 
 impl Coarse {
+    /// C: how well the verified pose explains the crop: its silhouette IoU, lowered when its
+    /// colour does not correlate with the crop's.
+    pub fn confidence(&self) -> f64 {
+        self.iou * self.ncc.clamp(0.0, 1.0).sqrt()
+    }
+
     /// The crop as a render-and-compare target.
     pub fn target(&self) -> Target<'_> {
         Target {
@@ -307,13 +313,15 @@ impl Symmetry {
     ) -> Symmetry {
         let sym: Vec<bool> = diffs.iter().map(|&d| d < threshold).collect();
         let axes = (0..3)
-            .filter(|&i| {
-                let on: Vec<usize> = (0..turns.len()).filter(|&k| turns[k].0 == i).collect();
-                !on.is_empty() && on.iter().all(|&k| sym[k])
-            })
             .filter_map(|i| {
+                let on: Vec<(&Matrix3<f64>, bool)> = turns
+                    .iter()
+                    .zip(&sym)
+                    .filter(|((a, _), _)| *a == i)
+                    .map(|((_, f), &s)| (f, s))
+                    .collect();
                 // The axis from a turn off the half-turn, where the log is well defined.
-                let (_, f) = turns.iter().filter(|(a, _)| *a == i).nth(1)?;
+                let (f, _) = on.get(1).filter(|_| on.iter().all(|&(_, s)| s))?;
                 Some(crate::geom::so3_log(f).normalize())
             })
             .collect();
@@ -929,6 +937,19 @@ mod tests {
         }
     }
 
+    /// Three views of an object `depth` mm in front of the camera, each showing other faces.
+    fn views_at(depth: f64) -> Vec<(Matrix3<f64>, Vector3<f64>)> {
+        [(0.5, -0.6, 0.3), (2.0, 0.4, -1.0), (-1.2, 1.1, 2.5)]
+            .iter()
+            .map(|&(a, b, c)| {
+                (
+                    *nalgebra::Rotation3::from_euler_angles(a, b, c).matrix(),
+                    Vector3::new(0.0, 0.0, depth),
+                )
+            })
+            .collect()
+    }
+
     #[test]
     fn symmetries_are_found_by_rendering() {
         let engine = Engine::cpu("test");
@@ -944,16 +965,7 @@ mod tests {
             }
         }
         let cam = super::super::refine::tests::camera();
-        let views: Vec<(Matrix3<f64>, Vector3<f64>)> =
-            [(0.5, -0.6, 0.3), (2.0, 0.4, -1.0), (-1.2, 1.1, 2.5)]
-                .iter()
-                .map(|&(a, b, c)| {
-                    (
-                        *nalgebra::Rotation3::from_euler_angles(a, b, c).matrix(),
-                        Vector3::new(0.0, 0.0, 400.0),
-                    )
-                })
-                .collect();
+        let views = views_at(400.0);
         let turns = shape_turns(&textured, &Vector3::zeros());
         let cfg = CoarseConfig::default();
         let centre = super::super::refine::model_centre(&textured);
@@ -1035,16 +1047,7 @@ mod tests {
         // Round about its axis alone: the 9 shape turns and 8 more about the prism's axis.
         assert_eq!(turns.len(), 17);
         let cam = super::super::refine::tests::camera();
-        let views: Vec<(Matrix3<f64>, Vector3<f64>)> =
-            [(0.5, -0.6, 0.3), (2.0, 0.4, -1.0), (-1.2, 1.1, 2.5)]
-                .iter()
-                .map(|&(a, b, c)| {
-                    (
-                        *nalgebra::Rotation3::from_euler_angles(a, b, c).matrix(),
-                        Vector3::new(0.0, 0.0, 500.0),
-                    )
-                })
-                .collect();
+        let views = views_at(500.0);
         let fs: Vec<Matrix3<f64>> = turns.iter().map(|(_, f)| *f).collect();
         let diffs = turn_differences(&engine, &g, &centre, &cam, &views, &fs);
         let cfg = CoarseConfig::default();

@@ -215,6 +215,7 @@ pub struct SceneStats {
     pub smoothed: Option<(usize, usize)>,
     /// Of those, the frames whose own rotation the window's majority overruled: kept, of
     /// those proposed.
+    #[serde(default)]
     pub overruled: Option<(usize, usize)>,
 }
 
@@ -483,9 +484,6 @@ pub fn eval_scene(
     let early_exit = cfg.route == "adaptive" && cfg.early_exit;
     // Per object: the C of its detections that went the whole coarse path (ε's calibration).
     let mut full_path_c: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
-    let eps_of = |full: &BTreeMap<u32, Vec<f64>>, obj_id: u32| {
-        calibrated_eps(&cfg, full.get(&obj_id).map_or(&[], |v| v.as_slice()))
-    };
     let t_scene = Instant::now();
     for &im_id in targets.keys() {
         if cancel() {
@@ -524,7 +522,7 @@ pub fn eval_scene(
             };
             let mut ms = BTreeMap::new();
             let t = Instant::now();
-            let eps = eps_of(&full_path_c, d.obj_id);
+            let eps = calibrated_eps(&cfg, full_path_c.get(&d.obj_id).map_or(&[], Vec::as_slice));
             let run_coarse = |exit: Option<(f64, f64)>| {
                 coarse_pose(
                     engine,
@@ -551,30 +549,40 @@ pub fn eval_scene(
                 )
                 .map_err(EvalError::Compute)
             };
+            let to_na = |p: &x0_kernels::splat::Pose| {
+                (
+                    nalgebra::Matrix3::from_fn(|i, j| p.r[i][j]),
+                    nalgebra::Vector3::new(p.t[0], p.t[1], p.t[2]),
+                )
+            };
+            // The temporal prediction for a coarse pose's instance (nearest track of the
+            // object), and its rotation from the pose up to symmetry (a symmetric twin of the
+            // prediction agrees with it).
+            let follow = |c: &Coarse| {
+                let (r, t) = to_na(&c.pose);
+                let track = temporal_on
+                    .then(|| temporal.associate(d.obj_id, &t, &taken))
+                    .flatten();
+                let prediction = track.and_then(|i| temporal.predict(i, im_id as f64));
+                let disagreement = prediction.as_ref().map(|pr| {
+                    crate::geom::rotation_angle_between(&model.symmetry.nearest(&r, &pr.r), &pr.r)
+                });
+                (track, disagreement)
+            };
             let mut coarse = run_coarse(early_exit.then_some((eps, cfg.eta_u)))?;
-            // A fast answer that the track's prediction contradicts (up to symmetry) goes the
-            // whole coarse path after all: the early exit never saw the turned candidates.
-            let mut retracted = false;
-            if temporal_on && let Some(c) = coarse.as_ref().filter(|c| c.early_exit) {
-                let r = nalgebra::Matrix3::from_fn(|i, j| c.pose.r[i][j]);
-                let t = nalgebra::Vector3::new(c.pose.t[0], c.pose.t[1], c.pose.t[2]);
-                let contradicted = temporal
-                    .associate(d.obj_id, &t, &taken)
-                    .and_then(|i| temporal.predict(i, im_id as f64))
-                    .is_some_and(|pr| {
-                        let twin = model.symmetry.nearest(&r, &pr.r);
-                        crate::geom::rotation_angle_between(&twin, &pr.r) > cfg.eta_u
-                    });
-                if contradicted {
-                    coarse = run_coarse(None)?;
-                    retracted = true;
-                }
+            // A fast answer that the track's prediction contradicts goes the whole coarse path
+            // after all: the early exit never saw the turned candidates.
+            let retracted = coarse
+                .as_ref()
+                .is_some_and(|c| c.early_exit && follow(c).1.is_some_and(|a| a > cfg.eta_u));
+            if retracted {
+                coarse = run_coarse(None)?;
             }
             if let Some(c) = coarse.as_ref().filter(|c| !c.early_exit) {
                 full_path_c
                     .entry(d.obj_id)
                     .or_default()
-                    .push(c.iou * c.ncc.clamp(0.0, 1.0).sqrt());
+                    .push(c.confidence());
             }
             ms.insert("coarse".to_string(), t.elapsed().as_secs_f64() * 1e3);
             let Some(c) = coarse else {
@@ -607,25 +615,9 @@ pub fn eval_scene(
                 });
                 continue;
             };
-            // The temporal prediction for this instance (nearest track of the object).
-            let to_na = |p: &x0_kernels::splat::Pose| {
-                (
-                    nalgebra::Matrix3::from_fn(|i, j| p.r[i][j]),
-                    nalgebra::Vector3::new(p.t[0], p.t[1], p.t[2]),
-                )
-            };
-            let (cr, ct) = to_na(&c.pose);
-            let track = temporal_on
-                .then(|| temporal.associate(d.obj_id, &ct, &taken))
-                .flatten();
-            let prediction = track.and_then(|i| temporal.predict(i, im_id as f64));
-            // A symmetric twin of the prediction agrees with it.
-            let disagreement = prediction.as_ref().map(|pr| {
-                crate::geom::rotation_angle_between(&model.symmetry.nearest(&cr, &pr.r), &pr.r)
-            });
-            // C: how well the verified pose explains the crop: its silhouette IoU, lowered
-            // when its colour does not correlate with the crop's.
-            let confidence = c.iou * c.ncc.clamp(0.0, 1.0).sqrt();
+            let (cr, _) = to_na(&c.pose);
+            let (track, disagreement) = follow(&c);
+            let confidence = c.confidence();
             // U: the spread of the hypotheses, and the disagreement with the prediction.
             let uncertainty = c.spread_rad.max(disagreement.unwrap_or(0.0));
             let novelty = c.novelty - model.bank.nll_quantiles[1] as f64;

@@ -392,12 +392,13 @@ pub fn smooth(frames: &[TrackFrame], cfg: &TemporalConfig) -> Vec<Smoothed> {
                 (set, w)
             };
             let (own_set, own_w) = support(&f.anchor_r);
-            let majority = near
-                .iter()
-                .map(|g| (g.r, support(&g.r)))
+            // A rival: the rotation of a frame outside the frame's own support, whose own
+            // support is disjoint from it.
+            let majority = (0..near.len())
+                .filter(|i| !own_set.contains(i))
+                .map(|i| (near[i].r, support(&near[i].r)))
                 .filter(|(_, (set, _))| {
-                    set.iter().filter(|&&i| !own_set.contains(&i)).count()
-                        >= cfg.smooth_overrule_support.max(1)
+                    set.len() >= cfg.smooth_overrule_support.max(1)
                         && set.iter().all(|i| !own_set.contains(i))
                 })
                 .max_by(|a, b| a.1.1.total_cmp(&b.1.1))
