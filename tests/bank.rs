@@ -1,9 +1,9 @@
 //! The feature bank: viewpoints, templates and their 3D points, the density model, and the
 //! file format's refusals.
 
-use x0_jobs::onboard::bank::{BankConfig, FeatureBank, Gmm, GradientColour, build, icosphere};
 use x0_kernels::engine::Engine;
 use x0_kernels::splat::random_scene;
+use x0_onboard::bank::{BankConfig, FeatureBank, Gmm, GradientColour, build, icosphere};
 
 #[test]
 fn icosphere_covers_both_hemispheres_evenly() {
@@ -114,7 +114,7 @@ fn bank_files_round_trip_and_refuse_truncated_foreign_corrupt_and_newer_files() 
 
 #[test]
 fn the_mixture_finds_separated_clusters_and_scores_outliers_higher() {
-    let mut r = x0_jobs::rng::Rng::new(4);
+    let mut r = x0_core::rng::Rng::new(4);
     let dim = 6;
     let centres = [[0.2f32; 6], [0.8f32; 6]];
     let mut rows = Vec::new();

@@ -7,10 +7,10 @@ mod common;
 use common::*;
 use serde_json::Value;
 use std::path::{Path, PathBuf};
-use x0_jobs::bop::layout::DatasetLayout;
-use x0_jobs::bop::models::read_models_info;
-use x0_jobs::bop::results::{Estimate, read_results, write_results};
-use x0_jobs::rng::Rng;
+use x0_bop::layout::DatasetLayout;
+use x0_bop::models::read_models_info;
+use x0_bop::results::{Estimate, read_results, write_results};
+use x0_core::rng::Rng;
 
 fn eval_json(results: &Path, ds: &Path, extra: &[&str]) -> (i32, Value, String) {
     let out = results.parent().unwrap().join("scores");
@@ -153,18 +153,18 @@ fn rotations_about_a_symmetry_axis_cost_nothing() {
         let i = &info2[&e.obj_id];
         let r = Matrix3::from_row_slice(&e.r);
         let s = if let Some(s) = i.symmetries_discrete.first() {
-            x0_jobs::geom::Pose::from_row_major_4x4(s)
+            x0_core::geom::Pose::from_row_major_4x4(s)
         } else if let Some(c) = i.symmetries_continuous.first() {
             let a = Vector3::new(c.axis[0], c.axis[1], c.axis[2]);
             let o = Vector3::new(c.offset[0], c.offset[1], c.offset[2]);
-            let rs = x0_jobs::geom::axis_angle(a, 37f64.to_radians());
-            x0_jobs::geom::Pose::new(rs, o - rs * o)
+            let rs = x0_core::geom::axis_angle(a, 37f64.to_radians());
+            x0_core::geom::Pose::new(rs, o - rs * o)
         } else {
             return;
         };
         // x ↦ R(R_s x + t_s) + t
         let t = Vector3::new(e.t[0], e.t[1], e.t[2]);
-        let p = x0_jobs::geom::Pose::new(r * s.r, r * s.t + t);
+        let p = x0_core::geom::Pose::new(r * s.r, r * s.t + t);
         e.r = p.r_row_major();
         e.t = p.t_array();
     });
@@ -175,8 +175,8 @@ fn rotations_about_a_symmetry_axis_cost_nothing() {
     // symmetry-aware too, so check MSSD on an asymmetric rotation instead.
     let r2 = perturbed(&ds, tmp.path(), "rot_small11-test.csv", |e, _| {
         let r = Matrix3::from_row_slice(&e.r)
-            * x0_jobs::geom::axis_angle(Vector3::new(1.0, 1.0, 0.0), 37f64.to_radians());
-        e.r = x0_jobs::geom::Pose::new(r, Vector3::zeros()).r_row_major();
+            * x0_core::geom::axis_angle(Vector3::new(1.0, 1.0, 0.0), 37f64.to_radians());
+        e.r = x0_core::geom::Pose::new(r, Vector3::zeros()).r_row_major();
     });
     let (_, v2, _) = eval_json(&r2, &ds, &["--errors", "mssd"]);
     assert!(score(&v2, "bop19_average_recall_mssd") < 0.5);

@@ -6,12 +6,12 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use x0_jobs::bop::layout::DatasetLayout;
-use x0_jobs::eval::scene::{EvalConfig, EvalError, EvalParams, eval_scene};
-use x0_jobs::onboard::OnboardConfig;
-use x0_jobs::onboard::bank::BankConfig;
-use x0_jobs::onboard::fit::FitConfig;
+use x0_bop::layout::DatasetLayout;
 use x0_kernels::engine::Engine;
+use x0_localize::scene::{EvalConfig, EvalError, EvalParams, eval_scene};
+use x0_onboard::OnboardConfig;
+use x0_onboard::bank::BankConfig;
+use x0_onboard::fit::FitConfig;
 
 fn dataset() -> PathBuf {
     common::cached_dataset(
@@ -52,7 +52,7 @@ fn onboard_all(root: &Path, onb: &Path) {
     for obj in [1, 2] {
         let out = onb.join(format!("obj_{obj:06}"));
         std::fs::create_dir_all(&out).unwrap();
-        x0_jobs::onboard::onboard_static(&engine, &layout, obj, &cfg, &out, &mut |_| true).unwrap();
+        x0_onboard::onboard_static(&engine, &layout, obj, &cfg, &out, &mut |_| true).unwrap();
     }
 }
 
@@ -66,7 +66,7 @@ fn params(root: &Path, route: &str) -> EvalParams {
         dataset: root.to_path_buf(),
         split: "test".into(),
         scene_id: 1,
-        task: "bop19".into(),
+        task: x0_bop::Task::Bop19,
         detections: None,
         oracle_masks: true,
         onboarding: None,
@@ -142,9 +142,9 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
             DatasetLayout::new(&root).name()
         );
         std::fs::copy(out.join("results.csv"), out.join(&name)).unwrap();
-        let report = x0_jobs::bop::validate::validate_file(
+        let report = x0_bop::validate::validate_file(
             &out.join(&name),
-            &x0_jobs::bop::validate::ValidateOptions {
+            &x0_bop::validate::ValidateOptions {
                 dataset: Some(root.clone()),
                 targets: Some(DatasetLayout::new(&root).targets_bop19_path()),
                 ..Default::default()

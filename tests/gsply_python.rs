@@ -1,7 +1,7 @@
 //! `gaussians.ply` as Python's `plyfile` (the reader most 3DGS tools use) sees it.
 
-use x0_jobs::onboard::gsply;
 use x0_kernels::splat::random_scene;
+use x0_onboard::gsply;
 
 #[test]
 fn plyfile_reads_the_standard_layout() {

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 use x0_coordinator::db::{Db, QueueConfig};
-use x0_coordinator::rundir::RunDir;
+use x0_protocol::rundir::RunDir;
 
 fn spawn(args: &[&str], log: &Path) -> Child {
     let f = std::fs::File::create(log).unwrap();
@@ -142,7 +142,7 @@ fn assert_each_done_once(run: &Path, n: usize) {
         let bytes = std::fs::read(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
         assert_eq!(bytes.len() as i64, *size);
         assert_eq!(
-            &x0_jobs::fsutil::sha256_file(&p).unwrap(),
+            &x0_core::fsutil::sha256_file(&p).unwrap(),
             sha,
             "{key}: artifact differs from its record"
         );

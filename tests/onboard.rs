@@ -3,10 +3,10 @@
 
 mod common;
 
-use x0_jobs::bop::image::Mask;
-use x0_jobs::bop::layout::{DatasetLayout, SceneLayout};
-use x0_jobs::bop::scene::{SceneAnnotations, camera_k};
-use x0_jobs::onboard::hull::{self, View};
+use x0_bop::image::Mask;
+use x0_bop::layout::{DatasetLayout, SceneLayout};
+use x0_bop::scene::{SceneAnnotations, camera_k};
+use x0_onboard::hull::{self, View};
 
 fn dataset() -> std::path::PathBuf {
     common::cached_dataset(
@@ -107,7 +107,7 @@ fn visual_hull_contains_the_object_and_stays_close_to_it() {
 /// poses (never seen in training) matches the GT masks.
 #[test]
 fn static_onboarding_fits_a_model_that_matches_unseen_views() {
-    use x0_jobs::onboard::fit::FitConfig;
+    use x0_onboard::fit::FitConfig;
     let root = dataset();
     let layout = DatasetLayout::new(&root);
     let engine = x0_kernels::engine::Engine::cpu("test");
@@ -120,13 +120,12 @@ fn static_onboarding_fits_a_model_that_matches_unseen_views() {
         ..Default::default()
     };
     let obj = 1;
-    let all = x0_jobs::onboard::OnboardConfig {
+    let all = x0_onboard::OnboardConfig {
         fit: cfg,
         ..Default::default()
     };
     let full =
-        x0_jobs::onboard::onboard_static(&engine, &layout, obj, &all, out.path(), &mut |_| true)
-            .unwrap();
+        x0_onboard::onboard_static(&engine, &layout, obj, &all, out.path(), &mut |_| true).unwrap();
     let report = &full.fit;
     eprintln!(
         "held-out PSNR {:.2} dB SSIM {:.4}, {} -> {} Gaussians, curve {:?}",
@@ -153,7 +152,7 @@ fn static_onboarding_fits_a_model_that_matches_unseen_views() {
         report.heldout_psnr
     );
     // The artifacts: a standard 3DGS PLY and train.json.
-    let g = x0_jobs::onboard::gsply::read(&out.path().join("gaussians.ply")).unwrap();
+    let g = x0_onboard::gsply::read(&out.path().join("gaussians.ply")).unwrap();
     assert_eq!(g.len(), report.gaussians_final);
     let tj: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.path().join("train.json")).unwrap()).unwrap();
@@ -205,16 +204,15 @@ fn static_onboarding_fits_a_model_that_matches_unseen_views() {
     assert!(ious.iter().all(|&i| i > 0.9), "IoU {ious:?}");
     // The feature bank's novelty score S at test-scene crops (never seen in onboarding): the
     // onboarded object's crops score lower (more familiar) than the other objects'.
-    let bank = x0_jobs::onboard::bank::FeatureBank::read(&out.path().join("bank.x0fb")).unwrap();
+    let bank = x0_onboard::bank::FeatureBank::read(&out.path().join("bank.x0fb")).unwrap();
     assert_eq!(bank.templates.len(), 42);
-    let extractor = x0_jobs::onboard::bank::GradientColour {
+    let extractor = x0_onboard::bank::GradientColour {
         engine: &engine,
         stride: bank.stride,
     };
     let (mut own, mut other) = (Vec::new(), Vec::new());
     for (im_id, insts) in &scene.gt {
-        let img =
-            x0_jobs::bop::image::RgbImage::read(&sl.find_image("rgb", *im_id).unwrap()).unwrap();
+        let img = x0_bop::image::RgbImage::read(&sl.find_image("rgb", *im_id).unwrap()).unwrap();
         for (gt_id, gi) in insts.iter().enumerate() {
             let mask = Mask::read_png(&sl.mask_visib(*im_id, gt_id)).unwrap();
             if mask.count() < 400 {
@@ -231,7 +229,7 @@ fn static_onboarding_fits_a_model_that_matches_unseen_views() {
                 (x1 - x0 + 1) as f64,
                 (y1 - y0 + 1) as f64,
             ];
-            let (rgb, m, _) = x0_jobs::onboard::bank::crop_square(
+            let (rgb, m, _) = x0_onboard::bank::crop_square(
                 &img.data,
                 &mask.data,
                 img.width,
@@ -240,10 +238,10 @@ fn static_onboarding_fits_a_model_that_matches_unseen_views() {
                 bank.template_size,
                 0.8,
             );
-            use x0_jobs::onboard::bank::FeatureExtractor;
+            use x0_onboard::bank::FeatureExtractor;
             let d = extractor
                 .describe(
-                    &x0_jobs::onboard::bank::Image {
+                    &x0_onboard::bank::Image {
                         width: bank.template_size,
                         height: bank.template_size,
                         rgb: &rgb,

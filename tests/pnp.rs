@@ -2,11 +2,11 @@
 //! synthetic problems, and refusals of degenerate input.
 
 use nalgebra::{Matrix3, Vector3};
-use x0_jobs::eval::pnp::{
+use x0_core::geom::{random_rotation, rotation_angle_between};
+use x0_core::rng::Rng;
+use x0_localize::pnp::{
     RansacConfig, SyntheticProblem, epnp, p3p, solve_ransac, success, synthetic_problem,
 };
-use x0_jobs::geom::{random_rotation, rotation_angle_between};
-use x0_jobs::rng::Rng;
 
 /// Pose, object points and their unit bearings.
 type Exact = (

@@ -6,15 +6,16 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use x0_jobs::bop::layout::DatasetLayout;
-use x0_jobs::bop::scene::read_scene_gt;
-use x0_jobs::exec::{DefaultRunner, ErrorClass, JobContext, JobRunner, JobSpec};
-use x0_jobs::geom::rotation_angle_between;
-use x0_jobs::onboard::bank::BankConfig;
-use x0_jobs::onboard::fit::FitConfig;
-use x0_jobs::onboard::sfm::SfmConfig;
-use x0_jobs::onboard::{OnboardConfig, OnboardError};
+use x0_bop::layout::DatasetLayout;
+use x0_bop::scene::read_scene_gt;
+use x0_core::geom::rotation_angle_between;
+use x0_jobs::exec::DefaultRunner;
 use x0_kernels::engine::Engine;
+use x0_onboard::bank::BankConfig;
+use x0_onboard::fit::FitConfig;
+use x0_onboard::sfm::SfmConfig;
+use x0_onboard::{OnboardConfig, OnboardError};
+use x0_protocol::job::{ErrorClass, JobContext, JobRunner, JobSpec};
 
 /// Seed 41 was not used while developing the SfM path (seeds 1–5 and 31 were).
 fn dataset() -> PathBuf {
@@ -74,7 +75,7 @@ fn dynamic_onboarding_recovers_metric_poses_in_the_object_frame() {
     let engine = Engine::cpu("test");
     for obj in [1u32, 4] {
         let out = tempfile::tempdir().unwrap();
-        let r = x0_jobs::onboard::onboard_dynamic(
+        let r = x0_onboard::onboard_dynamic(
             &engine,
             &layout,
             obj,
@@ -148,7 +149,7 @@ fn broken_copy(tmp: &Path) -> DatasetLayout {
 }
 
 fn run_dynamic(layout: &DatasetLayout, cfg: &SfmConfig, out: &Path) -> Result<(), OnboardError> {
-    x0_jobs::onboard::onboard_dynamic(
+    x0_onboard::onboard_dynamic(
         &Engine::cpu("test"),
         layout,
         1,
@@ -222,8 +223,8 @@ fn a_video_colmap_cannot_register_fails_the_job_as_bad_input_with_the_log_tail()
     let rgb = layout.onboarding_dynamic_dir(1).join("rgb");
     for e in std::fs::read_dir(&rgb).unwrap() {
         let p = e.unwrap().path();
-        let img = x0_jobs::bop::image::RgbImage::read(&p).unwrap();
-        let flat = x0_jobs::bop::image::RgbImage {
+        let img = x0_bop::image::RgbImage::read(&p).unwrap();
+        let flat = x0_bop::image::RgbImage {
             data: vec![128; img.data.len()],
             ..img
         };

@@ -127,7 +127,7 @@ fn submit(slurm: &LocalSlurm, run: &Path, grace: &str) -> String {
 
 /// From the final snapshot: all `n` jobs done, each with exactly one accepted completion.
 fn check_exactly_once(run: &Path, n: usize) -> Vec<Option<String>> {
-    let snap = x0_coordinator::rundir::RunDir::new(run)
+    let snap = x0_protocol::rundir::RunDir::new(run)
         .newest_snapshot()
         .expect("a snapshot");
     let rt = tokio::runtime::Builder::new_current_thread()

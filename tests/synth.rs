@@ -8,13 +8,13 @@ use common::*;
 use nalgebra::Vector3;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use x0_jobs::bop::detections::read_detections;
-use x0_jobs::bop::image::{Gray16Image, Mask, RgbImage};
-use x0_jobs::bop::layout::{DatasetLayout, SceneLayout, Side};
-use x0_jobs::bop::models::{Mesh, read_models_info};
-use x0_jobs::bop::ply::Format;
-use x0_jobs::bop::scene::*;
-use x0_jobs::geom::{Pose, axis_angle};
+use x0_bop::detections::read_detections;
+use x0_bop::image::{Gray16Image, Mask, RgbImage};
+use x0_bop::layout::{DatasetLayout, SceneLayout, Side};
+use x0_bop::models::{Mesh, read_models_info};
+use x0_bop::ply::Format;
+use x0_bop::scene::*;
+use x0_core::geom::{Pose, axis_angle};
 
 type V3 = Vector3<f64>;
 
@@ -197,7 +197,7 @@ fn every_file_loads_with_the_readers() {
     let t24 = read_targets_bop24(&layout.targets_bop24_path()).unwrap();
     assert_eq!(t24.len(), 8);
     assert!(!t19.is_empty());
-    let dets = read_detections(&x0_jobs::synth::default_detections_path(&ds).unwrap()).unwrap();
+    let dets = read_detections(&x0_synth::default_detections_path(&ds).unwrap()).unwrap();
     assert!(dets.len() >= t19.len() / 2);
     for obj in info.keys() {
         for side in [Side::Up, Side::Down] {
@@ -232,14 +232,14 @@ fn every_file_type_round_trips() {
     write_scene_gt_info(&t("i.json"), &gi).unwrap();
     assert_eq!(read_scene_gt_info(&t("i.json")).unwrap(), gi);
     let mi = read_models_info(&layout.models_eval_dir().join("models_info.json")).unwrap();
-    x0_jobs::bop::models::write_models_info(&t("m.json"), &mi).unwrap();
+    x0_bop::models::write_models_info(&t("m.json"), &mi).unwrap();
     assert_eq!(read_models_info(&t("m.json")).unwrap(), mi);
     let t19 = read_targets_bop19(&layout.targets_bop19_path()).unwrap();
-    x0_jobs::bop::write_json(&t("t.json"), &t19).unwrap();
+    x0_bop::write_json(&t("t.json"), &t19).unwrap();
     assert_eq!(read_targets_bop19(&t("t.json")).unwrap(), t19);
-    let dp = x0_jobs::synth::default_detections_path(&ds).unwrap();
+    let dp = x0_synth::default_detections_path(&ds).unwrap();
     let dets = read_detections(&dp).unwrap();
-    x0_jobs::bop::detections::write_detections(&t("d.json"), &dets).unwrap();
+    x0_bop::detections::write_detections(&t("d.json"), &dets).unwrap();
     assert_eq!(read_detections(&t("d.json")).unwrap(), dets);
     for id in mi.keys() {
         let m = Mesh::read(&DatasetLayout::model_path(&layout.models_dir(), *id)).unwrap();
@@ -259,7 +259,7 @@ fn every_file_type_round_trips() {
     d.write_png(&t("d.png")).unwrap();
     assert_eq!(Gray16Image::read_png(&t("d.png")).unwrap(), d);
     // Results CSV: from the GT, written, read back.
-    let rows = x0_jobs::bop::gt_results::results_from_gt(
+    let rows = x0_bop::gt_results::results_from_gt(
         &ds,
         "test",
         &layout.targets_bop19_path(),
@@ -267,9 +267,9 @@ fn every_file_type_round_trips() {
         0.5,
     )
     .unwrap();
-    x0_jobs::bop::results::write_results(&t("m_x-test.csv"), &rows).unwrap();
+    x0_bop::results::write_results(&t("m_x-test.csv"), &rows).unwrap();
     assert_eq!(
-        x0_jobs::bop::results::read_results(&t("m_x-test.csv")).unwrap(),
+        x0_bop::results::read_results(&t("m_x-test.csv")).unwrap(),
         rows
     );
 }
@@ -536,7 +536,7 @@ fn video_scenes_are_smooth_trajectories() {
         .map(|c| Pose::from_bop(&c.cam_r_w2c.unwrap(), &c.cam_t_w2c.unwrap()))
         .collect();
     for w in poses.windows(2) {
-        let ang = x0_jobs::geom::rotation_angle_between(&w[0].r, &w[1].r).to_degrees();
+        let ang = x0_core::geom::rotation_angle_between(&w[0].r, &w[1].r).to_degrees();
         assert!(
             ang > 0.5 && ang < 6.0,
             "frame-to-frame camera rotation {ang} deg"
@@ -570,7 +570,7 @@ fn noise_free_detections_are_the_visible_masks() {
         ],
     );
     let layout = DatasetLayout::new(&ds);
-    let dets = read_detections(&x0_jobs::synth::default_detections_path(&ds).unwrap()).unwrap();
+    let dets = read_detections(&x0_synth::default_detections_path(&ds).unwrap()).unwrap();
     let a = SceneAnnotations::load(&layout.scene_dir("test", 1)).unwrap();
     let sl = SceneLayout::new(&a.dir);
     let mut expected = 0;

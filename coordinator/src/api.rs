@@ -2,8 +2,6 @@
 //! State changes all go through [`crate::db::Db`].
 
 use crate::db::{Db, DbError, LeaseOutcome, job_dir};
-use crate::protocol::*;
-use crate::rundir::constant_time_eq;
 use axum::extract::rejection::JsonRejection;
 use axum::extract::{Request, State};
 use axum::http::{StatusCode, header};
@@ -16,6 +14,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 use tokio::sync::Notify;
+use x0_protocol::rundir::constant_time_eq;
+use x0_protocol::wire::*;
 
 const LATENCY_BUCKETS_MS: [f64; 10] =
     [1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0];
@@ -216,7 +216,7 @@ fn verify_manifest(dir: &Path, arts: &[ArtifactEntry]) -> Result<(), String> {
                 a.size
             ));
         }
-        let sha = x0_jobs::fsutil::sha256_file(&p)
+        let sha = x0_core::fsutil::sha256_file(&p)
             .map_err(|e| format!("artifact {}: {e}", p.display()))?;
         if sha != a.sha256 {
             return Err(format!(
@@ -241,7 +241,9 @@ async fn complete(
         None => s.db.job_kind_key(req.job_id).await?,
     };
     let rel = job_dir(&kind, &key);
-    let tmp = s.run_dir.join(format!("{rel}.attempt-{}.tmp", req.attempt));
+    let tmp = s
+        .run_dir
+        .join(x0_protocol::job::attempt_dir(&kind, &key, req.attempt));
     let dest = s.run_dir.join(&rel);
     let arts = req.artifacts.clone();
     // Hash outside the transaction: the folder is private to this attempt.

@@ -1,8 +1,8 @@
-//! The queue's state in SQLite, and the lease state machine (DESIGN.md §3). Only the
+//! The queue's state in SQLite, and the lease state machine (pending → leased → done | failed, with backoff and
+//! cancellation of dependants). Only the
 //! coordinator process opens this database, on local disk. One connection: every writer is
 //! serialised in-process, and every writing transaction is `BEGIN IMMEDIATE`.
 
-use crate::protocol::*;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
 };
@@ -10,6 +10,7 @@ use sqlx::{Row, Sqlite, Transaction};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
+use x0_protocol::wire::*;
 
 #[derive(Debug, thiserror::Error)]
 pub enum DbError {
@@ -75,14 +76,7 @@ pub fn now_ms() -> i64 {
 }
 
 /// Where a job's artifacts live, relative to the run folder.
-pub fn job_dir(kind: &str, key: &str) -> String {
-    let area = match kind {
-        "onboard" => "onboarding",
-        "eval" => "eval",
-        _ => kind,
-    };
-    format!("{area}/{key}")
-}
+pub use x0_protocol::job::job_dir;
 
 #[derive(Clone)]
 pub struct Db {
@@ -114,7 +108,7 @@ impl Db {
     }
 
     /// The connection pool, for read-only queries elsewhere in this crate (`records`).
-    pub(crate) fn pool(&self) -> &SqlitePool {
+    pub fn pool(&self) -> &SqlitePool {
         &self.pool
     }
 
@@ -242,12 +236,11 @@ impl Db {
             r.get(5),
             r.get(6),
         );
-        let dir = job_dir(&kind, &key);
         Ok(LeaseOutcome::Job(Box::new(LeasedJob {
             job_id: id,
             params: serde_json::from_str(&params).unwrap_or(serde_json::Value::Null),
-            out_dir: format!("{dir}.attempt-{attempt}.tmp"),
-            log_path: format!("logs/{kind}/{key}/attempt-{attempt}.log"),
+            out_dir: x0_protocol::job::attempt_dir(&kind, &key, attempt),
+            log_path: x0_protocol::job::attempt_log(&kind, &key, attempt),
             kind,
             key,
             attempt,

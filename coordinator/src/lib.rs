@@ -3,23 +3,21 @@
 //! status, Prometheus metrics. Leases carry a fencing token (the job's attempt number); a stale
 //! completion is refused with 409 and changes nothing.
 //!
-//! Layers: [`protocol`] (wire types) → [`api`] (HTTP, auth) → [`db`] (state machine, SQLite);
-//! [`rundir`] is the run folder on shared storage.
+//! Layers: `x0_protocol::wire` (wire types) → [`api`] (HTTP, auth) → [`db`] (state machine,
+//! SQLite); `x0_protocol::rundir` is the run folder on shared storage. The crate is the queue
+//! only: it links neither the kernels nor the localisation.
+
+#![forbid(unsafe_code)]
 
 pub mod api;
 pub mod db;
-pub mod merge;
-pub mod protocol;
-pub mod records;
-pub mod report;
-pub mod rundir;
 
 use db::{Db, QueueConfig};
-use rundir::{Rendezvous, RunDir};
 use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
+use x0_protocol::rundir::{self, Rendezvous, RunDir};
 
 #[derive(Debug, thiserror::Error)]
 pub enum CoordinatorError {

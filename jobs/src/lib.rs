@@ -1,14 +1,7 @@
-//! The work x0 does: BOP formats ([`bop`]), synthetic BOP datasets ([`synth`]), the CPU
-//! rasterizer they and the metrics use ([`render`]), and the small geometry and randomness
-//! helpers ([`geom`], [`rng`]). Onboarding, evaluation and metrics land here in later issues.
+//! The built-in job kinds' work as a worker runs it ([`exec`]: the [`exec::DefaultRunner`] that
+//! dispatches `onboard`, `eval` and `compute` jobs) and how a run is planned from a dataset
+//! ([`plan`]: one `onboard` job per object, one `eval` job per test scene, with typed
+//! parameters).
 
-pub mod bop;
-pub mod eval;
 pub mod exec;
-pub mod fsutil;
-pub mod geom;
-pub mod metrics;
-pub mod onboard;
-pub mod render;
-pub mod rng;
-pub mod synth;
+pub mod plan;

@@ -1,4 +1,4 @@
-//! Which device a worker uses (DESIGN.md §5): an explicit `--device` (UUID, PCI bus id or
+//! Which device a worker uses: an explicit `--device` (UUID, PCI bus id or
 //! ordinal) wins; else the scheduler's assignment from CUDA_VISIBLE_DEVICES /
 //! NVIDIA_VISIBLE_DEVICES / ROCR_VISIBLE_DEVICES / HIP_VISIBLE_DEVICES and SLURM_LOCALID. An
 //! assigned device that is not found is an error, never a silent fallback to device 0; a

@@ -3,8 +3,8 @@
 
 use std::path::PathBuf;
 
-use x0_jobs::onboard::bank::{BankConfig, GradientColour, build};
 use x0_kernels::engine::Engine;
+use x0_onboard::bank::{BankConfig, GradientColour, build};
 
 use super::devices::DeviceArgs;
 
@@ -34,7 +34,7 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<u8> {
     x0_kernels::engine::prepare_process_env();
     let engine = Engine::open(&a.select.options())?;
-    let g = x0_jobs::onboard::gsply::read(&a.model)?;
+    let g = x0_onboard::gsply::read(&a.model)?;
     let cfg = BankConfig {
         icosphere_level: a.level,
         template_size: a.size,

@@ -2,8 +2,8 @@
 
 use std::time::{Duration, Instant};
 use x0_coordinator::db::{Db, NewJob, QueueConfig};
-use x0_coordinator::protocol::*;
-use x0_coordinator::rundir::{RunConfig, RunDir};
+use x0_protocol::rundir::{RunConfig, RunDir};
+use x0_protocol::wire::*;
 
 #[derive(clap::Subcommand)]
 pub enum Bench {
@@ -342,9 +342,9 @@ fn scaling(a: ScalingArgs) -> anyhow::Result<u8> {
     let out = serde_json::json!({"workload": workload, "jobs": jobs, "job_ms": a.dataset.is_none().then_some(a.job_ms), "runs": rows, "simulated": sim});
     if let Some(dir) = &a.out {
         let json = serde_json::to_string_pretty(&out)? + "\n";
-        x0_jobs::fsutil::atomic_write(&dir.join("scaling.json"), json.as_bytes())?;
-        let svg = x0_coordinator::report::scaling_svg(&out)?;
-        x0_jobs::fsutil::atomic_write(&dir.join("scaling.svg"), svg.as_bytes())?;
+        x0_core::fsutil::atomic_write(&dir.join("scaling.json"), json.as_bytes())?;
+        let svg = x0_results::report::scaling_svg(&out)?;
+        x0_core::fsutil::atomic_write(&dir.join("scaling.svg"), svg.as_bytes())?;
         eprintln!("wrote {0}/scaling.json and {0}/scaling.svg", dir.display());
     }
     if a.json {

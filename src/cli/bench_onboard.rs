@@ -6,10 +6,10 @@ use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
-use x0_jobs::bop::layout::DatasetLayout;
-use x0_jobs::onboard::OnboardConfig;
-use x0_jobs::onboard::fit::FitConfig;
+use x0_bop::layout::DatasetLayout;
 use x0_kernels::engine::Engine;
+use x0_onboard::OnboardConfig;
+use x0_onboard::fit::FitConfig;
 
 use super::devices::DeviceArgs;
 
@@ -75,7 +75,7 @@ fn one(engine: &Engine, layout: &DatasetLayout, a: &Args) -> anyhow::Result<Row>
     );
     pb.set_message(engine.info().backend.to_string());
     let t = Instant::now();
-    let r = x0_jobs::onboard::onboard_static(engine, layout, a.obj, &cfg, out.path(), &mut |i| {
+    let r = x0_onboard::onboard_static(engine, layout, a.obj, &cfg, out.path(), &mut |i| {
         pb.set_position(i as u64);
         true
     })?;
@@ -99,12 +99,12 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         Some(d) => d.clone(),
         None => {
             let root = tmp.path().join("benchonboard");
-            let cfg = x0_jobs::synth::SynthConfig {
+            let cfg = x0_synth::SynthConfig {
                 out: root.clone(),
                 objects: Some(a.obj.max(1) as usize),
                 ..Default::default()
             };
-            x0_jobs::synth::generate_dataset(&cfg, &ProgressBar::hidden())?;
+            x0_synth::generate_dataset(&cfg, &ProgressBar::hidden())?;
             root
         }
     };

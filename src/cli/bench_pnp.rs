@@ -14,9 +14,7 @@ use std::time::Instant;
 use anyhow::Context;
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
-use x0_jobs::eval::pnp::{
-    RansacConfig, SyntheticProblem, solve_ransac, success, synthetic_problem,
-};
+use x0_localize::pnp::{RansacConfig, SyntheticProblem, solve_ransac, success, synthetic_problem};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -151,7 +149,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         }
         return Ok(0);
     }
-    let mut rng = x0_jobs::rng::Rng::new(a.seed ^ 0x9e9);
+    let mut rng = x0_core::rng::Rng::new(a.seed ^ 0x9e9);
     let mut cells = Vec::new();
     let mut all_problems = Vec::new();
     let pb = super::progress_bar("pnp");

@@ -1,8 +1,8 @@
 use anyhow::Context;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-use x0_coordinator::merge::MergeOptions;
-use x0_jobs::synth::{SynthConfig, generate_dataset};
+use x0_results::merge::MergeOptions;
+use x0_synth::{SynthConfig, generate_dataset};
 
 /// `x0 demo`: the whole pipeline on the embedded default (synth → plan → run with local
 /// workers: onboarding and evaluation → merge → BOP scores → report).
@@ -54,7 +54,7 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
     let dataset = args.out.join("synth");
     let run = args.out.join("run");
     clear(&dataset, "x0_synth.json")?;
-    if let Ok(cfg) = x0_coordinator::rundir::RunDir::new(&run).read_config() {
+    if let Ok(cfg) = x0_protocol::rundir::RunDir::new(&run).read_config() {
         // The old run's queue database, on this machine's local disk.
         if let Some(dir) = cfg.db_path.parent() {
             let _ = std::fs::remove_dir_all(dir);
@@ -117,7 +117,7 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         .enable_all()
         .build()?;
     let merged = rt
-        .block_on(x0_coordinator::merge::merge(&run, &MergeOptions::default()))
+        .block_on(x0_results::merge::merge(&run, &MergeOptions::default()))
         .context("x0 merge")?;
     println!(
         "3/5 x0 merge: {} ({} rows, coverage {:.1}%, strictly valid)",
@@ -126,17 +126,17 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         100.0 * merged.coverage
     );
 
-    let scores = x0_jobs::metrics::evaluate(&x0_jobs::metrics::EvalOptions {
+    let scores = x0_metrics::evaluate(&x0_metrics::EvalOptions {
         results: merged.csv_path.clone(),
         dataset: dataset.clone(),
         split: None,
         targets: None,
-        task: x0_jobs::metrics::Task::Bop19,
+        task: x0_metrics::Task::Bop19,
         errors: None,
         vsd_delta: None,
     })?;
     let scores_dir = run.join("scores").join(&scores.result_name);
-    x0_jobs::metrics::write_report(&scores_dir, &scores)?;
+    x0_metrics::write_report(&scores_dir, &scores)?;
     let get = |k: &str| scores.scores.get(k).copied().unwrap_or(f64::NAN);
     println!(
         "4/5 x0 eval (bop19): AR {:.3} = mean(AR_VSD {:.3}, AR_MSSD {:.3}, AR_MSPD {:.3}); scores in {}",
@@ -147,7 +147,7 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         scores_dir.display()
     );
 
-    let w = rt.block_on(x0_coordinator::report::write(&run, None, None))?;
+    let w = rt.block_on(x0_results::report::write(&run, None, None))?;
     println!(
         "5/5 x0 report: {} ({} jobs on {} workers, makespan {:.1} s, {:.2} s per test image)",
         w.html.display(),

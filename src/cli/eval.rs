@@ -1,6 +1,6 @@
 use anyhow::Context;
 use std::path::PathBuf;
-use x0_jobs::metrics::{ErrorKind, EvalOptions, Task, evaluate, write_report};
+use x0_metrics::{ErrorKind, EvalOptions, Task, evaluate, write_report};
 
 /// `x0 eval`: BOP scores of a results file.
 #[derive(clap::Args)]
@@ -78,7 +78,7 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
     };
     let report = match evaluate(&opts) {
         Ok(r) => r,
-        Err(x0_jobs::metrics::EvalError::Invalid(m)) => {
+        Err(x0_metrics::EvalError::Invalid(m)) => {
             eprintln!("error: {m}");
             return Ok(super::exit::INVALID);
         }
@@ -93,9 +93,9 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
     });
     let written = write_report(&out, &report)?;
     let jitter = if args.jitter {
-        let j = x0_jobs::metrics::jitter::jitter(&args.results, &args.dataset, &report.split)?;
+        let j = x0_metrics::jitter::jitter(&args.results, &args.dataset, &report.split)?;
         let text = serde_json::to_string_pretty(&j)? + "\n";
-        x0_jobs::fsutil::atomic_write(&out.join("jitter.json"), text.as_bytes())?;
+        x0_core::fsutil::atomic_write(&out.join("jitter.json"), text.as_bytes())?;
         Some(j)
     } else {
         None

@@ -1,8 +1,8 @@
 use anyhow::Context;
 use std::path::PathBuf;
-use x0_jobs::bop::gt_results::{Perturbation, results_from_gt};
-use x0_jobs::bop::layout::DatasetLayout;
-use x0_jobs::bop::results::{ResultFileName, write_results};
+use x0_bop::gt_results::{Perturbation, results_from_gt};
+use x0_bop::layout::DatasetLayout;
+use x0_bop::results::{ResultFileName, write_results};
 
 /// `x0 gt-results`: a results CSV from the ground truth.
 #[derive(clap::Args)]

@@ -3,8 +3,8 @@
 
 use std::path::PathBuf;
 
-use x0_jobs::eval::scene::{EvalConfig, EvalParams, eval_scene};
 use x0_kernels::engine::Engine;
+use x0_localize::scene::{EvalConfig, EvalParams, eval_scene};
 
 use super::devices::DeviceArgs;
 
@@ -16,8 +16,8 @@ pub struct Args {
     pub scene: u32,
     #[arg(long, default_value = "test")]
     pub split: String,
-    #[arg(long, default_value = "bop19", value_parser = ["bop19", "bop24"])]
-    pub task: String,
+    #[arg(long, value_enum, default_value_t = x0_bop::Task::Bop19)]
+    pub task: x0_bop::Task,
     /// Folder with obj_XXXXXX/{gaussians.ply,bank.x0fb} (a run's onboarding/ folder).
     #[arg(long)]
     pub onboarding: PathBuf,
@@ -86,7 +86,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         dataset: a.dataset.clone(),
         split: a.split.clone(),
         scene_id: a.scene,
-        task: a.task.clone(),
+        task: a.task,
         detections: a.detections.clone(),
         oracle_masks: a.oracle_masks,
         onboarding: Some(a.onboarding.clone()),

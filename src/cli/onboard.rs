@@ -4,10 +4,10 @@
 use std::path::PathBuf;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use x0_jobs::bop::layout::DatasetLayout;
-use x0_jobs::onboard::OnboardConfig;
-use x0_jobs::onboard::fit::FitConfig;
+use x0_bop::layout::DatasetLayout;
 use x0_kernels::engine::Engine;
+use x0_onboard::OnboardConfig;
+use x0_onboard::fit::FitConfig;
 
 use super::devices::DeviceArgs;
 
@@ -19,8 +19,8 @@ pub struct Args {
     pub dataset: PathBuf,
     /// `static` (given poses, no COLMAP), `dynamic` (poses recovered with COLMAP; needs
     /// depth for the metric scale) or `auto` (static where the dataset has it).
-    #[arg(long, default_value = "auto", value_parser = ["auto", "static", "dynamic"])]
-    pub source: String,
+    #[arg(long, value_enum, default_value_t = x0_jobs::plan::OnboardingChoice::Auto)]
+    pub source: x0_jobs::plan::OnboardingChoice,
     /// Dynamic: COLMAP's matcher, `sequential` (video neighbours), `exhaustive` (all pairs,
     /// closes the loop of a full turn) or `auto` (exhaustive up to 120 frames).
     #[arg(long, default_value = "auto", value_parser = ["auto", "sequential", "exhaustive"])]
@@ -63,7 +63,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
             seed: a.seed,
             ..Default::default()
         },
-        sfm: x0_jobs::onboard::sfm::SfmConfig {
+        sfm: x0_onboard::sfm::SfmConfig {
             matcher: a.matcher.clone(),
             stage_timeout_s: a.colmap_timeout,
             ..Default::default()
@@ -76,13 +76,10 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
             .expect("valid template"),
     );
     let layout = DatasetLayout::new(&a.dataset);
-    let source = match a.source.as_str() {
-        "auto" => x0_jobs::onboard::default_source(&layout, a.obj)?,
-        s => s,
-    };
-    let r = if source == "dynamic" {
+    let source = a.source.resolve(&layout, a.obj)?;
+    let r = if source == x0_onboard::OnboardSource::Dynamic {
         pb.set_message("COLMAP");
-        let r = x0_jobs::onboard::onboard_dynamic(
+        let r = x0_onboard::onboard_dynamic(
             &engine,
             &layout,
             a.obj,
@@ -103,7 +100,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         });
         r
     } else {
-        x0_jobs::onboard::onboard_static(&engine, &layout, a.obj, &cfg, &a.out, &mut |it| {
+        x0_onboard::onboard_static(&engine, &layout, a.obj, &cfg, &a.out, &mut |it| {
             pb.set_position(it as u64);
             true
         })?

@@ -1,7 +1,7 @@
 //! `x0 merge` and `x0 report`: a run's outputs, from its records.
 
 use std::path::PathBuf;
-use x0_coordinator::merge::{MergeError, MergeOptions};
+use x0_results::merge::{MergeError, MergeOptions};
 
 #[derive(clap::Args)]
 pub struct MergeArgs {
@@ -34,7 +34,7 @@ pub fn run_merge(a: MergeArgs) -> anyhow::Result<u8> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    match rt.block_on(x0_coordinator::merge::merge(&a.run, &opts)) {
+    match rt.block_on(x0_results::merge::merge(&a.run, &opts)) {
         Ok(m) => {
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&m)?);
@@ -77,7 +77,7 @@ pub fn run_report(a: ReportArgs) -> anyhow::Result<u8> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    let w = rt.block_on(x0_coordinator::report::write(
+    let w = rt.block_on(x0_results::report::write(
         &a.run,
         a.out.as_deref(),
         a.scaling.as_deref(),

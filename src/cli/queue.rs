@@ -6,10 +6,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use x0_coordinator::db::{Db, NewJob, QueueConfig};
-use x0_coordinator::protocol::Status;
-use x0_coordinator::rundir::{RunConfig, RunDir};
 use x0_coordinator::{CoordinatorConfig, start};
-use x0_jobs::bop::layout::DatasetLayout;
+use x0_protocol::rundir::{RunConfig, RunDir};
+use x0_protocol::wire::Status;
 
 #[derive(clap::Args, Clone)]
 pub struct PlanArgs {
@@ -22,8 +21,8 @@ pub struct PlanArgs {
     #[arg(long, default_value = "test")]
     pub split: String,
     /// bop19 (localization) or bop24 (detection): which targets file gives the scenes.
-    #[arg(long, default_value = "bop19")]
-    pub task: String,
+    #[arg(long, value_enum, default_value_t = x0_bop::Task::Bop19)]
+    pub task: x0_bop::Task,
     /// Plan COUNT `compute` benchmark jobs instead of (or besides) a dataset.
     #[arg(long, value_name = "COUNT")]
     pub compute: Option<usize>,
@@ -37,12 +36,12 @@ pub struct PlanArgs {
     #[arg(long)]
     pub compute_sleep: bool,
     /// 3DGS training iterations per onboarded object.
-    #[arg(long, default_value_t = x0_jobs::onboard::fit::FitConfig::default().iterations)]
+    #[arg(long, default_value_t = x0_onboard::fit::FitConfig::default().iterations)]
     pub onboard_iterations: usize,
     /// Onboarding source: `static` (given poses), `dynamic` (poses from COLMAP, needs depth)
     /// or `auto` (static where the dataset has it, else dynamic).
-    #[arg(long, default_value = "auto", value_parser = ["auto", "static", "dynamic"])]
-    pub onboarding: String,
+    #[arg(long, value_enum, default_value_t = x0_jobs::plan::OnboardingChoice::Auto)]
+    pub onboarding: x0_jobs::plan::OnboardingChoice,
     /// Eval jobs use the GT visible masks as detections (diagnostics; default: the dataset's
     /// default detections).
     #[arg(long)]
@@ -58,84 +57,41 @@ pub struct PlanArgs {
     pub db: Option<PathBuf>,
 }
 
+/// The typed plan request of the command's options.
+fn plan_request(a: &PlanArgs) -> x0_jobs::plan::PlanRequest {
+    x0_jobs::plan::PlanRequest {
+        dataset: a.dataset.clone(),
+        split: a.split.clone(),
+        task: a.task,
+        onboarding: a.onboarding,
+        onboard_iterations: a.onboard_iterations,
+        onboard_downscale: a.onboard_downscale,
+        oracle_masks: a.oracle_masks,
+        compute: a.compute,
+        compute_ms: a.compute_ms,
+        compute_fail: a.compute_fail,
+        compute_sleep: a.compute_sleep,
+        max_attempts: a.max_attempts,
+    }
+}
+
 fn plan_jobs(a: &PlanArgs) -> anyhow::Result<Vec<NewJob>> {
-    let mut jobs = Vec::new();
-    if let Some(ds) = &a.dataset {
-        let layout = DatasetLayout::new(ds);
-        let mut info_path = layout.models_eval_dir().join("models_info.json");
-        if !info_path.is_file() {
-            info_path = layout.models_dir().join("models_info.json");
-        }
-        let info = x0_jobs::bop::models::read_models_info(&info_path)?;
-        for obj in info.keys() {
-            let source = match a.onboarding.as_str() {
-                "auto" => x0_jobs::onboard::default_source(&layout, *obj)?,
-                s => s,
-            };
-            jobs.push(NewJob {
-                kind: "onboard".into(),
-                key: format!("obj_{obj:06}"),
-                params: serde_json::json!({
-                    "dataset": ds,
-                    "obj_id": obj,
-                    "source": source,
-                    "fit": x0_jobs::onboard::fit::FitConfig {
-                        iterations: a.onboard_iterations,
-                        downscale: a.onboard_downscale,
-                        ..Default::default()
-                    },
-                }),
-                max_attempts: a.max_attempts,
-                priority: 1,
-                deps: vec![],
-            });
-        }
-        let targets = match a.task.as_str() {
-            "bop19" => layout.targets_bop19_path(),
-            "bop24" => layout.targets_bop24_path(),
-            t => bail!("--task {t}: expected bop19 or bop24"),
-        };
-        let mut scene_objs: std::collections::BTreeMap<u32, std::collections::BTreeSet<u32>> =
-            Default::default();
-        if a.task == "bop19" {
-            for t in x0_jobs::bop::scene::read_targets_bop19(&targets)? {
-                scene_objs.entry(t.scene_id).or_default().insert(t.obj_id);
-            }
-        } else {
-            for t in x0_jobs::bop::scene::read_targets_bop24(&targets)? {
-                scene_objs
-                    .entry(t.scene_id)
-                    .or_default()
-                    .extend(info.keys().copied());
-            }
-        }
-        for (scene, objs) in scene_objs {
-            jobs.push(NewJob {
-                kind: "eval".into(),
-                key: format!("{scene:06}"),
-                params: serde_json::json!({"dataset": ds, "split": a.split, "scene_id": scene, "task": a.task, "oracle_masks": a.oracle_masks}),
-                max_attempts: a.max_attempts,
-                priority: 0,
-                deps: objs.iter().map(|o| ("onboard".to_string(), format!("obj_{o:06}"))).collect(),
-            });
-        }
-    }
-    if let Some(n) = a.compute {
-        for i in 0..n {
-            jobs.push(NewJob {
-                kind: "compute".into(),
-                key: format!("c{:06}", i + 1),
-                params: serde_json::json!({"ms": a.compute_ms, "fail": i < a.compute_fail, "sleep": a.compute_sleep}),
-                max_attempts: a.max_attempts,
-                priority: 0,
-                deps: vec![],
-            });
-        }
-    }
-    if jobs.is_empty() {
-        bail!("nothing to plan: give --dataset DIR and/or --compute COUNT");
-    }
-    Ok(jobs)
+    let jobs = x0_jobs::plan::plan(&plan_request(a))?;
+    Ok(jobs
+        .into_iter()
+        .map(|j| NewJob {
+            kind: j.kind.to_string(),
+            key: j.key,
+            params: j.params,
+            max_attempts: j.max_attempts,
+            priority: j.priority,
+            deps: j
+                .deps
+                .into_iter()
+                .map(|(k, key)| (k.to_string(), key))
+                .collect(),
+        })
+        .collect())
 }
 
 /// Create or extend the run. Returns the run config.
@@ -149,7 +105,7 @@ pub async fn plan(a: &PlanArgs) -> anyhow::Result<RunConfig> {
             let cfg = RunConfig {
                 dataset: a.dataset.as_ref().map(|d| d.display().to_string()),
                 split: Some(a.split.clone()),
-                task: Some(a.task.clone()),
+                task: Some(a.task.to_string()),
                 db_path: a.db.clone().unwrap_or_else(|| run.default_db_path()),
                 created_at_ms: x0_coordinator::db::now_ms(),
             };
@@ -321,7 +277,7 @@ pub struct WorkerArgs {
 /// `x0 worker`. Exit codes: 0 drained, 3 configuration error (do not retry), 4 transient.
 pub fn run_worker(a: WorkerArgs) -> anyhow::Result<u8> {
     let endpoint = match (&a.coordinator, &a.token_file) {
-        (Some(url), Some(tf)) => match x0_coordinator::rundir::read_token_file(tf) {
+        (Some(url), Some(tf)) => match x0_protocol::rundir::read_token_file(tf) {
             Ok(token) => x0_worker::Endpoint::Url {
                 url: url.clone(),
                 token,
@@ -588,7 +544,7 @@ async fn fetch_status(run: &Path) -> anyhow::Result<Status> {
     }
     // The newer of this host's database and the newest snapshot (the coordinator may have run
     // on another node).
-    let (_, path) = x0_coordinator::records::database_path(run)
+    let (_, path) = x0_results::records::database_path(run)
         .with_context(|| format!("{} is not a run folder", run.display()))?;
     let db = Db::open(&path, false, QueueConfig::default()).await?;
     let s = db.status().await?;

@@ -139,7 +139,7 @@ pub fn run(s: Slurm) -> anyhow::Result<u8> {
             a.run.display()
         )
     })?;
-    x0_coordinator::rundir::RunDir::new(&run)
+    x0_protocol::rundir::RunDir::new(&run)
         .read_config()
         .with_context(|| format!("{} is not a planned run", run.display()))?;
     let exe = std::env::current_exe()?;
@@ -155,7 +155,7 @@ pub fn run(s: Slurm) -> anyhow::Result<u8> {
     let mut first: Option<String> = None;
     for (name, text) in &scripts {
         let p = dir.join(name);
-        x0_jobs::fsutil::atomic_write(&p, text.as_bytes())?;
+        x0_core::fsutil::atomic_write(&p, text.as_bytes())?;
         let extra: Vec<String> = first
             .iter()
             .map(|id| format!("--dependency=after:{id}"))

@@ -1,6 +1,6 @@
 use anyhow::Context;
 use std::path::PathBuf;
-use x0_jobs::synth::{SynthConfig, generate_dataset};
+use x0_synth::{SynthConfig, generate_dataset};
 
 /// `x0 synth`: a BOP-layout dataset from a seed.
 #[derive(clap::Args)]
@@ -33,7 +33,7 @@ pub struct Args {
     /// Frames per static onboarding side (up, down); dynamic onboarding gets twice as many.
     /// The default, 24, is a capture 3DGS generalises from (48 views); 8 per side leaves
     /// held-out views about 4 dB worse.
-    #[arg(long, default_value_t = x0_jobs::synth::SynthConfig::default().onboarding_images)]
+    #[arg(long, default_value_t = x0_synth::SynthConfig::default().onboarding_images)]
     onboarding_images: usize,
     /// Onboarding image size WxH (default: the test size, at most 640 wide).
     #[arg(long, value_parser = parse_size)]

@@ -1,7 +1,7 @@
 use anyhow::Context;
 use std::path::PathBuf;
-use x0_jobs::bop::results::write_results;
-use x0_jobs::bop::validate::{Report, Severity, ValidateOptions, project_rows, validate_file};
+use x0_bop::results::write_results;
+use x0_bop::validate::{Report, Severity, ValidateOptions, project_rows, validate_file};
 
 /// `x0 validate`: check a BOP results CSV.
 #[derive(clap::Args)]

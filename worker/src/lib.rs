@@ -1,5 +1,5 @@
 //! x0 worker: one process per GPU. Registers, then loops lease → run (through
-//! [`x0_jobs::exec::JobRunner`]) → commit artifacts → complete, with a heartbeat beside every job.
+//! [`x0_protocol::job::JobRunner`]) → commit artifacts → complete, with a heartbeat beside every job.
 //! SIGTERM, SIGINT and SIGUSR1 start a drain: no new leases; the current job finishes within the
 //! grace period or is interrupted and released (its attempt is not consumed).
 
@@ -12,9 +12,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use tokio::sync::Notify;
-use x0_coordinator::protocol::*;
-use x0_coordinator::rundir::RunDir;
-use x0_jobs::exec::{ErrorClass, JobContext, JobRunner, JobSpec};
+use x0_protocol::job::{ErrorClass, JobContext, JobRunner, JobSpec};
+use x0_protocol::rundir::RunDir;
+use x0_protocol::wire::*;
 
 /// Worker exit codes (also in `x0 worker --help`).
 pub mod exit {
@@ -165,7 +165,7 @@ fn manifest(dir: &Path) -> std::io::Result<Vec<ArtifactEntry>> {
                     .into_owned();
                 out.push(ArtifactEntry {
                     size: std::fs::metadata(&p)?.len(),
-                    sha256: x0_jobs::fsutil::sha256_file(&p)?,
+                    sha256: x0_core::fsutil::sha256_file(&p)?,
                     path: rel,
                 });
             }
@@ -243,7 +243,7 @@ pub async fn run(cfg: WorkerConfig, runner: Arc<dyn JobRunner>) -> i32 {
         cfg: cfg.clone(),
         url: tokio::sync::RwLock::new(loc),
     };
-    let host = x0_coordinator::rundir::hostname();
+    let host = x0_protocol::rundir::hostname();
     let reg = RegisterRequest {
         host: host.clone(),
         pid: std::process::id(),
@@ -411,7 +411,7 @@ async fn run_one(
     };
     hb.abort();
     let result = result.unwrap_or_else(|e| {
-        Err(x0_jobs::exec::JobError::new(
+        Err(x0_protocol::job::JobError::new(
             ErrorClass::Internal,
             format!("job panicked: {e}"),
         ))

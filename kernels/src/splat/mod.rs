@@ -9,7 +9,7 @@
 //!   gradients are for a **left-multiplied** se(3) increment `T ← exp(ξ^) T` with
 //!   `ξ = (ρ, φ)`: translation part first, then rotation part.
 //! - Pixel `(px, py)` samples the image point `(px + 0.5, py + 0.5)`, the convention of the
-//!   toolkit's renderer and of `x0 synth` (bop-spec.md §3.4), so fitted models line up.
+//!   toolkit's renderer and of `x0 synth`, so fitted models line up.
 //! - Splatting follows the 3DGS rasteriser: EWA with a 0.3 px² low-pass, 3σ radius, 16×16 tiles,
 //!   front-to-back compositing with α = min(0.99, o·G), Gaussians with α < 1/255 skipped, and a
 //!   pixel stops once its transmittance would fall below 1e-4.

@@ -1,9 +1,0 @@
-//! Evaluation: per-scene model-free 6D localisation. [`scene`] is the `eval` job (detections
-//! → [`coarse`] pose (Agent A) → route → [`refine`] (Agent B) → the scene's BOP CSV);
-//! [`pnp`] is its RANSAC PnP solver.
-
-pub mod coarse;
-pub mod pnp;
-pub mod refine;
-pub mod scene;
-pub mod temporal;

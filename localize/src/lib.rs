@@ -1,0 +1,12 @@
+//! Localisation, the `eval` job: per-scene model-free 6D pose estimation. [`scene`] is the `eval` job (detections
+//! → [`coarse`] pose (Agent A) → route → [`refine`] (Agent B) → the scene's BOP CSV);
+//! [`pnp`] is its RANSAC PnP solver.
+
+pub mod coarse;
+pub mod pnp;
+pub mod refine;
+pub mod scene;
+pub mod temporal;
+
+#[cfg(test)]
+pub(crate) mod testutil;

@@ -1,0 +1,194 @@
+//! The run folder on shared storage: `run.toml`, `token` (0600),
+//! `coordinator.json` (rendezvous), `snapshots/`, job artifacts and logs. The database itself
+//! lives on the coordinator's local disk (`run.toml` says where).
+
+use serde::{Deserialize, Serialize};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunDirError {
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: {message}", path.display())]
+    Invalid { path: PathBuf, message: String },
+}
+
+type Result<T> = std::result::Result<T, RunDirError>;
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> RunDirError + '_ {
+    move |source| RunDirError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// `run.toml`: what the run is.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RunConfig {
+    pub dataset: Option<String>,
+    pub split: Option<String>,
+    pub task: Option<String>,
+    /// The queue database on the coordinator's local disk.
+    pub db_path: PathBuf,
+    pub created_at_ms: i64,
+}
+
+/// `coordinator.json`: how workers find the coordinator.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Rendezvous {
+    pub url: String,
+    pub host: String,
+    pub port: u16,
+    pub pid: u32,
+    pub started_at_ms: i64,
+}
+
+#[derive(Clone, Debug)]
+pub struct RunDir {
+    pub root: PathBuf,
+}
+
+pub fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|s| s.trim().to_string())
+        .ok()
+        .filter(|s| !s.is_empty())
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_else(|| "localhost".into())
+}
+
+impl RunDir {
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        RunDir { root: root.into() }
+    }
+    pub fn token_path(&self) -> PathBuf {
+        self.root.join("token")
+    }
+    pub fn rendezvous_path(&self) -> PathBuf {
+        self.root.join("coordinator.json")
+    }
+    pub fn config_path(&self) -> PathBuf {
+        self.root.join("run.toml")
+    }
+    pub fn snapshots_dir(&self) -> PathBuf {
+        self.root.join("snapshots")
+    }
+
+    /// The default database location: node-local `$TMPDIR/x0-queue-<hash of the run path>/`.
+    pub fn default_db_path(&self) -> PathBuf {
+        use sha2::Digest;
+        let canon = self
+            .root
+            .canonicalize()
+            .unwrap_or_else(|_| self.root.clone());
+        let h = sha2::Sha256::digest(canon.to_string_lossy().as_bytes());
+        let hex: String = h.iter().take(6).map(|b| format!("{b:02x}")).collect();
+        std::env::temp_dir()
+            .join(format!("x0-queue-{hex}"))
+            .join("queue.db")
+    }
+
+    /// Create the token (32 random bytes, hex, mode 0600) unless it exists.
+    pub fn ensure_token(&self) -> Result<String> {
+        let p = self.token_path();
+        if p.exists() {
+            return self.read_token();
+        }
+        let mut bytes = [0u8; 32];
+        std::fs::File::open("/dev/urandom")
+            .and_then(|mut f| f.read_exact(&mut bytes))
+            .map_err(io(Path::new("/dev/urandom")))?;
+        let token: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+        std::fs::create_dir_all(&self.root).map_err(io(&self.root))?;
+        {
+            use std::io::Write;
+            use std::os::unix::fs::OpenOptionsExt;
+            let mut f = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .mode(0o600)
+                .open(&p)
+                .map_err(io(&p))?;
+            f.write_all(token.as_bytes()).map_err(io(&p))?;
+        }
+        Ok(token)
+    }
+
+    pub fn read_token(&self) -> Result<String> {
+        read_token_file(&self.token_path())
+    }
+
+    pub fn write_config(&self, c: &RunConfig) -> Result<()> {
+        let p = self.config_path();
+        let text = toml::to_string(c).map_err(|e| RunDirError::Invalid {
+            path: p.clone(),
+            message: e.to_string(),
+        })?;
+        x0_core::fsutil::atomic_write(&p, text.as_bytes()).map_err(io(&p))
+    }
+
+    pub fn read_config(&self) -> Result<RunConfig> {
+        let p = self.config_path();
+        let text = std::fs::read_to_string(&p).map_err(io(&p))?;
+        toml::from_str(&text).map_err(|e| RunDirError::Invalid {
+            path: p.clone(),
+            message: format!("{e}; expected the run.toml that `x0 plan` writes"),
+        })
+    }
+
+    pub fn write_rendezvous(&self, r: &Rendezvous) -> Result<()> {
+        let p = self.rendezvous_path();
+        let text = serde_json::to_string_pretty(r).expect("serialisable");
+        x0_core::fsutil::atomic_write(&p, text.as_bytes()).map_err(io(&p))
+    }
+
+    pub fn read_rendezvous(&self) -> Result<Rendezvous> {
+        let p = self.rendezvous_path();
+        let text = std::fs::read_to_string(&p).map_err(io(&p))?;
+        serde_json::from_str(&text).map_err(|e| RunDirError::Invalid {
+            path: p.clone(),
+            message: e.to_string(),
+        })
+    }
+
+    /// The newest `snapshots/queue-*.db`.
+    pub fn newest_snapshot(&self) -> Option<PathBuf> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(self.snapshots_dir())
+            .ok()?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.extension().is_some_and(|e| e == "db")
+                    && p.file_name()
+                        .is_some_and(|n| n.to_string_lossy().starts_with("queue-"))
+            })
+            .collect();
+        v.sort();
+        v.pop()
+    }
+}
+
+pub fn read_token_file(p: &Path) -> Result<String> {
+    let t = std::fs::read_to_string(p)
+        .map_err(io(p))?
+        .trim()
+        .to_string();
+    if t.is_empty() {
+        return Err(RunDirError::Invalid {
+            path: p.to_path_buf(),
+            message: "the token file is empty".into(),
+        });
+    }
+    Ok(t)
+}
+
+/// Constant-time comparison of two secrets.
+pub fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}

@@ -1,0 +1,376 @@
+//! `x0 merge`: the run's per-scene `results.csv` files, as the coordinator recorded them
+//! (checksums verified), concatenated into `RUN/results/METHOD_DATASET-SPLIT.csv`: sorted,
+//! exact duplicates dropped, validated with the strict validator, written atomically, with a
+//! sidecar JSON (coverage, scenes, checksums). The same records give byte-identical files.
+
+use crate::records::{RecordsError, RunRecords};
+use serde::Serialize;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use x0_bop::layout::DatasetLayout;
+use x0_bop::results::{Estimate, ResultFileName, format_results, parse_results};
+use x0_bop::validate::{ValidateOptions, validate_text};
+
+#[derive(Debug, thiserror::Error)]
+pub enum MergeError {
+    #[error(transparent)]
+    Records(#[from] RecordsError),
+    #[error(transparent)]
+    Bop(#[from] x0_bop::BopError),
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// The run cannot be merged as it is (no dataset, a bad name, a damaged artifact).
+    #[error("{0}")]
+    Invalid(String),
+    /// Coverage below the bar: nothing was written.
+    #[error(
+        "coverage {:.1}% of {} target images is below {:.0}%; nothing written.\n{}\nFinish the run (`x0 resume RUN`, `x0 retry RUN --job KEY`) or pass --allow-partial to merge anyway (the coverage is recorded in the sidecar JSON)",
+        100.0 * .coverage, .target_images, 100.0 * .min_coverage, .missing.join("\n")
+    )]
+    Coverage {
+        coverage: f64,
+        min_coverage: f64,
+        target_images: usize,
+        missing: Vec<String>,
+    },
+    /// The merged rows do not pass the strict validator: nothing was written.
+    #[error("the merged results do not validate; nothing written:\n{}", .0.join("\n"))]
+    NotValid(Vec<String>),
+}
+
+#[derive(Clone, Debug)]
+pub struct MergeOptions {
+    /// Method name in the file name (no `_`).
+    pub method: String,
+    /// Dataset name in the file name; default: the dataset folder's name.
+    pub dataset_name: Option<String>,
+    pub allow_partial: bool,
+    /// Coverage needed without `allow_partial`.
+    pub min_coverage: f64,
+}
+
+impl Default for MergeOptions {
+    fn default() -> Self {
+        MergeOptions {
+            method: "x0".into(),
+            dataset_name: None,
+            allow_partial: false,
+            min_coverage: 0.95,
+        }
+    }
+}
+
+/// One scene's part in the merge.
+#[derive(Clone, Debug, Serialize)]
+pub struct SceneMerge {
+    pub scene_id: u32,
+    /// The eval job's state (`done`, `failed`, `pending`, ...), `unplanned` without a job.
+    pub state: String,
+    pub target_images: usize,
+    pub covered_images: usize,
+    pub rows: usize,
+    /// SHA-256 of the scene's recorded `results.csv` (verified).
+    pub sha256: Option<String>,
+    pub error: Option<String>,
+}
+
+/// What the merge did: also the sidecar JSON (no timestamps, so a re-run is byte-identical).
+#[derive(Clone, Debug, Serialize)]
+pub struct MergeReport {
+    pub file: String,
+    pub method: String,
+    pub dataset: String,
+    pub split: String,
+    pub task: String,
+    pub rows: usize,
+    pub duplicates_dropped: usize,
+    pub target_images: usize,
+    pub covered_images: usize,
+    pub coverage: f64,
+    pub min_coverage: f64,
+    /// Merged below `min_coverage` with `--allow-partial`.
+    pub partial: bool,
+    pub sha256: String,
+    pub scenes: Vec<SceneMerge>,
+    /// Target images without an estimate, as `scene/image`.
+    pub missing_images: Vec<String>,
+    #[serde(skip)]
+    pub csv_path: PathBuf,
+    #[serde(skip)]
+    pub sidecar_path: PathBuf,
+}
+
+fn dataset_root(records: &RunRecords) -> Result<PathBuf, MergeError> {
+    let ds = records.config.dataset.as_deref().ok_or_else(|| {
+        MergeError::Invalid(format!(
+            "{}: the run has no dataset (a `compute` run); there is nothing to merge",
+            records.run.join("run.toml").display()
+        ))
+    })?;
+    let p = PathBuf::from(ds);
+    if !p.is_dir() {
+        return Err(MergeError::Invalid(format!(
+            "{}: field `dataset` = {ds:?} is not a folder here; run `x0 merge` where the dataset is reachable at that path",
+            records.run.join("run.toml").display()
+        )));
+    }
+    Ok(p)
+}
+
+/// Merge a run. Nothing is written unless the result validates and the coverage is enough
+/// (or `allow_partial`).
+pub async fn merge(run: &Path, opts: &MergeOptions) -> Result<MergeReport, MergeError> {
+    let records = RunRecords::load(run).await?;
+    merge_records(&records, opts)
+}
+
+pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeReport, MergeError> {
+    if opts.method.is_empty() || opts.method.contains(['_', '/', '.']) {
+        return Err(MergeError::Invalid(format!(
+            "--method {:?}: expected a name without `_`, `/` or `.` (BOP file names are METHOD_DATASET-SPLIT.csv)",
+            opts.method
+        )));
+    }
+    let root = dataset_root(records)?;
+    let layout = DatasetLayout::new(&root);
+    let dataset = opts.dataset_name.clone().unwrap_or_else(|| layout.name());
+    if dataset.is_empty() || dataset.contains(['_', '-', '/', '.']) {
+        return Err(MergeError::Invalid(format!(
+            "dataset name {dataset:?} (from the folder {}) cannot go into a BOP file name: expected no `_`, `-` or `.`; pass --dataset-name NAME",
+            root.display()
+        )));
+    }
+    let split = records
+        .config
+        .split
+        .clone()
+        .unwrap_or_else(|| "test".into());
+    let task = records
+        .config
+        .task
+        .clone()
+        .unwrap_or_else(|| "bop19".into());
+    let targets_path = match task.as_str() {
+        "bop24" => layout.targets_bop24_path(),
+        _ => layout.targets_bop19_path(),
+    };
+    let targets = x0_bop::scene::read_target_images(&targets_path)?;
+
+    // Per scene: its eval job and its recorded results.
+    let mut rows: Vec<Estimate> = Vec::new();
+    let mut scenes: BTreeMap<u32, SceneMerge> = BTreeMap::new();
+    for &(scene_id, _) in &targets {
+        scenes.entry(scene_id).or_insert_with(|| SceneMerge {
+            scene_id,
+            state: "unplanned".into(),
+            target_images: 0,
+            covered_images: 0,
+            rows: 0,
+            sha256: None,
+            error: None,
+        });
+    }
+    for job in records.jobs.iter().filter(|j| j.kind == "eval") {
+        let scene_id: u32 = job.key.parse().map_err(|_| {
+            MergeError::Invalid(format!("eval job key {:?}: expected a scene id", job.key))
+        })?;
+        let entry = scenes.entry(scene_id).or_insert_with(|| SceneMerge {
+            scene_id,
+            state: String::new(),
+            target_images: 0,
+            covered_images: 0,
+            rows: 0,
+            sha256: None,
+            error: None,
+        });
+        entry.state = job.state.clone();
+        entry.error = job
+            .error_message
+            .as_ref()
+            .map(|m| format!("{}: {m}", job.error_class.as_deref().unwrap_or("error")));
+        if job.state != "done" {
+            continue;
+        }
+        let art = records.artifact("eval", &job.key, "results.csv").ok_or_else(|| {
+            MergeError::Invalid(format!(
+                "eval job {} is done but recorded no results.csv; retry it with `x0 retry RUN --job {}`",
+                job.key, job.key
+            ))
+        })?;
+        let path = records.artifact_path(art);
+        let bytes = std::fs::read(&path).map_err(|source| MergeError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        let sha = x0_core::fsutil::sha256_hex(&bytes);
+        if bytes.len() as i64 != art.size || sha != art.sha256 {
+            return Err(MergeError::Invalid(format!(
+                "{}: {} bytes with SHA-256 {sha}, but the coordinator recorded {} bytes with SHA-256 {}; the file changed after its job finished. Restore it or re-run the scene (`x0 retry RUN --job {}` after marking it failed)",
+                path.display(),
+                bytes.len(),
+                art.size,
+                art.sha256,
+                job.key
+            )));
+        }
+        let text = String::from_utf8(bytes)
+            .map_err(|_| MergeError::Invalid(format!("{}: not UTF-8 text", path.display())))?;
+        let parsed = parse_results(&text);
+        if let Some(e) = parsed.errors.first() {
+            return Err(MergeError::Invalid(format!(
+                "{}: line {}: {}",
+                path.display(),
+                e.line,
+                e.message
+            )));
+        }
+        for (line, e) in parsed.rows {
+            if e.scene_id != scene_id {
+                return Err(MergeError::Invalid(format!(
+                    "{}: line {line}: scene_id {} in the results of scene {scene_id}",
+                    path.display(),
+                    e.scene_id
+                )));
+            }
+            rows.push(e);
+        }
+        entry.sha256 = Some(sha);
+    }
+
+    // Sorted by image, object, score (high first), then pose bits: a total order, so the
+    // same rows always give the same bytes.
+    let key = |e: &Estimate| {
+        (
+            e.scene_id,
+            e.im_id,
+            e.obj_id,
+            std::cmp::Reverse(ordered(e.score)),
+            e.r.map(ordered),
+            e.t.map(ordered),
+            ordered(e.time),
+        )
+    };
+    rows.sort_by_key(key);
+    let before = rows.len();
+    rows.dedup_by(|a, b| key(a) == key(b));
+    let duplicates_dropped = before - rows.len();
+
+    let covered: BTreeSet<(u32, u32)> = rows.iter().map(|e| (e.scene_id, e.im_id)).collect();
+    let mut missing_images = Vec::new();
+    for &(s, im) in &targets {
+        let sc = scenes
+            .get_mut(&s)
+            .expect("every target scene is in the map");
+        sc.target_images += 1;
+        if covered.contains(&(s, im)) {
+            sc.covered_images += 1;
+        } else {
+            missing_images.push(format!("{s}/{im}"));
+        }
+    }
+    for e in &rows {
+        if let Some(sc) = scenes.get_mut(&e.scene_id) {
+            sc.rows += 1;
+        }
+    }
+    let covered_images = targets.len() - missing_images.len();
+    let coverage = if targets.is_empty() {
+        0.0
+    } else {
+        covered_images as f64 / targets.len() as f64
+    };
+    if coverage < opts.min_coverage && !opts.allow_partial {
+        let missing = scenes
+            .values()
+            .filter(|s| s.covered_images < s.target_images)
+            .map(|s| {
+                format!(
+                    "  scene {:06}: {} ({}/{} target images covered){}",
+                    s.scene_id,
+                    s.state,
+                    s.covered_images,
+                    s.target_images,
+                    s.error
+                        .as_ref()
+                        .map(|e| format!(": {e}"))
+                        .unwrap_or_default()
+                )
+            })
+            .collect();
+        return Err(MergeError::Coverage {
+            coverage,
+            min_coverage: opts.min_coverage,
+            target_images: targets.len(),
+            missing,
+        });
+    }
+
+    let file = ResultFileName::format(&opts.method, &dataset, &split, None);
+    let dir = records.run.join("results");
+    let csv_path = dir.join(&file);
+    let text = format_results(&rows);
+    let report = validate_text(
+        &csv_path,
+        &text,
+        &ValidateOptions {
+            dataset: Some(root.clone()),
+            split: Some(split.clone()),
+            targets: Some(targets_path.clone()),
+            ..ValidateOptions::default()
+        },
+    )?;
+    if !report.valid {
+        let mut problems: Vec<String> = report
+            .errors()
+            .take(20)
+            .map(|p| match p.line {
+                Some(l) => format!("  line {l}: {}", p.message),
+                None => format!("  {}", p.message),
+            })
+            .collect();
+        let n = report.errors().count();
+        if n > 20 {
+            problems.push(format!("  ... and {} more", n - 20));
+        }
+        return Err(MergeError::NotValid(problems));
+    }
+    let sha256 = x0_core::fsutil::sha256_hex(text.as_bytes());
+    let sidecar_path = csv_path.with_extension("json");
+    let out = MergeReport {
+        file,
+        method: opts.method.clone(),
+        dataset,
+        split,
+        task,
+        rows: rows.len(),
+        duplicates_dropped,
+        target_images: targets.len(),
+        covered_images,
+        coverage,
+        min_coverage: opts.min_coverage,
+        partial: coverage < opts.min_coverage,
+        sha256,
+        scenes: scenes.into_values().collect(),
+        missing_images,
+        csv_path: csv_path.clone(),
+        sidecar_path: sidecar_path.clone(),
+    };
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| MergeError::Io { path, source }
+    };
+    x0_core::fsutil::atomic_write(&csv_path, text.as_bytes()).map_err(io(&csv_path))?;
+    let mut json = serde_json::to_string_pretty(&out).expect("serialisable");
+    json.push('\n');
+    x0_core::fsutil::atomic_write(&sidecar_path, json.as_bytes()).map_err(io(&sidecar_path))?;
+    Ok(out)
+}
+
+/// f64 → a totally ordered integer (IEEE total order).
+fn ordered(x: f64) -> i64 {
+    let b = x.to_bits() as i64;
+    b ^ (((b >> 63) as u64) >> 1) as i64
+}

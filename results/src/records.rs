@@ -1,0 +1,233 @@
+//! A run's recorded history, read once from its queue database (or newest snapshot) into plain
+//! structs: jobs, attempts, workers and the artifacts the coordinator promoted. `merge` and
+//! `report` work from this, never from the folders alone: only what the coordinator recorded
+//! counts.
+
+use serde::Serialize;
+use sqlx::Row;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use x0_coordinator::db::{Db, DbError, QueueConfig};
+use x0_protocol::rundir::{RunConfig, RunDir, RunDirError};
+
+#[derive(Debug, thiserror::Error)]
+pub enum RecordsError {
+    #[error(transparent)]
+    RunDir(#[from] RunDirError),
+    #[error(transparent)]
+    Db(#[from] DbError),
+    #[error(
+        "{}: no queue database at {} and no snapshot in {}; is this a run folder made by `x0 plan`?",
+        run.display(), db.display(), snapshots.display()
+    )]
+    NoDatabase {
+        run: PathBuf,
+        db: PathBuf,
+        snapshots: PathBuf,
+    },
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct JobRecord {
+    pub id: i64,
+    pub kind: String,
+    pub key: String,
+    pub state: String,
+    pub params: serde_json::Value,
+    pub attempts_used: i64,
+    pub error_class: Option<String>,
+    pub error_message: Option<String>,
+    pub created_at: i64,
+    pub done_at: Option<i64>,
+    pub stage_ms: BTreeMap<String, f64>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct AttemptRecord {
+    pub kind: String,
+    pub key: String,
+    pub attempt: i64,
+    pub worker_id: String,
+    pub host: Option<String>,
+    pub queued_at: Option<i64>,
+    pub started_at: i64,
+    pub ended_at: Option<i64>,
+    /// `done`, `failed`, `expired` (the lease ran out: a lost worker) or `released` (drained,
+    /// e.g. preempted); None while running.
+    pub outcome: Option<String>,
+    pub error_class: Option<String>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct WorkerRecord {
+    pub id: String,
+    pub host: String,
+    pub device: serde_json::Value,
+    pub scheduler: serde_json::Value,
+    pub registered_at: i64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ArtifactRecord {
+    pub kind: String,
+    pub key: String,
+    /// Relative to the run folder (`eval/000001/results.csv`).
+    pub path: String,
+    pub size: i64,
+    pub sha256: String,
+}
+
+/// Everything recorded about a run.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunRecords {
+    pub run: PathBuf,
+    pub config: RunConfig,
+    /// The database file read (the coordinator's, or a snapshot).
+    pub source: PathBuf,
+    pub jobs: Vec<JobRecord>,
+    pub attempts: Vec<AttemptRecord>,
+    pub workers: Vec<WorkerRecord>,
+    /// Artifacts of `done` jobs only.
+    pub artifacts: Vec<ArtifactRecord>,
+}
+
+fn json_or_null(s: Option<String>) -> serde_json::Value {
+    s.and_then(|s| serde_json::from_str(&s).ok())
+        .unwrap_or(serde_json::Value::Null)
+}
+
+/// The newer of this host's queue database and the run's newest snapshot: the coordinator may
+/// have run on another node, in which case only its snapshots are here.
+pub fn database_path(run: &Path) -> Result<(RunConfig, PathBuf), RecordsError> {
+    let rd = RunDir::new(run);
+    let cfg = rd.read_config()?;
+    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    let path = match (
+        cfg.db_path.exists().then(|| cfg.db_path.clone()),
+        rd.newest_snapshot(),
+    ) {
+        (Some(db), Some(snap)) => {
+            if mtime(&snap) > mtime(&db) {
+                snap
+            } else {
+                db
+            }
+        }
+        (Some(db), None) => db,
+        (None, Some(snap)) => snap,
+        (None, None) => {
+            return Err(RecordsError::NoDatabase {
+                run: run.to_path_buf(),
+                db: cfg.db_path.clone(),
+                snapshots: rd.snapshots_dir(),
+            });
+        }
+    };
+    Ok((cfg, path))
+}
+
+impl RunRecords {
+    pub async fn load(run: &Path) -> Result<RunRecords, RecordsError> {
+        let (config, source) = database_path(run)?;
+        let db = Db::open(&source, false, QueueConfig::default()).await?;
+        let r = Self::read(&db).await;
+        db.close().await;
+        let (jobs, attempts, workers, artifacts) = r?;
+        Ok(RunRecords {
+            run: run.to_path_buf(),
+            config,
+            source,
+            jobs,
+            attempts,
+            workers,
+            artifacts,
+        })
+    }
+
+    #[allow(clippy::type_complexity)]
+    async fn read(
+        db: &Db,
+    ) -> Result<
+        (
+            Vec<JobRecord>,
+            Vec<AttemptRecord>,
+            Vec<WorkerRecord>,
+            Vec<ArtifactRecord>,
+        ),
+        DbError,
+    > {
+        let pool = db.pool();
+        let jobs = sqlx::query("SELECT id, kind, key, state, params, attempts_used, error_class, error_message, created_at, done_at, stage_ms FROM jobs ORDER BY id")
+            .fetch_all(pool).await.map_err(DbError::from)?
+            .into_iter()
+            .map(|r| JobRecord {
+                id: r.get(0),
+                kind: r.get(1),
+                key: r.get(2),
+                state: r.get(3),
+                params: json_or_null(r.get(4)),
+                attempts_used: r.get(5),
+                error_class: r.get(6),
+                error_message: r.get(7),
+                created_at: r.get(8),
+                done_at: r.get(9),
+                stage_ms: r
+                    .get::<Option<String>, _>(10)
+                    .and_then(|s| serde_json::from_str(&s).ok())
+                    .unwrap_or_default(),
+            })
+            .collect();
+        let attempts = sqlx::query("SELECT j.kind, j.key, a.attempt, a.worker_id, a.host, a.queued_at, a.started_at, a.ended_at, a.outcome, a.error_class FROM attempts a JOIN jobs j ON j.id = a.job_id ORDER BY a.started_at, a.id")
+            .fetch_all(pool).await.map_err(DbError::from)?
+            .into_iter()
+            .map(|r| AttemptRecord {
+                kind: r.get(0),
+                key: r.get(1),
+                attempt: r.get(2),
+                worker_id: r.get(3),
+                host: r.get(4),
+                queued_at: r.get(5),
+                started_at: r.get(6),
+                ended_at: r.get(7),
+                outcome: r.get(8),
+                error_class: r.get(9),
+            })
+            .collect();
+        let workers = sqlx::query("SELECT id, host, device, scheduler_ids, registered_at FROM workers ORDER BY registered_at, id")
+            .fetch_all(pool).await.map_err(DbError::from)?
+            .into_iter()
+            .map(|r| WorkerRecord {
+                id: r.get(0),
+                host: r.get(1),
+                device: json_or_null(r.get(2)),
+                scheduler: json_or_null(r.get(3)),
+                registered_at: r.get(4),
+            })
+            .collect();
+        let artifacts = sqlx::query("SELECT j.kind, j.key, a.path, a.size, a.sha256 FROM artifacts a JOIN jobs j ON j.id = a.job_id WHERE j.state = 'done' ORDER BY j.id, a.path")
+            .fetch_all(pool).await.map_err(DbError::from)?
+            .into_iter()
+            .map(|r| ArtifactRecord {
+                kind: r.get(0),
+                key: r.get(1),
+                path: r.get(2),
+                size: r.get(3),
+                sha256: r.get(4),
+            })
+            .collect();
+        Ok((jobs, attempts, workers, artifacts))
+    }
+
+    /// Where a recorded artifact is.
+    pub fn artifact_path(&self, a: &ArtifactRecord) -> PathBuf {
+        self.run.join(&a.path)
+    }
+
+    /// A done job's recorded artifact `name` (relative to the job's folder).
+    pub fn artifact(&self, kind: &str, key: &str, name: &str) -> Option<&ArtifactRecord> {
+        let path = format!("{}/{name}", x0_coordinator::db::job_dir(kind, key));
+        self.artifacts
+            .iter()
+            .find(|a| a.kind == kind && a.key == key && a.path == path)
+    }
+}
