@@ -58,7 +58,7 @@ fn onboard_all(root: &Path, onb: &Path) {
 
 fn params(root: &Path, route: &str) -> EvalParams {
     let mut cfg = EvalConfig {
-        route: route.into(),
+        route: route.parse().unwrap(),
         ..Default::default()
     };
     cfg.refine.iterations = 10;
@@ -85,7 +85,7 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
         let out = tmp.path().join(format!("{route}-{temporal}"));
         std::fs::create_dir_all(&out).unwrap();
         let mut p = params(&root, route);
-        p.config.as_mut().unwrap().temporal.mode = temporal.into();
+        p.config.as_mut().unwrap().temporal.mode = temporal.parse().unwrap();
         let stats = eval_scene(&engine, &p, &onb, &out, &|| false, &|_| {}).unwrap();
         assert_eq!(stats.images, 2);
         assert!(stats.detections >= 2, "{stats:?}");

@@ -94,7 +94,7 @@ fn run_onboard(
         x0_onboard::onboard_static(engine, &layout, p.obj_id, &cfg, &ctx.out_dir, &mut progress)
     };
     let report = result.map_err(|e| match e {
-        x0_onboard::OnboardError::Fit(m) if m == "cancelled" => {
+        x0_onboard::OnboardError::Cancelled => {
             JobError::new(ErrorClass::Interrupted, "interrupted by a drain")
         }
         x0_onboard::OnboardError::Bop(b) => JobError::new(ErrorClass::BadInput, b.to_string()),

@@ -16,7 +16,7 @@ use super::refine::{Target, TargetDepth, align_depth, render_score};
 use x0_onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, Image, crop_square};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct CoarseConfig {
     /// The detection's box fills this fraction of the crop, as the object fills templates.
     pub crop_fill: f64,

@@ -14,7 +14,7 @@ use x0_core::rng::Rng;
 
 /// RANSAC settings.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct RansacConfig {
     /// Inlier threshold on the reprojection error, pixels.
     pub threshold_px: f64,

@@ -9,7 +9,7 @@ use x0_kernels::engine::Engine;
 use x0_kernels::splat::{Camera, Gaussians, PixelGrads, Pose};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct RefineConfig {
     pub iterations: usize,
     /// Stop after this many iterations without a 0.1% improvement.

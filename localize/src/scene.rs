@@ -17,6 +17,7 @@ use x0_kernels::splat::Gaussians;
 
 use super::coarse::{Coarse, CoarseConfig, CoarseObject, Detection, Symmetry, coarse_pose};
 use super::refine::{RefineConfig, refine};
+use super::temporal::TemporalMode;
 use x0_bop::Task;
 use x0_bop::image::{Gray16Image, Mask, RgbImage};
 use x0_bop::layout::{DatasetLayout, SceneLayout};
@@ -24,13 +25,40 @@ use x0_bop::results::Estimate;
 use x0_bop::scene::{SceneCamera, camera_k, read_scene_camera, read_scene_gt};
 use x0_onboard::bank::{FeatureBank, GradientColour};
 
+/// Which detections go to the refinement.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "lowercase")]
+pub enum RoutePolicy {
+    /// Algorithm 1: fast where confident and certain, refine where familiar, else flag.
+    #[default]
+    Adaptive,
+    /// Refine every detection (ablation).
+    Always,
+    /// Coarse only (ablation).
+    Never,
+}
+
+impl std::str::FromStr for RoutePolicy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "adaptive" => Ok(RoutePolicy::Adaptive),
+            "always" => Ok(RoutePolicy::Always),
+            "never" => Ok(RoutePolicy::Never),
+            other => Err(format!(
+                "route `{other}`: expected adaptive, always or never"
+            )),
+        }
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct EvalConfig {
     pub coarse: CoarseConfig,
     pub refine: RefineConfig,
-    /// `adaptive` (Algorithm 1), `always` (refine every detection) or `never` (coarse only).
-    pub route: String,
+    pub route: RoutePolicy,
     /// ε: confidence needed for the fast path.
     pub eps_c: f64,
     /// η: candidate spread (rad) allowed on the fast path.
@@ -67,7 +95,7 @@ impl Default for EvalConfig {
         EvalConfig {
             coarse: CoarseConfig::default(),
             refine: RefineConfig::default(),
-            route: "adaptive".into(),
+            route: RoutePolicy::Adaptive,
             eps_c: 0.85,
             eta_u: 0.35,
             tau_s: 200.0,
@@ -80,6 +108,26 @@ impl Default for EvalConfig {
             use_depth: true,
         }
     }
+}
+
+impl EvalConfig {
+    /// An eval config from JSON (`x0 localize --config`): missing fields take their defaults,
+    /// an unknown or mistyped one is an error naming its JSON path.
+    pub fn from_json(text: &str) -> Result<EvalConfig, ConfigError> {
+        let de = &mut serde_json::Deserializer::from_str(text);
+        serde_path_to_error::deserialize(de).map_err(|e| ConfigError {
+            json_path: e.path().to_string(),
+            message: e.into_inner().to_string(),
+        })
+    }
+}
+
+/// A bad eval config: where in the JSON, and what was wrong.
+#[derive(Debug, thiserror::Error)]
+#[error("at JSON path `{json_path}`: {message}")]
+pub struct ConfigError {
+    pub json_path: String,
+    pub message: String,
 }
 
 /// Parameters of an `eval` job (as planned by `x0 plan`).
@@ -311,12 +359,6 @@ pub fn eval_scene(
     log: &dyn Fn(&str),
 ) -> Result<SceneStats, EvalError> {
     let cfg = p.config.clone().unwrap_or_default();
-    if !["adaptive", "always", "never"].contains(&cfg.route.as_str()) {
-        return Err(EvalError::BadInput(format!(
-            "route {:?}: expected adaptive, always or never",
-            cfg.route
-        )));
-    }
     let layout = DatasetLayout::new(&p.dataset);
     let scene_dir = layout.scene_dir(&p.split, p.scene_id);
     let sl = SceneLayout::new(&scene_dir);
@@ -443,21 +485,16 @@ pub fn eval_scene(
         scene_id: p.scene_id,
         ..Default::default()
     };
-    let temporal_on = match cfg.temporal.mode.as_str() {
-        "on" => true,
-        "off" => false,
-        "auto" => is_video(&layout),
-        m => {
-            return Err(EvalError::BadInput(format!(
-                "temporal mode {m:?}: expected auto, on or off"
-            )));
-        }
+    let temporal_on = match cfg.temporal.mode {
+        TemporalMode::On => true,
+        TemporalMode::Off => false,
+        TemporalMode::Auto => is_video(&layout),
     };
     let mut temporal = super::temporal::Temporal::new(cfg.temporal.clone());
     // For the closing smoothing pass: each tracked estimate's frame, its index in
     // `estimates`, and its detection's coarse result (the crop it is checked against).
     let mut track_frames: Vec<(super::temporal::TrackFrame, usize, Coarse, u32)> = Vec::new();
-    let early_exit = cfg.route == "adaptive" && cfg.early_exit;
+    let early_exit = cfg.route == RoutePolicy::Adaptive && cfg.early_exit;
     // Per object: the C of its detections that went the whole coarse path (ε's calibration).
     let mut full_path_c: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
     let t_scene = Instant::now();
@@ -597,12 +634,12 @@ pub fn eval_scene(
             // U: the spread of the hypotheses, and the disagreement with the prediction.
             let uncertainty = c.spread_rad.max(disagreement.unwrap_or(0.0));
             let novelty = c.novelty - model.bank.nll_quantiles[1] as f64;
-            let route = match cfg.route.as_str() {
-                "never" => "flag",
-                "always" => "refine",
-                _ if confidence >= eps && uncertainty <= cfg.eta_u => "fast",
-                _ if novelty <= cfg.tau_s => "refine",
-                _ => "flag",
+            let route = match cfg.route {
+                RoutePolicy::Never => "flag",
+                RoutePolicy::Always => "refine",
+                RoutePolicy::Adaptive if confidence >= eps && uncertainty <= cfg.eta_u => "fast",
+                RoutePolicy::Adaptive if novelty <= cfg.tau_s => "refine",
+                RoutePolicy::Adaptive => "flag",
             };
             let (mut pose, mut iou_final, mut iters) = (c.pose, c.iou, 0);
             if route == "refine" {
@@ -807,6 +844,21 @@ pub fn eval_scene(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_eval_config_refuses_unknown_keys_and_names_their_path() {
+        let ok =
+            EvalConfig::from_json(r#"{"coarse": {"turn_seeds": 0}, "route": "never"}"#).unwrap();
+        assert_eq!(ok.route, RoutePolicy::Never);
+        assert_eq!(ok.coarse.turn_seeds, 0);
+        let typo = EvalConfig::from_json(r#"{"coarse": {"turn_sedes": 0}}"#).unwrap_err();
+        assert_eq!(typo.json_path, "coarse");
+        assert!(typo.message.contains("turn_sedes"), "{typo}");
+        let mode = EvalConfig::from_json(r#"{"temporal": {"mode": "sometimes"}}"#).unwrap_err();
+        assert_eq!(mode.json_path, "temporal.mode");
+        let route = EvalConfig::from_json(r#"{"route": "fast"}"#).unwrap_err();
+        assert_eq!(route.json_path, "route");
+    }
 
     #[test]
     fn the_fast_path_bar_follows_the_object_once_calibrated() {

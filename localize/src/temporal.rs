@@ -15,11 +15,34 @@ use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use x0_core::geom::{rotation_angle_between, so3_exp, so3_log};
 
+/// Whether the temporal block runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "lowercase")]
+pub enum TemporalMode {
+    /// On for video scenes (`x0 synth --video` datasets), off otherwise.
+    #[default]
+    Auto,
+    On,
+    Off,
+}
+
+impl std::str::FromStr for TemporalMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(TemporalMode::Auto),
+            "on" => Ok(TemporalMode::On),
+            "off" => Ok(TemporalMode::Off),
+            other => Err(format!("temporal mode `{other}`: expected auto, on or off")),
+        }
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct TemporalConfig {
-    /// `auto` (on for video scenes: `x0 synth --video` datasets), `on` or `off`.
-    pub mode: String,
+    pub mode: TemporalMode,
     /// Context length L: frames in the window.
     pub context: usize,
     /// Decay γ of the weights per frame of age.
@@ -64,7 +87,7 @@ pub struct TemporalConfig {
 impl Default for TemporalConfig {
     fn default() -> Self {
         TemporalConfig {
-            mode: "auto".into(),
+            mode: TemporalMode::Auto,
             context: 8,
             decay: 0.85,
             order: 1,

@@ -196,6 +196,22 @@ fn flat3(v: &[[f32; 3]]) -> Vec<f32> {
     v.iter().flatten().copied().collect()
 }
 
+/// Why a fit stopped without a model.
+#[derive(Debug, thiserror::Error)]
+pub enum FitError {
+    /// `on_progress` asked to stop (a drain).
+    #[error("cancelled")]
+    Cancelled,
+    #[error("{0}")]
+    Failed(String),
+}
+
+impl From<String> for FitError {
+    fn from(message: String) -> Self {
+        FitError::Failed(message)
+    }
+}
+
 /// Fits a model to `views`, starting from `init`. `on_progress(iteration)` is called every
 /// iteration (progress bars, cancellation checks: return false to stop).
 pub fn fit(
@@ -205,7 +221,7 @@ pub fn fit(
     extent: f64,
     cfg: &FitConfig,
     on_progress: &mut dyn FnMut(usize) -> bool,
-) -> Result<(Gaussians, FitReport), String> {
+) -> Result<(Gaussians, FitReport), FitError> {
     let t0 = std::time::Instant::now();
     let all: Vec<TrainView> = views
         .iter()
@@ -220,7 +236,9 @@ pub fn fit(
         }
     }
     if train.is_empty() {
-        return Err("no training views left after holding out every k-th view".into());
+        return Err(FitError::Failed(
+            "no training views left after holding out every k-th view".into(),
+        ));
     }
     let mut g = init;
     g.check()?;
@@ -239,7 +257,7 @@ pub fn fit(
     let mut acc_n = 0;
     for it in 0..cfg.iterations {
         if !on_progress(it) {
-            return Err("cancelled".into());
+            return Err(FitError::Cancelled);
         }
         let v = &train[(rng.next_u64() % train.len() as u64) as usize];
         let bg = [

@@ -184,7 +184,10 @@ fn fit_and_write(
     let hull_ms = t.elapsed().as_secs_f64() * 1e3;
     let extent = h.half;
     let (g, mut report) =
-        fit::fit(engine, views, init, extent, cfg, on_progress).map_err(OnboardError::Fit)?;
+        fit::fit(engine, views, init, extent, cfg, on_progress).map_err(|e| match e {
+            fit::FitError::Cancelled => OnboardError::Cancelled,
+            fit::FitError::Failed(m) => OnboardError::Fit(m),
+        })?;
     report.hull_voxel_mm = h.voxel;
     report.stage_ms.insert("load".into(), load_ms);
     report.stage_ms.insert("hull".into(), hull_ms);
@@ -223,6 +226,9 @@ pub enum OnboardError {
     BadInput(String),
     #[error("fitting failed: {0}")]
     Fit(String),
+    /// A drain stopped the fit or COLMAP; the job is released, not failed.
+    #[error("cancelled")]
+    Cancelled,
     /// COLMAP could not run or crashed (the message carries its log tail).
     #[error("{0}")]
     Sfm(String),

@@ -110,7 +110,7 @@ impl From<SfmFailure> for OnboardError {
             SfmFailure::Colmap(m) => OnboardError::Sfm(m),
             SfmFailure::Registration(m) => OnboardError::BadInput(m),
             SfmFailure::Timeout(m) => OnboardError::Timeout(m),
-            SfmFailure::Cancelled => OnboardError::Fit("cancelled".into()),
+            SfmFailure::Cancelled => OnboardError::Cancelled,
         }
     }
 }

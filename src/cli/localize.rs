@@ -32,12 +32,12 @@ pub struct Args {
     pub oracle_masks: bool,
     /// Routing: adaptive (Algorithm 1; the default), always (refine all) or never (coarse
     /// only).
-    #[arg(long, value_parser = ["adaptive", "always", "never"])]
-    pub route: Option<String>,
+    #[arg(long, value_enum)]
+    pub route: Option<x0_localize::scene::RoutePolicy>,
     /// The temporal block: auto (the default: on for video scenes, `x0 synth --video`), on or
     /// off.
-    #[arg(long, value_parser = ["auto", "on", "off"])]
-    pub temporal: Option<String>,
+    #[arg(long, value_enum)]
+    pub temporal: Option<x0_localize::temporal::TemporalMode>,
     /// The eval job's settings as JSON (`EvalConfig`: coarse, refine, routing thresholds,
     /// temporal; missing fields take their defaults). --route, --temporal, --no-depth and
     /// --refine-iterations override it where given.
@@ -60,7 +60,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         Some(p) => {
             let text =
                 std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
-            serde_json::from_str(&text).map_err(|e| {
+            EvalConfig::from_json(&text).map_err(|e| {
                 anyhow::anyhow!(
                     "{}: not an eval config ({e}); expected JSON such as \
                      {{\"coarse\": {{\"turn_seeds\": 3}}, \"eps_c\": 0.85}}",
@@ -70,14 +70,14 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         }
         None => EvalConfig::default(),
     };
-    if let Some(r) = &a.route {
-        cfg.route = r.clone();
+    if let Some(r) = a.route {
+        cfg.route = r;
     }
     if let Some(n) = a.refine_iterations {
         cfg.refine.iterations = n;
     }
-    if let Some(t) = &a.temporal {
-        cfg.temporal.mode = t.clone();
+    if let Some(t) = a.temporal {
+        cfg.temporal.mode = t;
     }
     if a.no_depth {
         cfg.use_depth = false;

@@ -308,10 +308,12 @@ pub fn run_worker(a: WorkerArgs) -> anyhow::Result<u8> {
         lease_wait_ms: 2_000,
         device: serde_json::to_value(engine.info())?,
     };
-    let code = rt()?.block_on(x0_worker::run(
-        cfg,
-        Arc::new(x0_jobs::exec::DefaultRunner::new(engine)),
-    ));
+    let runner = Arc::new(x0_jobs::exec::DefaultRunner::new(engine));
+    let code = rt()?.block_on(async move {
+        // Installed before the first lease, so a drain signal never kills a job mid-write.
+        let drain = x0_worker::shutdown::drain_signals();
+        x0_worker::run(cfg, runner, drain).await
+    });
     Ok(code as u8)
 }
 
