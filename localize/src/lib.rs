@@ -6,6 +6,7 @@ pub mod coarse;
 pub mod pnp;
 pub mod refine;
 pub mod scene;
+pub mod symmetry;
 pub mod temporal;
 
 #[cfg(test)]

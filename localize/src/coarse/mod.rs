@@ -1,0 +1,692 @@
+//! Agent A: the coarse pose of one detection. Crop the detection at the templates' scale,
+//! describe it, retrieve the templates whose patches it matches best (cosine top-k over the
+//! bank on the engine), match patches into 2D–3D correspondences (mutual nearest neighbours
+//! with a ratio test) and solve PnP + RANSAC per retrieved template and over all of them; the
+//! candidates are verified by render-and-compare against the crop (colour, silhouette, and
+//! depth where the scene has it). With depth, every candidate is first moved along its viewing
+//! ray to meet the observed depth, which fixes the translation a silhouette leaves uncertain.
+//!
+//! The stages, in [`coarse_pose`]'s order: [`retrieve`] (in-plane crops, descriptors, template
+//! votes), [`correspond`] (2D–3D matches), [`candidates`] (PnP, template and turned
+//! candidates), verification (render-and-compare, `crate::refine::render_score`), then
+//! [`verify`]'s choice of seeds and the spread U.
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+use x0_kernels::engine::Engine;
+use x0_kernels::splat::{Camera, Gaussians, Pose};
+
+use crate::refine::{Target, TargetDepth, align_depth, render_score};
+use x0_onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, crop_square};
+
+mod candidates;
+mod correspond;
+mod retrieve;
+mod verify;
+
+pub use crate::symmetry::{Symmetry, shape_turns, symmetry_turns, turn_differences};
+use candidates::PnpSetup;
+pub use candidates::{Candidate, PnpEvidence, Source};
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CoarseConfig {
+    /// The detection's box fills this fraction of the crop, as the object fills templates.
+    pub crop_fill: f64,
+    /// Templates retrieved per detection.
+    pub top_templates: usize,
+    /// Nearest bank patches per query patch for the template vote.
+    pub vote_k: usize,
+    /// Lowe's ratio on cosine distances.
+    pub ratio: f64,
+    /// RANSAC hypotheses per detection, shared across templates.
+    pub hypotheses: usize,
+    /// Candidates kept per detection before verification.
+    pub max_candidates: usize,
+    /// RANSAC threshold in patch strides (of the crop), converted to image pixels.
+    pub threshold_strides: f64,
+    /// In-plane turns of the crop tried against the templates (which keep the object's z up).
+    pub in_plane_steps: usize,
+    /// The depth error that costs as much as the colour's full range, as a fraction of the
+    /// object's diameter (render-and-compare with depth).
+    pub depth_scale_rel: f64,
+    /// Weight of (1 − NCC) of the colour in the verification score.
+    pub ncc_weight: f64,
+    /// The best this many distinct candidates are also tried turned by the shape's
+    /// self-similar turns ([`shape_turns`]), which a silhouette and depth cannot tell apart.
+    pub turn_seeds: usize,
+    /// The best this many distinct candidates (turned ones included) are polished by this
+    /// many refinement iterations before the final comparison: a correct pose 15° off scores
+    /// about as well as an exactly fitted wrong half-turn, a polished one clearly better.
+    pub polish_seeds: usize,
+    /// Refinement iterations of that polish.
+    pub polish_iterations: usize,
+    /// Candidates whose verification score is within this fraction of the best's count
+    /// towards the spread U.
+    pub spread_margin: f64,
+    /// Two renders whose mean colour difference over their silhouettes is below this are
+    /// the same view (a symmetry), not an ambiguity.
+    pub twin_difference: f64,
+    /// A shape turn whose renders of the model differ by less than this (mean over template
+    /// views, [`turn_differences`]) is a symmetry of the object ([`Symmetry`]).
+    pub symmetry_difference: f64,
+    /// Adaptive routing's fast path (ε, η), set by the eval job: see [`coarse_pose`].
+    #[serde(skip)]
+    pub early_exit: Option<(f64, f64)>,
+}
+
+impl Default for CoarseConfig {
+    fn default() -> Self {
+        CoarseConfig {
+            crop_fill: 0.8,
+            top_templates: 4,
+            vote_k: 5,
+            ratio: 0.95,
+            hypotheses: 256,
+            max_candidates: 20,
+            threshold_strides: 1.0,
+            in_plane_steps: 8,
+            depth_scale_rel: 0.2,
+            ncc_weight: 0.2,
+            turn_seeds: 3,
+            polish_seeds: 2,
+            polish_iterations: 10,
+            spread_margin: 0.15,
+            twin_difference: 0.04,
+            symmetry_difference: 0.09,
+            early_exit: None,
+        }
+    }
+}
+
+/// One detection to localise: the image, its intrinsics and the detection's mask and box.
+pub struct Detection<'a> {
+    pub rgb: &'a [u8],
+    pub width: u32,
+    pub height: u32,
+    pub k: [f64; 9],
+    pub mask: &'a [bool],
+    /// x, y, w, h (pixels).
+    pub bbox: [f64; 4],
+    /// The image's depth (mm, 0 = no reading), where the scene has depth.
+    pub depth: Option<&'a [f32]>,
+}
+
+/// The coarse estimate with what the router needs.
+#[derive(Clone, Debug)]
+pub struct Coarse {
+    pub pose: Pose,
+    /// Inlier ratio of the chosen candidate's correspondences.
+    pub inlier_ratio: f64,
+    pub inliers: usize,
+    pub correspondences: usize,
+    pub rms_px: f64,
+    /// Silhouette IoU of the chosen candidate against the detection mask.
+    pub iou: f64,
+    /// Spread of the hypotheses: the largest rotation angle (rad) from the chosen candidate
+    /// to any candidate whose verification score is within `spread_margin` of its score.
+    pub spread_rad: f64,
+    /// The chosen candidate's colour NCC against the crop.
+    pub ncc: f64,
+    pub candidates: usize,
+    /// Mean NLL of the crop's descriptors under the object's density model (novelty S).
+    pub novelty: f64,
+    /// The crop (RGB, mask, camera) the refinement compares against.
+    pub crop_rgb: Vec<f32>,
+    pub crop_mask: Vec<bool>,
+    pub crop_cam: Camera,
+    /// The crop's depth (mm, 0 = no reading; empty without depth) and its cost scale (mm).
+    pub crop_depth: Vec<f32>,
+    pub depth_scale_mm: f64,
+    /// Where the pose came from: `pnp`, `template` (template rotation and box-based
+    /// translation) or `turn` (a better candidate turned by one of the shape's self-similar
+    /// turns, [`shape_turns`]).
+    pub source: &'static str,
+    /// The best proposed candidate (before the turns and the polish) and its confidence
+    /// IoU·√NCC: what the stage knew after verifying what the correspondences proposed.
+    pub initial_pose: Pose,
+    pub initial_confidence: f64,
+    /// The stage stopped there (adaptive routing's fast path, see [`coarse_pose`]).
+    pub early_exit: bool,
+    /// Wall time of the stage's steps (ms): `match` (describe, retrieve, match, PnP),
+    /// `verify` (depth alignment and scoring of the proposed candidates), `turns`, `polish`.
+    pub stage_ms: Vec<(&'static str, f64)>,
+}
+
+impl Coarse {
+    /// C: how well the verified pose explains the crop: its silhouette IoU, lowered when its
+    /// colour does not correlate with the crop's.
+    pub fn confidence(&self) -> f64 {
+        self.iou * self.ncc.clamp(0.0, 1.0).sqrt()
+    }
+
+    /// The crop as a render-and-compare target.
+    pub fn target(&self) -> Target<'_> {
+        Target {
+            cam: self.crop_cam,
+            rgb: &self.crop_rgb,
+            mask: &self.crop_mask,
+            depth: (!self.crop_depth.is_empty()).then_some(TargetDepth {
+                mm: &self.crop_depth,
+                scale_mm: self.depth_scale_mm,
+            }),
+        }
+    }
+}
+
+pub(crate) fn kpose(r: &Matrix3<f64>, t: &Vector3<f64>) -> Pose {
+    x0_onboard::hull::to_kernel_pose(&x0_core::geom::Pose::new(*r, *t))
+}
+
+pub(crate) fn template_pose(a: &[f64; 12]) -> (Matrix3<f64>, Vector3<f64>) {
+    (
+        Matrix3::from_row_slice(&a[..9]),
+        Vector3::new(a[9], a[10], a[11]),
+    )
+}
+
+/// `[x, y, w, h]` of a row-major mask `w` pixels wide (w = x_max − x_min + 1), if any pixel
+/// is set.
+pub fn bbox_of(mask: &[bool], w: u32) -> Option<[f64; 4]> {
+    let (mut x0, mut y0, mut x1, mut y1) = (u32::MAX, u32::MAX, 0u32, 0u32);
+    for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
+        let (x, y) = (i as u32 % w, i as u32 / w);
+        (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x), y1.max(y));
+    }
+    (x0 <= x1).then(|| {
+        [
+            x0 as f64,
+            y0 as f64,
+            (x1 - x0 + 1) as f64,
+            (y1 - y0 + 1) as f64,
+        ]
+    })
+}
+
+/// What the coarse stage needs of one object: its 3DGS model, its feature bank and its
+/// symmetries.
+pub struct CoarseObject<'a> {
+    pub model: &'a Gaussians,
+    pub bank: &'a FeatureBank,
+    pub symmetry: &'a Symmetry,
+}
+
+/// The coarse pose of one detection. With `cfg.early_exit = Some((ε, η))` (adaptive routing's
+/// fast path), the stage stops after verifying what the correspondences proposed when the
+/// best of those already has confidence IoU·√NCC ≥ ε and spread ≤ η: the turns and the polish
+/// are for the detections whose answer is in doubt.
+pub fn coarse_pose(
+    engine: &Engine,
+    object: &CoarseObject,
+    extractor: &dyn FeatureExtractor,
+    det: &Detection,
+    cfg: &CoarseConfig,
+    seed: u64,
+) -> Result<Option<Coarse>, String> {
+    let (model, bank) = (object.model, object.bank);
+    let mut laps = Laps::start();
+    let size = bank.template_size;
+    let (crop, cmask, (scale, x0, y0)) = crop_square(
+        det.rgb,
+        det.mask,
+        det.width,
+        det.height,
+        det.bbox,
+        size,
+        cfg.crop_fill,
+    );
+    let crop_cam = Camera {
+        fx: det.k[0] * scale,
+        fy: det.k[4] * scale,
+        cx: (det.k[2] - x0) * scale,
+        cy: (det.k[5] - y0) * scale,
+        width: size,
+        height: size,
+        near: 1.0,
+        far: 1e6,
+    };
+    if bank.is_empty() {
+        return Ok(None);
+    }
+    let Some(retrieval) = retrieve::retrieve(engine, bank, extractor, det, cfg, (&crop, &cmask))?
+    else {
+        return Ok(None);
+    };
+    let per_template = correspond::correspondences(bank, &retrieval, cfg);
+    let stride = retrieval.crops.first().map_or(bank.stride, |c| c.stride);
+    let setup = PnpSetup {
+        threshold_px: (cfg.threshold_strides * stride as f64 / scale).max(1.5),
+        per_template: (cfg.hypotheses / per_template.len().max(1)).max(8),
+        all: cfg.hypotheses,
+        seed,
+    };
+    let centre = crate::refine::model_centre(model);
+    let mut cands = candidates::pnp_candidates(det, &per_template, &setup);
+    cands.extend(candidates::template_candidates(
+        bank, det, &retrieval, &centre,
+    ));
+    cands.truncate(cfg.max_candidates.max(1));
+    if cands.is_empty() {
+        return Ok(None);
+    }
+    laps.lap("match");
+    let crop_depth = det.depth.map_or_else(Vec::new, |d| {
+        CropFrame::around(det.bbox, size, cfg.crop_fill, 0.0).sample_depth(d, det.width, det.height)
+    });
+    let depth_scale_mm = (cfg.depth_scale_rel * candidates::diameter(model, &centre)).max(1.0);
+    let target = Target {
+        cam: crop_cam,
+        rgb: &crop,
+        mask: &cmask,
+        depth: (!crop_depth.is_empty()).then_some(TargetDepth {
+            mm: &crop_depth,
+            scale_mm: depth_scale_mm,
+        }),
+    };
+    let verifier = Verifier {
+        engine,
+        object,
+        target: &target,
+        cfg,
+    };
+    for c in &mut cands {
+        c.pose = verifier.align(&c.pose);
+    }
+    let mut scored: Vec<(f64, f64)> = cands.iter().map(|c| verifier.score(&c.pose)).collect();
+    let best0 = best_scored(&scored);
+    // The proposed candidates' poses (the turns and the polish add to and change `cands`).
+    let poses: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
+    let initial_pose = poses[best0];
+    let (spread0, ncc0) = verifier.spread(&poses, &scored, best0);
+    let initial_confidence = scored[best0].1 * ncc0.clamp(0.0, 1.0).sqrt();
+    laps.lap("verify");
+    let exit_now = cfg
+        .early_exit
+        .is_some_and(|(eps, eta)| initial_confidence >= eps && spread0 <= eta);
+    if cfg.turn_seeds > 0 && !exit_now {
+        verifier.add_turns(&centre, &poses, &mut cands, &mut scored);
+    }
+    laps.lap("turns");
+    if cfg.polish_seeds > 0 && cfg.polish_iterations > 0 && !exit_now {
+        verifier.polish(&mut cands, &mut scored)?;
+    }
+    laps.lap("polish");
+    for (c, sc) in cands.iter().zip(&scored) {
+        tracing::trace!(source = c.source.as_str(), score = sc.0, iou = sc.1, r = ?c.pose.r, t = ?c.pose.t, "candidate");
+    }
+    let best = best_scored(&scored);
+    // The spread: how far the candidates that verify about as well as the best are from it.
+    let (spread, ncc) = if exit_now {
+        (spread0, ncc0)
+    } else {
+        let poses: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
+        verifier.spread(&poses, &scored, best)
+    };
+    let c = &cands[best];
+    Ok(Some(Coarse {
+        pose: c.pose,
+        inlier_ratio: c.evidence.inlier_ratio,
+        inliers: c.evidence.inliers,
+        correspondences: c.evidence.correspondences,
+        rms_px: c.evidence.rms_px,
+        iou: scored[best].1,
+        spread_rad: spread,
+        ncc,
+        candidates: cands.len(),
+        novelty: retrieval.novelty,
+        crop_rgb: crop,
+        crop_mask: cmask,
+        crop_cam,
+        crop_depth,
+        depth_scale_mm,
+        source: c.source.as_str(),
+        initial_pose,
+        initial_confidence,
+        early_exit: exit_now,
+        stage_ms: laps.into_inner(),
+    }))
+}
+
+/// The index of the best (lowest) verification score.
+fn best_scored(scored: &[(f64, f64)]) -> usize {
+    (0..scored.len())
+        .min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0))
+        .expect("non-empty")
+}
+
+/// Wall times of the stage's steps, in order.
+struct Laps {
+    clock: std::time::Instant,
+    stage_ms: Vec<(&'static str, f64)>,
+}
+
+impl Laps {
+    fn start() -> Self {
+        Laps {
+            clock: std::time::Instant::now(),
+            stage_ms: Vec::new(),
+        }
+    }
+
+    /// Close the step `name` and start the next.
+    fn lap(&mut self, name: &'static str) {
+        self.stage_ms
+            .push((name, self.clock.elapsed().as_secs_f64() * 1e3));
+        self.clock = std::time::Instant::now();
+    }
+
+    fn into_inner(self) -> Vec<(&'static str, f64)> {
+        self.stage_ms
+    }
+}
+
+/// Render-and-compare against one detection's crop: depth alignment, the verification score
+/// (loss, silhouette IoU), and what is built on them (the turn search, the polish, U).
+struct Verifier<'a> {
+    engine: &'a Engine,
+    object: &'a CoarseObject<'a>,
+    target: &'a Target<'a>,
+    cfg: &'a CoarseConfig,
+}
+
+impl Verifier<'_> {
+    /// `pose` moved along its ray to meet the observed depth (unchanged without depth).
+    fn align(&self, pose: &Pose) -> Pose {
+        if self.target.depth.is_none() {
+            return *pose;
+        }
+        align_depth(self.engine, self.object.model, self.target, pose).unwrap_or(*pose)
+    }
+
+    /// The render-and-compare loss and the silhouette IoU: colour tells apart what the
+    /// silhouette cannot, e.g. the flips of a box.
+    fn score(&self, pose: &Pose) -> (f64, f64) {
+        render_score(
+            self.engine,
+            self.object.model,
+            self.target,
+            pose,
+            1.0,
+            self.cfg.ncc_weight,
+        )
+    }
+
+    /// U and the best's NCC ([`verify::spread_around`]).
+    fn spread(&self, poses: &[Pose], scored: &[(f64, f64)], best: usize) -> (f64, f64) {
+        verify::spread_around(
+            self.engine,
+            self.object,
+            self.target,
+            poses,
+            scored,
+            best,
+            self.cfg,
+        )
+    }
+
+    /// The best distinct proposed candidates turned by the shape's self-similar turns (the
+    /// right one of a box's half-turns may be missing from what the correspondences proposed),
+    /// except the turns that are symmetries (they would only propose a twin); each aligned and
+    /// scored.
+    fn add_turns(
+        &self,
+        centre: &Vector3<f64>,
+        proposed: &[Pose],
+        cands: &mut Vec<Candidate>,
+        scored: &mut Vec<(f64, f64)>,
+    ) {
+        let turns: Vec<Matrix3<f64>> = shape_turns(self.object.model, centre)
+            .into_iter()
+            .filter(|f| !self.object.symmetry.is_twin(&Matrix3::identity(), f, 0.1))
+            .collect();
+        let seeds = verify::distinct_best(proposed, &scored[..proposed.len()], self.cfg.turn_seeds);
+        for &i in &seeds {
+            let seed = cands[i];
+            for mut c in candidates::turned(centre, &seed, &turns) {
+                c.pose = self.align(&c.pose);
+                scored.push(self.score(&c.pose));
+                cands.push(c);
+            }
+        }
+    }
+
+    /// A short refinement of the best distinct candidates, kept where it verifies better.
+    fn polish(&self, cands: &mut [Candidate], scored: &mut [(f64, f64)]) -> Result<(), String> {
+        let rc = crate::refine::RefineConfig {
+            iterations: self.cfg.polish_iterations,
+            ..Default::default()
+        };
+        let poses: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
+        let seeds = verify::distinct_best(&poses, scored, self.cfg.polish_seeds);
+        for &i in &seeds {
+            let (p, rep) = crate::refine::refine(
+                self.engine,
+                self.object.model,
+                self.target,
+                &cands[i].pose,
+                &rc,
+            )?;
+            if rep.improved {
+                let s = self.score(&p);
+                if s.0 < scored[i].0 {
+                    cands[i].pose = p;
+                    scored[i] = s;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_half_turns_of_a_box_map_it_onto_itself() {
+        let g = crate::testutil::textured_box();
+        let centre = Vector3::zeros();
+        let turns = shape_turns(&g, &centre);
+        assert_eq!(turns.len(), 9);
+        let pts: Vec<Vector3<f64>> = g
+            .means
+            .iter()
+            .map(|m| Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64))
+            .collect();
+        // The largest distance from a turned centre to the nearest original one.
+        let mismatch = |f: &Matrix3<f64>| {
+            pts.iter()
+                .map(|p| {
+                    let q = f * p;
+                    pts.iter().map(|o| (q - o).norm()).fold(f64::MAX, f64::min)
+                })
+                .fold(0.0, f64::max)
+        };
+        let mut fits: Vec<f64> = turns.iter().map(mismatch).collect();
+        fits.sort_by(f64::total_cmp);
+        // Three half-turns fit (within the 2.5 mm grid); the box's sides differ, so no
+        // quarter-turn does.
+        assert!(fits[2] < 1.0, "{fits:?}");
+        assert!(fits[3] > 4.0, "{fits:?}");
+        for f in &turns {
+            assert!((f.determinant() - 1.0).abs() < 1e-9);
+            assert!((f * f.transpose() - Matrix3::identity()).norm() < 1e-9);
+        }
+    }
+
+    /// Three views of an object `depth` mm in front of the camera, each showing other faces.
+    fn views_at(depth: f64) -> Vec<(Matrix3<f64>, Vector3<f64>)> {
+        [(0.5, -0.6, 0.3), (2.0, 0.4, -1.0), (-1.2, 1.1, 2.5)]
+            .iter()
+            .map(|&(a, b, c)| {
+                (
+                    *nalgebra::Rotation3::from_euler_angles(a, b, c).matrix(),
+                    Vector3::new(0.0, 0.0, depth),
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn symmetries_are_found_by_rendering() {
+        let engine = Engine::cpu("test");
+        let textured = crate::testutil::textured_box();
+        let mut plain = textured.clone();
+        let k = plain.sh.len() / plain.len() / 3;
+        for n in 0..plain.len() {
+            for c in 0..3 {
+                plain.sh[(n * k) * 3 + c] = 0.8;
+                for j in 1..k {
+                    plain.sh[(n * k + j) * 3 + c] = 0.0;
+                }
+            }
+        }
+        let cam = crate::testutil::camera();
+        let views = views_at(400.0);
+        let turns = shape_turns(&textured, &Vector3::zeros());
+        let cfg = CoarseConfig::default();
+        let centre = super::super::refine::model_centre(&textured);
+        let d_tex = turn_differences(&engine, &textured, &centre, &cam, &views, &turns);
+        let d_plain = turn_differences(&engine, &plain, &centre, &cam, &views, &turns);
+        // The texture moves under every turn; a plain box looks the same after its three
+        // half-turns, and no quarter-turn fits its outline.
+        assert!(
+            d_tex.iter().all(|&d| d > cfg.symmetry_difference),
+            "{d_tex:?}"
+        );
+        let sym: Vec<usize> = (0..9)
+            .filter(|&i| d_plain[i] < cfg.symmetry_difference)
+            .collect();
+        assert_eq!(sym, vec![0, 3, 6], "{d_plain:?}");
+    }
+
+    /// A regular `n`-gon prism (circumradius 40 mm, height 110 mm) of small Gaussians on its
+    /// faces, every side and every cap sector coloured alike: n-fold symmetric in shape and
+    /// texture, and nothing more (the colour is asymmetric within a side).
+    fn nfold_prism(n: usize) -> Gaussians {
+        let (r, h, step) = (40.0f64, 110.0f64, 2.5f64);
+        let corner = |k: usize| {
+            let a = std::f64::consts::TAU * k as f64 / n as f64;
+            Vector3::new(r * a.cos(), r * a.sin(), 0.0)
+        };
+        let side = (corner(0) - corner(1)).norm();
+        let colour = |u: f64, v: f64, cap: f64| {
+            [
+                0.5 + 0.45 * (u * 7.0 + v * 2.0 + cap).sin(),
+                0.5 + 0.45 * (u * 3.0 - v * 5.0).cos(),
+                0.5 + 0.45 * (v * 4.0 + u * u * 6.0 + 2.0 * cap).sin(),
+            ]
+        };
+        let (mut means, mut colours) = (Vec::new(), Vec::new());
+        for k in 0..n {
+            let (a, b) = (corner(k), corner(k + 1));
+            let (nu, nv) = ((side / step) as usize, (h / step) as usize);
+            for i in 0..=nu {
+                for j in 0..=nv {
+                    let (u, v) = (i as f64 / nu as f64, j as f64 / nv as f64);
+                    let p = a + (b - a) * u + Vector3::new(0.0, 0.0, (v - 0.5) * h);
+                    means.push([p.x as f32, p.y as f32, p.z as f32]);
+                    colours.push(colour(u, v, 0.0));
+                }
+            }
+            for cap in [-1.0, 1.0] {
+                let m = (r / step) as usize;
+                for i in 0..=m {
+                    for j in 0..=(m - i) {
+                        let (u, v) = (i as f64 / m as f64, j as f64 / m as f64);
+                        let p = a * u + b * v + Vector3::new(0.0, 0.0, cap * h / 2.0);
+                        means.push([p.x as f32, p.y as f32, p.z as f32]);
+                        colours.push(colour(u, v, cap));
+                    }
+                }
+            }
+        }
+        let count = means.len();
+        Gaussians {
+            means,
+            log_scales: vec![[1.6f32.ln(); 3]; count],
+            quats: vec![[1.0, 0.0, 0.0, 0.0]; count],
+            opacity_logits: vec![3.0; count],
+            sh: colours
+                .iter()
+                .flat_map(|c| c.map(|v| ((v - 0.5) / 0.282_094_8) as f32))
+                .collect(),
+            sh_degree: 0,
+        }
+    }
+
+    #[test]
+    fn the_turns_of_a_triangular_prism_are_found() {
+        let engine = Engine::cpu("test");
+        let g = nfold_prism(3);
+        let centre = super::super::refine::model_centre(&g);
+        let turns = symmetry_turns(&g, &centre);
+        // Round about its axis alone: the 9 shape turns and 8 more about the prism's axis.
+        assert_eq!(turns.len(), 17);
+        let cam = crate::testutil::camera();
+        let views = views_at(500.0);
+        let fs: Vec<Matrix3<f64>> = turns.iter().map(|(_, f)| *f).collect();
+        let diffs = turn_differences(&engine, &g, &centre, &cam, &views, &fs);
+        let cfg = CoarseConfig::default();
+        let s = Symmetry::from_differences(&turns, &diffs, cfg.symmetry_difference, centre);
+        // Exactly the two thirds of a turn about z; no axis of revolution.
+        assert_eq!(s.turns.len(), 2, "{diffs:?}");
+        for f in &s.turns {
+            let w = x0_core::geom::so3_log(f);
+            assert!((w.norm() - std::f64::consts::TAU / 3.0).abs() < 1e-6, "{w}");
+            assert!(w.normalize().z.abs() > 0.999, "{w}");
+        }
+        assert!(s.axes.is_empty());
+        // A solid of revolution's axis takes every turn about it.
+        let all = vec![0.0; turns.len()];
+        let rev = Symmetry::from_differences(&turns, &all, cfg.symmetry_difference, centre);
+        assert_eq!(rev.axes.len(), 3);
+        let only_z: Vec<f64> = turns
+            .iter()
+            .map(|(_, f)| {
+                let w = x0_core::geom::so3_log(f);
+                if w.normalize().z.abs() > 0.999 {
+                    0.0
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let rev_z = Symmetry::from_differences(&turns, &only_z, cfg.symmetry_difference, centre);
+        assert_eq!(rev_z.axes.len(), 1);
+        assert!(rev_z.axes[0].z.abs() > 0.999);
+    }
+
+    #[test]
+    fn twins_are_the_symmetric_turns_and_the_axes() {
+        let half_z =
+            *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI)
+                .matrix();
+        let quarter_x =
+            *nalgebra::Rotation3::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2)
+                .matrix();
+        let r = *nalgebra::Rotation3::from_euler_angles(0.3, -1.0, 2.0).matrix();
+        let s = Symmetry {
+            turns: vec![half_z],
+            axes: vec![],
+            centre: Vector3::new(0.0, 0.0, 10.0),
+        };
+        assert!(s.is_twin(&r, &(r * half_z), 0.1));
+        assert!(!s.is_twin(&r, &(r * quarter_x), 0.1));
+        assert!(x0_core::geom::rotation_angle_between(&s.nearest(&(r * half_z), &r), &r) < 1e-9);
+        // The twin of a pose about the centre keeps the centre where it was.
+        let t = Vector3::new(5.0, -3.0, 400.0);
+        let (r2, t2) = s.nearest_pose(&r, &t, &(r * half_z));
+        assert!(x0_core::geom::rotation_angle_between(&r2, &(r * half_z)) < 1e-9);
+        assert!((r2 * s.centre + t2 - (r * s.centre + t)).norm() < 1e-9);
+        // A solid of revolution about y: any turn about y is a twin, a turn about x is not.
+        let rev = Symmetry {
+            turns: vec![],
+            axes: vec![Vector3::y()],
+            centre: Vector3::zeros(),
+        };
+        let about_y = *nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), 0.7).matrix();
+        assert!(rev.is_twin(&r, &(r * about_y), 0.1));
+        assert!(!rev.is_twin(&r, &(r * quarter_x), 0.1));
+    }
+}

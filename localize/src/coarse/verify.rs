@@ -1,0 +1,84 @@
+//! Choosing among verified candidates: the best distinct ones (seeds of the turn search and the
+//! polish), and the spread U around the best, where symmetric twins and candidates that render
+//! the same do not count.
+
+use super::{CoarseConfig, CoarseObject};
+use crate::refine::Target;
+use crate::symmetry::render_difference;
+use nalgebra::Matrix3;
+use x0_kernels::engine::Engine;
+use x0_kernels::splat::Pose;
+
+/// The indices of the `k` best-scoring poses (lowest score first) that are at least 20° of
+/// rotation apart from each other; unscored (infinite) ones are skipped.
+pub(super) fn distinct_best(poses: &[Pose], scored: &[(f64, f64)], k: usize) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..poses.len()).collect();
+    order.sort_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0));
+    let mut seeds: Vec<usize> = Vec::new();
+    for i in order {
+        if seeds.len() < k
+            && scored[i].0.is_finite()
+            && seeds
+                .iter()
+                .all(|&j| rot_angle(&poses[i], &poses[j]) > 0.35)
+        {
+            seeds.push(i);
+        }
+    }
+    seeds
+}
+
+pub(super) fn rot_angle(a: &Pose, b: &Pose) -> f64 {
+    let mut tr = 0.0;
+    for i in 0..3 {
+        for j in 0..3 {
+            tr += a.r[i][j] * b.r[i][j];
+        }
+    }
+    ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos()
+}
+
+/// The spread of the candidates around `best`: the largest rotation (rad) to a candidate whose
+/// verification score is within `spread_margin` of the best's, a candidate that renders the
+/// same as the best (a symmetry of the object: no metric or refinement tells the two apart)
+/// excepted; with the best's colour NCC against the target.
+pub(super) fn spread_around(
+    engine: &Engine,
+    object: &CoarseObject,
+    target: &Target,
+    poses: &[Pose],
+    scored: &[(f64, f64)],
+    best: usize,
+    cfg: &CoarseConfig,
+) -> (f64, f64) {
+    let (model, symmetry) = (object.model, object.symmetry);
+    let close = scored[best].0 + cfg.spread_margin * scored[best].0.abs();
+    let best_render = engine
+        .render(model, &target.cam, &poses[best], [0.0; 3])
+        .ok();
+    let ncc = best_render
+        .as_ref()
+        .map_or(-1.0, |out| crate::refine::colour_ncc(out, target));
+    let spread = (0..poses.len())
+        .filter(|&i| i != best && scored[i].0 <= close)
+        .map(|i| (i, rot_angle(&poses[i], &poses[best])))
+        .filter(|&(i, angle)| {
+            if angle < 0.35 {
+                return true;
+            }
+            let rot = |p: &Pose| Matrix3::from_fn(|a, b| p.r[a][b]);
+            if symmetry.is_twin(&rot(&poses[best]), &rot(&poses[i]), 0.35) {
+                return false;
+            }
+            match (
+                &best_render,
+                engine.render(model, &target.cam, &poses[i], [0.0; 3]),
+            ) {
+                (Some(a), Ok(b)) => render_difference(a, &b) > cfg.twin_difference,
+                _ => true,
+            }
+        })
+        .map(|(_, angle)| angle)
+        .fold(0.0, f64::max);
+    (spread, ncc)
+}

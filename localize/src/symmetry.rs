@@ -1,0 +1,244 @@
+//! An object's symmetries, found by rendering, never read from `models_info.json`: the shape's
+//! self-similar turns about its principal axes ([`shape_turns`]: half- and quarter-turns; and
+//! about an axis across which the model is round, its 3-, 5- and 6-fold turns), and of those
+//! the ones that render the model the same ([`Symmetry`]). The turn search, the spread U and
+//! the temporal block treat a pose and its symmetric twin as the same pose.
+
+use crate::coarse::{CoarseConfig, kpose, template_pose};
+use nalgebra::{Matrix3, Vector3};
+use x0_kernels::engine::Engine;
+use x0_kernels::splat::{Camera, Gaussians};
+use x0_onboard::bank::FeatureBank;
+
+/// The principal axes of the model's Gaussian centres about `centre`: the variances along
+/// them and the axes (columns).
+fn principal_axes(model: &Gaussians, centre: &Vector3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
+    let n = model.len().max(1) as f64;
+    let mut cov = Matrix3::zeros();
+    for m in &model.means {
+        let d = Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64) - centre;
+        cov += d * d.transpose() / n;
+    }
+    let eig = nalgebra::SymmetricEigen::new(cov);
+    (eig.eigenvalues, eig.eigenvectors)
+}
+
+/// The turns (object frame, about `centre`) that map a box-like shape of the model's
+/// Gaussian centres onto itself or close to it: the half-turns and the two quarter-turns about
+/// each of its three principal axes (9 rotations). A silhouette and depth can hardly tell
+/// these apart; colour can, once the pose is close.
+pub fn shape_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<Matrix3<f64>> {
+    symmetry_turns(model, centre)
+        .into_iter()
+        .take(9)
+        .map(|(_, f)| f)
+        .collect()
+}
+
+/// How close the two variances across a principal axis must be (relative) for the shape to
+/// count as round about it.
+const ROUND_REL: f64 = 0.2;
+
+/// The turns tried as symmetries, each with the index of its principal axis: the 9
+/// [`shape_turns`] first (three per axis), then, about each axis across which the shape is
+/// round (its two other variances within [`ROUND_REL`]), the turns of 3-, 5- and 6-fold
+/// symmetry. An n-fold symmetry with n ≥ 3 makes the covariance across its axis isotropic,
+/// so no other axis can have one: a regular n-gon prism's twins, which half- and
+/// quarter-turns miss for n = 3, 5, 6.
+pub fn symmetry_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<(usize, Matrix3<f64>)> {
+    use std::f64::consts::{FRAC_PI_2, PI, TAU};
+    let (var, axes) = principal_axes(model, centre);
+    let axis = |i: usize| nalgebra::Unit::new_normalize(axes.column(i).into_owned());
+    let turn =
+        |i: usize, angle: f64| *nalgebra::Rotation3::from_axis_angle(&axis(i), angle).matrix();
+    let mut turns: Vec<(usize, Matrix3<f64>)> = (0..3)
+        .flat_map(|i| [PI, FRAC_PI_2, -FRAC_PI_2].map(|a| (i, turn(i, a))))
+        .collect();
+    for i in 0..3 {
+        let (a, b) = (var[(i + 1) % 3], var[(i + 2) % 3]);
+        if (a - b).abs() > ROUND_REL * a.max(b) {
+            continue;
+        }
+        let mut angles: Vec<f64> = Vec::new();
+        for n in [3u32, 5, 6] {
+            for k in 1..n {
+                let a = TAU * k as f64 / n as f64;
+                let a = if a > PI { a - TAU } else { a };
+                let quarter = (a / FRAC_PI_2 - (a / FRAC_PI_2).round()).abs() < 1e-9;
+                if !quarter && !angles.iter().any(|&b| (a - b).abs() < 1e-9) {
+                    angles.push(a);
+                }
+            }
+        }
+        turns.extend(angles.into_iter().map(|a| (i, turn(i, a))));
+    }
+    turns
+}
+
+/// The model's own symmetries among its shape's turns ([`shape_turns`]), found by rendering
+/// ([`turn_differences`]): a turn whose renders differ by less than `symmetry_difference`.
+#[derive(Clone, Debug, Default)]
+pub struct Symmetry {
+    /// Object-frame turns about the model centre that render the model the same.
+    pub turns: Vec<Matrix3<f64>>,
+    /// Object-frame axes whose half- and quarter-turns are all symmetries: every turn about
+    /// them is taken for one (a solid of revolution).
+    pub axes: Vec<Vector3<f64>>,
+    /// The model centre the turns are about (object frame, mm).
+    pub centre: Vector3<f64>,
+}
+
+impl Symmetry {
+    pub fn of_model(
+        engine: &Engine,
+        model: &Gaussians,
+        bank: &FeatureBank,
+        cfg: &CoarseConfig,
+    ) -> Symmetry {
+        let centre = crate::refine::model_centre(model);
+        let turns = symmetry_turns(model, &centre);
+        let size = bank.template_size;
+        let cam = Camera {
+            fx: bank.template_k[0],
+            fy: bank.template_k[1],
+            cx: bank.template_k[2],
+            cy: bank.template_k[3],
+            width: size,
+            height: size,
+            near: 1.0,
+            far: 1e6,
+        };
+        let n = bank.templates.len();
+        let views: Vec<(Matrix3<f64>, Vector3<f64>)> = (0..n.min(8))
+            .map(|i| template_pose(&bank.templates[i * n / n.min(8)].pose))
+            .collect();
+        let fs: Vec<Matrix3<f64>> = turns.iter().map(|(_, f)| *f).collect();
+        let diffs = turn_differences(engine, model, &centre, &cam, &views, &fs);
+        tracing::debug!(?diffs, "turn differences");
+        Symmetry::from_differences(&turns, &diffs, cfg.symmetry_difference, centre)
+    }
+
+    /// The symmetries among `turns` (each with its axis index, as [`symmetry_turns`] gives
+    /// them) whose render differences are under `threshold`. An axis all of whose turns are
+    /// symmetries (its half- and quarter-turns and, where the shape is round about it, its
+    /// 3-, 5- and 6-fold turns) is a solid of revolution's: every turn about it is.
+    pub fn from_differences(
+        turns: &[(usize, Matrix3<f64>)],
+        diffs: &[f64],
+        threshold: f64,
+        centre: Vector3<f64>,
+    ) -> Symmetry {
+        let sym: Vec<bool> = diffs.iter().map(|&d| d < threshold).collect();
+        let axes = (0..3)
+            .filter_map(|i| {
+                let on: Vec<(&Matrix3<f64>, bool)> = turns
+                    .iter()
+                    .zip(&sym)
+                    .filter(|((a, _), _)| *a == i)
+                    .map(|((_, f), &s)| (f, s))
+                    .collect();
+                // The axis from a turn off the half-turn, where the log is well defined.
+                let (f, _) = on.get(1).filter(|_| on.iter().all(|&(_, s)| s))?;
+                Some(x0_core::geom::so3_log(f).normalize())
+            })
+            .collect();
+        Symmetry {
+            turns: turns
+                .iter()
+                .zip(sym)
+                .filter_map(|((_, f), s)| s.then_some(*f))
+                .collect(),
+            axes,
+            centre,
+        }
+    }
+
+    /// Whether rotation `b` is rotation `a` followed by one of the symmetries (within `tol`
+    /// rad): the two poses render the same.
+    pub fn is_twin(&self, a: &Matrix3<f64>, b: &Matrix3<f64>, tol: f64) -> bool {
+        let rel = a.transpose() * b;
+        self.turns
+            .iter()
+            .any(|f| x0_core::geom::rotation_angle_between(&rel, f) < tol)
+            || self
+                .axes
+                .iter()
+                .any(|ax| (rel * ax).dot(ax).clamp(-1.0, 1.0).acos() < tol)
+    }
+
+    /// The pose (R, t), or its twin by the symmetric turn that brings its rotation nearest to
+    /// `anchor`: R f and t + R (c − f c), the same object seen the same.
+    pub fn nearest_pose(
+        &self,
+        r: &Matrix3<f64>,
+        t: &Vector3<f64>,
+        anchor: &Matrix3<f64>,
+    ) -> (Matrix3<f64>, Vector3<f64>) {
+        let c = self.centre;
+        self.turns
+            .iter()
+            .map(|f| (r * f, t + r * (c - f * c)))
+            .chain(std::iter::once((*r, *t)))
+            .min_by(|x, y| {
+                x0_core::geom::rotation_angle_between(&x.0, anchor)
+                    .total_cmp(&x0_core::geom::rotation_angle_between(&y.0, anchor))
+            })
+            .unwrap_or((*r, *t))
+    }
+
+    /// `r`, or `r` followed by the symmetric turn that brings it nearest to `anchor`.
+    pub fn nearest(&self, r: &Matrix3<f64>, anchor: &Matrix3<f64>) -> Matrix3<f64> {
+        self.nearest_pose(r, &Vector3::zeros(), anchor).0
+    }
+}
+
+/// How far each of `turns` (object frame, about `centre`) is from being a symmetry of
+/// the model itself: the mean [`render_difference`] between the model seen from `views` and
+/// seen turned, from the same views ([`Symmetry::of_model`] takes up to 8 of the bank's
+/// template views). A symmetry's turn renders the same (differences of the fit's own
+/// asymmetry, a few hundredths); any other turn shows the texture or the outline moved.
+pub fn turn_differences(
+    engine: &Engine,
+    model: &Gaussians,
+    centre: &Vector3<f64>,
+    cam: &Camera,
+    views: &[(Matrix3<f64>, Vector3<f64>)],
+    turns: &[Matrix3<f64>],
+) -> Vec<f64> {
+    let renders: Vec<_> = views
+        .iter()
+        .map(|(r, t)| engine.render(model, cam, &kpose(r, t), [0.0; 3]).ok())
+        .collect();
+    turns
+        .iter()
+        .map(|f| {
+            let (mut sum, mut k) = (0.0, 0usize);
+            for ((r, t), base) in views.iter().zip(&renders) {
+                let turned = kpose(&(r * f), &(t + r * (centre - f * centre)));
+                if let (Some(a), Ok(b)) = (base, engine.render(model, cam, &turned, [0.0; 3])) {
+                    sum += render_difference(a, &b);
+                    k += 1;
+                }
+            }
+            if k == 0 { 1.0 } else { sum / k as f64 }
+        })
+        .collect()
+}
+
+/// Mean absolute colour difference (premultiplied, per channel) of two renders over the
+/// pixels either covers (alpha > 0.5); 1 where neither covers any.
+pub(crate) fn render_difference(
+    a: &x0_kernels::splat::RenderOutput,
+    b: &x0_kernels::splat::RenderOutput,
+) -> f64 {
+    let (mut sum, mut n) = (0.0, 0usize);
+    for i in 0..a.alpha.len() {
+        if a.alpha[i] > 0.5 || b.alpha[i] > 0.5 {
+            n += 1;
+            for c in 0..3 {
+                sum += (a.color[i * 3 + c] - b.color[i * 3 + c]).abs() as f64 / 3.0;
+            }
+        }
+    }
+    if n == 0 { 1.0 } else { sum / n as f64 }
+}
