@@ -1,0 +1,371 @@
+//! The `eval` job: one test scene. Per target image and detection: the coarse pose (Agent A,
+//! [`super::coarse`]), the signals C (confidence: silhouette IoU of the coarse pose times the
+//! square root of its colour NCC), U (spread of the candidates that verify about as well as
+//! the chosen one, and the disagreement with the temporal prediction) and S (novelty: the
+//! crop's mean descriptor NLL above the bank's own 90th percentile), the route of Algorithm 1
+//! (fast if C ≥ ε and U ≤ η; refine if S ≤ τ_s; else keep the coarse pose and flag it), and the
+//! refinement (Agent B, [`super::refine`]). Writes the scene's BOP CSV (`results.csv`, the
+//! image's wall time on every row), `routes.jsonl` and `stats.json`.
+//!
+//! The steps, in [`eval_scene`]'s order: `detections` (targets, detections, depth), `run`
+//! (each image's detections through coarse, route, refine and the temporal block), `closing`
+//! (the closing pass on video), `output` (the files); `route` holds Algorithm 1's decision and
+//! its record.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+use x0_kernels::engine::Engine;
+use x0_kernels::splat::Gaussians;
+
+use crate::coarse::{CoarseConfig, Symmetry};
+use crate::refine::RefineConfig;
+use crate::temporal::TemporalMode;
+use x0_bop::Task;
+use x0_bop::layout::{DatasetLayout, SceneLayout};
+use x0_bop::scene::read_scene_camera;
+use x0_onboard::bank::FeatureBank;
+
+mod closing;
+mod detections;
+mod output;
+mod route;
+mod run;
+
+pub use detections::default_detections;
+pub use route::{Route, RouteRecord, calibrated_eps};
+
+/// Which detections go to the refinement.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "lowercase")]
+pub enum RoutePolicy {
+    /// Algorithm 1: fast where confident and certain, refine where familiar, else flag.
+    #[default]
+    Adaptive,
+    /// Refine every detection (ablation).
+    Always,
+    /// Coarse only (ablation).
+    Never,
+}
+
+impl std::str::FromStr for RoutePolicy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "adaptive" => Ok(RoutePolicy::Adaptive),
+            "always" => Ok(RoutePolicy::Always),
+            "never" => Ok(RoutePolicy::Never),
+            other => Err(format!(
+                "route `{other}`: expected adaptive, always or never"
+            )),
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalConfig {
+    pub coarse: CoarseConfig,
+    pub refine: RefineConfig,
+    pub route: RoutePolicy,
+    /// ε: confidence needed for the fast path.
+    pub eps_c: f64,
+    /// η: candidate spread (rad) allowed on the fast path.
+    pub eta_u: f64,
+    /// τ_s: novelty (NLL above the bank's 90th percentile) up to which refinement is trusted.
+    pub tau_s: f64,
+    /// Detections kept per target object and image: inst_count + this many extra.
+    pub extra_detections: usize,
+    /// Adaptive routing's fast path starts in the coarse stage: a detection whose best
+    /// proposed candidate already has C ≥ ε and U ≤ η skips the turns, the polish and the
+    /// refinement (off: only the refinement is skipped).
+    pub early_exit: bool,
+    /// The fast path's confidence bar per object, calibrated in the scene: once an object has
+    /// `calibration_min` detections that went the whole coarse path, its ε is
+    /// `eps_relative` × their median C, within [`eps_min`, ε]. C depends on the object and on
+    /// how well it was onboarded (a correct pose's C is 0.8–0.95), so one absolute ε lets one
+    /// object's detections through and holds another's back. `None`: ε alone.
+    ///
+    /// [`eps_min`]: EvalConfig::eps_min
+    pub eps_relative: Option<f64>,
+    /// The calibrated ε never goes below this: an object whose detections reach only a low C
+    /// (occluded, poorly onboarded) is the one that needs the refinement.
+    pub eps_min: f64,
+    /// Full-path detections of an object before its ε is calibrated.
+    pub calibration_min: usize,
+    /// The temporal block (video scenes).
+    pub temporal: super::temporal::TemporalConfig,
+    /// Use the scene's depth images where it has them (translation and verification).
+    pub use_depth: bool,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            coarse: CoarseConfig::default(),
+            refine: RefineConfig::default(),
+            route: RoutePolicy::Adaptive,
+            eps_c: 0.85,
+            eta_u: 0.35,
+            tau_s: 200.0,
+            extra_detections: 1,
+            early_exit: true,
+            eps_relative: Some(0.97),
+            eps_min: 0.7,
+            calibration_min: 3,
+            temporal: Default::default(),
+            use_depth: true,
+        }
+    }
+}
+
+impl EvalConfig {
+    /// An eval config from JSON (`x0 localize --config`): missing fields take their defaults,
+    /// an unknown or mistyped one is an error naming its JSON path.
+    pub fn from_json(text: &str) -> Result<EvalConfig, ConfigError> {
+        let de = &mut serde_json::Deserializer::from_str(text);
+        serde_path_to_error::deserialize(de).map_err(|e| ConfigError {
+            json_path: e.path().to_string(),
+            message: e.into_inner().to_string(),
+        })
+    }
+}
+
+/// A bad eval config: where in the JSON, and what was wrong.
+#[derive(Debug, thiserror::Error)]
+#[error("at JSON path `{json_path}`: {message}")]
+pub struct ConfigError {
+    pub json_path: String,
+    pub message: String,
+}
+
+/// Parameters of an `eval` job (as planned by `x0 plan`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EvalParams {
+    pub dataset: PathBuf,
+    #[serde(default = "default_split")]
+    pub split: String,
+    pub scene_id: u32,
+    /// `bop19` (localisation: the targets' objects and instance counts) or `bop24`
+    /// (detection: every detection).
+    #[serde(default)]
+    pub task: Task,
+    /// Detections JSON (COCO-style, BOP default detections); default: the dataset's
+    /// `default_detections/*_{split}.json`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detections: Option<PathBuf>,
+    /// Use the GT visible masks as detections (diagnostics only).
+    #[serde(default)]
+    pub oracle_masks: bool,
+    /// Where the objects' `onboard` artifacts are (default `RUN/onboarding`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub onboarding: Option<PathBuf>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub config: Option<EvalConfig>,
+}
+
+/// A video scene: `x0 synth --video` datasets say so in `x0_synth.json`.
+fn is_video(layout: &DatasetLayout) -> bool {
+    std::fs::read_to_string(layout.root.join("x0_synth.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["config"]["video"].as_bool())
+        .unwrap_or(false)
+}
+
+fn default_split() -> String {
+    "test".into()
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Bop(#[from] x0_bop::BopError),
+    #[error("{0}")]
+    BadInput(String),
+    #[error("{0}")]
+    Missing(String),
+    #[error("{0}")]
+    Compute(String),
+    #[error("cancelled")]
+    Cancelled,
+}
+
+pub use x0_protocol::artifacts::SceneStats;
+
+pub(crate) struct ObjectModel {
+    pub gaussians: Gaussians,
+    pub bank: FeatureBank,
+    /// Found by rendering when the scene loads the object.
+    pub symmetry: Symmetry,
+}
+
+fn load_object(dir: &Path, obj_id: u32) -> Result<ObjectModel, EvalError> {
+    let d = dir.join(format!("obj_{obj_id:06}"));
+    let ply = d.join("gaussians.ply");
+    let bank = d.join("bank.x0fb");
+    if !ply.is_file() || !bank.is_file() {
+        return Err(EvalError::Missing(format!(
+            "object {obj_id}: no onboarding artifacts in {} (expected gaussians.ply and bank.x0fb from its `onboard` job)",
+            d.display()
+        )));
+    }
+    let gaussians = x0_onboard::gsply::read(&ply).map_err(|e| EvalError::Missing(e.to_string()))?;
+    let bank = FeatureBank::read(&bank).map_err(|e| EvalError::Missing(e.to_string()))?;
+    if bank.obj_id != obj_id {
+        return Err(EvalError::Missing(format!(
+            "{}: the bank is of object {}, expected {obj_id}",
+            d.display(),
+            bank.obj_id
+        )));
+    }
+    Ok(ObjectModel {
+        gaussians,
+        bank,
+        symmetry: Symmetry::default(),
+    })
+}
+
+/// Runs one scene; writes `results.csv`, `routes.jsonl` and `stats.json` into `out_dir`.
+pub fn eval_scene(
+    engine: &Engine,
+    p: &EvalParams,
+    onboarding_dir: &Path,
+    out_dir: &Path,
+    cancel: &dyn Fn() -> bool,
+    log: &dyn Fn(&str),
+) -> Result<SceneStats, EvalError> {
+    let cfg = p.config.clone().unwrap_or_default();
+    let layout = DatasetLayout::new(&p.dataset);
+    let sl = SceneLayout::new(layout.scene_dir(&p.split, p.scene_id));
+    // Only the cameras: a challenge test split has no scene_gt.json. The GT is read for the
+    // oracle masks alone.
+    let camera = read_scene_camera(&sl.scene_camera())?;
+    let targets = detections::scene_targets(p, &layout)?;
+    let mut dets = detections::read_detections(p, &layout, &sl, &targets)?;
+    let needed_objs = detections::keep_best(&mut dets, &targets, p.task, cfg.extra_detections);
+    let models = load_models(engine, onboarding_dir, &needed_objs, &cfg)?;
+    log(&format!(
+        "scene {}: {} images, {} detections of {} objects ({})",
+        p.scene_id,
+        targets.len(),
+        dets.values().map(Vec::len).sum::<usize>(),
+        needed_objs.len(),
+        if p.oracle_masks {
+            "oracle masks"
+        } else {
+            "detections file"
+        }
+    ));
+    let mut run = run::SceneRun {
+        engine,
+        p,
+        cfg: &cfg,
+        models: &models,
+        temporal_on: match cfg.temporal.mode {
+            TemporalMode::On => true,
+            TemporalMode::Off => false,
+            TemporalMode::Auto => is_video(&layout),
+        },
+        temporal: crate::temporal::Temporal::new(cfg.temporal.clone()),
+        estimates: Vec::new(),
+        routes: Vec::new(),
+        stats: SceneStats {
+            scene_id: p.scene_id,
+            ..Default::default()
+        },
+        tracked: Vec::new(),
+        full_path_c: BTreeMap::new(),
+    };
+    let t_scene = Instant::now();
+    for &im_id in targets.keys() {
+        if cancel() {
+            return Err(EvalError::Cancelled);
+        }
+        let list = dets.remove(&im_id).unwrap_or_default();
+        run.image(im_id, list, &sl, &camera)?;
+    }
+    let run::SceneRun {
+        mut estimates,
+        routes,
+        mut stats,
+        tracked,
+        ..
+    } = run;
+    if !tracked.is_empty() {
+        closing::close(engine, &cfg, &models, &tracked, &mut estimates, &mut stats);
+    }
+    stats.estimates = estimates.len();
+    stats.seconds_per_image = t_scene.elapsed().as_secs_f64() / stats.images.max(1) as f64;
+    for r in &routes {
+        for (k, v) in &r.ms {
+            *stats.stage_ms.entry(k.clone()).or_default() += v;
+        }
+    }
+    output::write(out_dir, &estimates, &routes, &stats)?;
+    Ok(stats)
+}
+
+/// Each needed object's onboarding artifacts, with its symmetries found by rendering.
+fn load_models(
+    engine: &Engine,
+    onboarding_dir: &Path,
+    objects: &std::collections::BTreeSet<u32>,
+    cfg: &EvalConfig,
+) -> Result<BTreeMap<u32, ObjectModel>, EvalError> {
+    let mut models = BTreeMap::new();
+    for &o in objects {
+        let mut m = load_object(onboarding_dir, o)?;
+        m.symmetry = Symmetry::of_model(engine, &m.gaussians, &m.bank, &cfg.coarse);
+        tracing::info!(
+            obj = o,
+            turns = m.symmetry.turns.len(),
+            axes = m.symmetry.axes.len(),
+            "symmetries of the model"
+        );
+        models.insert(o, m);
+    }
+    Ok(models)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_eval_config_refuses_unknown_keys_and_names_their_path() {
+        let ok =
+            EvalConfig::from_json(r#"{"coarse": {"turn_seeds": 0}, "route": "never"}"#).unwrap();
+        assert_eq!(ok.route, RoutePolicy::Never);
+        assert_eq!(ok.coarse.turn_seeds, 0);
+        let typo = EvalConfig::from_json(r#"{"coarse": {"turn_sedes": 0}}"#).unwrap_err();
+        assert_eq!(typo.json_path, "coarse");
+        assert!(typo.message.contains("turn_sedes"), "{typo}");
+        let mode = EvalConfig::from_json(r#"{"temporal": {"mode": "sometimes"}}"#).unwrap_err();
+        assert_eq!(mode.json_path, "temporal.mode");
+        let route = EvalConfig::from_json(r#"{"route": "fast"}"#).unwrap_err();
+        assert_eq!(route.json_path, "route");
+    }
+
+    #[test]
+    fn the_fast_path_bar_follows_the_object_once_calibrated() {
+        let cfg = EvalConfig::default();
+        // Too few full-path detections: ε itself.
+        assert_eq!(calibrated_eps(&cfg, &[0.8, 0.81]), cfg.eps_c);
+        // An object whose correct poses reach C ≈ 0.82: 0.97 of its median.
+        let e = calibrated_eps(&cfg, &[0.83, 0.2, 0.82, 0.81]);
+        assert!((e - 0.97 * 0.82).abs() < 1e-12, "{e}");
+        // One that reaches more keeps ε: calibration never raises the bar.
+        assert_eq!(calibrated_eps(&cfg, &[0.95, 0.96, 0.94]), cfg.eps_c);
+        // One that reaches little is held to the floor.
+        assert_eq!(calibrated_eps(&cfg, &[0.36, 0.6, 0.35]), cfg.eps_min);
+        let off = EvalConfig {
+            eps_relative: None,
+            ..Default::default()
+        };
+        assert_eq!(calibrated_eps(&off, &[0.5, 0.5, 0.5]), cfg.eps_c);
+    }
+}

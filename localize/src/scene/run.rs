@@ -1,0 +1,377 @@
+//! One scene's pass over its target images, detection by detection: the coarse pose (with the
+//! fast path, retracted where the track contradicts it), the route, the refinement, the
+//! temporal block, and the estimate with its route record.
+
+use super::detections::{Det, read_depth};
+use super::route::{Route, RouteRecord, calibrated_eps};
+use super::{EvalConfig, EvalError, EvalParams, ObjectModel, RoutePolicy};
+use crate::coarse::{Coarse, CoarseConfig, CoarseObject, Detection, coarse_pose};
+use crate::refine::{refine, render_score};
+use crate::temporal::{Temporal, TrackFrame};
+use nalgebra::{Matrix3, Vector3};
+use std::collections::BTreeMap;
+use std::time::Instant;
+use x0_bop::image::RgbImage;
+use x0_bop::layout::SceneLayout;
+use x0_bop::results::Estimate;
+use x0_bop::scene::{SceneCamera, camera_k};
+use x0_kernels::engine::Engine;
+use x0_kernels::splat::Pose;
+use x0_onboard::bank::GradientColour;
+use x0_protocol::artifacts::SceneStats;
+
+/// A tracked estimate, for the closing pass: its frame, its index in the scene's estimates,
+/// the coarse result (the crop it is checked against) and its object.
+pub(super) struct Tracked<'m> {
+    pub frame: TrackFrame<'m>,
+    pub index: usize,
+    pub coarse: Coarse,
+    pub obj_id: u32,
+}
+
+/// The scene's state while its images are localised.
+pub(super) struct SceneRun<'a> {
+    pub engine: &'a Engine,
+    pub p: &'a EvalParams,
+    pub cfg: &'a EvalConfig,
+    pub models: &'a BTreeMap<u32, ObjectModel>,
+    /// The temporal block runs (video scenes, or forced on).
+    pub temporal_on: bool,
+    pub temporal: Temporal,
+    /// The scene's estimates so far, in image order.
+    pub estimates: Vec<Estimate>,
+    pub routes: Vec<RouteRecord>,
+    pub stats: SceneStats,
+    pub tracked: Vec<Tracked<'a>>,
+    /// Per object: the C of its detections that went the whole coarse path (ε's calibration).
+    pub full_path_c: BTreeMap<u32, Vec<f64>>,
+}
+
+/// One image being localised.
+struct Frame<'i> {
+    im_id: u32,
+    img: &'i RgbImage,
+    k: [f64; 9],
+    depth: Option<&'i [f32]>,
+    /// Tracks already given a detection in this image.
+    taken: Vec<usize>,
+    /// This image's estimates (their time is set when the image is done).
+    estimates: Vec<Estimate>,
+}
+
+/// The coarse stage's answer for one detection.
+struct CoarseAnswer {
+    coarse: Option<Coarse>,
+    /// It stopped early, but the track's prediction contradicted it, so it ran again whole.
+    retracted: bool,
+}
+
+fn to_na(p: &Pose) -> (Matrix3<f64>, Vector3<f64>) {
+    (
+        Matrix3::from_fn(|i, j| p.r[i][j]),
+        Vector3::new(p.t[0], p.t[1], p.t[2]),
+    )
+}
+
+impl<'a> SceneRun<'a> {
+    /// Localise every kept detection of one target image.
+    pub fn image(
+        &mut self,
+        im_id: u32,
+        list: Vec<Det>,
+        sl: &SceneLayout,
+        camera: &SceneCamera,
+    ) -> Result<(), EvalError> {
+        let t_img = Instant::now();
+        self.stats.images += 1;
+        if list.is_empty() {
+            return Ok(());
+        }
+        let img = RgbImage::read(&sl.find_image("rgb", im_id)?)?;
+        let k = camera_k(&sl.scene_camera(), camera, im_id)?;
+        let depth = if self.cfg.use_depth {
+            read_depth(sl, camera, im_id, img.width, img.height)?
+        } else {
+            None
+        };
+        let mut frame = Frame {
+            im_id,
+            img: &img,
+            k,
+            depth: depth.as_deref(),
+            taken: Vec::new(),
+            estimates: Vec::new(),
+        };
+        for (di, d) in list.iter().enumerate() {
+            if d.mask.len() != (img.width * img.height) as usize {
+                return Err(EvalError::BadInput(format!(
+                    "scene {} image {im_id}: a detection mask of {} pixels for a {}x{} image",
+                    self.p.scene_id,
+                    d.mask.len(),
+                    img.width,
+                    img.height
+                )));
+            }
+            self.detection(&mut frame, di, d)?;
+        }
+        let secs = t_img.elapsed().as_secs_f64();
+        for e in &mut frame.estimates {
+            e.time = secs;
+        }
+        self.estimates.extend(frame.estimates);
+        Ok(())
+    }
+
+    /// The coarse pose of detection `di`, under the fast path where routing allows it.
+    fn coarse(
+        &mut self,
+        frame: &Frame,
+        di: usize,
+        d: &Det,
+        eps: f64,
+    ) -> Result<CoarseAnswer, EvalError> {
+        let (cfg, model) = (self.cfg, &self.models[&d.obj_id]);
+        let extractor = GradientColour {
+            engine: self.engine,
+            stride: model.bank.stride,
+        };
+        let run_coarse = |exit: Option<(f64, f64)>| {
+            coarse_pose(
+                self.engine,
+                &CoarseObject {
+                    model: &model.gaussians,
+                    bank: &model.bank,
+                    symmetry: &model.symmetry,
+                },
+                &extractor,
+                &Detection {
+                    rgb: &frame.img.data,
+                    width: frame.img.width,
+                    height: frame.img.height,
+                    k: frame.k,
+                    mask: &d.mask,
+                    bbox: d.bbox,
+                    depth: frame.depth,
+                },
+                &CoarseConfig {
+                    early_exit: exit,
+                    ..cfg.coarse.clone()
+                },
+                (self.p.scene_id as u64) << 32 | (frame.im_id as u64) << 8 | di as u64,
+            )
+            .map_err(EvalError::Compute)
+        };
+        let early_exit = cfg.route == RoutePolicy::Adaptive && cfg.early_exit;
+        let mut coarse = run_coarse(early_exit.then_some((eps, cfg.eta_u)))?;
+        // A fast answer that the track's prediction contradicts goes the whole coarse path
+        // after all: the early exit never saw the turned candidates.
+        let retracted = coarse.as_ref().is_some_and(|c| {
+            c.early_exit && self.follow(frame, d, c).1.is_some_and(|a| a > cfg.eta_u)
+        });
+        if retracted {
+            coarse = run_coarse(None)?;
+        }
+        if let Some(c) = coarse.as_ref().filter(|c| !c.early_exit) {
+            self.full_path_c
+                .entry(d.obj_id)
+                .or_default()
+                .push(c.confidence());
+        }
+        Ok(CoarseAnswer { coarse, retracted })
+    }
+
+    /// The temporal prediction for a coarse pose's instance (nearest track of the object),
+    /// and its rotation from the pose up to symmetry (a symmetric twin of the prediction
+    /// agrees with it).
+    fn follow(&self, frame: &Frame, d: &Det, c: &Coarse) -> (Option<usize>, Option<f64>) {
+        let (r, t) = to_na(&c.pose);
+        let track = self
+            .temporal_on
+            .then(|| self.temporal.associate(d.obj_id, &t, &frame.taken))
+            .flatten();
+        let prediction = track.and_then(|i| self.temporal.predict(i, frame.im_id as f64));
+        let symmetry = &self.models[&d.obj_id].symmetry;
+        let disagreement = prediction
+            .as_ref()
+            .map(|pr| x0_core::geom::rotation_angle_between(&symmetry.nearest(&r, &pr.r), &pr.r));
+        (track, disagreement)
+    }
+
+    /// Localise one detection: coarse pose, route, refinement, temporal block, estimate.
+    fn detection(&mut self, frame: &mut Frame, di: usize, d: &Det) -> Result<(), EvalError> {
+        let (cfg, engine, models) = (self.cfg, self.engine, self.models);
+        let model = &models[&d.obj_id];
+        let ids = (self.p.scene_id, frame.im_id, d.obj_id);
+        self.stats.detections += 1;
+        let mut ms = BTreeMap::new();
+        let t = Instant::now();
+        let eps = calibrated_eps(
+            cfg,
+            self.full_path_c.get(&d.obj_id).map_or(&[], Vec::as_slice),
+        );
+        let CoarseAnswer { coarse, retracted } = self.coarse(frame, di, d, eps)?;
+        ms.insert("coarse".to_string(), t.elapsed().as_secs_f64() * 1e3);
+        let Some(c) = coarse else {
+            self.routes
+                .push(RouteRecord::unlocalised(ids, d.score, ms, eps, retracted));
+            return Ok(());
+        };
+        let (cr, _) = to_na(&c.pose);
+        let (track, disagreement) = self.follow(frame, d, &c);
+        let confidence = c.confidence();
+        // U: the spread of the hypotheses, and the disagreement with the prediction.
+        let uncertainty = c.spread_rad.max(disagreement.unwrap_or(0.0));
+        let novelty = c.novelty - model.bank.nll_quantiles[1] as f64;
+        let route = Route::choose(cfg, eps, confidence, uncertainty, novelty);
+        let (mut pose, mut iou_final, mut iters) = (c.pose, c.iou, 0);
+        if route == Route::Refine {
+            let t = Instant::now();
+            let (p2, rep) = refine(engine, &model.gaussians, &c.target(), &c.pose, &cfg.refine)
+                .map_err(EvalError::Compute)?;
+            pose = p2;
+            iters = rep.iterations;
+            if rep.improved {
+                iou_final = rep.iou;
+            }
+            ms.insert("refine".to_string(), t.elapsed().as_secs_f64() * 1e3);
+        }
+        let mut temporal_action = None;
+        let mut tracked = None;
+        if self.temporal_on {
+            let conf = confidence.max(iou_final);
+            let (idx, action, fused) = self.temporal_step(frame, d, &c, track, &pose, conf);
+            tracked = Some((idx, to_na(&pose).0, to_na(&pose).1, conf));
+            pose = fused;
+            temporal_action = Some(action.to_string());
+        }
+        let score = d.score * (0.25 + 0.75 * iou_final);
+        self.emit(frame, d, &c, pose, score, tracked);
+        *self
+            .stats
+            .routes
+            .entry(route.as_str().to_string())
+            .or_default() += 1;
+        self.routes.push(RouteRecord {
+            confidence,
+            uncertainty,
+            novelty,
+            route,
+            source: c.source.into(),
+            inliers: c.inliers,
+            correspondences: c.correspondences,
+            ncc_coarse: c.ncc,
+            iou_coarse: c.iou,
+            iou_final,
+            refine_iterations: iters,
+            score,
+            temporal: temporal_action,
+            prediction_disagreement: disagreement,
+            coarse_ms: c
+                .stage_ms
+                .iter()
+                .map(|(k, v)| (k.to_string(), *v))
+                .collect(),
+            confidence_initial: c.initial_confidence,
+            initial_change_deg: x0_core::geom::rotation_angle_between(
+                &to_na(&c.initial_pose).0,
+                &cr,
+            )
+            .to_degrees(),
+            early_exit: c.early_exit,
+            ..RouteRecord::unlocalised(ids, d.score, ms, eps, retracted)
+        });
+        Ok(())
+    }
+
+    /// The temporal block's update with the detection's pose: its track, its action, and the
+    /// pose to emit. An outlier is replaced by the prediction only when the prediction also
+    /// explains this frame better (render-and-compare on the crop): the track may be the one
+    /// that is wrong (a box's flip can win the window's majority).
+    fn temporal_step(
+        &mut self,
+        frame: &mut Frame,
+        d: &Det,
+        c: &Coarse,
+        track: Option<usize>,
+        pose: &Pose,
+        conf: f64,
+    ) -> (usize, &'static str, Pose) {
+        let model = &self.models[&d.obj_id];
+        let (r, t) = to_na(pose);
+        let (idx, f) = self.temporal.update(
+            d.obj_id,
+            track,
+            frame.im_id as f64,
+            (r, t),
+            conf,
+            &model.symmetry,
+        );
+        frame.taken.push(idx);
+        let mut action = f.action;
+        let predicted = Pose { r: f.r, t: f.t };
+        if action == "replaced" {
+            let target = c.target();
+            let g = &model.gaussians;
+            let ncc_w = self.cfg.coarse.ncc_weight;
+            let l_meas = render_score(self.engine, g, &target, pose, 1.0, ncc_w).0;
+            let l_pred = render_score(self.engine, g, &target, &predicted, 1.0, ncc_w).0;
+            if l_meas <= l_pred {
+                action = "kept";
+            }
+        }
+        let out = if action != "kept" { predicted } else { *pose };
+        (idx, action, out)
+    }
+
+    /// The estimate of a finite pose in front of the camera (rotation projected onto SO(3)),
+    /// remembered for the closing pass where it was tracked.
+    fn emit(
+        &mut self,
+        frame: &mut Frame,
+        d: &Det,
+        c: &Coarse,
+        pose: Pose,
+        score: f64,
+        tracked: Option<(usize, Matrix3<f64>, Vector3<f64>, f64)>,
+    ) {
+        let finite = pose
+            .r
+            .iter()
+            .flatten()
+            .chain(&pose.t)
+            .all(|v| v.is_finite());
+        if !finite || pose.t[2] <= 0.0 {
+            return;
+        }
+        let r = Matrix3::from_fn(|i, j| pose.r[i][j]);
+        let (r, _) = x0_core::geom::nearest_rotation(&r);
+        if let Some((track, mr, mt, confidence)) = tracked
+            && self.cfg.temporal.smooth
+        {
+            let models: &'a BTreeMap<u32, ObjectModel> = self.models;
+            self.tracked.push(Tracked {
+                frame: TrackFrame {
+                    track,
+                    tau: frame.im_id as f64,
+                    r: mr,
+                    t: mt,
+                    confidence,
+                    anchor_r: r,
+                    symmetry: &models[&d.obj_id].symmetry,
+                },
+                index: self.estimates.len() + frame.estimates.len(),
+                coarse: c.clone(),
+                obj_id: d.obj_id,
+            });
+        }
+        frame.estimates.push(Estimate {
+            scene_id: self.p.scene_id,
+            im_id: frame.im_id,
+            obj_id: d.obj_id,
+            score,
+            r: std::array::from_fn(|i| r[(i / 3, i % 3)]),
+            t: pose.t,
+            time: 0.0,
+        });
+    }
+}
