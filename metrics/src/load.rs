@@ -343,19 +343,22 @@ fn top_per_image(ests: Vec<Estimate>, cap: usize) -> Vec<Estimate> {
         .collect()
 }
 
-/// The mean of the images' times, −1 when any estimate has a negative (unknown) time.
+/// The mean of the images' times (each image's first time, summed in order of first
+/// appearance so that the same file always gives the same bits), −1 when any estimate has a
+/// negative (unknown) time.
 fn average_time(ests: &[Estimate]) -> f64 {
-    let mut times: HashMap<(u32, u32), f64> = HashMap::new();
+    let mut seen: std::collections::HashSet<(u32, u32)> = std::collections::HashSet::new();
+    let mut times: Vec<f64> = Vec::new();
     let mut available = true;
     for e in ests {
         if e.time < 0.0 {
             available = false;
-        } else {
-            times.entry((e.scene_id, e.im_id)).or_insert(e.time);
+        } else if seen.insert((e.scene_id, e.im_id)) {
+            times.push(e.time);
         }
     }
     if available && !times.is_empty() {
-        times.values().sum::<f64>() / times.len() as f64
+        times.iter().sum::<f64>() / times.len() as f64
     } else {
         -1.0
     }
@@ -425,4 +428,35 @@ fn objects_from_gt(
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn est(im_id: u32, time: f64) -> Estimate {
+        Estimate {
+            scene_id: 1,
+            im_id,
+            obj_id: 1,
+            score: 1.0,
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            t: [0.0, 0.0, 500.0],
+            time,
+        }
+    }
+
+    #[test]
+    fn the_average_time_sums_images_in_order_of_first_appearance() {
+        // (0.1 + 0.2) + 0.3 and 0.1 + (0.2 + 0.3) differ in the last bit: the order is fixed.
+        let ests = [est(1, 0.1), est(2, 0.2), est(1, 9.0), est(3, 0.3)];
+        for _ in 0..16 {
+            assert_eq!(
+                average_time(&ests).to_bits(),
+                ((0.1 + 0.2 + 0.3) / 3.0f64).to_bits()
+            );
+        }
+        assert_eq!(average_time(&[est(1, 0.5), est(2, -1.0)]), -1.0);
+        assert_eq!(average_time(&[]), -1.0);
+    }
 }
