@@ -406,15 +406,15 @@ impl Db {
         };
         let tail: String = tail_chars(&req.log_tail, 64 * 1024);
         sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'failed', error_class = ?, log_tail = ? WHERE job_id = ? AND attempt = ?")
-            .bind(now).bind(&req.error_class).bind(&tail).bind(req.job_id).bind(req.attempt).execute(&mut *tx).await?;
-        let permanent = used >= max || req.error_class == "bad_input";
+            .bind(now).bind(req.error_class.as_str()).bind(&tail).bind(req.job_id).bind(req.attempt).execute(&mut *tx).await?;
+        let permanent = used >= max || !req.error_class.retryable();
         if permanent {
             sqlx::query("UPDATE jobs SET state = 'failed', lease_owner = NULL, lease_expires = NULL, error_class = ?, error_message = ?, log_tail = ?, updated_at = ? WHERE id = ?")
-                .bind(&req.error_class).bind(&req.message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
+                .bind(req.error_class.as_str()).bind(&req.message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
             Self::cancel_dependents(&mut tx, req.job_id, &key, now).await?;
         } else {
             sqlx::query("UPDATE jobs SET state = 'pending', lease_owner = NULL, lease_expires = NULL, not_before = ?, error_class = ?, error_message = ?, log_tail = ?, updated_at = ? WHERE id = ?")
-                .bind(now + self.backoff(used)).bind(&req.error_class).bind(&req.message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
+                .bind(now + self.backoff(used)).bind(req.error_class.as_str()).bind(&req.message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
         }
         sqlx::query("UPDATE workers SET current_job = NULL WHERE id = ?")
             .bind(&req.worker_id)
@@ -782,7 +782,7 @@ mod tests {
             worker_id: w.clone(),
             job_id: j.job_id,
             attempt: j.attempt,
-            error_class: "internal".into(),
+            error_class: x0_protocol::job::ErrorClass::Internal,
             message: "boom".into(),
             log_tail: "last lines".into(),
         };
@@ -814,7 +814,7 @@ mod tests {
             worker_id: w.clone(),
             job_id: j.job_id,
             attempt: j.attempt,
-            error_class: "bad_input".into(),
+            error_class: x0_protocol::job::ErrorClass::BadInput,
             message: "scene_gt.json: ...".into(),
             log_tail: String::new(),
         })

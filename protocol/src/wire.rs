@@ -85,7 +85,8 @@ pub struct FailRequest {
     pub worker_id: String,
     pub job_id: i64,
     pub attempt: i64,
-    pub error_class: String,
+    /// Decides the retry: `bad_input` is permanent.
+    pub error_class: crate::job::ErrorClass,
     pub message: String,
     #[serde(default)]
     pub log_tail: String,

@@ -50,7 +50,7 @@ impl JobAttempt<'_> {
             Err(e) => {
                 let f = fail_request(
                     r,
-                    "internal",
+                    ErrorClass::Internal,
                     format!("cannot prepare {}: {e}", out_dir.display()),
                     String::new(),
                 );
@@ -129,7 +129,7 @@ impl JobAttempt<'_> {
                     Err(e) => {
                         let f = fail_request(
                             r,
-                            "internal",
+                            ErrorClass::Internal,
                             format!("reading artifacts in {}: {e}", out_dir.display()),
                             log_tail(&log_path, 64 * 1024),
                         );
@@ -161,7 +161,7 @@ impl JobAttempt<'_> {
                         tracing::error!(key = %job.key, "completion refused: {e}");
                         let f = fail_request(
                             r,
-                            "internal",
+                            ErrorClass::Internal,
                             e.to_string(),
                             log_tail(&log_path, 64 * 1024),
                         );
@@ -184,7 +184,7 @@ impl JobAttempt<'_> {
                 tracing::warn!(key = %job.key, "failed: {e}");
                 let f = fail_request(
                     r,
-                    e.class.as_str(),
+                    e.class,
                     e.message.clone(),
                     log_tail(&log_path, 64 * 1024),
                 );
@@ -197,12 +197,12 @@ impl JobAttempt<'_> {
     }
 }
 
-fn fail_request(r: &JobRef, class: &str, message: String, log_tail: String) -> FailRequest {
+fn fail_request(r: &JobRef, class: ErrorClass, message: String, log_tail: String) -> FailRequest {
     FailRequest {
         worker_id: r.worker_id.clone(),
         job_id: r.job_id,
         attempt: r.attempt,
-        error_class: class.into(),
+        error_class: class,
         message,
         log_tail,
     }
