@@ -2,6 +2,8 @@
 //! reads and writes them. Every malformed file gives a [`BopError`] that names the file, the
 //! JSON path or line, and what was expected; nothing here panics on bad input.
 
+#![forbid(unsafe_code)]
+
 pub mod detections;
 pub mod gt_results;
 pub mod image;

@@ -3,5 +3,7 @@
 //! ([`plan`]: one `onboard` job per object, one `eval` job per test scene, with typed
 //! parameters).
 
+#![forbid(unsafe_code)]
+
 pub mod exec;
 pub mod plan;

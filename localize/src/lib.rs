@@ -2,6 +2,8 @@
 //! → [`coarse`] pose (Agent A) → route → [`refine`] (Agent B) → the scene's BOP CSV);
 //! [`pnp`] is its RANSAC PnP solver.
 
+#![forbid(unsafe_code)]
+
 pub mod coarse;
 pub mod pnp;
 pub mod refine;

@@ -199,7 +199,10 @@ impl Gmm {
         if n == 0 {
             return f64::NAN;
         }
-        rows.par_chunks(self.dim).map(|r| self.nll(r)).sum::<f64>() / n as f64
+        // The rows in parallel, the sum in row order: a parallel float sum's order (and its
+        // last bits) would change from run to run.
+        let nll: Vec<f64> = rows.par_chunks(self.dim).map(|r| self.nll(r)).collect();
+        nll.iter().sum::<f64>() / n as f64
     }
 
     /// EM from a k-means++ start (seeded), `iters` iterations; variances floored at 1e-4.
@@ -313,7 +316,7 @@ fn log_sum_exp(v: &[f64]) -> f64 {
 
 /// How a bank is built.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct BankConfig {
     /// Icosphere level: 1 → 42 viewpoints, 2 → 162.
     pub icosphere_level: u32,
@@ -902,5 +905,22 @@ impl CropFrame {
             }
         }
         (out, m)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_mean_nll_is_the_same_bits_on_every_run() {
+        let dim = 8;
+        let mut rng = x0_core::rng::Rng::new(7);
+        let rows: Vec<f32> = (0..20_000 * dim).map(|_| rng.f64() as f32).collect();
+        let gmm = Gmm::fit(&rows[..2_000 * dim], dim, 4, 5, 1);
+        let sequential: f64 = rows.chunks(dim).map(|r| gmm.nll(r)).sum::<f64>() / 20_000.0;
+        for _ in 0..8 {
+            assert_eq!(gmm.mean_nll(&rows).to_bits(), sequential.to_bits());
+        }
     }
 }

@@ -17,6 +17,7 @@ use super::hull::View;
 use super::loss::{l1_dssim, psnr, ssim_and_grad};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct FitConfig {
     pub iterations: usize,
     /// Train on images downscaled by this integer factor.

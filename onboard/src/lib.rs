@@ -5,6 +5,7 @@
 //! [`hull`] (visual-hull initialisation), [`fit`] (3DGS fitting), [`loss`] (L1 + D-SSIM, PSNR)
 //! and [`gsply`] (the standard 3DGS PLY).
 
+#![forbid(unsafe_code)]
 // Image and voxel math reads best with explicit indices.
 #![allow(clippy::needless_range_loop)]
 

@@ -29,16 +29,43 @@ use x0_bop::layout::{DatasetLayout, SceneLayout};
 use x0_bop::scene::{DynamicOnboarding, camera_k};
 use x0_core::geom::Pose;
 
+/// Which COLMAP matcher pairs the frames.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "lowercase")]
+pub enum Matcher {
+    /// Exhaustive up to `exhaustive_max_frames`, sequential above.
+    #[default]
+    Auto,
+    /// Video order: `overlap` neighbours and quadratic jumps, no loop closure.
+    Sequential,
+    /// All pairs: closes the loop of a full turn, O(n²).
+    Exhaustive,
+}
+
+impl Matcher {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Matcher::Auto => "auto",
+            Matcher::Sequential => "sequential",
+            Matcher::Exhaustive => "exhaustive",
+        }
+    }
+}
+
+impl std::fmt::Display for Matcher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// How COLMAP is run.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct SfmConfig {
     /// The `colmap` program (`X0_COLMAP` overrides the default `colmap` on `PATH`).
     pub colmap: PathBuf,
-    /// `sequential` (video order: `overlap` neighbours and quadratic jumps, no loop closure),
-    /// `exhaustive` (all pairs: closes the loop of a full turn, O(n²)), or `auto`:
-    /// exhaustive up to `exhaustive_max_frames`, sequential above.
-    pub matcher: String,
+    pub matcher: Matcher,
     pub exhaustive_max_frames: usize,
     pub overlap: usize,
     /// SIFT peak threshold; lower than COLMAP's default (0.0067) because object crops are small.
@@ -56,7 +83,7 @@ impl Default for SfmConfig {
             colmap: std::env::var_os("X0_COLMAP")
                 .map(PathBuf::from)
                 .unwrap_or_else(|| PathBuf::from("colmap")),
-            matcher: "auto".into(),
+            matcher: Matcher::Auto,
             exhaustive_max_frames: 120,
             overlap: 10,
             peak_threshold: 0.001,
@@ -434,13 +461,14 @@ pub fn recover_views(
         "--SiftMatching.num_threads".into(),
         threads.clone(),
     ];
-    let kind = match cfg.matcher.as_str() {
-        "auto" if n <= cfg.exhaustive_max_frames => "exhaustive",
-        "auto" => "sequential",
+    let kind = match cfg.matcher {
+        Matcher::Auto if n <= cfg.exhaustive_max_frames => Matcher::Exhaustive,
+        Matcher::Auto => Matcher::Sequential,
         m => m,
     };
     let matcher = match kind {
-        "sequential" => {
+        Matcher::Exhaustive | Matcher::Auto => "exhaustive_matcher",
+        Matcher::Sequential => {
             margs.extend([
                 "--SequentialMatching.overlap".into(),
                 cfg.overlap.max(1).to_string(),
@@ -448,12 +476,6 @@ pub fn recover_views(
                 "0".into(),
             ]);
             "sequential_matcher"
-        }
-        "exhaustive" => "exhaustive_matcher",
-        other => {
-            return Err(OnboardError::BadInput(format!(
-                "sfm.matcher = {other:?}; expected \"auto\", \"sequential\" or \"exhaustive\""
-            )));
         }
     };
     stage_s.insert(

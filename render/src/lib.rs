@@ -3,6 +3,8 @@
 //! datasets and the model depth VSD compares. Pixel (i, j) samples the image point
 //! (i + 0.5, j + 0.5), the convention of the toolkit's renderer.
 
+#![forbid(unsafe_code)]
+
 use nalgebra::Vector3;
 use x0_bop::models::Mesh;
 use x0_core::geom::Pose;

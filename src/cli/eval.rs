@@ -17,8 +17,8 @@ pub struct Args {
     #[arg(long)]
     targets: Option<PathBuf>,
     /// bop19: 6D localization (recall, AR); bop24: 6D detection (AP).
-    #[arg(long, value_enum, default_value_t = TaskArg::Bop19)]
-    task: TaskArg,
+    #[arg(long, value_enum, default_value_t = Task::Bop19)]
+    task: Task,
     /// Error types, comma-separated (default: vsd,mssd,mspd for bop19; mssd,mspd for bop24).
     #[arg(long, value_delimiter = ',', value_enum)]
     errors: Option<Vec<ErrorArg>>,
@@ -43,12 +43,6 @@ pub struct Args {
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
-enum TaskArg {
-    Bop19,
-    Bop24,
-}
-
-#[derive(Clone, Copy, clap::ValueEnum)]
 enum ErrorArg {
     Vsd,
     Mssd,
@@ -61,10 +55,7 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         dataset: args.dataset.clone(),
         split: args.split.clone(),
         targets: args.targets.clone(),
-        task: match args.task {
-            TaskArg::Bop19 => Task::Bop19,
-            TaskArg::Bop24 => Task::Bop24,
-        },
+        task: args.task,
         errors: args.errors.as_ref().map(|v| {
             v.iter()
                 .map(|e| match e {

@@ -23,8 +23,8 @@ pub struct Args {
     pub source: x0_jobs::plan::OnboardingChoice,
     /// Dynamic: COLMAP's matcher, `sequential` (video neighbours), `exhaustive` (all pairs,
     /// closes the loop of a full turn) or `auto` (exhaustive up to 120 frames).
-    #[arg(long, default_value = "auto", value_parser = ["auto", "sequential", "exhaustive"])]
-    pub matcher: String,
+    #[arg(long, value_enum, default_value_t = x0_onboard::sfm::Matcher::Auto)]
+    pub matcher: x0_onboard::sfm::Matcher,
     /// Dynamic: wall-clock limit of each COLMAP stage, seconds.
     #[arg(long, default_value_t = 1800.0)]
     pub colmap_timeout: f64,
@@ -64,7 +64,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
             ..Default::default()
         },
         sfm: x0_onboard::sfm::SfmConfig {
-            matcher: a.matcher.clone(),
+            matcher: a.matcher,
             stage_timeout_s: a.colmap_timeout,
             ..Default::default()
         },

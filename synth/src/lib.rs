@@ -4,6 +4,8 @@
 //! and BOP-H3 onboarding folders (static up/down with poses, dynamic with the first pose only).
 //! Deterministic for a given seed; views render in parallel.
 
+#![forbid(unsafe_code)]
+
 pub mod objects;
 
 use indicatif::ProgressBar;
