@@ -108,28 +108,28 @@ fn read_params<R: Runtime>(
 /// The camera block the kernels read (see [`super::gpu`]).
 pub fn camera_block(cam: &Camera, pose: &Pose, background: [f32; 3]) -> [f32; CAM] {
     let mut b = [0.0f32; CAM];
-    b[0] = cam.fx as f32;
-    b[1] = cam.fy as f32;
-    b[2] = cam.cx as f32;
-    b[3] = cam.cy as f32;
-    b[4] = cam.width as f32;
-    b[5] = cam.height as f32;
-    b[6] = cam.near as f32;
-    b[7] = cam.far as f32;
+    b[CAM_FX] = cam.fx as f32;
+    b[CAM_FY] = cam.fy as f32;
+    b[CAM_CX] = cam.cx as f32;
+    b[CAM_CY] = cam.cy as f32;
+    b[CAM_WIDTH] = cam.width as f32;
+    b[CAM_HEIGHT] = cam.height as f32;
+    b[CAM_NEAR] = cam.near as f32;
+    b[CAM_FAR] = cam.far as f32;
     for i in 0..3 {
         for j in 0..3 {
-            b[8 + i * 3 + j] = pose.r[i][j] as f32;
+            b[CAM_R + i * 3 + j] = pose.r[i][j] as f32;
         }
-        b[17 + i] = pose.t[i] as f32;
+        b[CAM_T + i] = pose.t[i] as f32;
     }
     // camera centre in the object frame: −Rᵀ t
     for j in 0..3 {
-        b[20 + j] = -(0..3).map(|i| pose.r[i][j] * pose.t[i]).sum::<f64>() as f32;
+        b[CAM_CENTRE + j] = -(0..3).map(|i| pose.r[i][j] * pose.t[i]).sum::<f64>() as f32;
     }
     for (i, l) in cam.clamp_limits().iter().enumerate() {
-        b[23 + i] = *l as f32;
+        b[CAM_CLAMP + i] = *l as f32;
     }
-    b[27..30].copy_from_slice(&background);
+    b[CAM_BACKGROUND..CAM_BACKGROUND + 3].copy_from_slice(&background);
     b
 }
 
@@ -366,8 +366,8 @@ pub fn backward_device<R: Runtime>(
     let p = f.intersections.next_power_of_two().max(1);
     let sgrad = gpu.full_f32(n * SGRAD, 0.0);
     macro_rules! launch_bwd {
-        ($kernel:ident) => {
-            $kernel::launch::<R>(
+        ($add:ty) => {
+            rasterize_backward::launch::<$add, R>(
                 c,
                 CubeCount::Static(tx, ty, 1),
                 CubeDim::new_2d(TILE, TILE),
@@ -388,8 +388,8 @@ pub fn backward_device<R: Runtime>(
         };
     }
     match gpu.atomics {
-        AtomicPath::Native => launch_bwd!(rasterize_backward_native),
-        AtomicPath::CompareAndSwap => launch_bwd!(rasterize_backward_cas),
+        AtomicPath::Native => launch_bwd!(NativeAdd),
+        AtomicPath::CompareAndSwap => launch_bwd!(CasAdd),
     }
     let out = DeviceGrads {
         means: c.empty(n.max(1) * 12),

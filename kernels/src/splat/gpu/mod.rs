@@ -4,8 +4,8 @@
 //! `project_backward` (dense, one thread per Gaussian) → `reduce_pose` (tree reduction of the
 //! per-Gaussian pose contributions, no global atomic).
 //!
-//! The camera block `cam` holds, in order: fx fy cx cy width height near far, R (9, row-major),
-//! t (3), camera centre in the object frame (3), projection clamp limits (4), background (3).
+//! The camera block `cam` is laid out in [`camera`]: intrinsics, depth range, the pose, the
+//! camera centre in the object frame, the projection clamp limits and the background.
 //!
 //! One kernel (or one family) per module: [`scan`], [`project`] (with [`sh`]), [`tiles`],
 //! [`sort`], [`raster`], and the backward in [`bwd`].
@@ -15,6 +15,7 @@ use cubecl::prelude::*;
 use crate::splat::{ALPHA_MAX, ALPHA_MIN, LOW_PASS, SH_C0, SH_C1, SH_C2, SH_C3, T_MIN, TILE};
 
 pub mod bwd;
+pub mod camera;
 pub mod project;
 pub mod raster;
 pub mod scan;
@@ -25,6 +26,7 @@ pub mod tiles;
 pub use bwd::project::*;
 pub use bwd::rasterize::*;
 pub use bwd::reduce::*;
+pub use camera::*;
 pub use project::*;
 pub use raster::*;
 pub use scan::*;
@@ -36,8 +38,6 @@ pub use tiles::*;
 pub const PROJ: usize = 11;
 /// Floats per splat gradient: x y, conic a b c, colour r g b, opacity, depth.
 pub const SGRAD: usize = 10;
-/// Floats in the camera block.
-pub const CAM: usize = 30;
 
 /// Linear unit index over a 2D grid of 1D cubes (grids are 2D to stay under 65535 per axis).
 #[cube]

@@ -74,7 +74,7 @@ pub(crate) fn rot(q: &ProjState, i: u32, j: u32) -> f32 {
 /// Camera rotation entry `R[i][j]` from the camera block.
 #[cube]
 pub(crate) fn cam_r(cam: &Array<f32>, i: u32, j: u32) -> f32 {
-    cam[(8 + i * 3 + j) as usize]
+    cam[(CAM_R as u32 + i * 3 + j) as usize]
 }
 
 #[cube]
@@ -89,9 +89,11 @@ pub(crate) fn project_state(
     let mx = means[i * 3];
     let my = means[i * 3 + 1];
     let mz = means[i * 3 + 2];
-    let mcx = cam_r(cam, 0, 0) * mx + cam_r(cam, 0, 1) * my + cam_r(cam, 0, 2) * mz + cam[17];
-    let mcy = cam_r(cam, 1, 0) * mx + cam_r(cam, 1, 1) * my + cam_r(cam, 1, 2) * mz + cam[18];
-    let mcz = cam_r(cam, 2, 0) * mx + cam_r(cam, 2, 1) * my + cam_r(cam, 2, 2) * mz + cam[19];
+    let mcx = cam_r(cam, 0, 0) * mx + cam_r(cam, 0, 1) * my + cam_r(cam, 0, 2) * mz + cam[CAM_T];
+    let mcy =
+        cam_r(cam, 1, 0) * mx + cam_r(cam, 1, 1) * my + cam_r(cam, 1, 2) * mz + cam[CAM_T + 1];
+    let mcz =
+        cam_r(cam, 2, 0) * mx + cam_r(cam, 2, 1) * my + cam_r(cam, 2, 2) * mz + cam[CAM_T + 2];
     let qw0 = quats[i * 4];
     let qx0 = quats[i * 4 + 1];
     let qy0 = quats[i * 4 + 2];
@@ -119,7 +121,7 @@ pub(crate) fn project_state(
         || o.is_inf());
     let qn = qn2.sqrt();
     let mut s = ProjState {
-        ok: mcz > cam[6] && mcz < cam[7] && qn2 > 0.0 && finite,
+        ok: mcz > cam[CAM_NEAR] && mcz < cam[CAM_FAR] && qn2 > 0.0 && finite,
         mcx,
         mcy,
         mcz,
@@ -173,26 +175,26 @@ pub(crate) fn project_state(
         s.c11 = w[3] * w[3] + w[4] * w[4] + w[5] * w[5];
         s.c12 = w[3] * w[6] + w[4] * w[7] + w[5] * w[8];
         s.c22 = w[6] * w[6] + w[7] * w[7] + w[8] * w[8];
-        let fx = cam[0];
-        let fy = cam[1];
+        let fx = cam[CAM_FX];
+        let fy = cam[CAM_FY];
         let xz = mcx / mcz;
         let yz = mcy / mcz;
         let mut cxz = xz;
-        if xz < cam[23] {
-            cxz = cam[23];
+        if xz < cam[CAM_CLAMP] {
+            cxz = cam[CAM_CLAMP];
         }
-        if xz > cam[24] {
-            cxz = cam[24];
+        if xz > cam[CAM_CLAMP + 1] {
+            cxz = cam[CAM_CLAMP + 1];
         }
         let mut cyz = yz;
-        if yz < cam[25] {
-            cyz = cam[25];
+        if yz < cam[CAM_CLAMP + 2] {
+            cyz = cam[CAM_CLAMP + 2];
         }
-        if yz > cam[26] {
-            cyz = cam[26];
+        if yz > cam[CAM_CLAMP + 3] {
+            cyz = cam[CAM_CLAMP + 3];
         }
-        s.clamp_x = xz < cam[23] || xz > cam[24];
-        s.clamp_y = yz < cam[25] || yz > cam[26];
+        s.clamp_x = xz < cam[CAM_CLAMP] || xz > cam[CAM_CLAMP + 1];
+        s.clamp_y = yz < cam[CAM_CLAMP + 2] || yz > cam[CAM_CLAMP + 3];
         s.tx = mcz * cxz;
         s.ty = mcz * cyz;
         s.j00 = fx / mcz;
@@ -251,8 +253,8 @@ pub fn project_forward(
             }
             let lambda = mid + disc.sqrt();
             let radius = (3.0 * lambda.sqrt()).ceil();
-            let u = cam[0] * s.mcx / s.mcz + cam[2];
-            let v = cam[1] * s.mcy / s.mcz + cam[3];
+            let u = cam[CAM_FX] * s.mcx / s.mcz + cam[CAM_CX];
+            let v = cam[CAM_FY] * s.mcy / s.mcz + cam[CAM_CY];
             let t = TILE as f32;
             let mut x0 = i32::cast_from((u - radius) / t);
             let mut y0 = i32::cast_from((v - radius) / t);

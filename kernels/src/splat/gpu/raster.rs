@@ -86,9 +86,9 @@ pub fn rasterize(
     }
     if inside {
         let pix = (py * width + px) as usize;
-        out_color[pix * 3] = r + tr * cam[27];
-        out_color[pix * 3 + 1] = g + tr * cam[28];
-        out_color[pix * 3 + 2] = b + tr * cam[29];
+        out_color[pix * 3] = r + tr * cam[CAM_BACKGROUND];
+        out_color[pix * 3 + 1] = g + tr * cam[CAM_BACKGROUND + 1];
+        out_color[pix * 3 + 2] = b + tr * cam[CAM_BACKGROUND + 2];
         out_alpha[pix] = 1.0 - tr;
         out_depth[pix] = d;
         out_final_t[pix] = tr;

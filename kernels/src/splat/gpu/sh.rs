@@ -139,9 +139,9 @@ pub(crate) fn sh_color(
     i: usize,
     k: u32,
 ) -> ShColor {
-    let dx = means[i * 3] - cam[20];
-    let dy = means[i * 3 + 1] - cam[21];
-    let dz = means[i * 3 + 2] - cam[22];
+    let dx = means[i * 3] - cam[CAM_CENTRE];
+    let dy = means[i * 3 + 1] - cam[CAM_CENTRE + 1];
+    let dz = means[i * 3 + 2] - cam[CAM_CENTRE + 2];
     let dn = (dx * dx + dy * dy + dz * dz).sqrt();
     let mut ux = 0.0f32;
     let mut uy = 0.0f32;

@@ -168,8 +168,8 @@ pub fn project_backward(
                     djm[a * 3 + b2] = 2.0 * v;
                 }
             }
-            let fxc = cam[0];
-            let fyc = cam[1];
+            let fxc = cam[CAM_FX];
+            let fyc = cam[CAM_FY];
             let x = s.mcx;
             let y = s.mcy;
             let z = s.mcz;
