@@ -342,8 +342,8 @@ mod tests {
         assert_eq!(ok.route, RoutePolicy::Never);
         assert_eq!(ok.coarse.turn_seeds, 0);
         let typo = EvalConfig::from_json(r#"{"coarse": {"turn_sedes": 0}}"#).unwrap_err();
-        assert_eq!(typo.json_path, "coarse");
-        assert!(typo.message.contains("turn_sedes"), "{typo}");
+        assert_eq!(typo.json_path, "coarse.turn_sedes");
+        assert!(typo.message.contains("unknown field"), "{typo}");
         let mode = EvalConfig::from_json(r#"{"temporal": {"mode": "sometimes"}}"#).unwrap_err();
         assert_eq!(mode.json_path, "temporal.mode");
         let route = EvalConfig::from_json(r#"{"route": "fast"}"#).unwrap_err();
