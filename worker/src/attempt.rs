@@ -5,11 +5,15 @@ use crate::artifacts::{log_tail, manifest};
 use crate::client::{CallError, Client};
 use crate::shutdown::Shutdown;
 use crate::{WorkerConfig, exit};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
-use x0_protocol::job::{ErrorClass, JobContext, JobRunner, JobSpec};
+use x0_protocol::job::{ErrorClass, JobContext, JobError, JobOutcome, JobRunner, JobSpec};
 use x0_protocol::wire::*;
+
+/// How much of the attempt's log a failure carries.
+const LOG_TAIL_BYTES: u64 = 64 * 1024;
 
 /// One leased attempt of a job, from its lease to its report.
 pub(crate) struct JobAttempt<'a> {
@@ -25,6 +29,13 @@ pub(crate) struct JobAttempt<'a> {
     pub heartbeat_ms: u64,
 }
 
+/// The attempt's files in the run folder.
+struct Paths {
+    /// `KEY.attempt-N.tmp/`, promoted by the coordinator on completion.
+    out_dir: PathBuf,
+    log: PathBuf,
+}
+
 impl JobAttempt<'_> {
     /// Run the attempt to its end and report it: completed with its artifacts, failed with
     /// its class and log tail, or released after a drain. `Err` is the worker's exit code
@@ -34,60 +45,81 @@ impl JobAttempt<'_> {
         runner: &Arc<dyn JobRunner>,
         shutdown: &Shutdown,
     ) -> Result<(), i32> {
-        let (cfg, client, job, r) = (self.cfg, self.client, self.job, self.r);
+        let job = self.job;
         tracing::info!(kind = %job.kind, key = %job.key, attempt = job.attempt, "running");
-        let out_dir = cfg.run_dir.join(&job.out_dir);
-        let log_path = cfg.run_dir.join(&job.log_path);
-        let _ = std::fs::remove_dir_all(&out_dir);
+        let paths = Paths {
+            out_dir: self.cfg.run_dir.join(&job.out_dir),
+            log: self.cfg.run_dir.join(&job.log_path),
+        };
+        let _ = std::fs::remove_dir_all(&paths.out_dir);
         let cancel = Arc::new(AtomicBool::new(false));
         let ctx = match JobContext::new(
-            cfg.run_dir.clone(),
-            out_dir.clone(),
-            log_path.clone(),
+            self.cfg.run_dir.clone(),
+            paths.out_dir.clone(),
+            paths.log.clone(),
             cancel.clone(),
         ) {
             Ok(c) => c,
             Err(e) => {
-                let f = fail_request(
-                    r,
-                    ErrorClass::Internal,
-                    format!("cannot prepare {}: {e}", out_dir.display()),
-                    String::new(),
-                );
-                let _ = client.call::<_, serde_json::Value>("/fail", Some(&f)).await;
+                let message = format!("cannot prepare {}: {e}", paths.out_dir.display());
+                self.fail(ErrorClass::Internal, message, String::new())
+                    .await;
                 return Ok(());
             }
         };
-        // Heartbeats.
         let lost = Arc::new(AtomicBool::new(false));
-        let hb = {
-            let (client, r, lost, cancel) =
-                (client.clone(), r.clone(), lost.clone(), cancel.clone());
-            let every = Duration::from_millis(self.heartbeat_ms.min(job.lease_ttl_ms / 3).max(50));
-            tokio::spawn(async move {
-                loop {
-                    tokio::time::sleep(every).await;
-                    match client
-                        .call::<_, serde_json::Value>("/heartbeat", Some(&r))
-                        .await
-                    {
-                        Ok(_) => {}
-                        Err(CallError::Stale) => {
-                            tracing::warn!(job = r.job_id, "lease lost; stopping the job");
-                            lost.store(true, Ordering::SeqCst);
-                            cancel.store(true, Ordering::SeqCst);
-                            break;
-                        }
-                        Err(e) => tracing::warn!("heartbeat: {e}"),
+        let hb = self.heartbeat(lost.clone(), cancel.clone());
+        let result = self.execute(runner, ctx, &cancel, shutdown).await;
+        hb.abort();
+        if lost.load(Ordering::SeqCst) {
+            let _ = std::fs::remove_dir_all(&paths.out_dir);
+            return Ok(());
+        }
+        self.report(result, &paths).await
+    }
+
+    /// Heartbeats until aborted; a stale lease (409) marks the attempt lost and cancels it.
+    fn heartbeat(
+        &self,
+        lost: Arc<AtomicBool>,
+        cancel: Arc<AtomicBool>,
+    ) -> tokio::task::JoinHandle<()> {
+        let (client, r) = (self.client.clone(), self.r.clone());
+        let every = Duration::from_millis(self.heartbeat_ms.min(self.job.lease_ttl_ms / 3).max(50));
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(every).await;
+                match client
+                    .call::<_, serde_json::Value>("/heartbeat", Some(&r))
+                    .await
+                {
+                    Ok(_) => {}
+                    Err(CallError::Stale) => {
+                        tracing::warn!(job = r.job_id, "lease lost; stopping the job");
+                        lost.store(true, Ordering::SeqCst);
+                        cancel.store(true, Ordering::SeqCst);
+                        break;
                     }
+                    Err(e) => tracing::warn!("heartbeat: {e}"),
                 }
-            })
-        };
+            }
+        })
+    }
+
+    /// The job on a blocking thread. On a drain it gets the grace period to finish, then it is
+    /// cancelled and awaited; a panic is an internal error.
+    async fn execute(
+        &self,
+        runner: &Arc<dyn JobRunner>,
+        ctx: JobContext,
+        cancel: &AtomicBool,
+        shutdown: &Shutdown,
+    ) -> Result<JobOutcome, JobError> {
         let spec = JobSpec {
-            kind: job.kind.clone(),
-            key: job.key.clone(),
-            params: job.params.clone(),
-            attempt: job.attempt,
+            kind: self.job.kind.clone(),
+            key: self.job.key.clone(),
+            params: self.job.params.clone(),
+            attempt: self.job.attempt,
         };
         let handle = {
             let runner = runner.clone();
@@ -98,11 +130,12 @@ impl JobAttempt<'_> {
             })
         };
         tokio::pin!(handle);
+        let grace = self.cfg.grace;
         let result = tokio::select! {
             r = &mut handle => r,
             _ = shutdown.requested() => {
-                tracing::warn!(grace_s = cfg.grace.as_secs_f64(), "drain: letting the current job finish within the grace period");
-                match tokio::time::timeout(cfg.grace, &mut handle).await {
+                tracing::warn!(grace_s = grace.as_secs_f64(), "drain: letting the current job finish within the grace period");
+                match tokio::time::timeout(grace, &mut handle).await {
                     Ok(r) => r,
                     Err(_) => {
                         cancel.store(true, Ordering::SeqCst);
@@ -111,99 +144,111 @@ impl JobAttempt<'_> {
                 }
             }
         };
-        hb.abort();
-        let result = result.unwrap_or_else(|e| {
-            Err(x0_protocol::job::JobError::new(
+        result.unwrap_or_else(|e| {
+            Err(JobError::new(
                 ErrorClass::Internal,
                 format!("job panicked: {e}"),
             ))
-        });
-        if lost.load(Ordering::SeqCst) {
-            let _ = std::fs::remove_dir_all(&out_dir);
-            return Ok(());
-        }
+        })
+    }
+
+    /// Tell the coordinator how the attempt ended.
+    async fn report(&self, result: Result<JobOutcome, JobError>, paths: &Paths) -> Result<(), i32> {
+        let key = &self.job.key;
         match result {
-            Ok(outcome) => {
-                let arts = match manifest(&out_dir) {
-                    Ok(a) => a,
-                    Err(e) => {
-                        let f = fail_request(
-                            r,
-                            ErrorClass::Internal,
-                            format!("reading artifacts in {}: {e}", out_dir.display()),
-                            log_tail(&log_path, 64 * 1024),
-                        );
-                        let _ = client.call::<_, serde_json::Value>("/fail", Some(&f)).await;
-                        return Ok(());
-                    }
-                };
-                let c = CompleteRequest {
-                    worker_id: r.worker_id.clone(),
-                    job_id: r.job_id,
-                    attempt: r.attempt,
-                    artifacts: arts,
-                    stage_ms: outcome.stage_ms,
-                };
-                match client
-                    .call::<_, serde_json::Value>("/complete", Some(&c))
-                    .await
-                {
-                    Ok(_) => tracing::info!(key = %job.key, "done"),
-                    Err(CallError::Stale) => {
-                        tracing::warn!(key = %job.key, "completion refused: the lease is stale (another attempt owns the job)");
-                        let _ = std::fs::remove_dir_all(&out_dir);
-                    }
-                    Err(CallError::Unreachable(e)) => {
-                        tracing::error!("complete: {e}");
-                        return Err(exit::TRANSIENT);
-                    }
-                    Err(e) => {
-                        tracing::error!(key = %job.key, "completion refused: {e}");
-                        let f = fail_request(
-                            r,
-                            ErrorClass::Internal,
-                            e.to_string(),
-                            log_tail(&log_path, 64 * 1024),
-                        );
-                        let _ = client.call::<_, serde_json::Value>("/fail", Some(&f)).await;
-                    }
-                }
-            }
+            Ok(outcome) => return self.complete(outcome, paths).await,
             Err(e) if e.class == ErrorClass::Interrupted => {
-                let _ = std::fs::remove_dir_all(&out_dir);
-                match client
-                    .call::<_, serde_json::Value>("/release", Some(r))
+                let _ = std::fs::remove_dir_all(&paths.out_dir);
+                match self
+                    .client
+                    .call::<_, serde_json::Value>("/release", Some(self.r))
                     .await
                 {
-                    Ok(_) => tracing::info!(key = %job.key, "released (drain)"),
+                    Ok(_) => tracing::info!(key = %key, "released (drain)"),
                     Err(e) => tracing::warn!("release: {e}"),
                 }
             }
             Err(e) => {
-                let _ = std::fs::remove_dir_all(&out_dir);
-                tracing::warn!(key = %job.key, "failed: {e}");
-                let f = fail_request(
-                    r,
+                let _ = std::fs::remove_dir_all(&paths.out_dir);
+                tracing::warn!(key = %key, "failed: {e}");
+                self.fail(
                     e.class,
                     e.message.clone(),
-                    log_tail(&log_path, 64 * 1024),
-                );
-                if let Err(err) = client.call::<_, serde_json::Value>("/fail", Some(&f)).await {
-                    tracing::warn!("fail: {err}");
-                }
+                    log_tail(&paths.log, LOG_TAIL_BYTES),
+                )
+                .await;
             }
         }
         Ok(())
     }
-}
 
-fn fail_request(r: &JobRef, class: ErrorClass, message: String, log_tail: String) -> FailRequest {
-    FailRequest {
-        worker_id: r.worker_id.clone(),
-        job_id: r.job_id,
-        attempt: r.attempt,
-        error_class: class,
-        message,
-        log_tail,
+    /// Complete with the artifacts' manifest; a stale lease's folder is removed, an
+    /// unreachable coordinator is the worker's transient exit.
+    async fn complete(&self, outcome: JobOutcome, paths: &Paths) -> Result<(), i32> {
+        let key = &self.job.key;
+        let artifacts = match manifest(&paths.out_dir) {
+            Ok(a) => a,
+            Err(e) => {
+                let message = format!("reading artifacts in {}: {e}", paths.out_dir.display());
+                self.fail(
+                    ErrorClass::Internal,
+                    message,
+                    log_tail(&paths.log, LOG_TAIL_BYTES),
+                )
+                .await;
+                return Ok(());
+            }
+        };
+        let c = CompleteRequest {
+            worker_id: self.r.worker_id.clone(),
+            job_id: self.r.job_id,
+            attempt: self.r.attempt,
+            artifacts,
+            stage_ms: outcome.stage_ms,
+        };
+        match self
+            .client
+            .call::<_, serde_json::Value>("/complete", Some(&c))
+            .await
+        {
+            Ok(_) => tracing::info!(key = %key, "done"),
+            Err(CallError::Stale) => {
+                tracing::warn!(key = %key, "completion refused: the lease is stale (another attempt owns the job)");
+                let _ = std::fs::remove_dir_all(&paths.out_dir);
+            }
+            Err(CallError::Unreachable(e)) => {
+                tracing::error!("complete: {e}");
+                return Err(exit::TRANSIENT);
+            }
+            Err(e) => {
+                tracing::error!(key = %key, "completion refused: {e}");
+                self.fail(
+                    ErrorClass::Internal,
+                    e.to_string(),
+                    log_tail(&paths.log, LOG_TAIL_BYTES),
+                )
+                .await;
+            }
+        }
+        Ok(())
+    }
+
+    /// Report a failure (its class decides the retry); a failed report is logged.
+    async fn fail(&self, class: ErrorClass, message: String, log_tail: String) {
+        let f = FailRequest {
+            worker_id: self.r.worker_id.clone(),
+            job_id: self.r.job_id,
+            attempt: self.r.attempt,
+            error_class: class,
+            message,
+            log_tail,
+        };
+        if let Err(err) = self
+            .client
+            .call::<_, serde_json::Value>("/fail", Some(&f))
+            .await
+        {
+            tracing::warn!("fail: {err}");
+        }
     }
 }
