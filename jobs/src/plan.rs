@@ -39,20 +39,6 @@ impl OnboardingChoice {
     }
 }
 
-impl std::str::FromStr for OnboardingChoice {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "auto" => Ok(OnboardingChoice::Auto),
-            "static" => Ok(OnboardingChoice::Static),
-            "dynamic" => Ok(OnboardingChoice::Dynamic),
-            other => Err(format!(
-                "onboarding `{other}`: expected auto, static or dynamic"
-            )),
-        }
-    }
-}
-
 /// What to plan (the typed form of `x0 plan`'s options).
 #[derive(Clone, Debug)]
 pub struct PlanRequest {

@@ -153,10 +153,11 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
         .task
         .clone()
         .unwrap_or_else(|| "bop19".into());
-    let targets_path = match task.as_str() {
-        "bop24" => layout.targets_bop24_path(),
-        _ => layout.targets_bop19_path(),
-    };
+    // A task this version does not know reads the bop19 targets, as before.
+    let targets_path = task
+        .parse::<x0_bop::Task>()
+        .unwrap_or_default()
+        .targets_path(&layout);
     let targets = x0_bop::scene::read_target_images(&targets_path)?;
 
     // Per scene: its eval job and its recorded results.

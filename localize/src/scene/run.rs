@@ -239,8 +239,9 @@ impl<'a> SceneRun<'a> {
         let mut tracked = None;
         if self.temporal_on {
             let conf = confidence.max(iou_final);
+            let (r, t) = to_na(&pose);
             let (idx, action, fused) = self.temporal_step(frame, d, &c, track, &pose, conf);
-            tracked = Some((idx, to_na(&pose).0, to_na(&pose).1, conf));
+            tracked = Some((idx, r, t, conf));
             pose = fused;
             temporal_action = Some(action.to_string());
         }
