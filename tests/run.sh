@@ -11,7 +11,8 @@ log() { printf '\n== %s\n' "$*"; }
 # are root; otherwise we say what to install. mesa-vulkan-drivers + libvulkan1: the kernels run
 # on Mesa lavapipe (software Vulkan); slurm-wlm + munge: the real single-node Slurm tests;
 # colmap: dynamic onboarding's structure from motion (tests/sfm.rs).
-APT_PACKAGES=(mesa-vulkan-drivers libvulkan1 slurm-wlm munge colmap)
+# libosmesa6: the foreign renderer (pyrender on OSMesa) of tests/foreign.rs.
+APT_PACKAGES=(mesa-vulkan-drivers libvulkan1 slurm-wlm munge colmap libosmesa6)
 
 need_apt=()
 for p in "${APT_PACKAGES[@]}"; do
@@ -38,6 +39,15 @@ if [[ ! -x $TOOLS/kv-venv/bin/kubernetes-validate ]] || ! "$TOOLS/kv-venv/bin/py
 fi
 export X0_KUBERNETES_VALIDATE=$PWD/$TOOLS/kv-venv/bin/kubernetes-validate
 export X0_PYTHON=$PWD/$TOOLS/kv-venv/bin/python
+# The foreign renderer's venv (bench/foreign/make_foreign.py: pyrender, trimesh; pyopengl after
+# pyrender, which pins a release whose OSMesa bindings lack what it needs) and its wheel cache.
+if ! "$TOOLS/foreign-venv/bin/python" -c "import pyrender, trimesh, scipy, png" 2>/dev/null; then
+  log "installing the foreign renderer into $TOOLS/foreign-venv"
+  python3 -m venv "$TOOLS/foreign-venv"
+  "$TOOLS/foreign-venv/bin/pip" install -q pyrender trimesh 'numpy<2' scipy pillow pypng
+  "$TOOLS/foreign-venv/bin/pip" install -q 'pyopengl>=3.1.5' 2>/dev/null
+fi
+export X0_FOREIGN_PYTHON=$PWD/$TOOLS/foreign-venv/bin/python X0_FOREIGN_CACHE=$PWD/$TOOLS/foreign-cache
 command -v kubectl >/dev/null || { echo "kubectl is missing (the machine image ships it; apt-get install kubectl)" >&2; exit 1; }
 
 # One shared target directory; tests are built once and run in parallel.

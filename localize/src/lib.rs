@@ -5,6 +5,8 @@
 #![forbid(unsafe_code)]
 
 pub mod coarse;
+pub mod compare;
+pub mod icp;
 pub mod pnp;
 pub mod refine;
 pub mod scene;

@@ -197,32 +197,56 @@ fn loss_and_grads(
     (loss, dl, inter as f64 / union.max(1) as f64)
 }
 
-/// The render-and-compare loss of `g` at `pose` (L1 of the colour on the mask, `mask_weight`
-/// × L1 of the silhouette, the depth term where the target has depth, and `ncc_weight` ×
-/// (1 − NCC) of the colour where render and mask overlap) and the silhouette IoU: the
-/// verification score of a candidate pose. The normalised cross-correlation is what tells
-/// apart poses that the silhouette and depth cannot (a box's half-turns): it ignores the
-/// gain and offset a test image's lighting puts on the colours. A failed render scores (∞, 0).
+/// How the verification score weighs its terms besides the colour L1 (and the depth term
+/// where the target has depth).
+#[derive(Clone, Copy, Debug)]
+pub struct ScoreWeights {
+    /// × L1 of the silhouette.
+    pub mask: f64,
+    /// × (1 − NCC) of the colour over the whole overlap.
+    pub ncc: f64,
+    /// × (1 − the pooled local structure of the grey levels, [`crate::compare`]).
+    pub structure: f64,
+    /// Half-width (crop pixels) of the structure's windows.
+    pub structure_radius: usize,
+}
+
+/// The render-and-compare loss of `g` at `pose` (L1 of the colour on the mask, `w.mask` ×
+/// L1 of the silhouette, the depth term where the target has depth, `w.ncc` × (1 − NCC) of
+/// the colour where render and mask overlap, `w.structure` × (1 − local structure)) and the
+/// silhouette IoU: the verification score of a candidate pose. The correlations are what tell
+/// apart poses that the silhouette and depth cannot (a box's half-turns): they ignore the
+/// gain and offset a test image's lighting puts on the colours, the local one per window, so
+/// a small print that the global statistic dilutes still counts. A failed render scores
+/// (∞, 0).
 pub fn render_score(
     engine: &Engine,
     g: &Gaussians,
     t: &Target,
     pose: &Pose,
-    mask_weight: f64,
-    ncc_weight: f64,
+    w: &ScoreWeights,
 ) -> (f64, f64) {
-    match engine.render(g, &t.cam, pose, [0.0; 3]) {
-        Ok(out) => {
-            let (l, _, iou) = loss_and_grads(&out, t, mask_weight, None);
-            let ncc = if ncc_weight > 0.0 {
-                colour_ncc(&out, t)
-            } else {
-                1.0
-            };
-            (l + ncc_weight * (1.0 - ncc), iou)
-        }
-        Err(_) => (f64::INFINITY, 0.0),
-    }
+    let Ok(out) = engine.render(g, &t.cam, pose, [0.0; 3]) else {
+        return (f64::INFINITY, 0.0);
+    };
+    let (l, _, iou) = loss_and_grads(&out, t, w.mask, None);
+    let ncc = if w.ncc > 0.0 {
+        colour_ncc(&out, t)
+    } else {
+        1.0
+    };
+    let structure = if w.structure > 0.0 {
+        let side = t.cam.width as usize;
+        // Nothing to compare (an untextured object): no term.
+        crate::compare::render_structure(&out, t.rgb, t.mask, side, w.structure_radius)
+            .unwrap_or(1.0)
+    } else {
+        1.0
+    };
+    (
+        l + w.ncc * (1.0 - ncc) + w.structure * (1.0 - structure),
+        iou,
+    )
 }
 
 /// Normalised cross-correlation of the rendered colour (un-premultiplied) with the crop's,

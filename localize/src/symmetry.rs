@@ -113,8 +113,17 @@ impl Symmetry {
             .map(|i| template_pose(&bank.templates[i * n / n.min(8)].pose))
             .collect();
         let fs: Vec<Matrix3<f64>> = turns.iter().map(|(_, f)| *f).collect();
-        let diffs = turn_differences(engine, model, &centre, &cam, &views, &fs);
-        tracing::debug!(?diffs, "turn differences");
+        let comparisons = turn_comparisons(engine, model, &centre, &cam, &views, &fs);
+        tracing::debug!(?comparisons, "turn comparisons");
+        // A turn whose texture does not correlate with itself unturned is no symmetry, however
+        // small its mean colour difference.
+        let diffs: Vec<f64> = comparisons
+            .iter()
+            .map(|c| match c.structure {
+                Some(s) if s < cfg.symmetry_structure => c.colour.max(1.0),
+                _ => c.colour,
+            })
+            .collect();
         Symmetry::from_differences(&turns, &diffs, cfg.symmetry_difference, centre)
     }
 
@@ -205,25 +214,66 @@ pub fn turn_differences(
     views: &[(Matrix3<f64>, Vector3<f64>)],
     turns: &[Matrix3<f64>],
 ) -> Vec<f64> {
+    turn_comparisons(engine, model, centre, cam, views, turns)
+        .into_iter()
+        .map(|c| c.colour)
+        .collect()
+}
+
+/// A model seen from the same views with and without a turn.
+#[derive(Clone, Copy, Debug)]
+pub struct TurnComparison {
+    /// The mean [`render_difference`] (colour and outline).
+    pub colour: f64,
+    /// The mean local structure of the two renders' grey levels
+    /// ([`crate::compare::renders_structure`]) over the views that have texture; `None` where
+    /// none has (an untextured model).
+    pub structure: Option<f64>,
+}
+
+/// [`turn_differences`] with the texture's structure: a small print, or wood grain, turned
+/// changes the mean colour little but does not correlate with itself unturned.
+pub fn turn_comparisons(
+    engine: &Engine,
+    model: &Gaussians,
+    centre: &Vector3<f64>,
+    cam: &Camera,
+    views: &[(Matrix3<f64>, Vector3<f64>)],
+    turns: &[Matrix3<f64>],
+) -> Vec<TurnComparison> {
     let renders: Vec<_> = views
         .iter()
         .map(|(r, t)| engine.render(model, cam, &kpose(r, t), [0.0; 3]).ok())
         .collect();
+    let side = cam.width as usize;
     turns
         .iter()
         .map(|f| {
             let (mut sum, mut k) = (0.0, 0usize);
+            let (mut s_sum, mut s_k) = (0.0, 0usize);
             for ((r, t), base) in views.iter().zip(&renders) {
                 let turned = kpose(&(r * f), &(t + r * (centre - f * centre)));
                 if let (Some(a), Ok(b)) = (base, engine.render(model, cam, &turned, [0.0; 3])) {
                     sum += render_difference(a, &b);
                     k += 1;
+                    if let Some(st) =
+                        crate::compare::renders_structure(a, &b, side, STRUCTURE_RADIUS)
+                    {
+                        s_sum += st;
+                        s_k += 1;
+                    }
                 }
             }
-            if k == 0 { 1.0 } else { sum / k as f64 }
+            TurnComparison {
+                colour: if k == 0 { 1.0 } else { sum / k as f64 },
+                structure: (s_k > 0).then(|| s_sum / s_k as f64),
+            }
         })
         .collect()
 }
+
+/// Half-width (template pixels) of the symmetry test's structure windows.
+const STRUCTURE_RADIUS: usize = 4;
 
 /// Mean absolute colour difference (premultiplied, per channel) of two renders over the
 /// pixels either covers (alpha > 0.5); 1 where neither covers any.

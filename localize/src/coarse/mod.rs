@@ -52,6 +52,15 @@ pub struct CoarseConfig {
     pub depth_scale_rel: f64,
     /// Weight of (1 − NCC) of the colour in the verification score.
     pub ncc_weight: f64,
+    /// Weight of (1 − local structure) of the grey levels in the verification score
+    /// ([`crate::compare`]): where a print's edges are, which tells a pose from its turns.
+    pub structure_weight: f64,
+    /// Half-width (crop pixels) of the local structure's windows.
+    pub structure_radius: usize,
+    /// The best this many proposed candidates are moved by depth ICP ([`crate::icp`]) where
+    /// the scene has depth; 0 = none.
+    pub icp_candidates: usize,
+    pub icp: crate::icp::IcpConfig,
     /// The best this many distinct candidates are also tried turned by the shape's
     /// self-similar turns ([`shape_turns`]), which a silhouette and depth cannot tell apart.
     pub turn_seeds: usize,
@@ -70,6 +79,9 @@ pub struct CoarseConfig {
     /// A shape turn whose renders of the model differ by less than this (mean over template
     /// views, [`turn_differences`]) is a symmetry of the object ([`Symmetry`]).
     pub symmetry_difference: f64,
+    /// ... and whose renders' local texture structure correlates at least this much
+    /// ([`crate::compare`]; models without texture skip this test).
+    pub symmetry_structure: f64,
     /// Adaptive routing's fast path (ε, η), set by the eval job: see [`coarse_pose`].
     #[serde(skip)]
     pub early_exit: Option<(f64, f64)>,
@@ -88,13 +100,30 @@ impl Default for CoarseConfig {
             in_plane_steps: 8,
             depth_scale_rel: 0.2,
             ncc_weight: 0.2,
+            structure_weight: 0.5,
+            structure_radius: 4,
+            icp_candidates: 8,
+            icp: crate::icp::IcpConfig::default(),
             turn_seeds: 3,
             polish_seeds: 2,
             polish_iterations: 10,
             spread_margin: 0.15,
             twin_difference: 0.04,
             symmetry_difference: 0.09,
+            symmetry_structure: 0.5,
             early_exit: None,
+        }
+    }
+}
+
+impl CoarseConfig {
+    /// The verification score's weights ([`render_score`]).
+    pub fn score_weights(&self) -> crate::refine::ScoreWeights {
+        crate::refine::ScoreWeights {
+            mask: 1.0,
+            ncc: self.ncc_weight,
+            structure: self.structure_weight,
+            structure_radius: self.structure_radius,
         }
     }
 }
@@ -293,6 +322,7 @@ pub fn coarse_pose(
         c.pose = verifier.align(&c.pose);
     }
     let mut scored: Vec<(f64, f64)> = cands.iter().map(|c| verifier.score(&c.pose)).collect();
+    verifier.icp_best(&mut cands, &mut scored);
     let best0 = best_scored(&scored);
     // The proposed candidates' poses (the turns and the polish add to and change `cands`).
     let poses: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
@@ -300,11 +330,16 @@ pub fn coarse_pose(
     let (spread0, ncc0) = verifier.spread(&poses, &scored, best0);
     let initial_confidence = scored[best0].1 * ncc0.clamp(0.0, 1.0).sqrt();
     laps.lap("verify");
+    // The fast path also needs the best candidate to beat its own turns: a wrong half-turn
+    // of a box can verify well and have no rival among the proposals.
     let exit_now = cfg
         .early_exit
-        .is_some_and(|(eps, eta)| initial_confidence >= eps && spread0 <= eta);
+        .is_some_and(|(eps, eta)| initial_confidence >= eps && spread0 <= eta)
+        && !verifier.turned_beats(&centre, &cands[best0], scored[best0].0);
     if cfg.turn_seeds > 0 && !exit_now {
         verifier.add_turns(&centre, &poses, &mut cands, &mut scored);
+        // A turned candidate is as far off as its seed was: depth ICP pulls the best in.
+        verifier.icp_best(&mut cands, &mut scored);
     }
     laps.lap("turns");
     if cfg.polish_seeds > 0 && cfg.polish_iterations > 0 && !exit_now {
@@ -406,8 +441,7 @@ impl Verifier<'_> {
             self.object.model,
             self.target,
             pose,
-            1.0,
-            self.cfg.ncc_weight,
+            &self.cfg.score_weights(),
         )
     }
 
@@ -435,10 +469,7 @@ impl Verifier<'_> {
         cands: &mut Vec<Candidate>,
         scored: &mut Vec<(f64, f64)>,
     ) {
-        let turns: Vec<Matrix3<f64>> = shape_turns(self.object.model, centre)
-            .into_iter()
-            .filter(|f| !self.object.symmetry.is_twin(&Matrix3::identity(), f, 0.1))
-            .collect();
+        let turns = self.asymmetric_turns(centre);
         let seeds = verify::distinct_best(proposed, &scored[..proposed.len()], self.cfg.turn_seeds);
         for &i in &seeds {
             let seed = cands[i];
@@ -448,6 +479,53 @@ impl Verifier<'_> {
                 cands.push(c);
             }
         }
+    }
+
+    /// The best `cfg.icp_candidates` candidates moved by depth ICP ([`crate::icp`]), each
+    /// kept where it then verifies better.
+    fn icp_best(&self, cands: &mut [Candidate], scored: &mut [(f64, f64)]) {
+        if self.target.depth.is_none() || self.cfg.icp_candidates == 0 {
+            return;
+        }
+        let model = self.object.model;
+        let diameter = candidates::diameter(model, &crate::refine::model_centre(model));
+        let mut order: Vec<usize> = (0..cands.len()).collect();
+        order.sort_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0));
+        for &i in order.iter().take(self.cfg.icp_candidates) {
+            let Some(p) = crate::icp::icp(
+                self.engine,
+                model,
+                self.target,
+                &cands[i].pose,
+                diameter,
+                &self.cfg.icp,
+            ) else {
+                continue;
+            };
+            let s = self.score(&p);
+            if s.0 < scored[i].0 {
+                cands[i].pose = p;
+                scored[i] = s;
+            }
+        }
+    }
+
+    /// The shape's self-similar turns ([`shape_turns`]) that are not symmetries of the model
+    /// (those would only propose a twin).
+    fn asymmetric_turns(&self, centre: &Vector3<f64>) -> Vec<Matrix3<f64>> {
+        shape_turns(self.object.model, centre)
+            .into_iter()
+            .filter(|f| !self.object.symmetry.is_twin(&Matrix3::identity(), f, 0.1))
+            .collect()
+    }
+
+    /// Whether one of the shape's turns of `cand` (symmetries excepted), aligned, verifies
+    /// better than `score`.
+    fn turned_beats(&self, centre: &Vector3<f64>, cand: &Candidate, score: f64) -> bool {
+        let turns = self.asymmetric_turns(centre);
+        candidates::turned(centre, cand, &turns)
+            .into_iter()
+            .any(|c| self.score(&self.align(&c.pose)).0 < score)
     }
 
     /// A short refinement of the best distinct candidates, kept where it verifies better.
@@ -558,6 +636,30 @@ mod tests {
             .filter(|&i| d_plain[i] < cfg.symmetry_difference)
             .collect();
         assert_eq!(sym, vec![0, 3, 6], "{d_plain:?}");
+    }
+
+    #[test]
+    fn a_faint_print_turned_is_no_symmetry_though_its_colour_barely_changes() {
+        let engine = Engine::cpu("test");
+        let mut faint = crate::testutil::textured_box();
+        // The same print at a fifth of its contrast: every SH coefficient scaled towards grey.
+        for v in faint.sh.iter_mut() {
+            *v *= 0.2;
+        }
+        let cam = crate::testutil::camera();
+        let views = views_at(400.0);
+        let turns = shape_turns(&faint, &Vector3::zeros());
+        let cfg = CoarseConfig::default();
+        let centre = super::super::refine::model_centre(&faint);
+        let cmp = crate::symmetry::turn_comparisons(&engine, &faint, &centre, &cam, &views, &turns);
+        // Two of the half-turns (the third maps the print's grey levels onto themselves and
+        // only its hues differ) fit the outline and change the mean colour little: the colour
+        // test alone would take them for symmetries; the structure refuses them.
+        for i in [3, 6] {
+            assert!(cmp[i].colour < cfg.symmetry_difference, "{cmp:?}");
+            let s = cmp[i].structure.expect("textured");
+            assert!(s < cfg.symmetry_structure, "{cmp:?}");
+        }
     }
 
     /// A regular `n`-gon prism (circumradius 40 mm, height 110 mm) of small Gaussians on its

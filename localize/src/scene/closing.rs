@@ -40,9 +40,9 @@ pub(super) fn close(
             t: [t[0], t[1], t[2]],
         };
         let target = tf.coarse.target();
-        let w = cfg.coarse.ncc_weight;
-        let l_cur = crate::refine::render_score(engine, g, &target, &current, 1.0, w).0;
-        let l_new = crate::refine::render_score(engine, g, &target, &candidate, 1.0, w).0;
+        let w = cfg.coarse.score_weights();
+        let l_cur = crate::refine::render_score(engine, g, &target, &current, &w).0;
+        let l_new = crate::refine::render_score(engine, g, &target, &candidate, &w).0;
         total += 1;
         overrules += usize::from(sm.overruled);
         let margin = if sm.overruled {

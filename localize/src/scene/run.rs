@@ -313,9 +313,9 @@ impl<'a> SceneRun<'a> {
         if action == "replaced" {
             let target = c.target();
             let g = &model.gaussians;
-            let ncc_w = self.cfg.coarse.ncc_weight;
-            let l_meas = render_score(self.engine, g, &target, pose, 1.0, ncc_w).0;
-            let l_pred = render_score(self.engine, g, &target, &predicted, 1.0, ncc_w).0;
+            let w = self.cfg.coarse.score_weights();
+            let l_meas = render_score(self.engine, g, &target, pose, &w).0;
+            let l_pred = render_score(self.engine, g, &target, &predicted, &w).0;
             if l_meas <= l_pred {
                 action = "kept";
             }

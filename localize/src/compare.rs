@@ -1,0 +1,192 @@
+//! Comparing a render with a crop by the structure of its texture: local normalised
+//! cross-correlation of the grey levels, pooled over the pixels both cover and weighted by how
+//! much texture each window has. A pose and its half-turn have about the same silhouette,
+//! depth and mean colour; what tells them apart is where the print's edges are, which a
+//! global colour statistic dilutes and this keeps. It ignores the gain and offset that the
+//! test lighting puts on each window, so shading that differs from the onboarding's costs
+//! little.
+
+/// Pixels where a render is taken to cover the object.
+const MIN_ALPHA: f32 = 0.5;
+
+/// Two images on the same square grid, with the pixels to compare.
+pub struct GreyPair<'a> {
+    pub side: usize,
+    /// Grey levels (0..1), row-major.
+    pub a: &'a [f32],
+    pub b: &'a [f32],
+    /// The pixels both images cover.
+    pub valid: &'a [bool],
+}
+
+/// Summed-area table of a row-major `side`² image, with a zero row and column in front.
+fn integral(side: usize, v: impl Fn(usize) -> f64) -> Vec<f64> {
+    let w = side + 1;
+    let mut s = vec![0.0; w * w];
+    for y in 0..side {
+        let mut row = 0.0;
+        for x in 0..side {
+            row += v(y * side + x);
+            s[(y + 1) * w + x + 1] = s[y * w + x + 1] + row;
+        }
+    }
+    s
+}
+
+fn window_sum(s: &[f64], side: usize, x0: usize, y0: usize, x1: usize, y1: usize) -> f64 {
+    let w = side + 1;
+    s[y1 * w + x1] - s[y0 * w + x1] - s[y1 * w + x0] + s[y0 * w + x0]
+}
+
+/// The pooled local correlation of `p.a` and `p.b` over windows of `2 radius + 1` pixels:
+/// Σ cov / Σ (var_a + var_b)/2 over the valid windows (at least half their pixels valid), in
+/// [−1, 1]. 1 when the two agree in every window up to a gain and offset per window; 0 when
+/// their textures are unrelated, or one is flat where the other is textured. `None` when
+/// neither image has texture there (nothing to compare) or fewer than 16 pixels are valid.
+pub fn local_structure(p: &GreyPair, radius: usize) -> Option<f64> {
+    let side = p.side;
+    let on = |i: usize| p.valid[i] as u8 as f64;
+    let n = integral(side, on);
+    let sa = integral(side, |i| on(i) * p.a[i] as f64);
+    let sb = integral(side, |i| on(i) * p.b[i] as f64);
+    let saa = integral(side, |i| on(i) * (p.a[i] as f64).powi(2));
+    let sbb = integral(side, |i| on(i) * (p.b[i] as f64).powi(2));
+    let sab = integral(side, |i| on(i) * p.a[i] as f64 * p.b[i] as f64);
+    let full = ((2 * radius + 1) * (2 * radius + 1)) as f64;
+    let (mut cov_sum, mut var_sum, mut count) = (0.0, 0.0, 0usize);
+    for y in 0..side {
+        for x in 0..side {
+            if !p.valid[y * side + x] {
+                continue;
+            }
+            count += 1;
+            let (x0, y0) = (x.saturating_sub(radius), y.saturating_sub(radius));
+            let (x1, y1) = ((x + radius + 1).min(side), (y + radius + 1).min(side));
+            let k = window_sum(&n, side, x0, y0, x1, y1);
+            if k < full / 2.0 {
+                continue;
+            }
+            let mean = |s: &[f64]| window_sum(s, side, x0, y0, x1, y1) / k;
+            let (ma, mb) = (mean(&sa), mean(&sb));
+            let va = (mean(&saa) - ma * ma).max(0.0);
+            let vb = (mean(&sbb) - mb * mb).max(0.0);
+            cov_sum += mean(&sab) - ma * mb;
+            var_sum += (va + vb) / 2.0;
+        }
+    }
+    // Below this mean window variance (grey levels 0..1) both images are flat there: sensor
+    // noise, not texture.
+    const FLAT: f64 = 2e-4;
+    (count >= 16 && var_sum > FLAT * count as f64).then(|| cov_sum / var_sum)
+}
+
+fn grey(rgb: &[f32]) -> f32 {
+    0.299 * rgb[0] + 0.587 * rgb[1] + 0.114 * rgb[2]
+}
+
+/// [`local_structure`] of a render (premultiplied colour, un-premultiplied here) against a
+/// crop (RGB 0..1) over the pixels of `mask` the render covers.
+pub fn render_structure(
+    out: &x0_kernels::splat::RenderOutput,
+    crop_rgb: &[f32],
+    mask: &[bool],
+    side: usize,
+    radius: usize,
+) -> Option<f64> {
+    let n = side * side;
+    let valid: Vec<bool> = (0..n)
+        .map(|i| mask[i] && out.alpha[i] >= MIN_ALPHA)
+        .collect();
+    let a: Vec<f32> = (0..n).map(|i| grey(&crop_rgb[i * 3..i * 3 + 3])).collect();
+    let b: Vec<f32> = (0..n)
+        .map(|i| grey(&out.color[i * 3..i * 3 + 3]) / out.alpha[i].max(MIN_ALPHA))
+        .collect();
+    local_structure(
+        &GreyPair {
+            side,
+            a: &a,
+            b: &b,
+            valid: &valid,
+        },
+        radius,
+    )
+}
+
+/// [`local_structure`] of two renders over the pixels both cover: how alike their textures
+/// are (the symmetry test's second look).
+pub fn renders_structure(
+    a: &x0_kernels::splat::RenderOutput,
+    b: &x0_kernels::splat::RenderOutput,
+    side: usize,
+    radius: usize,
+) -> Option<f64> {
+    let n = side * side;
+    let valid: Vec<bool> = (0..n)
+        .map(|i| a.alpha[i] >= MIN_ALPHA && b.alpha[i] >= MIN_ALPHA)
+        .collect();
+    let ga: Vec<f32> = (0..n)
+        .map(|i| grey(&a.color[i * 3..i * 3 + 3]) / a.alpha[i].max(MIN_ALPHA))
+        .collect();
+    let gb: Vec<f32> = (0..n)
+        .map(|i| grey(&b.color[i * 3..i * 3 + 3]) / b.alpha[i].max(MIN_ALPHA))
+        .collect();
+    local_structure(
+        &GreyPair {
+            side,
+            a: &ga,
+            b: &gb,
+            valid: &valid,
+        },
+        radius,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 32² image of stripes (period 6 px) along x, or along y when `turned`.
+    fn stripes(turned: bool, gain: f32, offset: f32) -> Vec<f32> {
+        (0..32 * 32)
+            .map(|i| {
+                let (x, y) = (i % 32, i / 32);
+                let u = if turned { y } else { x };
+                offset + gain * ((u as f32 * std::f32::consts::TAU / 6.0).sin() * 0.5 + 0.5)
+            })
+            .collect()
+    }
+
+    fn score(a: &[f32], b: &[f32]) -> Option<f64> {
+        let valid = vec![true; 32 * 32];
+        local_structure(
+            &GreyPair {
+                side: 32,
+                a,
+                b,
+                valid: &valid,
+            },
+            3,
+        )
+    }
+
+    #[test]
+    fn the_same_texture_under_other_lighting_correlates_fully() {
+        let s = score(&stripes(false, 1.0, 0.0), &stripes(false, 0.5, 0.3)).unwrap();
+        // Gain and offset are ignored; only the contrast mismatch costs (2·0.5/(1+0.25)).
+        assert!(s > 0.79, "{s}");
+    }
+
+    #[test]
+    fn a_turned_texture_does_not_correlate() {
+        let s = score(&stripes(false, 1.0, 0.0), &stripes(true, 1.0, 0.0)).unwrap();
+        assert!(s.abs() < 0.1, "{s}");
+    }
+
+    #[test]
+    fn flat_images_have_nothing_to_compare_and_flat_against_texture_scores_zero() {
+        let flat = vec![0.5f32; 32 * 32];
+        assert_eq!(score(&flat, &flat), None);
+        let s = score(&flat, &stripes(false, 1.0, 0.0)).unwrap();
+        assert!(s.abs() < 1e-9, "{s}");
+    }
+}
