@@ -5,6 +5,9 @@ mod common;
 
 use common::*;
 
+/// The demo's AR at the CI size may not fall below this.
+const DEMO_AR_FLOOR: f64 = 0.7;
+
 #[test]
 fn demo_runs_and_reruns() {
     let tmp = tempfile::tempdir().unwrap();
@@ -35,6 +38,18 @@ fn demo_runs_and_reruns() {
             assert!(s.contains(step), "missing {step:?}:\n{s}");
         }
         assert!(s.contains("coverage 100.0%"), "{s}");
+        // AR 0.895 at this size when the floor was set (seed 0, 60 onboarding iterations);
+        // a single lost target of the six costs about 0.17.
+        let ar: f64 = s
+            .split("x0 eval (bop19): AR ")
+            .nth(1)
+            .and_then(|rest| rest.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no AR in:\n{s}"));
+        assert!(
+            ar >= DEMO_AR_FLOOR,
+            "demo AR {ar} below {DEMO_AR_FLOOR}:\n{s}"
+        );
     }
     let run = out.join("run");
     let merged = run.join("results/x0_synth-test.csv");

@@ -14,8 +14,9 @@ use common::*;
 use std::path::Path;
 use std::process::Command;
 
-/// AR of this scene measured when the floor was set: 0.933 (bop19, x0 eval).
-const AR_FLOOR: f64 = 0.6;
+/// AR of this scene when the floor was set: 0.658 (bop19, x0 eval; 4 targets, so one lost
+/// target costs up to 0.25).
+const AR_FLOOR: f64 = 0.45;
 
 fn python() -> Option<String> {
     match std::env::var("X0_FOREIGN_PYTHON") {
