@@ -84,6 +84,14 @@ fn grey(rgb: &[f32]) -> f32 {
     0.299 * rgb[0] + 0.587 * rgb[1] + 0.114 * rgb[2]
 }
 
+/// A render's grey levels, its premultiplied colour divided by its alpha (at least
+/// [`MIN_ALPHA`]).
+fn render_grey(out: &x0_kernels::splat::RenderOutput, n: usize) -> Vec<f32> {
+    (0..n)
+        .map(|i| grey(&out.color[i * 3..i * 3 + 3]) / out.alpha[i].max(MIN_ALPHA))
+        .collect()
+}
+
 /// [`local_structure`] of a render (premultiplied colour, un-premultiplied here) against a
 /// crop (RGB 0..1) over the pixels of `mask` the render covers.
 pub fn render_structure(
@@ -98,9 +106,7 @@ pub fn render_structure(
         .map(|i| mask[i] && out.alpha[i] >= MIN_ALPHA)
         .collect();
     let a: Vec<f32> = (0..n).map(|i| grey(&crop_rgb[i * 3..i * 3 + 3])).collect();
-    let b: Vec<f32> = (0..n)
-        .map(|i| grey(&out.color[i * 3..i * 3 + 3]) / out.alpha[i].max(MIN_ALPHA))
-        .collect();
+    let b = render_grey(out, n);
     local_structure(
         &GreyPair {
             side,
@@ -124,12 +130,7 @@ pub fn renders_structure(
     let valid: Vec<bool> = (0..n)
         .map(|i| a.alpha[i] >= MIN_ALPHA && b.alpha[i] >= MIN_ALPHA)
         .collect();
-    let ga: Vec<f32> = (0..n)
-        .map(|i| grey(&a.color[i * 3..i * 3 + 3]) / a.alpha[i].max(MIN_ALPHA))
-        .collect();
-    let gb: Vec<f32> = (0..n)
-        .map(|i| grey(&b.color[i * 3..i * 3 + 3]) / b.alpha[i].max(MIN_ALPHA))
-        .collect();
+    let (ga, gb) = (render_grey(a, n), render_grey(b, n));
     local_structure(
         &GreyPair {
             side,

@@ -8,6 +8,7 @@
 //! threshold are dropped, and the rigid motion solves Kabsch's problem. Visibility is
 //! recomputed from a fresh render every few steps.
 
+use crate::coarse::{kpose, to_na};
 use crate::refine::Target;
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
@@ -108,20 +109,6 @@ fn model_points(g: &Gaussians, max: usize) -> Vec<Vector3<f64>> {
             Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64)
         })
         .collect()
-}
-
-fn to_na(p: &Pose) -> (Matrix3<f64>, Vector3<f64>) {
-    (
-        Matrix3::from_fn(|i, j| p.r[i][j]),
-        Vector3::new(p.t[0], p.t[1], p.t[2]),
-    )
-}
-
-fn from_na(r: &Matrix3<f64>, t: &Vector3<f64>) -> Pose {
-    Pose {
-        r: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)])),
-        t: [t[0], t[1], t[2]],
-    }
 }
 
 /// The model points (camera frame) the render at `pose` sees: inside its silhouette and not
@@ -263,7 +250,7 @@ pub fn icp(
     let pts = model_points(g, cfg.max_model);
     let (mut r, mut tr) = to_na(pose);
     for _ in 0..cfg.rounds {
-        let seen = visible(engine, g, t, &from_na(&r, &tr), &pts, 0.05 * diameter)?;
+        let seen = visible(engine, g, t, &kpose(&r, &tr), &pts, 0.05 * diameter)?;
         // The visible points in the object frame, moved with the pose by every step.
         let (r0, t0) = (r, tr);
         let local: Vec<Vector3<f64>> = seen.iter().map(|q| r0.transpose() * (q - t0)).collect();
@@ -274,7 +261,7 @@ pub fn icp(
             tr = dr * tr + dt;
         }
     }
-    Some(from_na(&r, &tr))
+    Some(kpose(&r, &tr))
 }
 
 #[cfg(test)]

@@ -203,6 +203,14 @@ impl Coarse {
     }
 }
 
+/// A kernel pose as nalgebra's rotation and translation ([`kpose`] the other way).
+pub(crate) fn to_na(p: &Pose) -> (Matrix3<f64>, Vector3<f64>) {
+    (
+        Matrix3::from_fn(|i, j| p.r[i][j]),
+        Vector3::new(p.t[0], p.t[1], p.t[2]),
+    )
+}
+
 pub(crate) fn kpose(r: &Matrix3<f64>, t: &Vector3<f64>) -> Pose {
     x0_onboard::hull::to_kernel_pose(&x0_core::geom::Pose::new(*r, *t))
 }
@@ -302,7 +310,8 @@ pub fn coarse_pose(
     let crop_depth = det.depth.map_or_else(Vec::new, |d| {
         CropFrame::around(det.bbox, size, cfg.crop_fill, 0.0).sample_depth(d, det.width, det.height)
     });
-    let depth_scale_mm = (cfg.depth_scale_rel * candidates::diameter(model, &centre)).max(1.0);
+    let diameter = candidates::diameter(model, &centre);
+    let depth_scale_mm = (cfg.depth_scale_rel * diameter).max(1.0);
     let target = Target {
         cam: crop_cam,
         rgb: &crop,
@@ -317,6 +326,7 @@ pub fn coarse_pose(
         object,
         target: &target,
         cfg,
+        diameter,
     };
     for c in &mut cands {
         c.pose = verifier.align(&c.pose);
@@ -422,6 +432,8 @@ struct Verifier<'a> {
     object: &'a CoarseObject<'a>,
     target: &'a Target<'a>,
     cfg: &'a CoarseConfig,
+    /// The model's diameter (mm), what depth ICP scales its thresholds by.
+    diameter: f64,
 }
 
 impl Verifier<'_> {
@@ -487,17 +499,15 @@ impl Verifier<'_> {
         if self.target.depth.is_none() || self.cfg.icp_candidates == 0 {
             return;
         }
-        let model = self.object.model;
-        let diameter = candidates::diameter(model, &crate::refine::model_centre(model));
         let mut order: Vec<usize> = (0..cands.len()).collect();
         order.sort_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0));
         for &i in order.iter().take(self.cfg.icp_candidates) {
             let Some(p) = crate::icp::icp(
                 self.engine,
-                model,
+                self.object.model,
                 self.target,
                 &cands[i].pose,
-                diameter,
+                self.diameter,
                 &self.cfg.icp,
             ) else {
                 continue;

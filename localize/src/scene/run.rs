@@ -5,6 +5,7 @@
 use super::detections::{Det, read_depth};
 use super::route::{Route, RouteRecord, calibrated_eps};
 use super::{EvalConfig, EvalError, EvalParams, ObjectModel, RoutePolicy};
+use crate::coarse::to_na;
 use crate::coarse::{Coarse, CoarseConfig, CoarseObject, Detection, coarse_pose};
 use crate::refine::{refine, render_score};
 use crate::temporal::{Temporal, TrackFrame};
@@ -64,13 +65,6 @@ struct CoarseAnswer {
     coarse: Option<Coarse>,
     /// It stopped early, but the track's prediction contradicted it, so it ran again whole.
     retracted: bool,
-}
-
-fn to_na(p: &Pose) -> (Matrix3<f64>, Vector3<f64>) {
-    (
-        Matrix3::from_fn(|i, j| p.r[i][j]),
-        Vector3::new(p.t[0], p.t[1], p.t[2]),
-    )
 }
 
 impl<'a> SceneRun<'a> {
