@@ -105,7 +105,7 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
             assert!(r["ms"]["coarse"].as_f64().unwrap() > 0.0);
             if r["route"] != "none" {
                 // The coarse stage's own steps; nothing stops it early outside adaptive routing.
-                for step in ["match", "verify", "turns", "polish"] {
+                for step in ["match", "verify", "turns", "polish", "turn_best"] {
                     assert!(r["coarse_ms"][step].as_f64().unwrap() >= 0.0, "{r}");
                 }
                 assert_eq!(r["early_exit"], false, "{r}");

@@ -142,10 +142,20 @@ fn loss_and_grads(
     };
     let mut loss = 0.0;
     let (mut inter, mut union) = (0usize, 0usize);
+    let hidden = occluded(out, t);
+    // The silhouette's target: the mask, and where the render is hidden behind something the
+    // depth sees in front of it (an occluder: the detection's mask stops there, the object
+    // does not).
+    let silhouette = |i: usize| t.mask[i] || hidden.as_ref().is_some_and(|h| h[i]);
     if let Some(b) = blur {
         let side = t.cam.width as usize;
         let bc = gaussian_blur(&out.color, side, 3, b.sigma);
         let ba = gaussian_blur(&out.alpha, side, 1, b.sigma);
+        let occluded_mask = hidden.as_ref().map(|_| {
+            let m: Vec<f32> = (0..n).map(|i| silhouette(i) as u8 as f32).collect();
+            gaussian_blur(&m, side, 1, b.sigma)
+        });
+        let bm = occluded_mask.as_deref().unwrap_or(&b.mask);
         let (mut gc, mut ga) = (vec![0f32; n * 3], vec![0f32; n]);
         for i in 0..n {
             for c in 0..3 {
@@ -153,7 +163,7 @@ fn loss_and_grads(
                 loss += d.abs() as f64 / (3.0 * inside);
                 gc[i * 3 + c] = (d.signum() as f64 / (3.0 * inside)) as f32;
             }
-            let d = ba[i] - b.mask[i];
+            let d = ba[i] - bm[i];
             loss += w_mask * d.abs() as f64 / inside;
             ga[i] = (w_mask * d.signum() as f64 / inside) as f32;
         }
@@ -170,7 +180,7 @@ fn loss_and_grads(
                     dl.color[i * 3 + c] = (d.signum() as f64 / (3.0 * inside)) as f32;
                 }
             }
-            let d = out.alpha[i] - m as u8 as f32;
+            let d = out.alpha[i] - silhouette(i) as u8 as f32;
             loss += w_mask * d.abs() as f64 / inside;
             dl.alpha[i] = (w_mask * d.signum() as f64 / inside) as f32;
         }
@@ -195,6 +205,22 @@ fn loss_and_grads(
         union += (a || m) as usize;
     }
     (loss, dl, inter as f64 / union.max(1) as f64)
+}
+
+/// The pixels outside the target's mask where the render covers the object (alpha at least
+/// [`DEPTH_MIN_ALPHA`]) and the observed depth is in front of the rendered one by more than
+/// half the depth scale: something occludes the object there. `None` without depth or where
+/// there is no such pixel.
+fn occluded(out: &x0_kernels::splat::RenderOutput, t: &Target) -> Option<Vec<bool>> {
+    let td = t.depth.as_ref()?;
+    let margin = 0.5 * td.scale_mm as f32;
+    let hidden: Vec<bool> = (0..t.mask.len())
+        .map(|i| {
+            let (obs, al) = (td.mm[i], out.alpha[i]);
+            !t.mask[i] && obs > 0.0 && al >= DEPTH_MIN_ALPHA && obs < out.depth[i] / al - margin
+        })
+        .collect();
+    hidden.iter().any(|&h| h).then_some(hidden)
 }
 
 /// How the verification score weighs its terms besides the colour L1 (and the depth term
@@ -541,6 +567,40 @@ mod tests {
         assert!(same > 0.97, "{same}");
         let off = at(&turned(&gt, 25.0, [0.0; 3]));
         assert!(off < same - 0.2, "{off} vs {same}");
+    }
+
+    #[test]
+    fn an_occluder_in_front_explains_the_missing_mask() {
+        let engine = Engine::cpu("test");
+        let g = textured_box();
+        let gt = gt_pose();
+        let (rgb, mask, depth) = observe(&g, &gt);
+        // The crop's left half is hidden: the detection's mask stops at column 64. Behind it
+        // the sensor sees either an occluder 100 mm in front of the object or a wall 100 mm
+        // behind it.
+        let cut: Vec<bool> = (0..mask.len()).map(|i| mask[i] && i % 128 >= 64).collect();
+        let scene = |shift: f32| -> Vec<f32> {
+            (0..mask.len())
+                .map(|i| match (i % 128 >= 64, mask[i]) {
+                    (true, true) => depth[i],
+                    _ => gt.t[2] as f32 + shift,
+                })
+                .collect()
+        };
+        let (front, behind) = (scene(-100.0), scene(100.0));
+        let w = ScoreWeights {
+            mask: 1.0,
+            ncc: 0.0,
+            structure: 0.0,
+            structure_radius: 4,
+        };
+        let score = |d: &[f32]| render_score(&engine, &g, &depth_target(&rgb, &cut, d), &gt, &w).0;
+        let (occluded, visible) = (score(&front), score(&behind));
+        // Behind an occluder the true pose costs about what it does unoccluded; before a wall
+        // the part outside the mask is the pose's own error.
+        let whole = render_score(&engine, &g, &depth_target(&rgb, &mask, &depth), &gt, &w).0;
+        assert!(occluded < whole + 0.1, "{occluded} vs {whole}");
+        assert!(visible > occluded + 0.5, "{visible} vs {occluded}");
     }
 
     #[test]

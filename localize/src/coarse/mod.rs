@@ -178,7 +178,8 @@ pub struct Coarse {
     /// The stage stopped there (adaptive routing's fast path, see [`coarse_pose`]).
     pub early_exit: bool,
     /// Wall time of the stage's steps (ms): `match` (describe, retrieve, match, PnP),
-    /// `verify` (depth alignment and scoring of the proposed candidates), `turns`, `polish`.
+    /// `verify` (depth alignment and scoring of the proposed candidates), `turns`, `polish`,
+    /// `turn_best` (the chosen candidate's own turns).
     pub stage_ms: Vec<(&'static str, f64)>,
 }
 
@@ -356,6 +357,10 @@ pub fn coarse_pose(
         verifier.polish(&mut cands, &mut scored)?;
     }
     laps.lap("polish");
+    if cfg.turn_seeds > 0 && cfg.polish_iterations > 0 && !exit_now {
+        verifier.turn_best(&centre, &mut cands, &mut scored)?;
+    }
+    laps.lap("turn_best");
     for (c, sc) in cands.iter().zip(&scored) {
         tracing::trace!(source = c.source.as_str(), score = sc.0, iou = sc.1, r = ?c.pose.r, t = ?c.pose.t, "candidate");
     }
@@ -493,31 +498,70 @@ impl Verifier<'_> {
         }
     }
 
-    /// The best `cfg.icp_candidates` candidates moved by depth ICP ([`crate::icp`]), each
-    /// kept where it then verifies better.
+    /// `cfg.icp_candidates` candidates moved by depth ICP ([`crate::icp`]), each kept where
+    /// it then verifies better: the best distinct ones ([`verify::distinct_best`]) first, so
+    /// that a right rotation ranked below near copies of a wrong one is pulled in too, then
+    /// the best of the rest.
     fn icp_best(&self, cands: &mut [Candidate], scored: &mut [(f64, f64)]) {
         if self.target.depth.is_none() || self.cfg.icp_candidates == 0 {
             return;
         }
-        let mut order: Vec<usize> = (0..cands.len()).collect();
-        order.sort_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0));
+        let poses: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
+        let mut order = verify::distinct_best(&poses, scored, self.cfg.icp_candidates);
+        let mut rest: Vec<usize> = (0..cands.len()).filter(|i| !order.contains(i)).collect();
+        rest.sort_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0));
+        order.extend(rest);
         for &i in order.iter().take(self.cfg.icp_candidates) {
-            let Some(p) = crate::icp::icp(
-                self.engine,
-                self.object.model,
-                self.target,
-                &cands[i].pose,
-                self.diameter,
-                &self.cfg.icp,
-            ) else {
-                continue;
-            };
-            let s = self.score(&p);
-            if s.0 < scored[i].0 {
-                cands[i].pose = p;
-                scored[i] = s;
-            }
+            self.icp_one(&mut cands[i], &mut scored[i]);
         }
+    }
+
+    /// `cand` moved by depth ICP, kept where it then verifies better than `score`.
+    fn icp_one(&self, cand: &mut Candidate, score: &mut (f64, f64)) {
+        let Some(p) = crate::icp::icp(
+            self.engine,
+            self.object.model,
+            self.target,
+            &cand.pose,
+            self.diameter,
+            &self.cfg.icp,
+        ) else {
+            return;
+        };
+        let s = self.score(&p);
+        if s.0 < score.0 {
+            cand.pose = p;
+            *score = s;
+        }
+    }
+
+    /// The chosen candidate's own turns (symmetries excepted), each aligned, moved by depth
+    /// ICP where the scene has depth, and scored; the best of them polished. The turn search turned the proposals; after ICP and the polish the best
+    /// can be a wrong turn of a rotation that none of them had.
+    fn turn_best(
+        &self,
+        centre: &Vector3<f64>,
+        cands: &mut Vec<Candidate>,
+        scored: &mut Vec<(f64, f64)>,
+    ) -> Result<(), String> {
+        let best = best_scored(scored);
+        let first = cands.len();
+        let turns = self.asymmetric_turns(centre);
+        for mut c in candidates::turned(centre, &cands[best], &turns) {
+            c.pose = self.align(&c.pose);
+            let mut s = self.score(&c.pose);
+            if self.target.depth.is_some() {
+                self.icp_one(&mut c, &mut s);
+            }
+            cands.push(c);
+            scored.push(s);
+        }
+        // The best turned one gets the polish too: ICP leaves a right rotation 10° off (a
+        // face sliding along its own plane), and a wrong pose fitted exactly beats it there.
+        if let Some(i) = (first..cands.len()).min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0)) {
+            self.polish_one(&mut cands[i], &mut scored[i])?;
+        }
+        Ok(())
     }
 
     /// The shape's self-similar turns ([`shape_turns`]) that are not symmetries of the model
@@ -540,26 +584,27 @@ impl Verifier<'_> {
 
     /// A short refinement of the best distinct candidates, kept where it verifies better.
     fn polish(&self, cands: &mut [Candidate], scored: &mut [(f64, f64)]) -> Result<(), String> {
+        let poses: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
+        let seeds = verify::distinct_best(&poses, scored, self.cfg.polish_seeds);
+        for &i in &seeds {
+            self.polish_one(&mut cands[i], &mut scored[i])?;
+        }
+        Ok(())
+    }
+
+    /// `cand` after `cfg.polish_iterations` of refinement, kept where it verifies better.
+    fn polish_one(&self, cand: &mut Candidate, score: &mut (f64, f64)) -> Result<(), String> {
         let rc = crate::refine::RefineConfig {
             iterations: self.cfg.polish_iterations,
             ..Default::default()
         };
-        let poses: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
-        let seeds = verify::distinct_best(&poses, scored, self.cfg.polish_seeds);
-        for &i in &seeds {
-            let (p, rep) = crate::refine::refine(
-                self.engine,
-                self.object.model,
-                self.target,
-                &cands[i].pose,
-                &rc,
-            )?;
-            if rep.improved {
-                let s = self.score(&p);
-                if s.0 < scored[i].0 {
-                    cands[i].pose = p;
-                    scored[i] = s;
-                }
+        let (p, rep) =
+            crate::refine::refine(self.engine, self.object.model, self.target, &cand.pose, &rc)?;
+        if rep.improved {
+            let s = self.score(&p);
+            if s.0 < score.0 {
+                cand.pose = p;
+                *score = s;
             }
         }
         Ok(())
