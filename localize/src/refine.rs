@@ -594,11 +594,12 @@ mod tests {
             structure: 0.0,
             structure_radius: 4,
         };
-        let score = |d: &[f32]| render_score(&engine, &g, &depth_target(&rgb, &cut, d), &gt, &w).0;
-        let (occluded, visible) = (score(&front), score(&behind));
+        let score =
+            |m: &[bool], d: &[f32]| render_score(&engine, &g, &depth_target(&rgb, m, d), &gt, &w).0;
+        let (occluded, visible) = (score(&cut, &front), score(&cut, &behind));
         // Behind an occluder the true pose costs about what it does unoccluded; before a wall
         // the part outside the mask is the pose's own error.
-        let whole = render_score(&engine, &g, &depth_target(&rgb, &mask, &depth), &gt, &w).0;
+        let whole = score(&mask, &depth);
         assert!(occluded < whole + 0.1, "{occluded} vs {whole}");
         assert!(visible > occluded + 0.5, "{visible} vs {occluded}");
     }

@@ -486,16 +486,23 @@ impl Verifier<'_> {
         cands: &mut Vec<Candidate>,
         scored: &mut Vec<(f64, f64)>,
     ) {
-        let turns = self.asymmetric_turns(centre);
         let seeds = verify::distinct_best(proposed, &scored[..proposed.len()], self.cfg.turn_seeds);
         for &i in &seeds {
-            let seed = cands[i];
-            for mut c in candidates::turned(centre, &seed, &turns) {
-                c.pose = self.align(&c.pose);
+            for c in self.aligned_turns(centre, &cands[i]) {
                 scored.push(self.score(&c.pose));
                 cands.push(c);
             }
         }
+    }
+
+    /// `seed` turned by each of the shape's turns that are not symmetries, each aligned.
+    fn aligned_turns(&self, centre: &Vector3<f64>, seed: &Candidate) -> Vec<Candidate> {
+        let turns = self.asymmetric_turns(centre);
+        let mut out = candidates::turned(centre, seed, &turns);
+        for c in &mut out {
+            c.pose = self.align(&c.pose);
+        }
+        out
     }
 
     /// `cfg.icp_candidates` candidates moved by depth ICP ([`crate::icp`]), each kept where
@@ -516,8 +523,12 @@ impl Verifier<'_> {
         }
     }
 
-    /// `cand` moved by depth ICP, kept where it then verifies better than `score`.
+    /// `cand` moved by depth ICP, kept where it then verifies better than `score`; unchanged
+    /// without depth.
     fn icp_one(&self, cand: &mut Candidate, score: &mut (f64, f64)) {
+        if self.target.depth.is_none() {
+            return;
+        }
         let Some(p) = crate::icp::icp(
             self.engine,
             self.object.model,
@@ -536,23 +547,19 @@ impl Verifier<'_> {
     }
 
     /// The chosen candidate's own turns (symmetries excepted), each aligned, moved by depth
-    /// ICP where the scene has depth, and scored; the best of them polished. The turn search turned the proposals; after ICP and the polish the best
-    /// can be a wrong turn of a rotation that none of them had.
+    /// ICP where the scene has depth, and scored; the best of them polished. The turn search
+    /// turned the proposals; after ICP and the polish the best can be a wrong turn of a
+    /// rotation that none of them had.
     fn turn_best(
         &self,
         centre: &Vector3<f64>,
         cands: &mut Vec<Candidate>,
         scored: &mut Vec<(f64, f64)>,
     ) -> Result<(), String> {
-        let best = best_scored(scored);
         let first = cands.len();
-        let turns = self.asymmetric_turns(centre);
-        for mut c in candidates::turned(centre, &cands[best], &turns) {
-            c.pose = self.align(&c.pose);
+        for mut c in self.aligned_turns(centre, &cands[best_scored(scored)]) {
             let mut s = self.score(&c.pose);
-            if self.target.depth.is_some() {
-                self.icp_one(&mut c, &mut s);
-            }
+            self.icp_one(&mut c, &mut s);
             cands.push(c);
             scored.push(s);
         }
@@ -576,6 +583,7 @@ impl Verifier<'_> {
     /// Whether one of the shape's turns of `cand` (symmetries excepted), aligned, verifies
     /// better than `score`.
     fn turned_beats(&self, centre: &Vector3<f64>, cand: &Candidate, score: f64) -> bool {
+        // Lazily: the fast path stops at the first turn that beats the candidate.
         let turns = self.asymmetric_turns(centre);
         candidates::turned(centre, cand, &turns)
             .into_iter()
