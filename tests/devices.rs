@@ -2,9 +2,7 @@
 
 mod common;
 
-fn in_ci() -> bool {
-    std::env::var("CI").is_ok_and(|v| v == "true" || v == "1")
-}
+use common::in_ci;
 
 #[test]
 fn devices_lists_vulkan_and_selects_by_the_rules() {

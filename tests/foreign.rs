@@ -19,13 +19,14 @@ use std::process::Command;
 const AR_FLOOR: f64 = 0.45;
 
 fn python() -> Option<String> {
-    match std::env::var("X0_FOREIGN_PYTHON") {
-        Ok(p) => Some(p),
-        Err(_) if std::env::var("CI").as_deref() == Ok("true") => {
-            panic!("X0_FOREIGN_PYTHON is not set (tests/run.sh installs the foreign renderer)")
-        }
-        Err(_) => None,
+    let p = std::env::var("X0_FOREIGN_PYTHON").ok();
+    if p.is_none() {
+        common::missing_dependency(
+            "X0_FOREIGN_PYTHON (the foreign renderer's Python)",
+            "set X0_FOREIGN_PYTHON to a Python with pyrender and trimesh",
+        );
     }
+    p
 }
 
 fn render(python: &str, out: &Path) {

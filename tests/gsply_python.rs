@@ -1,16 +1,17 @@
 //! `gaussians.ply` as Python's `plyfile` (the reader most 3DGS tools use) sees it.
 
+mod common;
+
 use x0_kernels::splat::random_scene;
 use x0_onboard::gsply;
 
 #[test]
 fn plyfile_reads_the_standard_layout() {
     let Some(python) = std::env::var_os("X0_PYTHON") else {
-        assert!(
-            std::env::var("CI").map_or(true, |v| v != "true" && v != "1"),
-            "CI=true but X0_PYTHON (a Python with plyfile) is not set; tests/run.sh sets it"
+        common::missing_dependency(
+            "X0_PYTHON (a Python with plyfile)",
+            "set X0_PYTHON to a Python with plyfile installed",
         );
-        eprintln!("skipping: set X0_PYTHON to a Python with plyfile installed");
         return;
     };
     let dir = tempfile::tempdir().unwrap();

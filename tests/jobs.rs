@@ -581,7 +581,7 @@ fn scaling_benchmark_runs_and_reports() {
         "--workers",
         "1,2",
         "--jobs",
-        "4",
+        "8",
         "--job-ms",
         "100",
         "--simulate",
@@ -596,10 +596,21 @@ fn scaling_benchmark_runs_and_reports() {
     assert_eq!(runs.len(), 2);
     for r in runs {
         let span = r["makespan_s"].as_f64().unwrap();
-        // 4 jobs of 100 ms: at least the ideal time, and a speedup the numbers support.
-        assert!(span >= r["ideal_s"].as_f64().unwrap() - 0.01, "{r}");
-        assert!(r["efficiency"].as_f64().unwrap() > 0.0);
+        // 8 jobs that wait 100 ms each: never faster than the ideal, and the queue's overhead
+        // small beside the work (0.95 of the ideal at 1 and 2 workers when this was written).
+        let ideal = r["ideal_s"].as_f64().unwrap();
+        assert!(span >= ideal - 0.01, "{r}");
+        let vs_ideal = r["efficiency_vs_ideal"].as_f64().unwrap();
+        assert!(vs_ideal >= 0.6, "queue overhead dominates: {r}");
     }
+    // The jobs wait rather than compute, so two workers halve the makespan whatever the load
+    // of the machine: a speedup of 1.98 when this was written, asserted at 1.5.
+    let speedup = runs[1]["speedup"].as_f64().unwrap();
+    assert!(
+        speedup >= 1.5,
+        "2 workers gave a speedup of {speedup}: {}",
+        runs[1]
+    );
     assert_eq!(v["simulated"][0]["jobs"], 24);
 }
 

@@ -3,6 +3,8 @@
 //! relies on hold (one GPU per worker pod, Indexed Job with per-index retries, the failure
 //! policy, a single coordinator that never overlaps with itself).
 
+mod common;
+
 use serde_yaml_ng::Value;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -13,7 +15,7 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("k8s")
 }
 
-/// A tool from the environment or PATH. Under CI=true a missing tool fails the test.
+/// A tool from the environment or PATH. Under CI a missing tool fails the test.
 fn tool(env: &str, name: &str) -> Option<PathBuf> {
     if let Ok(p) = std::env::var(env) {
         return Some(PathBuf::from(p));
@@ -24,13 +26,7 @@ fn tool(env: &str, name: &str) -> Option<PathBuf> {
             .find(|p| p.is_file())
     });
     if found.is_none() {
-        assert!(
-            std::env::var("CI").as_deref() != Ok("true"),
-            "{name} is missing (set {env}); tests/run.sh installs it"
-        );
-        eprintln!(
-            "warning: {name} not found; this test checks nothing here (it fails under CI=true)"
-        );
+        common::missing_dependency(name, &format!("put it on PATH or set {env}"));
     }
     found
 }

@@ -125,8 +125,27 @@ fn merge_and_report_a_real_run() {
         assert!(html.contains(&format!("<h2>{h}</h2>")), "missing {h}");
     }
     assert!(html.matches("<svg").count() >= 5);
-    assert!(!html.contains("http://") || !html.contains("<script src"));
-    assert!(!html.contains("<link"), "no external resources");
+    // Self-contained: nothing is fetched. The only address allowed is the SVG namespace, which
+    // names the vocabulary and is never loaded.
+    for tag in [
+        "<script src",
+        "<link",
+        "<iframe",
+        "<img src=\"http",
+        "url(http",
+        "@import",
+    ] {
+        assert!(
+            !html.contains(tag),
+            "external resource {tag:?} in the report"
+        );
+    }
+    let addresses = html.matches("http://").count() + html.matches("https://").count();
+    let namespaces = html.matches("xmlns=\"http://www.w3.org/2000/svg\"").count();
+    assert_eq!(
+        addresses, namespaces,
+        "an address other than the SVG namespace"
+    );
     let rep = read_json(&runp.join("report/report.json"));
     assert_eq!(rep["summary"]["images"], 4);
     // The failed attempt of scene 2 and its retry.

@@ -123,24 +123,41 @@ fn degenerate_input_gives_no_pose_rather_than_a_wrong_one() {
     let mut rng = Rng::new(9);
     let mut p = synthetic_problem(&mut rng, 50, 0.0);
     p.points2d[0] = [f64::NAN, 1.0];
-    if let Some((r, t, _)) = run(&p) {
-        assert!(r.iter().chain(t.iter()).all(|v| v.is_finite()));
-    }
-    let noise: Vec<Vector3<f64>> = (0..40)
-        .map(|_| {
-            Vector3::new(
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
-                rng.range(-1.0, 1.0),
-            )
-        })
-        .collect();
-    let n2: Vec<[f64; 2]> = (0..40)
-        .map(|_| [rng.range(0.0, 640.0), rng.range(0.0, 480.0)])
-        .collect();
-    if let Some(s) = solve_ransac(&k, &noise, &n2, &cfg) {
-        // Whatever it returns is supported by its inliers only.
-        assert!(s.num_inliers >= 4 && s.rms_px <= cfg.threshold_px);
+    // One non-finite pixel among 50 clean correspondences: that one is an outlier, the rest
+    // still give the pose.
+    let (r, t, inliers) = run(&p).expect("49 clean correspondences give a pose");
+    assert!(r.iter().chain(t.iter()).all(|v| v.is_finite()));
+    assert!(success(&p, &r, &t) && inliers == 49, "{inliers} inliers");
+    // Pure noise: 3D points and pixels drawn independently. A pose through three of them always
+    // exists, so RANSAC may return one, but never with the support of a real pose: the coarse
+    // stage keeps only PnP poses with at least 6 inliers (`coarse::candidates`), and noise must
+    // not reach that, at 40 points or at 200.
+    for (trial, n) in [40usize, 200]
+        .into_iter()
+        .flat_map(|n| (0..10).map(move |i| (i, n)))
+    {
+        let noise: Vec<Vector3<f64>> = (0..n)
+            .map(|_| {
+                Vector3::new(
+                    rng.range(-1.0, 1.0),
+                    rng.range(-1.0, 1.0),
+                    rng.range(2.0, 4.0),
+                )
+            })
+            .collect();
+        let n2: Vec<[f64; 2]> = (0..n)
+            .map(|_| [rng.range(0.0, 640.0), rng.range(0.0, 480.0)])
+            .collect();
+        // 4 or 5 inliers on these seeds when this was written.
+        let got = solve_ransac(&k, &noise, &n2, &cfg);
+        if let Some(s) = &got {
+            assert!(s.rms_px <= cfg.threshold_px, "n={n} trial {trial}: {s:?}");
+        }
+        let inliers = got.map(|s| s.num_inliers);
+        assert!(
+            inliers.is_none_or(|ni| ni < 6),
+            "n={n} trial {trial}: pure noise gave {inliers:?} inliers"
+        );
     }
 }
 

@@ -19,19 +19,15 @@ impl LocalSlurm {
     fn start() -> Option<LocalSlurm> {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("slurm/local");
         let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("slurm-local");
-        let ci = std::env::var("CI").as_deref() == Ok("true");
         let is_root = Command::new("id")
             .arg("-u")
             .output()
             .map(|o| String::from_utf8_lossy(&o.stdout).trim() == "0")
             .unwrap_or(false);
         if !is_root {
-            assert!(
-                !ci,
-                "the Slurm test needs root to start slurmctld and slurmd"
-            );
-            eprintln!(
-                "warning: not root; the Slurm test checks nothing here (it fails under CI=true)"
+            common::missing_dependency(
+                "root (to start slurmctld and slurmd)",
+                "run the Slurm tests as root",
             );
             return None;
         }

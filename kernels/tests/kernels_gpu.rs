@@ -3,9 +3,10 @@
 
 mod common;
 
+use x0_kernels::engine::Engine;
 use x0_kernels::gpu::AtomicPath;
 use x0_kernels::optim::{AdamConfig, DensifyStats, adam_cpu};
-use x0_kernels::retrieval::topk_cpu;
+use x0_kernels::retrieval::{DeviceBank, topk_cpu};
 use x0_kernels::splat::{PixelGrads, SplitMix, cpu, random_scene, test_camera};
 
 #[test]
@@ -109,6 +110,55 @@ fn retrieval_matches_cpu_reference() {
                     assert_eq!(got.indices[at], want.indices[at], "q{qi} rank {j}");
                 }
             }
+        }
+    }
+}
+
+/// A bank larger than one binding: split into chunks (the last one partial), the queries into
+/// blocks, and the top-k merged across chunks, exactly as the CPU reference ranks them.
+#[test]
+fn retrieval_over_several_bank_chunks_and_query_blocks_matches_cpu_reference() {
+    let Some(engine) = common::vulkan() else {
+        return;
+    };
+    let Engine::Wgpu(gpu, _) = &engine else {
+        panic!("common::vulkan() gave another backend");
+    };
+    let (nq, nb, d, k) = (150usize, 2300usize, 64usize, 8usize);
+    // A binding of 500 rows: 5 bank chunks (4 × 500 + 300) and query blocks of 64.
+    let mut small = gpu.clone();
+    small.max_binding = (500 * d * 4) as u64;
+    let mut r = SplitMix(21);
+    let q: Vec<f32> = (0..nq * d).map(|_| r.range(-1.0, 1.0) as f32).collect();
+    let mut b: Vec<f32> = (0..nb * d).map(|_| r.range(-1.0, 1.0) as f32).collect();
+    // Each query's exact match in a different chunk, the last one included; a near copy in
+    // the next chunk, so the top ranks span chunk borders.
+    for qi in 0..nq {
+        let target = (qi * 499 + 7) % nb;
+        let near = (target + 500) % nb;
+        for j in 0..d {
+            b[target * d + j] = 2.0 * q[qi * d + j];
+            b[near * d + j] = q[qi * d + j] + 0.05 * b[near * d + j];
+        }
+    }
+    let bank = DeviceBank::upload(&small, &b, d, 1 << 16).unwrap();
+    let sizes: Vec<usize> = bank.chunks.iter().map(|c| c.2).collect();
+    assert_eq!(sizes, vec![500, 500, 500, 500, 300]);
+    let got = bank.search(&small, &q, k).unwrap();
+    let want = topk_cpu(&q, &b, d, k).unwrap();
+    for qi in 0..nq {
+        let target = ((qi * 499 + 7) % nb) as u32;
+        assert_eq!(want.indices[qi * k], target, "q{qi}");
+        assert_eq!(got.indices[qi * k], target, "q{qi}");
+        assert_eq!(got.indices[qi * k + 1], (target + 500) % nb as u32, "q{qi}");
+        for j in 0..k {
+            let at = qi * k + j;
+            assert!(
+                (got.scores[at] - want.scores[at]).abs() < 1e-5,
+                "q{qi} rank {j}: {} vs {}",
+                got.scores[at],
+                want.scores[at]
+            );
         }
     }
 }

@@ -127,8 +127,25 @@ pub fn read(p: &Path) -> String {
     std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
 
-/// Whether a system program the test needs is present. Missing: under `CI=true` the test
-/// fails (CI installs everything `tests/run.sh` lists); elsewhere it says so and skips.
+/// Whether this is a CI run (`CI=true`, or `CI=1` as some runners set it). Under CI every
+/// system dependency must be present: a missing one fails the test instead of skipping it.
+pub fn in_ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| v == "true" || v == "1")
+}
+
+/// The one skip rule for a missing dependency (`what`, with `hint` saying how to get it):
+/// under CI it fails the test; elsewhere it says on stderr that the test checks nothing here,
+/// and the caller returns.
+pub fn missing_dependency(what: &str, hint: &str) {
+    assert!(
+        !in_ci(),
+        "{what} is missing and CI is set: {hint} (tests/run.sh installs it)"
+    );
+    eprintln!("SKIPPED: {what} is missing, so this test checks nothing here ({hint})");
+}
+
+/// Whether a system program the test needs is present. Missing: under CI the test fails (CI
+/// installs everything `tests/run.sh` lists); elsewhere it says so and skips.
 pub fn require_program(program: &str, install_hint: &str) -> bool {
     let found = Command::new(program)
         .arg("-h")
@@ -137,12 +154,7 @@ pub fn require_program(program: &str, install_hint: &str) -> bool {
         .status()
         .is_ok();
     if !found {
-        let ci = std::env::var("CI").is_ok_and(|v| v == "true" || v == "1");
-        assert!(
-            !ci,
-            "`{program}` is not installed and CI=true: {install_hint} (tests/run.sh installs it)"
-        );
-        eprintln!("SKIPPED: `{program}` is not installed ({install_hint})");
+        missing_dependency(&format!("`{program}`"), install_hint);
     }
     found
 }
