@@ -133,3 +133,65 @@ fn bench_kernels_runs_and_backends_agree() {
     assert!(r["pose_grad_rel_diff"].as_f64().unwrap() < 1e-2, "{r}");
     assert_eq!(v["retrieval"]["agree"], true);
 }
+
+/// `x0 bench onboard` on lavapipe beside the CPU reference: one whole static onboarding (fit and
+/// feature bank) on each, the same Gaussians and the same held-out PSNR from both (the report's
+/// speed numbers are benchmarks, never asserted here).
+#[test]
+fn bench_onboard_runs_both_backends_and_they_agree() {
+    let out = common::x0()
+        .args([
+            "bench",
+            "onboard",
+            "--backend",
+            "vulkan",
+            "--allow-software-device",
+            "--iterations",
+            "30",
+            "--downscale",
+            "4",
+            "--json",
+        ])
+        .output()
+        .unwrap();
+    if !out.status.success() && !in_ci() {
+        eprintln!("skipping: {}", String::from_utf8_lossy(&out.stderr));
+        return;
+    }
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["iterations"], 30);
+    let rows = v["rows"].as_array().unwrap();
+    let backends: Vec<&str> = rows
+        .iter()
+        .map(|r| r["backend"].as_str().unwrap())
+        .collect();
+    assert_eq!(backends, ["vulkan", "cpu"]);
+    let (gpu, cpu) = (&rows[0], &rows[1]);
+    assert_eq!(gpu["gaussians"], cpu["gaussians"], "{v}");
+    let (pg, pc) = (
+        gpu["heldout_psnr"].as_f64().unwrap(),
+        cpu["heldout_psnr"].as_f64().unwrap(),
+    );
+    // 26.20 dB on both when this was written (30 iterations at a quarter of the resolution).
+    assert!(
+        (pg - pc).abs() < 0.05,
+        "PSNR {pg} on the GPU, {pc} on the CPU"
+    );
+    assert!(pc > 22.0, "{v}");
+    for r in rows {
+        for k in [
+            "seconds",
+            "train_seconds",
+            "bank_seconds",
+            "iterations_per_s",
+        ] {
+            assert!(r[k].as_f64().unwrap() > 0.0, "{k}: {r}");
+        }
+    }
+    assert!(v["speedup"].as_f64().unwrap() > 0.0);
+}

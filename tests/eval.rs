@@ -117,6 +117,58 @@ fn perturbed(ds: &Path, dir: &Path, name: &str, f: impl Fn(&mut Estimate, f64)) 
     out
 }
 
+/// `--per-object`: an object whose estimates are all missing scores 0 for every error, the
+/// others 1, each with its target count from the targets file; and per scene.
+#[test]
+fn per_object_scores_name_the_object_that_failed() {
+    let ds = small_dataset();
+    let tmp = tempfile::tempdir().unwrap();
+    let src = gt_results(
+        &ds,
+        tmp.path(),
+        "srcper_small11-test.csv",
+        "test_targets_bop19.json",
+    );
+    let mut rows = read_results(&src).unwrap();
+    let lost = rows[0].obj_id;
+    rows.retain(|r| r.obj_id != lost);
+    let r = tmp.path().join("per_small11-test.csv");
+    write_results(&r, &rows).unwrap();
+    let targets: Vec<Value> =
+        serde_json::from_str(&read(&ds.join("test_targets_bop19.json"))).unwrap();
+    let mut want: std::collections::BTreeMap<u64, u64> = Default::default();
+    for t in &targets {
+        *want.entry(t["obj_id"].as_u64().unwrap()).or_default() +=
+            t["inst_count"].as_u64().unwrap();
+    }
+    assert!(want.len() >= 2, "the dataset needs two objects: {want:?}");
+    let o = run(&[
+        "eval",
+        r.to_str().unwrap(),
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--per-object",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = stdout(&o);
+    for error in ["vsd", "mssd", "mspd"] {
+        let block = s
+            .split(&format!("  {error} per object:\n"))
+            .nth(1)
+            .unwrap_or_else(|| panic!("no {error} block:\n{s}"));
+        for (obj, count) in &want {
+            let score = if *obj == lost as u64 {
+                "0.0000"
+            } else {
+                "1.0000"
+            };
+            let line = format!("    obj {obj:>3}: {score} ({count} targets)");
+            assert!(block.contains(&line), "missing {line:?}:\n{s}");
+        }
+        assert!(block.contains("per scene:"), "{s}");
+    }
+}
+
 #[test]
 fn a_translation_of_d_gives_mssd_d_and_the_predicted_recalls() {
     let ds = small_dataset();
@@ -407,4 +459,94 @@ fn jitter_of_video_results() {
     }
     assert!(jit[0].0 < 1e-6 && jit[0].1 < 1e-4, "{jit:?}");
     assert!(jit[1].0 > 0.5 && jit[1].1 > 0.3, "{jit:?}");
+}
+
+/// The temporal block on a short video, measured as the README measures it (`x0 eval
+/// --jitter`): GT poses with 3° and 3 mm of noise per frame go through the causal block
+/// (`Temporal::update`, frame by frame) and the closing smoothing pass (`temporal::smooth`),
+/// and the jitter of what comes out must fall well below the noisy input's. (The whole eval
+/// job with the temporal block on is run by tests/eval_job.rs; the render check of the closing
+/// pass is not part of this.)
+#[test]
+fn the_temporal_block_reduces_jitter_on_a_video() {
+    use nalgebra::{Matrix3, Vector3};
+    use x0_localize::symmetry::Symmetry;
+    use x0_localize::temporal::{Temporal, TemporalConfig, TrackFrame, smooth};
+    let ds = video_dataset();
+    let tmp = tempfile::tempdir().unwrap();
+    let noisy = tmp.path().join("x0noisy_video-test.csv");
+    let o = run(&[
+        "gt-results",
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--rot-noise-deg",
+        "3",
+        "--t-noise-mm",
+        "3",
+        "--out",
+        noisy.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mut rows = read_results(&noisy).unwrap();
+    rows.sort_by_key(|e| (e.scene_id, e.im_id, e.obj_id));
+    let cfg = TemporalConfig::default();
+    let none = Symmetry::default();
+    let mut block = Temporal::new(cfg.clone());
+    let mut fused = Vec::new();
+    for e in &rows {
+        let r = Matrix3::from_row_slice(&e.r);
+        let t = Vector3::from_row_slice(&e.t);
+        let track = block.associate(e.obj_id, &t, &[]);
+        let (idx, f) = block.update(e.obj_id, track, e.im_id as f64, (r, t), 0.9, &none);
+        fused.push((idx, Matrix3::from_fn(|i, j| f.r[i][j]), r, t));
+    }
+    let frames: Vec<TrackFrame> = rows
+        .iter()
+        .zip(&fused)
+        .map(|(e, (idx, anchor, r, t))| TrackFrame {
+            track: *idx,
+            tau: e.im_id as f64,
+            r: *r,
+            t: *t,
+            confidence: 0.9,
+            anchor_r: *anchor,
+            symmetry: &none,
+        })
+        .collect();
+    let tracks: std::collections::BTreeSet<usize> = frames.iter().map(|f| f.track).collect();
+    assert_eq!(tracks.len(), 2, "one track per object");
+    let smoothed_rows: Vec<Estimate> = rows
+        .iter()
+        .zip(smooth(&frames, &cfg))
+        .map(|(e, s)| {
+            let (r, _) = x0_core::geom::nearest_rotation(&s.r);
+            Estimate {
+                r: std::array::from_fn(|i| r[(i / 3, i % 3)]),
+                t: [s.t[0], s.t[1], s.t[2]],
+                ..e.clone()
+            }
+        })
+        .collect();
+    let smoothed = tmp.path().join("x0smoothed_video-test.csv");
+    write_results(&smoothed, &smoothed_rows).unwrap();
+    let j = |p: &Path| x0_metrics::jitter::jitter(p, &ds, "test").unwrap();
+    let (before, after) = (j(&noisy), j(&smoothed));
+    assert!(
+        before.triples >= 8 && after.triples == before.triples,
+        "{before:?}"
+    );
+    // Measured when this was written: translation 15.45 -> 1.03 mm/frame² (0.067 of it),
+    // rotation 4.07 -> 0.70 deg/frame² (0.172); asserted at about twice those ratios.
+    let (rt, rr) = (
+        after.translation_mm / before.translation_mm,
+        after.rotation_deg / before.rotation_deg,
+    );
+    assert!(
+        rt < 0.15,
+        "translation jitter ratio {rt:.3}: {before:?} -> {after:?}"
+    );
+    assert!(
+        rr < 0.35,
+        "rotation jitter ratio {rr:.3}: {before:?} -> {after:?}"
+    );
 }

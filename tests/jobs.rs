@@ -634,3 +634,37 @@ fn a_new_run_at_an_old_path_starts_with_its_own_queue() {
         .collect();
     assert_eq!(aside.len(), 1, "the old queue is kept aside, not deleted");
 }
+
+/// `x0 bench queue`: every no-op job runs exactly once through the real HTTP cycle (the bench
+/// checks the queue's done count itself and fails otherwise), and the report has its numbers;
+/// zero workers or jobs is a usage error, not a run that never ends or divides by zero.
+#[test]
+fn queue_benchmark_runs_every_job_and_reports() {
+    let o = run_x0(&[
+        "bench",
+        "queue",
+        "--workers",
+        "4",
+        "--jobs",
+        "200",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let v: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(v["jobs"], 200);
+    assert_eq!(v["workers"], 4);
+    assert_eq!(v["requests_per_job"], 3);
+    let p50 = v["lease_p50_ms"].as_f64().unwrap();
+    let p99 = v["lease_p99_ms"].as_f64().unwrap();
+    assert!(p50 > 0.0 && p50 <= p99, "{v}");
+    let (secs, rate) = (
+        v["seconds"].as_f64().unwrap(),
+        v["jobs_per_s"].as_f64().unwrap(),
+    );
+    assert!((rate * secs - 200.0).abs() < 1e-6, "{v}");
+    for bad in [["--workers", "0"], ["--jobs", "0"]] {
+        let o = run_x0(&["bench", "queue", bad[0], bad[1]]);
+        assert_eq!(o.status.code(), Some(2), "{bad:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(bad[0]), "{bad:?}: {}", stderr(&o));
+    }
+}

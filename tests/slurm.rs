@@ -323,3 +323,111 @@ fn slurm_run_and_requeue() {
     assert_eq!(rep["summary"]["jobs_by_state"]["done"], 20);
     assert!(read(&run.join("report/index.html")).contains("released (preempted)"));
 }
+
+/// `x0 slurm submit --dry-run`, one allocation and `--array`: the scripts it would submit,
+/// with the options applied to their headers, valid bash, and nothing written or submitted
+/// (no Slurm is needed: sbatch is never called).
+#[test]
+fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let o = common::run(&[
+        "plan",
+        "--run",
+        run.to_str().unwrap(),
+        "--compute",
+        "2",
+        "--db",
+        tmp.path().join("plan.db").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let submit = |extra: &[&str]| {
+        let mut args = vec!["slurm", "submit", run.to_str().unwrap(), "--dry-run"];
+        args.extend_from_slice(extra);
+        let o = x0()
+            .args(&args)
+            .env("PATH", "/nonexistent")
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+        // "# ---- NAME" then the script, for each script.
+        let s = stdout(&o);
+        let scripts: Vec<(String, String)> = s
+            .split("# ---- ")
+            .skip(1)
+            .map(|part| {
+                let (name, text) = part.split_once('\n').unwrap();
+                (name.to_string(), text.to_string())
+            })
+            .collect();
+        for (name, text) in &scripts {
+            let p = tmp.path().join(name);
+            std::fs::write(&p, text).unwrap();
+            let ok = Command::new("bash").arg("-n").arg(&p).status().unwrap();
+            assert!(ok.success(), "{name} is not valid bash:\n{text}");
+            assert!(text.contains("export X0_RUN="), "{name}:\n{text}");
+        }
+        scripts
+    };
+    let common = [
+        "--gpus",
+        "3",
+        "--gpu-type",
+        "a100_80gb",
+        "--time",
+        "01:30:00",
+        "--partition",
+        "gpu",
+    ];
+    let one = submit(&common);
+    assert_eq!(one.len(), 1);
+    assert_eq!(one[0].0, "x0-run.sbatch");
+    for line in [
+        "#SBATCH --ntasks=3",
+        "#SBATCH --gpus-per-task=a100_80gb:1",
+        "#SBATCH --time=01:30:00",
+        "#SBATCH --partition=gpu",
+        "#SBATCH --cpus-per-task=1",
+    ] {
+        assert!(
+            one[0].1.lines().any(|l| l == line),
+            "no {line:?}:\n{}",
+            one[0].1
+        );
+    }
+    let mut args = common.to_vec();
+    args.extend(["--array", "--cpus-per-task", "4"]);
+    let arr = submit(&args);
+    let names: Vec<&str> = arr.iter().map(|(n, _)| n.as_str()).collect();
+    assert_eq!(names, ["x0-coordinator.sbatch", "x0-workers-array.sbatch"]);
+    let (coord, workers) = (&arr[0].1, &arr[1].1);
+    for line in [
+        "#SBATCH --array=0-2",
+        "#SBATCH --gpus=a100_80gb:1",
+        "#SBATCH --cpus-per-task=4",
+        "#SBATCH --time=01:30:00",
+        "#SBATCH --partition=gpu",
+    ] {
+        assert!(
+            workers.lines().any(|l| l == line),
+            "no {line:?}:\n{workers}"
+        );
+    }
+    // The coordinator is a CPU job: no GPU, no array; the same time and partition.
+    assert!(
+        !coord.contains("--gpus") && !coord.contains("--array"),
+        "{coord}"
+    );
+    assert!(
+        coord.lines().any(|l| l == "#SBATCH --time=01:30:00"),
+        "{coord}"
+    );
+    assert!(
+        coord.lines().any(|l| l == "#SBATCH --partition=gpu"),
+        "{coord}"
+    );
+    assert!(
+        !run.join("slurm").exists(),
+        "a dry run writes nothing into the run"
+    );
+}

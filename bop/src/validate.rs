@@ -524,3 +524,403 @@ pub fn project_rows(
         Err(refused)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    //! Each rule on a few hand-written rows (the CLI's own tests with generated datasets are in
+    //! the workspace's tests/validate.rs).
+    use super::*;
+
+    const HEAD: &str = "scene_id,im_id,obj_id,score,R,t,time\n";
+    const I: &str = "1 0 0 0 1 0 0 0 1";
+
+    fn row(scene: u32, im: u32, obj: u32, r: &str, t: &str, time: f64) -> String {
+        format!("{scene},{im},{obj},0.9,{r},{t},{time}\n")
+    }
+
+    fn check(text: &str, opts: &ValidateOptions) -> Report {
+        validate_text(Path::new("x0_lmo-test.csv"), text, opts).unwrap()
+    }
+
+    fn strict(text: &str) -> Report {
+        check(text, &ValidateOptions::default())
+    }
+
+    fn classes(r: &Report) -> Vec<(ProblemClass, Option<usize>)> {
+        r.problems.iter().map(|p| (p.class, p.line)).collect()
+    }
+
+    #[test]
+    fn a_clean_file_is_valid_and_reports_its_rows() {
+        let text = format!(
+            "{HEAD}{}{}",
+            row(1, 0, 1, I, "0 0 500", 0.5),
+            row(1, 0, 2, I, "1 0 500", 0.5)
+        );
+        let r = strict(&text);
+        assert!(r.valid && r.problems.is_empty(), "{:?}", r.problems);
+        assert_eq!((r.lines_with_data, r.rows_parsed, r.mode), (2, 2, "strict"));
+        assert_eq!(r.rotations.len(), 2);
+        assert!(
+            r.rotations
+                .iter()
+                .all(|x| x.so3_distance < 1e-12 && (x.det - 1.0).abs() < 1e-12)
+        );
+        assert_eq!(r.errors().count(), 0);
+        assert!(!r.has(ProblemClass::Empty));
+    }
+
+    #[test]
+    fn errors_and_warnings_are_told_apart() {
+        // No header: a warning; an empty file: an error.
+        let r = strict(&row(1, 0, 1, I, "0 0 1", 0.5));
+        assert!(r.valid && r.has(ProblemClass::Header), "{:?}", r.problems);
+        assert_eq!(r.errors().count(), 0);
+        let r = strict(HEAD);
+        assert!(!r.valid && r.has(ProblemClass::Empty) && !r.has(ProblemClass::Header));
+        assert_eq!(r.errors().count(), 1);
+        assert_eq!(r.counts[&ProblemClass::Empty], 1);
+    }
+
+    #[test]
+    fn unreadable_rows_are_named_by_line() {
+        let text = format!(
+            "{HEAD}1,0,1,0.9\n1,x,1,0.9,{I},0 0 1,0.5\n{}",
+            row(1, 0, 1, I, "0 0 1", 0.5)
+        );
+        let r = strict(&text);
+        assert_eq!(
+            classes(&r),
+            [
+                (ProblemClass::FieldCount, Some(2)),
+                (ProblemClass::Parse, Some(3))
+            ]
+        );
+        assert_eq!((r.lines_with_data, r.rows_parsed), (3, 1));
+        assert!(!r.valid);
+    }
+
+    #[test]
+    fn non_finite_values_are_named_by_field() {
+        let cases = [
+            ("1,0,1,NaN,1 0 0 0 1 0 0 0 1,0 0 1,0.5\n", "score"),
+            ("1,0,1,0.9,1 0 0 0 inf 0 0 0 1,0 0 1,0.5\n", "R"),
+            ("1,0,1,0.9,1 0 0 0 1 0 0 0 1,0 NaN 1,0.5\n", "t"),
+            ("1,0,1,0.9,1 0 0 0 1 0 0 0 1,0 0 1,inf\n", "time"),
+        ];
+        for (line, field) in cases {
+            let r = strict(&format!("{HEAD}{line}"));
+            let p: Vec<&Problem> = r
+                .problems
+                .iter()
+                .filter(|p| p.class == ProblemClass::NonFinite)
+                .collect();
+            assert_eq!(p.len(), 1, "{field}: {:?}", r.problems);
+            assert_eq!(p[0].message, format!("non-finite value in {field}"));
+            assert_eq!(p[0].line, Some(2));
+            // The toolkit's mode does not judge values.
+            let t = check(
+                &format!("{HEAD}{line}"),
+                &ValidateOptions {
+                    toolkit_compatible: true,
+                    ..Default::default()
+                },
+            );
+            assert!(!t.has(ProblemClass::NonFinite), "{field}");
+        }
+        // A non-finite R is measured as NaN, never projected.
+        let r = strict(&format!("{HEAD}{}", cases[1].0));
+        assert!(r.rotations[0].so3_distance.is_nan());
+        assert!(r.worst_rotation().is_none());
+        assert!(project_rows(&r, 1.0).is_err());
+    }
+
+    #[test]
+    fn rotations_are_judged_by_determinant_and_orthonormality() {
+        let tol = ValidateOptions::default().rotation_tolerance;
+        let cases = [
+            // A reflection.
+            ("-1 0 0 0 1 0 0 0 1", Some(ProblemClass::Determinant)),
+            // Orthogonal columns scaled: RᵀR ≠ I.
+            ("1.01 0 0 0 1 0 0 0 1", Some(ProblemClass::NotOrthonormal)),
+            // Within the tolerance.
+            ("1.0002 0 0 0 1 0 0 0 1", None),
+            // Singular: det 0.
+            ("1 0 0 0 1 0 0 0 0", Some(ProblemClass::NotOrthonormal)),
+        ];
+        for (r, want) in cases {
+            let rep = strict(&format!("{HEAD}{}", row(1, 0, 1, r, "0 0 1", 0.5)));
+            let got: Vec<ProblemClass> = rep.problems.iter().map(|p| p.class).collect();
+            assert_eq!(got, want.into_iter().collect::<Vec<_>>(), "R = {r}");
+            let rot = &rep.rotations[0];
+            if want.is_some() {
+                assert!(
+                    rot.orthonormality_error > tol || (rot.det - 1.0).abs() > tol,
+                    "{r}: {rot:?}"
+                );
+            }
+        }
+        // A tolerance that admits the scaled matrix's orthonormality error but not its det.
+        let rep = check(
+            &format!(
+                "{HEAD}{}",
+                row(1, 0, 1, "1.01 0 0 0 1 0 0 0 1", "0 0 1", 0.5)
+            ),
+            &ValidateOptions {
+                rotation_tolerance: 0.025,
+                ..Default::default()
+            },
+        );
+        assert!(rep.valid, "{:?}", rep.problems);
+        let rep = check(
+            &format!(
+                "{HEAD}{}",
+                row(1, 0, 1, "1.02 0 0 0 1 0 0 0 1", "0 0 1", 0.5)
+            ),
+            &ValidateOptions {
+                rotation_tolerance: 0.041,
+                ..Default::default()
+            },
+        );
+        // ‖RᵀR − I‖ = 0.0404 within 0.041, det 1.02 off by 0.02 within it too.
+        assert!(rep.valid, "{:?}", rep.problems);
+        let rep = check(
+            &format!(
+                "{HEAD}{}",
+                row(1, 0, 1, "1.02 0 0 0 1 0 0 0 1", "0 0 1", 0.5)
+            ),
+            &ValidateOptions {
+                rotation_tolerance: 0.03,
+                ..Default::default()
+            },
+        );
+        assert_eq!(
+            rep.problems.iter().map(|p| p.class).collect::<Vec<_>>(),
+            [ProblemClass::NotOrthonormal]
+        );
+    }
+
+    #[test]
+    fn the_worst_rotation_is_the_farthest_from_so3() {
+        let text = format!(
+            "{HEAD}{}{}{}",
+            row(1, 0, 1, "1.001 0 0 0 1 0 0 0 1", "0 0 1", 0.5),
+            row(1, 0, 2, "1.1 0 0 0 1 0 0 0 1", "0 0 1", 0.5),
+            row(1, 0, 3, I, "0 0 1", 0.5)
+        );
+        let r = strict(&text);
+        let w = r.worst_rotation().unwrap();
+        assert_eq!(w.line, 3);
+        assert!((w.so3_distance - 0.1).abs() < 1e-9, "{w:?}");
+    }
+
+    #[test]
+    fn times_must_agree_within_an_image_and_be_given_on_all_its_rows() {
+        let text = format!(
+            "{HEAD}{}{}{}{}",
+            row(1, 0, 1, I, "0 0 1", 0.5),
+            row(1, 0, 2, I, "0 0 2", 0.5005),
+            row(1, 0, 3, I, "0 0 3", 0.6),
+            row(1, 1, 1, I, "0 0 1", 0.9)
+        );
+        let r = strict(&text);
+        assert_eq!(classes(&r), [(ProblemClass::TimeInconsistent, Some(4))]);
+        // A missing (negative) time beside a given one, in strict mode only.
+        let text = format!(
+            "{HEAD}{}{}",
+            row(1, 0, 1, I, "0 0 1", 0.5),
+            row(1, 0, 2, I, "0 0 2", -1.0)
+        );
+        assert_eq!(
+            classes(&strict(&text)),
+            [(ProblemClass::TimeInconsistent, Some(3))]
+        );
+        let tk = ValidateOptions {
+            toolkit_compatible: true,
+            ..Default::default()
+        };
+        assert!(check(&text, &tk).valid);
+        // Negative on every row of an image is fine (no time given).
+        let text = format!(
+            "{HEAD}{}{}",
+            row(1, 0, 1, I, "0 0 1", -1.0),
+            row(1, 0, 2, I, "0 0 2", -1.0)
+        );
+        assert!(strict(&text).valid);
+        // The toolkit's mode still checks the times it has.
+        let text = format!(
+            "{HEAD}{}{}",
+            row(1, 0, 1, I, "0 0 1", 0.5),
+            row(1, 0, 2, I, "0 0 2", 0.7)
+        );
+        assert_eq!(
+            classes(&check(&text, &tk)),
+            [(ProblemClass::TimeInconsistent, Some(3))]
+        );
+        assert_eq!(check(&text, &tk).mode, "toolkit-compatible");
+    }
+
+    #[test]
+    fn duplicates_are_the_same_estimate_twice() {
+        let a = row(1, 0, 1, I, "0 0 1", 0.5);
+        let text = format!(
+            "{HEAD}{a}{}{}{a}",
+            row(1, 0, 2, I, "0 0 1", 0.5),
+            row(1, 0, 1, I, "0 0 2", 0.5)
+        );
+        let r = strict(&text);
+        assert_eq!(classes(&r), [(ProblemClass::Duplicate, Some(5))]);
+        assert!(
+            r.problems[0].message.contains("line 2"),
+            "{}",
+            r.problems[0].message
+        );
+    }
+
+    #[test]
+    fn the_file_name_is_checked_in_strict_mode() {
+        let text = format!("{HEAD}{}", row(1, 0, 1, I, "0 0 1", 0.5));
+        let at = |name: &str, opts: &ValidateOptions| {
+            validate_text(Path::new(name), &text, opts).unwrap()
+        };
+        let d = ValidateOptions::default();
+        assert!(at("x0_lmo-test.csv", &d).valid);
+        let r = at("x0_lmo-test.txt", &d);
+        assert_eq!(classes(&r), [(ProblemClass::FileName, None)]);
+        assert!(!at("results.csv", &d).valid);
+        let r = at("x0_mydata-test.csv", &d);
+        assert!(
+            r.valid && r.has(ProblemClass::DatasetName),
+            "{:?}",
+            r.problems
+        );
+        let tk = ValidateOptions {
+            toolkit_compatible: true,
+            ..Default::default()
+        };
+        assert!(at("results.csv", &tk).problems.is_empty());
+    }
+
+    /// A dataset folder named `lmo`: objects 1 and 2, scene 1 with images 0 and 1, and a
+    /// bop19 targets file listing scene 1 images 0 and 1 and scene 2 image 0.
+    fn tiny_dataset(dir: &Path) -> (PathBuf, PathBuf) {
+        let root = dir.join("lmo");
+        let info = r#"{"diameter": 100, "min_x": -1, "min_y": -1, "min_z": -1, "size_x": 2, "size_y": 2, "size_z": 2}"#;
+        std::fs::create_dir_all(root.join("models_eval")).unwrap();
+        std::fs::write(
+            root.join("models_eval/models_info.json"),
+            format!(r#"{{"1": {info}, "2": {info}}}"#),
+        )
+        .unwrap();
+        let cam = r#"{"cam_K": [500, 0, 320, 0, 500, 240, 0, 0, 1], "depth_scale": 1.0}"#;
+        std::fs::create_dir_all(root.join("test/000001")).unwrap();
+        std::fs::write(
+            root.join("test/000001/scene_camera.json"),
+            format!(r#"{{"0": {cam}, "1": {cam}}}"#),
+        )
+        .unwrap();
+        let t = |s: u32, i: u32| {
+            format!(r#"{{"scene_id": {s}, "im_id": {i}, "obj_id": 1, "inst_count": 1}}"#)
+        };
+        let targets = root.join("test_targets_bop19.json");
+        std::fs::write(&targets, format!("[{}, {}, {}]", t(1, 0), t(1, 1), t(2, 0))).unwrap();
+        (root, targets)
+    }
+
+    #[test]
+    fn ids_are_checked_against_the_dataset_and_the_targets() {
+        let dir = tempfile::tempdir().unwrap();
+        let (root, targets) = tiny_dataset(dir.path());
+        let text = format!(
+            "{HEAD}{}{}{}{}",
+            row(1, 0, 1, I, "0 0 1", 0.5),
+            row(1, 0, 3, I, "0 0 1", 0.5),
+            row(1, 5, 1, I, "0 0 1", 0.5),
+            row(4, 0, 1, I, "0 0 1", 0.5)
+        );
+        let opts = ValidateOptions {
+            dataset: Some(root.clone()),
+            targets: Some(targets),
+            ..Default::default()
+        };
+        let r = check(&text, &opts);
+        let want = [
+            (ProblemClass::UnknownObject, Some(3)),
+            (ProblemClass::UnknownImage, Some(4)),
+            (ProblemClass::UnknownScene, Some(5)),
+            (ProblemClass::NotATarget, Some(4)),
+            (ProblemClass::NotATarget, Some(5)),
+            (ProblemClass::MissingTargets, None),
+        ];
+        assert_eq!(classes(&r), want);
+        let missing = r
+            .problems
+            .iter()
+            .find(|p| p.class == ProblemClass::MissingTargets)
+            .unwrap();
+        assert!(
+            missing.message.starts_with("2 of 3 target images"),
+            "{}",
+            missing.message
+        );
+        assert!(
+            missing.message.contains("1/1, 2/0") && !missing.message.contains("..."),
+            "{}",
+            missing.message
+        );
+        // Known ids only: the first row alone is valid against the dataset.
+        let one = format!(
+            "{HEAD}{}{}",
+            row(1, 0, 1, I, "0 0 1", 0.5),
+            row(1, 1, 2, I, "0 0 1", 0.5)
+        );
+        let r = check(
+            &one,
+            &ValidateOptions {
+                dataset: Some(root.clone()),
+                ..Default::default()
+            },
+        );
+        assert!(r.problems.is_empty(), "{:?}", r.problems);
+        // The file name's dataset must be the folder's.
+        let r = validate_text(
+            Path::new("x0_ycbv-test.csv"),
+            &one,
+            &ValidateOptions {
+                dataset: Some(root),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        assert!(
+            !r.valid && r.has(ProblemClass::DatasetName),
+            "{:?}",
+            r.problems
+        );
+    }
+
+    #[test]
+    fn projection_fixes_near_rotations_and_refuses_far_ones() {
+        let text = format!(
+            "{HEAD}{}{}",
+            row(1, 0, 1, "1.001 0 0 0 1 0 0 0 1", "0 0 1", 0.5),
+            row(1, 0, 2, I, "0 0 1", 0.5)
+        );
+        let r = strict(&text);
+        let fixed = project_rows(&r, 0.01).unwrap();
+        assert_eq!(fixed.len(), 2);
+        assert!(
+            (fixed[0].r[0] - 1.0).abs() < 1e-12 && fixed[0].obj_id == 1 && fixed[1].obj_id == 2
+        );
+        assert_eq!(fixed[0].t, [0.0, 0.0, 1.0]);
+        let refused = project_rows(&r, 1e-4).unwrap_err();
+        assert_eq!(refused.len(), 1);
+        assert!(refused[0].starts_with("line 2:"), "{refused:?}");
+        // Exactly at the limit is still fixed.
+        let d = r.rotations[0].so3_distance;
+        assert!(project_rows(&r, d).is_ok());
+        let bad = strict(&format!("{HEAD}1,0,1\n{}", row(1, 0, 2, I, "0 0 1", 0.5)));
+        let refused = project_rows(&bad, 1.0).unwrap_err();
+        assert!(refused[0].starts_with("line 2: unreadable"), "{refused:?}");
+    }
+}

@@ -465,4 +465,78 @@ mod tests {
             vec![1.0]
         );
     }
+
+    /// Rodrigues against hand values: a quarter turn about each axis, and a general axis whose
+    /// matrix is a rotation that leaves the axis fixed and turns a normal by the angle.
+    #[test]
+    fn rotation_matrix_is_rodrigues() {
+        let close = |a: &Matrix3<f64>, b: &Matrix3<f64>| (a - b).norm() < 1e-12;
+        let q = std::f64::consts::FRAC_PI_2;
+        let rz = Matrix3::new(0.0, -1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0);
+        let rx = Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0);
+        let ry = Matrix3::new(0.0, 0.0, 1.0, 0.0, 1.0, 0.0, -1.0, 0.0, 0.0);
+        // The axis need not be unit length.
+        assert!(close(&rotation_matrix(q, [0.0, 0.0, 2.0]), &rz));
+        assert!(close(&rotation_matrix(q, [3.0, 0.0, 0.0]), &rx));
+        assert!(close(&rotation_matrix(q, [0.0, 0.5, 0.0]), &ry));
+        let axis = [1.0, 2.0, -2.0];
+        let a = Vector3::new(1.0, 2.0, -2.0) / 3.0;
+        let r = rotation_matrix(0.7, axis);
+        assert!((r.transpose() * r - Matrix3::identity()).norm() < 1e-12);
+        assert!((r.determinant() - 1.0).abs() < 1e-12);
+        assert!((r * a - a).norm() < 1e-12);
+        let n = Vector3::new(2.0, -1.0, 0.0).normalize();
+        let turned = r * n;
+        assert!((n.dot(&turned).acos() - 0.7).abs() < 1e-12);
+        // Right-handed: a × n points the way n turns.
+        assert!(a.cross(&n).dot(&turned) > 0.0);
+    }
+
+    /// A continuous symmetry about an axis through an offset point: every transform keeps the
+    /// offset point and the points of the axis fixed; discrete transforms come first in the
+    /// composition, continuous ones applied after them.
+    #[test]
+    fn continuous_symmetries_turn_about_their_offset_axis() {
+        let o = [10.0, -5.0, 3.0];
+        let cont = ContinuousSymmetry {
+            axis: [0.0, 1.0, 0.0],
+            offset: o,
+        };
+        let syms = symmetry_transformations(&info(vec![], vec![cont.clone()]), 0.5);
+        // n = ceil(π / 0.5) = 7 steps of 2π/7.
+        assert_eq!(syms.len(), 7);
+        let ov = Vector3::new(o[0], o[1], o[2]);
+        let on_axis = ov + Vector3::new(0.0, 40.0, 0.0);
+        let off_axis = ov + Vector3::new(20.0, 0.0, 0.0);
+        for (i, s) in syms.iter().enumerate() {
+            assert!((s.r * ov + s.t - ov).norm() < 1e-9, "step {i}");
+            assert!((s.r * on_axis + s.t - on_axis).norm() < 1e-9, "step {i}");
+            let moved = s.r * off_axis + s.t;
+            // Distance to the axis kept; the angle turned is step i of 2π/7.
+            assert!(((moved - ov).norm() - 20.0).abs() < 1e-9);
+            let ang = (off_axis - ov)
+                .normalize()
+                .dot(&(moved - ov).normalize())
+                .clamp(-1.0, 1.0)
+                .acos();
+            let want = (i as f64 * 2.0 * std::f64::consts::PI / 7.0)
+                .rem_euclid(2.0 * std::f64::consts::PI);
+            let want = want.min(2.0 * std::f64::consts::PI - want);
+            assert!((ang - want).abs() < 1e-9, "step {i}: {ang} vs {want}");
+        }
+        // A discrete flip (x ↦ −x about the origin, with a shift) then the turns.
+        let flip = [
+            -1.0, 0.0, 0.0, 4.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let both = symmetry_transformations(&info(vec![flip], vec![cont]), 0.5);
+        assert_eq!(both.len(), 14);
+        let p = Vector3::new(1.0, 2.0, 3.0);
+        let flipped = Vector3::new(-1.0 + 4.0, -2.0, 3.0);
+        // Index 7 + k: the flip, then turn k (the same as turn k applied to the flipped point).
+        for k in 0..7 {
+            let want = syms[k].r * flipped + syms[k].t;
+            let got = both[7 + k].r * p + both[7 + k].t;
+            assert!((got - want).norm() < 1e-9, "turn {k}");
+        }
+    }
 }

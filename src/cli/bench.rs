@@ -62,11 +62,11 @@ pub struct ScalingArgs {
 
 #[derive(clap::Args)]
 pub struct QueueArgs {
-    /// Concurrent workers (lightweight tasks, one HTTP client each).
-    #[arg(long, default_value_t = 32)]
+    /// Concurrent workers (lightweight tasks, one HTTP client each), at least 1.
+    #[arg(long, default_value_t = 32, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     workers: usize,
-    /// No-op jobs to run.
-    #[arg(long, default_value_t = 5000)]
+    /// No-op jobs to run, at least 1.
+    #[arg(long, default_value_t = 5000, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     jobs: usize,
     /// Print `jobs_per_s`, `lease_p50_ms`, `lease_p99_ms` (and more) as JSON.
     #[arg(long)]
