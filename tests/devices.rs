@@ -91,41 +91,43 @@ fn devices_lists_vulkan_and_selects_by_the_rules() {
     }
 }
 
-#[test]
-fn bench_kernels_runs_and_backends_agree() {
+/// `x0 bench ARGS --backend vulkan --allow-software-device --json`, parsed; None (skip) where
+/// no Vulkan device is usable outside CI.
+fn bench_on_vulkan(args: &[&str]) -> Option<serde_json::Value> {
     let out = common::x0()
-        .args([
-            "bench",
-            "kernels",
-            "--backend",
-            "vulkan",
-            "--allow-software-device",
-            "--json",
-            "--gaussians",
-            "300",
-            "--resolution",
-            "48",
-            "--bank",
-            "3000",
-            "--dim",
-            "64",
-            "--queries",
-            "20",
-            "--reps",
-            "1",
-        ])
+        .arg("bench")
+        .args(args)
+        .args(["--backend", "vulkan", "--allow-software-device", "--json"])
         .output()
         .unwrap();
     if !out.status.success() && !in_ci() {
         eprintln!("skipping: {}", String::from_utf8_lossy(&out.stderr));
-        return;
+        return None;
     }
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    Some(serde_json::from_slice(&out.stdout).unwrap())
+}
+
+#[test]
+fn bench_kernels_runs_and_backends_agree() {
+    let Some(v) = bench_on_vulkan(&[
+        "kernels",
+        "--gaussians",
+        "300",
+        "--resolution",
+        "48",
+        "--bank",
+        "3000",
+        "--dim",
+        "64",
+        "--queries",
+        "20",
+        "--reps",
+        "1",
+    ]) else {
+        return;
+    };
     assert_eq!(v["engine"]["backend"], "vulkan");
     let r = &v["render"][0];
     assert!(r["gpu_ms"].as_f64().unwrap() > 0.0 && r["cpu_ms"].as_f64().unwrap() > 0.0);
@@ -139,31 +141,9 @@ fn bench_kernels_runs_and_backends_agree() {
 /// speed numbers are benchmarks, never asserted here).
 #[test]
 fn bench_onboard_runs_both_backends_and_they_agree() {
-    let out = common::x0()
-        .args([
-            "bench",
-            "onboard",
-            "--backend",
-            "vulkan",
-            "--allow-software-device",
-            "--iterations",
-            "30",
-            "--downscale",
-            "4",
-            "--json",
-        ])
-        .output()
-        .unwrap();
-    if !out.status.success() && !in_ci() {
-        eprintln!("skipping: {}", String::from_utf8_lossy(&out.stderr));
+    let Some(v) = bench_on_vulkan(&["onboard", "--iterations", "30", "--downscale", "4"]) else {
         return;
-    }
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    };
     assert_eq!(v["iterations"], 30);
     let rows = v["rows"].as_array().unwrap();
     let backends: Vec<&str> = rows

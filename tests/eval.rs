@@ -1,6 +1,7 @@
 //! `x0 eval` gives the BOP scores: perfect for the GT itself, the predicted values for known
-//! perturbations, the documented behaviour for bad or partial files, and the official toolkit's
-//! numbers on a fixed dataset and results (golden values produced by the toolkit).
+//! perturbations, the documented behaviour for bad or partial files. (The official toolkit's
+//! numbers on a fixed dataset, golden values produced by the toolkit, are checked in the
+//! metrics crate's own tests: `metrics/tests/toolkit.rs`.)
 
 mod common;
 
@@ -10,7 +11,6 @@ use std::path::{Path, PathBuf};
 use x0_bop::layout::DatasetLayout;
 use x0_bop::models::read_models_info;
 use x0_bop::results::{Estimate, read_results, write_results};
-use x0_core::rng::Rng;
 
 fn eval_json(results: &Path, ds: &Path, extra: &[&str]) -> (i32, Value, String) {
     let out = results.parent().unwrap().join("scores");
@@ -284,136 +284,6 @@ fn missing_images_extra_objects_duplicates_and_nan() {
     assert_eq!(code, 1);
     assert!(e.contains("non-finite"), "{e}");
 }
-
-/// The fixture of the toolkit comparison: `x0 synth --like tudl --scenes 3 --images 8 --seed 21
-/// --onboarding-images 1` and results made from its GT with seeded noise, two estimates per
-/// target for bop19 (scores shuffled so the worse one sometimes wins), and for bop24 also
-/// estimates of wrong objects and equal scores.
-fn toolkit_fixture(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
-    let ds = cached_dataset(
-        "tudl21",
-        &[
-            "--like",
-            "tudl",
-            "--scenes",
-            "3",
-            "--images",
-            "8",
-            "--seed",
-            "21",
-            "--onboarding-images",
-            "1",
-        ],
-    );
-    let noisy = |targets: &str, rot: &str, t: &str, seed: &str| -> Vec<Estimate> {
-        let out = dir.join(format!("n{seed}_tudl-test.csv"));
-        let tp = ds.join(targets);
-        let o = run(&[
-            "gt-results",
-            "--dataset",
-            ds.to_str().unwrap(),
-            "--targets",
-            tp.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--rot-noise-deg",
-            rot,
-            "--t-noise-mm",
-            t,
-            "--seed",
-            seed,
-            "--time",
-            "0.2",
-        ]);
-        assert!(o.status.success(), "{}", stderr(&o));
-        read_results(&out).unwrap()
-    };
-    let mut rng = Rng::new(7);
-    let mut tweak = |rows: Vec<Estimate>, lo: f64| -> Vec<Estimate> {
-        rows.into_iter()
-            .map(|mut e| {
-                e.score *= rng.range(lo, 1.0);
-                e
-            })
-            .collect()
-    };
-    let mut a = tweak(noisy("test_targets_bop19.json", "3", "6", "1"), 0.5);
-    a.extend(tweak(
-        noisy("test_targets_bop19.json", "12", "25", "2"),
-        0.4,
-    ));
-    let p19 = dir.join("x0noisy_tudl-test.csv");
-    write_results(&p19, &a).unwrap();
-    let c = noisy("test_targets_bop24.json", "4", "8", "3");
-    let mut d = tweak(c.clone(), 0.5);
-    d.extend(noisy("test_targets_bop24.json", "20", "40", "4"));
-    for e in c.iter().take(10) {
-        let mut x = e.clone();
-        x.obj_id = 1 + (x.obj_id % 3);
-        x.score = 0.5;
-        d.push(x);
-    }
-    let p24 = dir.join("x0det_tudl-test.csv");
-    write_results(&p24, &d).unwrap();
-    if let Ok(keep) = std::env::var("X0_KEEP_TOOLKIT_FIXTURE") {
-        for p in [&p19, &p24] {
-            std::fs::copy(p, Path::new(&keep).join(p.file_name().unwrap())).unwrap();
-        }
-    }
-    (ds, p19, p24)
-}
-
-#[test]
-fn agrees_with_the_official_toolkit() {
-    let tmp = tempfile::tempdir().unwrap();
-    let (ds, p19, p24) = toolkit_fixture(tmp.path());
-    // Produced by thodan/bop_toolkit at cea62d651c7e (eval_calc_errors.py + eval_calc_scores.py
-    // for MSSD, MSPD and VSD with n_top=-1, visib_gt_min=-1; eval_bop24_pose.py), numpy 1.26, on this
-    // fixture. See the closing note of the metrics issue for the commands.
-    // VSD: the toolkit's vispy renderer on Mesa EGL (surfaceless llvmpipe), 10 τ x 10 θ.
-    let golden19 = [
-        ("bop19_average_recall_mssd", GOLDEN_19_MSSD),
-        ("bop19_average_recall_mspd", GOLDEN_19_MSPD),
-        ("bop19_average_recall_vsd", GOLDEN_19_VSD),
-    ];
-    let golden24 = [
-        ("bop24_mAP_mssd", GOLDEN_24[0]),
-        ("bop24_mAP_mspd", GOLDEN_24[1]),
-        ("bop24_mAP_mssd_mm", GOLDEN_24[2]),
-        ("bop24_mAP", GOLDEN_24[3]),
-        ("bop24_average_time_per_image", 0.2),
-    ];
-    let (code, v, e) = eval_json(&p19, &ds, &[]);
-    assert_eq!(code, 0, "{e}");
-    for (k, g) in golden19 {
-        assert!(
-            (score(&v, k) - g).abs() < 1e-6,
-            "{k}: x0 {} vs toolkit {g}",
-            score(&v, k)
-        );
-    }
-    let (code, v, e) = eval_json(&p24, &ds, &["--task", "bop24"]);
-    assert_eq!(code, 0, "{e}");
-    for (k, g) in golden24 {
-        assert!(
-            (score(&v, k) - g).abs() < 1e-6,
-            "{k}: x0 {} vs toolkit {g}",
-            score(&v, k)
-        );
-    }
-}
-
-// scores_th=*.json "recall" averaged over the 10 thresholds.
-const GOLDEN_19_MSSD: f64 = 0.744642857142857;
-const GOLDEN_19_MSPD: f64 = 0.6839285714285716;
-const GOLDEN_19_VSD: f64 = 0.47875000000000023;
-// scores_bop24.json: bop24_mAP_mssd, bop24_mAP_mspd, bop24_mAP_mssd_mm, bop24_mAP.
-const GOLDEN_24: [f64; 4] = [
-    0.43856850812746967,
-    0.4204516928741353,
-    0.11007850501579537,
-    0.4295101005008025,
-];
 
 /// Jitter over consecutive video frames: zero for the GT itself, positive for noisy poses, and
 /// switching between symmetric equivalents does not count.

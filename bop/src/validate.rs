@@ -660,44 +660,20 @@ mod tests {
                 );
             }
         }
-        // A tolerance that admits the scaled matrix's orthonormality error but not its det.
-        let rep = check(
-            &format!(
-                "{HEAD}{}",
-                row(1, 0, 1, "1.01 0 0 0 1 0 0 0 1", "0 0 1", 0.5)
-            ),
-            &ValidateOptions {
-                rotation_tolerance: 0.025,
+        // The tolerance decides: R = diag(s, 1, 1) has ‖RᵀR − I‖ = s² − 1 and det s.
+        let with_tol = |s: f64, tol: f64| {
+            let r = format!("{s} 0 0 0 1 0 0 0 1");
+            let opts = ValidateOptions {
+                rotation_tolerance: tol,
                 ..Default::default()
-            },
-        );
-        assert!(rep.valid, "{:?}", rep.problems);
-        let rep = check(
-            &format!(
-                "{HEAD}{}",
-                row(1, 0, 1, "1.02 0 0 0 1 0 0 0 1", "0 0 1", 0.5)
-            ),
-            &ValidateOptions {
-                rotation_tolerance: 0.041,
-                ..Default::default()
-            },
-        );
-        // ‖RᵀR − I‖ = 0.0404 within 0.041, det 1.02 off by 0.02 within it too.
-        assert!(rep.valid, "{:?}", rep.problems);
-        let rep = check(
-            &format!(
-                "{HEAD}{}",
-                row(1, 0, 1, "1.02 0 0 0 1 0 0 0 1", "0 0 1", 0.5)
-            ),
-            &ValidateOptions {
-                rotation_tolerance: 0.03,
-                ..Default::default()
-            },
-        );
-        assert_eq!(
-            rep.problems.iter().map(|p| p.class).collect::<Vec<_>>(),
-            [ProblemClass::NotOrthonormal]
-        );
+            };
+            let rep = check(&format!("{HEAD}{}", row(1, 0, 1, &r, "0 0 1", 0.5)), &opts);
+            rep.problems.iter().map(|p| p.class).collect::<Vec<_>>()
+        };
+        // 0.0201 and 0.01 within 0.025; 0.0404 and 0.02 within 0.041, not within 0.03.
+        assert_eq!(with_tol(1.01, 0.025), []);
+        assert_eq!(with_tol(1.02, 0.041), []);
+        assert_eq!(with_tol(1.02, 0.03), [ProblemClass::NotOrthonormal]);
     }
 
     #[test]

@@ -60,6 +60,22 @@ pub struct EvalOptions {
     pub vsd_delta: Option<f64>,
 }
 
+impl EvalOptions {
+    /// Scores `results` against `dataset` for `task` with every default: the file name's
+    /// split, the dataset's targets file, the task's errors, the dataset's VSD δ.
+    pub fn new(results: &Path, dataset: &Path, task: Task) -> Self {
+        EvalOptions {
+            results: results.to_path_buf(),
+            dataset: dataset.to_path_buf(),
+            split: None,
+            targets: None,
+            task,
+            errors: None,
+            vsd_delta: None,
+        }
+    }
+}
+
 /// Thresholds as the toolkit makes them with `numpy.arange` (start + i·step in f64).
 pub fn fraction_thresholds() -> Vec<f64> {
     (0..10).map(|i| 0.05 + i as f64 * 0.05).collect()

@@ -1,8 +1,8 @@
 //! `evaluate` on a generated dataset: which GTs are targets, the matching of estimates to them,
 //! and the bop19 recall / bop24 AP that follow, against values worked out by hand from the
-//! toolkit's definitions. (The workspace's tests/eval.rs checks the CLI and agrees with the
-//! official toolkit's numbers on a fixture; these run in the crate so that its own tests catch
-//! a wrong metric.)
+//! toolkit's definitions. (tests/toolkit.rs holds the official toolkit's numbers on a fixture,
+//! and the workspace's tests/eval.rs checks the CLI; these run in the crate, so that its own
+//! tests catch a wrong metric.)
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -52,13 +52,9 @@ fn score(
     let p = dir.path().join("x0_rec11-test.csv");
     write_results(&p, rows).unwrap();
     evaluate(&EvalOptions {
-        results: p,
-        dataset: dataset().to_path_buf(),
-        split: None,
         targets,
-        task,
         errors: Some(errors.to_vec()),
-        vsd_delta: None,
+        ..EvalOptions::new(&p, dataset(), task)
     })
     .unwrap()
 }

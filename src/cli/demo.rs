@@ -126,15 +126,11 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         100.0 * merged.coverage
     );
 
-    let scores = x0_metrics::evaluate(&x0_metrics::EvalOptions {
-        results: merged.csv_path.clone(),
-        dataset: dataset.clone(),
-        split: None,
-        targets: None,
-        task: x0_metrics::Task::Bop19,
-        errors: None,
-        vsd_delta: None,
-    })?;
+    let scores = x0_metrics::evaluate(&x0_metrics::EvalOptions::new(
+        &merged.csv_path,
+        &dataset,
+        x0_metrics::Task::Bop19,
+    ))?;
     let scores_dir = run.join("scores").join(&scores.result_name);
     x0_metrics::write_report(&scores_dir, &scores)?;
     let get = |k: &str| scores.scores.get(k).copied().unwrap_or(f64::NAN);
