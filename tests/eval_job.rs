@@ -1,6 +1,8 @@
 //! The `eval` job end to end on `x0 synth` data at CI size: onboarding (tiny fits) → one scene
-//! with oracle masks → a results CSV that validates, with one route record per detection;
-//! and its failures (missing onboarding artifacts, bad detections) named.
+//! (oracle masks, or the default detections with the default adaptive route) → a results CSV
+//! that validates and scores above a floor, with one route record per detection that the
+//! routing rule explains; and its failures (missing onboarding artifacts, bad detections)
+//! named.
 
 mod common;
 
@@ -74,6 +76,63 @@ fn params(root: &Path, route: &str) -> EvalParams {
     }
 }
 
+/// BOP scores of an eval job's results against the dataset (the same code as `x0 eval`, which
+/// agrees with the official toolkit: metrics/tests/toolkit.rs).
+fn scores(
+    results: &Path,
+    root: &Path,
+    task: x0_bop::Task,
+) -> std::collections::BTreeMap<String, f64> {
+    x0_metrics::evaluate(&x0_metrics::EvalOptions::new(results, root, task))
+        .unwrap()
+        .scores
+}
+
+/// One eval job's configuration: route policy, temporal block, detections.
+struct Case {
+    route: &'static str,
+    temporal: &'static str,
+    oracle: bool,
+    /// ε of the fast path, where the case sets it.
+    eps_c: Option<f64>,
+    /// The AR this case may not fall below (measured on this seed, less a margin).
+    ar_floor: f64,
+}
+
+/// Adaptive routing replayed from its record: each detection's ε is its object's calibrated
+/// bar over the confidences of the detections that went the whole coarse path before it, and
+/// its route is what the rule gives for its C, U, S and that ε. Returns (fast, refine) counts.
+fn check_adaptive_routes(routes: &[serde_json::Value], cfg: &EvalConfig) -> (usize, usize) {
+    use x0_localize::scene::{Route, calibrated_eps};
+    let mut full_path: std::collections::BTreeMap<u64, Vec<f64>> = Default::default();
+    let (mut fast, mut refine) = (0, 0);
+    for r in routes {
+        let obj = r["obj_id"].as_u64().unwrap();
+        let seen = full_path.entry(obj).or_default();
+        let eps = calibrated_eps(cfg, seen);
+        assert!(
+            (r["eps"].as_f64().unwrap() - eps).abs() < 1e-12,
+            "ε {eps} expected: {r}"
+        );
+        let route: Route = serde_json::from_value(r["route"].clone()).unwrap();
+        if route == Route::None {
+            continue;
+        }
+        let f = |k: &str| r[k].as_f64().unwrap();
+        let want = Route::choose(cfg, eps, f("confidence"), f("uncertainty"), f("novelty"));
+        assert_eq!(route, want, "{r}");
+        let early = r["early_exit"].as_bool().unwrap();
+        // Only the fast path stops early; what went the whole way calibrates the next ε.
+        assert!(!early || route == Route::Fast, "{r}");
+        if !early {
+            seen.push(f("confidence"));
+        }
+        fast += (route == Route::Fast) as usize;
+        refine += (route == Route::Refine) as usize;
+    }
+    (fast, refine)
+}
+
 #[test]
 fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
     let root = dataset();
@@ -81,11 +140,53 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
     let onb = tmp.path().join("onboarding");
     onboard_all(&root, &onb);
     let engine = Engine::cpu("test");
-    for (route, temporal) in [("never", "off"), ("always", "off"), ("never", "on")] {
+    // AR with oracle masks 0.987 (never) and 0.981 (always) when the floors were set, asserted
+    // 0.05 lower.
+    let cases = [
+        Case {
+            route: "never",
+            temporal: "off",
+            oracle: true,
+            eps_c: None,
+            ar_floor: 0.93,
+        },
+        Case {
+            route: "always",
+            temporal: "off",
+            oracle: true,
+            eps_c: None,
+            ar_floor: 0.93,
+        },
+        // The default route on the default detections, the temporal block on. These tiny
+        // fits reach C 0.81–0.85 at best, below the default ε 0.85, so every detection would
+        // be refined; at ε 0.8 the first detection of object 2 (C 0.81, U 0.30) takes the
+        // fast path and the rest are refined, and the calibration moves ε after three.
+        Case {
+            route: "adaptive",
+            temporal: "on",
+            oracle: false,
+            eps_c: Some(0.8),
+            // AR 0.941 when the floor was set (0.952 with every detection refined).
+            ar_floor: 0.89,
+        },
+    ];
+    for Case {
+        route,
+        temporal,
+        oracle,
+        eps_c,
+        ar_floor,
+    } in cases
+    {
         let out = tmp.path().join(format!("{route}-{temporal}"));
         std::fs::create_dir_all(&out).unwrap();
         let mut p = params(&root, route);
-        p.config.as_mut().unwrap().temporal.mode = temporal.parse().unwrap();
+        p.oracle_masks = oracle;
+        let cfg = p.config.as_mut().unwrap();
+        cfg.temporal.mode = temporal.parse().unwrap();
+        if let Some(e) = eps_c {
+            cfg.eps_c = e;
+        }
         let stats = eval_scene(&engine, &p, &onb, &out, &|| false, &|_| {}).unwrap();
         assert_eq!(stats.images, 2);
         assert!(stats.detections >= 2, "{stats:?}");
@@ -99,11 +200,18 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
             .map(|l| serde_json::from_str(l).unwrap())
             .collect();
         assert_eq!(routes.len(), stats.detections);
-        let want = if route == "never" { "flag" } else { "refine" };
         for r in &routes {
-            assert!(r["route"] == want || r["route"] == "none", "{r}");
+            let want = match route {
+                "never" => "flag",
+                "always" => "refine",
+                _ => "",
+            };
+            assert!(
+                want.is_empty() || r["route"] == want || r["route"] == "none",
+                "{r}"
+            );
             assert!(r["ms"]["coarse"].as_f64().unwrap() > 0.0);
-            if r["route"] != "none" {
+            if r["route"] != "none" && route != "adaptive" {
                 // The coarse stage's own steps; nothing stops it early outside adaptive routing.
                 for step in ["match", "verify", "turns", "polish", "turn_best"] {
                     assert!(r["coarse_ms"][step].as_f64().unwrap() >= 0.0, "{r}");
@@ -124,6 +232,11 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
             } else {
                 assert!(r["temporal"].is_null(), "{r}");
             }
+        }
+        if route == "adaptive" {
+            let (fast, refine) = check_adaptive_routes(&routes, p.config.as_ref().unwrap());
+            // Both routes taken, each where the rule says.
+            assert!(fast >= 1 && refine >= 1, "{fast} fast, {refine} refined");
         }
         if temporal == "on" {
             // Each object's first pose starts its track, and the closing pass checks every
@@ -152,6 +265,13 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
         )
         .unwrap();
         assert!(report.valid, "{:?}", report.problems);
+        let s = scores(&out.join(&name), &root, x0_bop::Task::Bop19);
+        let ar = s["bop19_average_recall"];
+        eprintln!("{route}/{temporal} oracle={oracle}: {s:?}");
+        assert!(
+            ar >= ar_floor,
+            "{route}/{temporal}: AR {ar} below {ar_floor}: {s:?}"
+        );
         if route == "always" {
             // Refinement keeps a pose only when its loss improves; the silhouettes agree at
             // least as well on average.
@@ -161,7 +281,7 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
             assert!(mean("iou_final") >= mean("iou_coarse") - 1e-9);
         }
     }
-    // A challenge-style test split: no scene_gt.json, no depth; the default detections.
+    // A challenge-style test split, bop24: no scene_gt.json, no depth; the default detections.
     let bare = tmp.path().join("bare");
     common::copy_tree(&root, &bare);
     let scene = bare.join("test/000001");
@@ -170,10 +290,34 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
     std::fs::remove_dir_all(scene.join("depth")).unwrap();
     let mut p = params(&bare, "never");
     p.oracle_masks = false;
+    p.task = x0_bop::Task::Bop24;
     let out = tmp.path().join("bare-out");
     std::fs::create_dir_all(&out).unwrap();
     let stats = eval_scene(&engine, &p, &onb, &out, &|| false, &|_| {}).unwrap();
     assert!(stats.estimates >= 1, "{stats:?}");
+    let layout = DatasetLayout::new(&bare);
+    let name = format!("x0bare_{}-test.csv", layout.name());
+    std::fs::copy(out.join("results.csv"), out.join(&name)).unwrap();
+    let report = x0_bop::validate::validate_file(
+        &out.join(&name),
+        &x0_bop::validate::ValidateOptions {
+            dataset: Some(bare.clone()),
+            targets: Some(bare.join("test_targets_bop24.json")),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(report.valid, "{:?}", report.problems);
+    // Scored against the full dataset's annotations: the bop24 mAP of the default detections.
+    let scored = out.join(format!(
+        "x0bare_{}-test.csv",
+        DatasetLayout::new(&root).name()
+    ));
+    std::fs::copy(out.join("results.csv"), &scored).unwrap();
+    let s = scores(&scored, &root, x0_bop::Task::Bop24);
+    eprintln!("bare bop24: {s:?}");
+    // 0.158 when the floor was set (no depth, coarse poses only).
+    assert!(s["bop24_mAP"] >= 0.10, "{s:?}");
 }
 
 #[test]
