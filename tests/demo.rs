@@ -5,8 +5,10 @@ mod common;
 
 use common::*;
 
-/// The demo's AR at the CI size may not fall below this.
-const DEMO_AR_FLOOR: f64 = 0.7;
+/// The demo's AR at the CI size may not fall below this: 0.890 at this size when it was set
+/// (seed 0, 60 onboarding iterations), less 0.05. A single lost target of the six costs about
+/// 0.17, so the floor allows none.
+const DEMO_AR_FLOOR: f64 = 0.84;
 
 #[test]
 fn demo_runs_and_reruns() {
@@ -38,8 +40,6 @@ fn demo_runs_and_reruns() {
             assert!(s.contains(step), "missing {step:?}:\n{s}");
         }
         assert!(s.contains("coverage 100.0%"), "{s}");
-        // AR 0.895 at this size when the floor was set (seed 0, 60 onboarding iterations);
-        // a single lost target of the six costs about 0.17.
         let ar: f64 = s
             .split("x0 eval (bop19): AR ")
             .nth(1)

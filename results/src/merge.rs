@@ -375,3 +375,274 @@ fn ordered(x: f64) -> i64 {
     let b = x.to_bits() as i64;
     b ^ (((b >> 63) as u64) >> 1) as i64
 }
+
+#[cfg(test)]
+mod tests {
+    //! `merge_records` on hand-made records: a tiny dataset folder, per-scene results files
+    //! with their recorded sizes and checksums. (tests/merge.rs runs a real run end to end.)
+    use super::*;
+    use crate::records::{ArtifactRecord, JobRecord};
+    use x0_protocol::rundir::RunConfig;
+
+    const HEAD: &str = "scene_id,im_id,obj_id,score,R,t,time\n";
+
+    fn row(scene: u32, im: u32, obj: u32, score: f64, r: &str) -> String {
+        format!("{scene},{im},{obj},{score},{r},0 0 500,0.5\n")
+    }
+
+    const I: &str = "1 0 0 0 1 0 0 0 1";
+
+    /// Dataset `tiny` (objects 1 and 2; scenes 1 and 2 with images 0 and 1, all targets), a
+    /// run folder, and records of two eval jobs whose results are `texts`.
+    struct Fixture {
+        _dir: tempfile::TempDir,
+        records: RunRecords,
+    }
+
+    fn fixture(texts: &[(&str, &str)]) -> Fixture {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("tiny");
+        let info = r#"{"diameter": 100, "min_x": -1, "min_y": -1, "min_z": -1, "size_x": 2, "size_y": 2, "size_z": 2}"#;
+        std::fs::create_dir_all(root.join("models_eval")).unwrap();
+        std::fs::write(
+            root.join("models_eval/models_info.json"),
+            format!(r#"{{"1": {info}, "2": {info}}}"#),
+        )
+        .unwrap();
+        let cam = r#"{"cam_K": [500, 0, 320, 0, 500, 240, 0, 0, 1], "depth_scale": 1.0}"#;
+        let mut targets = Vec::new();
+        for s in [1, 2] {
+            let sd = root.join(format!("test/{s:06}"));
+            std::fs::create_dir_all(&sd).unwrap();
+            std::fs::write(
+                sd.join("scene_camera.json"),
+                format!(r#"{{"0": {cam}, "1": {cam}}}"#),
+            )
+            .unwrap();
+            for im in [0, 1] {
+                targets.push(format!(
+                    r#"{{"scene_id": {s}, "im_id": {im}, "obj_id": 1, "inst_count": 1}}"#
+                ));
+            }
+        }
+        std::fs::write(
+            root.join("test_targets_bop19.json"),
+            format!("[{}]", targets.join(", ")),
+        )
+        .unwrap();
+        let run = dir.path().join("run");
+        let mut jobs = Vec::new();
+        let mut artifacts = Vec::new();
+        for (i, (state, text)) in texts.iter().enumerate() {
+            let key = format!("{:06}", i + 1);
+            jobs.push(JobRecord {
+                id: i as i64 + 1,
+                kind: "eval".into(),
+                key: key.clone(),
+                state: state.to_string(),
+                params: serde_json::Value::Null,
+                attempts_used: 1,
+                error_class: (*state == "failed").then(|| "bad_input".into()),
+                error_message: (*state == "failed").then(|| "rgb/000000.png is truncated".into()),
+                created_at: 0,
+                done_at: None,
+                stage_ms: Default::default(),
+            });
+            if *state == "done" {
+                let rel = format!("eval/{key}/results.csv");
+                std::fs::create_dir_all(run.join(format!("eval/{key}"))).unwrap();
+                std::fs::write(run.join(&rel), text).unwrap();
+                artifacts.push(ArtifactRecord {
+                    kind: "eval".into(),
+                    key,
+                    path: rel,
+                    size: text.len() as i64,
+                    sha256: x0_core::fsutil::sha256_hex(text.as_bytes()),
+                });
+            }
+        }
+        let records = RunRecords {
+            run,
+            config: RunConfig {
+                dataset: Some(root.display().to_string()),
+                split: None,
+                task: None,
+                db_path: PathBuf::from("unused.db"),
+                created_at_ms: 0,
+            },
+            source: PathBuf::from("unused.db"),
+            jobs,
+            attempts: Vec::new(),
+            workers: Vec::new(),
+            artifacts,
+        };
+        Fixture { _dir: dir, records }
+    }
+
+    fn scene1() -> String {
+        // Out of order, with an exact duplicate.
+        format!(
+            "{HEAD}{}{}{}{}",
+            row(1, 1, 1, 0.9, I),
+            row(1, 0, 2, 0.5, I),
+            row(1, 0, 1, 0.7, I),
+            row(1, 0, 1, 0.7, I)
+        )
+    }
+
+    fn scene2() -> String {
+        format!("{HEAD}{}{}", row(2, 0, 1, 0.8, I), row(2, 1, 1, 0.6, I))
+    }
+
+    #[test]
+    fn two_done_scenes_merge_sorted_without_duplicates() {
+        let f = fixture(&[("done", &scene1()), ("done", &scene2())]);
+        let m = merge_records(&f.records, &MergeOptions::default()).unwrap();
+        assert_eq!(m.file, "x0_tiny-test.csv");
+        assert_eq!((m.rows, m.duplicates_dropped), (5, 1));
+        assert_eq!((m.target_images, m.covered_images, m.coverage), (4, 4, 1.0));
+        assert!(!m.partial && m.missing_images.is_empty());
+        let text = std::fs::read_to_string(&m.csv_path).unwrap();
+        let rows: Vec<(u32, u32, u32)> = parse_results(&text)
+            .rows
+            .iter()
+            .map(|(_, e)| (e.scene_id, e.im_id, e.obj_id))
+            .collect();
+        assert_eq!(
+            rows,
+            [(1, 0, 1), (1, 0, 2), (1, 1, 1), (2, 0, 1), (2, 1, 1)]
+        );
+        assert_eq!(m.sha256, x0_core::fsutil::sha256_hex(text.as_bytes()));
+        let per: Vec<(u32, usize, usize, usize)> = m
+            .scenes
+            .iter()
+            .map(|s| (s.scene_id, s.target_images, s.covered_images, s.rows))
+            .collect();
+        assert_eq!(per, [(1, 2, 2, 3), (2, 2, 2, 2)]);
+        assert!(
+            m.scenes
+                .iter()
+                .all(|s| s.state == "done" && s.sha256.is_some())
+        );
+        let side: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&m.sidecar_path).unwrap()).unwrap();
+        assert_eq!(side["rows"], 5);
+        assert_eq!(side["coverage"], 1.0);
+        // The same records give the same bytes.
+        let again = merge_records(&f.records, &MergeOptions::default()).unwrap();
+        assert_eq!(std::fs::read_to_string(&again.csv_path).unwrap(), text);
+    }
+
+    #[test]
+    fn low_coverage_writes_nothing_unless_partial_is_allowed() {
+        let f = fixture(&[("done", &scene1()), ("failed", "")]);
+        let e = merge_records(&f.records, &MergeOptions::default()).unwrap_err();
+        let MergeError::Coverage {
+            coverage,
+            target_images,
+            ref missing,
+            ..
+        } = e
+        else {
+            panic!("{e}");
+        };
+        assert_eq!((coverage, target_images), (0.5, 4));
+        assert_eq!(missing.len(), 1);
+        assert!(missing[0].contains("scene 000002: failed (0/2 target images covered): bad_input: rgb/000000.png is truncated"), "{missing:?}");
+        assert!(!f.records.run.join("results").exists(), "nothing written");
+        // Exactly at the bar is enough.
+        let at_bar = MergeOptions {
+            min_coverage: 0.5,
+            ..Default::default()
+        };
+        let m = merge_records(&f.records, &at_bar).unwrap();
+        assert!(!m.partial);
+        let partial = MergeOptions {
+            allow_partial: true,
+            ..Default::default()
+        };
+        let m = merge_records(&f.records, &partial).unwrap();
+        assert!(m.partial && m.coverage == 0.5);
+        assert_eq!(m.missing_images, ["2/0", "2/1"]);
+        assert_eq!(m.scenes[1].state, "failed");
+        assert!(m.scenes[1].sha256.is_none());
+    }
+
+    #[test]
+    fn a_changed_artifact_a_foreign_row_and_an_invalid_row_are_refused() {
+        let mut f = fixture(&[("done", &scene1()), ("done", &scene2())]);
+        // Changed after its job finished.
+        let p = f.records.run.join("eval/000002/results.csv");
+        std::fs::write(&p, scene2().replace("0.8", "0.9")).unwrap();
+        let e = merge_records(&f.records, &MergeOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("the file changed after its job finished"), "{e}");
+        // A row of another scene in scene 2's file.
+        let text = format!("{HEAD}{}{}", row(2, 0, 1, 0.8, I), row(1, 1, 1, 0.6, I));
+        std::fs::write(&p, &text).unwrap();
+        f.records.artifacts[1].size = text.len() as i64;
+        f.records.artifacts[1].sha256 = x0_core::fsutil::sha256_hex(text.as_bytes());
+        let e = merge_records(&f.records, &MergeOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("line 3: scene_id 1 in the results of scene 2"),
+            "{e}"
+        );
+        // A row the strict validator refuses (a reflection).
+        let text = format!(
+            "{HEAD}{}{}",
+            row(2, 0, 1, 0.8, "-1 0 0 0 1 0 0 0 1"),
+            row(2, 1, 1, 0.6, I)
+        );
+        std::fs::write(&p, &text).unwrap();
+        f.records.artifacts[1].size = text.len() as i64;
+        f.records.artifacts[1].sha256 = x0_core::fsutil::sha256_hex(text.as_bytes());
+        let e = merge_records(&f.records, &MergeOptions::default()).unwrap_err();
+        assert!(
+            matches!(&e, MergeError::NotValid(p) if p.len() == 1 && p[0].contains("reflection")),
+            "{e}"
+        );
+        assert!(!f.records.run.join("results").exists(), "nothing written");
+    }
+
+    #[test]
+    fn names_and_the_dataset_folder_are_checked_first() {
+        let f = fixture(&[("done", &scene1()), ("done", &scene2())]);
+        for method in ["", "my_method", "a.b"] {
+            let o = MergeOptions {
+                method: method.into(),
+                ..Default::default()
+            };
+            assert!(
+                matches!(merge_records(&f.records, &o), Err(MergeError::Invalid(_))),
+                "{method:?}"
+            );
+        }
+        let o = MergeOptions {
+            dataset_name: Some("my-set".into()),
+            ..Default::default()
+        };
+        let e = merge_records(&f.records, &o).unwrap_err().to_string();
+        assert!(e.contains("cannot go into a BOP file name"), "{e}");
+        let mut gone = f.records.clone();
+        gone.config.dataset = Some(f.records.run.join("nowhere").display().to_string());
+        let e = merge_records(&gone, &MergeOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("is not a folder here"), "{e}");
+        gone.config.dataset = None;
+        let e = merge_records(&gone, &MergeOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("a `compute` run"), "{e}");
+        // A done job without its results.csv.
+        let mut lost = f.records.clone();
+        lost.artifacts.pop();
+        let e = merge_records(&lost, &MergeOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("recorded no results.csv"), "{e}");
+    }
+}
