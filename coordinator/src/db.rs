@@ -851,4 +851,94 @@ mod tests {
             .unwrap();
         assert_eq!(copy.status().await.unwrap().total, 2);
     }
+
+    /// The fencing check the artifact upload relies on: only the current (job, attempt) of a
+    /// leased job passes; an older attempt, a finished job or an unknown job does not.
+    #[tokio::test]
+    async fn check_lease_passes_only_the_current_lease() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        db.add_jobs(&[job("a", 3)]).await.unwrap();
+        let w = worker(&db).await;
+        let a = lease(&db, &w).await;
+        assert_eq!(a.attempt, 1);
+        db.check_lease(a.job_id, 1).await.unwrap();
+        for stale in [0, 2] {
+            let e = db.check_lease(a.job_id, stale).await.unwrap_err();
+            assert!(
+                matches!(e, DbError::Stale { attempt, .. } if attempt == stale),
+                "{e}"
+            );
+        }
+        assert!(matches!(
+            db.check_lease(a.job_id + 7, 1).await,
+            Err(DbError::NotFound(_))
+        ));
+        db.complete(&complete(&w, &a), |_, _| Ok(vec![]))
+            .await
+            .unwrap();
+        assert!(matches!(
+            db.check_lease(a.job_id, 1).await,
+            Err(DbError::Stale { .. })
+        ));
+        assert_eq!(
+            db.job_kind_key(a.job_id).await.unwrap(),
+            ("compute".into(), "a".into())
+        );
+        assert!(matches!(
+            db.job_kind_key(a.job_id + 7).await,
+            Err(DbError::NotFound(_))
+        ));
+    }
+
+    /// A lease lasts its TTL from the moment it is taken: not reaped before, reaped after.
+    #[tokio::test]
+    async fn a_lease_expires_after_its_ttl_and_not_before() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 60_000).await;
+        db.add_jobs(&[job("a", 3)]).await.unwrap();
+        let w = worker(&db).await;
+        let t0 = now_ms();
+        let a = lease(&db, &w).await;
+        assert_eq!(a.lease_ttl_ms, 60_000);
+        assert_eq!(
+            db.reap(t0 + 59_000).await.unwrap(),
+            0,
+            "reaped within its TTL"
+        );
+        db.check_lease(a.job_id, a.attempt).await.unwrap();
+        assert_eq!(db.reap(now_ms() + 61_000).await.unwrap(), 1);
+        assert!(db.check_lease(a.job_id, a.attempt).await.is_err());
+    }
+
+    /// Worker ids are unique, name their host and pid; the run's record is written once; the
+    /// done span covers the accepted attempts.
+    #[tokio::test]
+    async fn workers_the_run_record_and_the_done_span() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        let (w1, w2) = (worker(&db).await, worker(&db).await);
+        assert_eq!((w1.as_str(), w2.as_str()), ("w0001-h-1", "w0002-h-1"));
+        assert_eq!(db.run_dir().await.unwrap(), None);
+        db.init_run("/runs/r1", Some("/data/lmo"), Some("test"), Some("bop19"))
+            .await
+            .unwrap();
+        db.init_run("/runs/other", None, None, None).await.unwrap();
+        assert_eq!(db.run_dir().await.unwrap().as_deref(), Some("/runs/r1"));
+        assert_eq!(db.done_span_ms().await.unwrap(), (0, 0), "nothing done yet");
+        db.add_jobs(&[job("a", 3), job("b", 3)]).await.unwrap();
+        let before = now_ms();
+        for _ in 0..2 {
+            let j = lease(&db, &w1).await;
+            tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+            db.complete(&complete(&w1, &j), |_, _| Ok(vec![]))
+                .await
+                .unwrap();
+        }
+        let (first, last) = db.done_span_ms().await.unwrap();
+        assert!(
+            before <= first && first + 10 <= last && last <= now_ms(),
+            "{first} {last}"
+        );
+    }
 }
