@@ -907,7 +907,17 @@ mod tests {
             "reaped within its TTL"
         );
         db.check_lease(a.job_id, a.attempt).await.unwrap();
+        // A heartbeat extends the lease by the TTL from now.
+        let r = JobRef {
+            worker_id: w.clone(),
+            job_id: a.job_id,
+            attempt: a.attempt,
+        };
+        db.heartbeat(&r).await.unwrap();
+        assert_eq!(db.reap(now_ms() + 59_000).await.unwrap(), 0);
         assert_eq!(db.reap(now_ms() + 61_000).await.unwrap(), 1);
+        // The reaped lease's heartbeat is refused.
+        assert!(matches!(db.heartbeat(&r).await, Err(DbError::Stale { .. })));
         assert!(db.check_lease(a.job_id, a.attempt).await.is_err());
     }
 
