@@ -734,6 +734,36 @@ mod tests {
             [(ProblemClass::TimeInconsistent, Some(3))]
         );
         assert_eq!(check(&text, &tk).mode, "toolkit-compatible");
+        // 0 s is a time like any other: beside a missing one it is inconsistent, beside 0.5 s
+        // it differs; a difference of exactly the tolerance is allowed.
+        let text = format!(
+            "{HEAD}{}{}",
+            row(1, 0, 1, I, "0 0 1", 0.0),
+            row(1, 0, 2, I, "0 0 2", -1.0)
+        );
+        assert_eq!(
+            classes(&strict(&text)),
+            [(ProblemClass::TimeInconsistent, Some(3))]
+        );
+        let text = format!(
+            "{HEAD}{}{}",
+            row(1, 0, 1, I, "0 0 1", 0.0),
+            row(1, 0, 2, I, "0 0 2", 0.5)
+        );
+        assert_eq!(
+            classes(&strict(&text)),
+            [(ProblemClass::TimeInconsistent, Some(3))]
+        );
+        let text = format!(
+            "{HEAD}{}{}",
+            row(1, 0, 1, I, "0 0 1", 0.25),
+            row(1, 0, 2, I, "0 0 2", 0.375)
+        );
+        let exact = ValidateOptions {
+            time_tolerance: 0.125,
+            ..Default::default()
+        };
+        assert!(check(&text, &exact).valid);
     }
 
     #[test]
