@@ -13,6 +13,8 @@ pub mod ply;
 pub mod registry;
 pub mod results;
 pub mod scene;
+#[cfg(any(test, feature = "test-data"))]
+pub mod test_data;
 pub mod validate;
 
 use serde::Serialize;

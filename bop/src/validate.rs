@@ -807,29 +807,11 @@ mod tests {
         assert!(at("results.csv", &tk).problems.is_empty());
     }
 
-    /// A dataset folder named `lmo`: objects 1 and 2, scene 1 with images 0 and 1, and a
-    /// bop19 targets file listing scene 1 images 0 and 1 and scene 2 image 0.
+    /// A dataset folder named `lmo` ([`crate::test_data::tiny_dataset`]): scene 1 with images
+    /// 0 and 1, and targets listing scene 1 images 0 and 1 and scene 2 image 0.
     fn tiny_dataset(dir: &Path) -> (PathBuf, PathBuf) {
         let root = dir.join("lmo");
-        let info = r#"{"diameter": 100, "min_x": -1, "min_y": -1, "min_z": -1, "size_x": 2, "size_y": 2, "size_z": 2}"#;
-        std::fs::create_dir_all(root.join("models_eval")).unwrap();
-        std::fs::write(
-            root.join("models_eval/models_info.json"),
-            format!(r#"{{"1": {info}, "2": {info}}}"#),
-        )
-        .unwrap();
-        let cam = r#"{"cam_K": [500, 0, 320, 0, 500, 240, 0, 0, 1], "depth_scale": 1.0}"#;
-        std::fs::create_dir_all(root.join("test/000001")).unwrap();
-        std::fs::write(
-            root.join("test/000001/scene_camera.json"),
-            format!(r#"{{"0": {cam}, "1": {cam}}}"#),
-        )
-        .unwrap();
-        let t = |s: u32, i: u32| {
-            format!(r#"{{"scene_id": {s}, "im_id": {i}, "obj_id": 1, "inst_count": 1}}"#)
-        };
-        let targets = root.join("test_targets_bop19.json");
-        std::fs::write(&targets, format!("[{}, {}, {}]", t(1, 0), t(1, 1), t(2, 0))).unwrap();
+        let targets = crate::test_data::tiny_dataset(&root, &[1], &[(1, 0), (1, 1), (2, 0)]);
         (root, targets)
     }
 

@@ -6,7 +6,7 @@ mod common;
 use x0_kernels::engine::Engine;
 use x0_kernels::gpu::AtomicPath;
 use x0_kernels::optim::{AdamConfig, DensifyStats, adam_cpu};
-use x0_kernels::retrieval::{DeviceBank, topk_cpu};
+use x0_kernels::retrieval::{DeviceBank, TopK, topk_cpu};
 use x0_kernels::splat::{PixelGrads, SplitMix, cpu, random_scene, test_camera};
 
 #[test]
@@ -73,6 +73,23 @@ fn densification_stats_match_cpu_reference() {
     assert!(want.views.contains(&3.0));
 }
 
+/// Query `qi`'s top `k` from the GPU against the CPU reference: the same scores, and the same
+/// indices wherever the scores are not tied.
+fn assert_ranks_match(got: &TopK, want: &TopK, qi: usize, k: usize) {
+    for j in 0..k {
+        let at = qi * k + j;
+        assert!(
+            (got.scores[at] - want.scores[at]).abs() < 1e-5,
+            "q{qi} rank {j}: {} vs {}",
+            got.scores[at],
+            want.scores[at]
+        );
+        if j + 1 < k && (want.scores[at] - want.scores[at + 1]).abs() > 1e-5 {
+            assert_eq!(got.indices[at], want.indices[at], "q{qi} rank {j}");
+        }
+    }
+}
+
 #[test]
 fn retrieval_matches_cpu_reference() {
     let Some(engine) = common::vulkan() else {
@@ -98,18 +115,7 @@ fn retrieval_matches_cpu_reference() {
         for qi in 0..nq {
             assert_eq!(want.indices[qi * k], ((qi * 7919) % nb) as u32);
             assert!((want.scores[qi * k] - 1.0).abs() < 1e-5);
-            for j in 0..k {
-                let at = qi * k + j;
-                assert!(
-                    (got.scores[at] - want.scores[at]).abs() < 1e-5,
-                    "q{qi} rank {j}: {} vs {}",
-                    got.scores[at],
-                    want.scores[at]
-                );
-                if j + 1 < k && (want.scores[at] - want.scores[at + 1]).abs() > 1e-5 {
-                    assert_eq!(got.indices[at], want.indices[at], "q{qi} rank {j}");
-                }
-            }
+            assert_ranks_match(&got, &want, qi, k);
         }
     }
 }
@@ -151,15 +157,7 @@ fn retrieval_over_several_bank_chunks_and_query_blocks_matches_cpu_reference() {
         assert_eq!(want.indices[qi * k], target, "q{qi}");
         assert_eq!(got.indices[qi * k], target, "q{qi}");
         assert_eq!(got.indices[qi * k + 1], (target + 500) % nb as u32, "q{qi}");
-        for j in 0..k {
-            let at = qi * k + j;
-            assert!(
-                (got.scores[at] - want.scores[at]).abs() < 1e-5,
-                "q{qi} rank {j}: {} vs {}",
-                got.scores[at],
-                want.scores[at]
-            );
-        }
+        assert_ranks_match(&got, &want, qi, k);
     }
 }
 

@@ -392,8 +392,8 @@ mod tests {
 
     const I: &str = "1 0 0 0 1 0 0 0 1";
 
-    /// Dataset `tiny` (objects 1 and 2; scenes 1 and 2 with images 0 and 1, all targets), a
-    /// run folder, and records of two eval jobs whose results are `texts`.
+    /// Dataset `tiny` (`x0_bop::test_data`: objects 1 and 2; scenes 1 and 2 with images 0 and
+    /// 1, all targets), a run folder, and records of two eval jobs whose results are `texts`.
     struct Fixture {
         _dir: tempfile::TempDir,
         records: RunRecords,
@@ -402,34 +402,7 @@ mod tests {
     fn fixture(texts: &[(&str, &str)]) -> Fixture {
         let dir = tempfile::tempdir().unwrap();
         let root = dir.path().join("tiny");
-        let info = r#"{"diameter": 100, "min_x": -1, "min_y": -1, "min_z": -1, "size_x": 2, "size_y": 2, "size_z": 2}"#;
-        std::fs::create_dir_all(root.join("models_eval")).unwrap();
-        std::fs::write(
-            root.join("models_eval/models_info.json"),
-            format!(r#"{{"1": {info}, "2": {info}}}"#),
-        )
-        .unwrap();
-        let cam = r#"{"cam_K": [500, 0, 320, 0, 500, 240, 0, 0, 1], "depth_scale": 1.0}"#;
-        let mut targets = Vec::new();
-        for s in [1, 2] {
-            let sd = root.join(format!("test/{s:06}"));
-            std::fs::create_dir_all(&sd).unwrap();
-            std::fs::write(
-                sd.join("scene_camera.json"),
-                format!(r#"{{"0": {cam}, "1": {cam}}}"#),
-            )
-            .unwrap();
-            for im in [0, 1] {
-                targets.push(format!(
-                    r#"{{"scene_id": {s}, "im_id": {im}, "obj_id": 1, "inst_count": 1}}"#
-                ));
-            }
-        }
-        std::fs::write(
-            root.join("test_targets_bop19.json"),
-            format!("[{}]", targets.join(", ")),
-        )
-        .unwrap();
+        x0_bop::test_data::tiny_dataset(&root, &[1, 2], &[(1, 0), (1, 1), (2, 0), (2, 1)]);
         let run = dir.path().join("run");
         let mut jobs = Vec::new();
         let mut artifacts = Vec::new();
