@@ -453,11 +453,13 @@ mod tests {
     }
 
     fn scene1() -> String {
-        // Out of order, with an exact duplicate.
+        // Out of order, one estimate twice more (exact duplicates), and two estimates of one
+        // object in one image that differ in score and t.
         format!(
-            "{HEAD}{}{}{}{}",
+            "{HEAD}1,1,1,0.3,{I},0 0 600,0.5\n{}{}{}{}{}",
             row(1, 1, 1, 0.9, I),
             row(1, 0, 2, 0.5, I),
+            row(1, 0, 1, 0.7, I),
             row(1, 0, 1, 0.7, I),
             row(1, 0, 1, 0.7, I)
         )
@@ -472,26 +474,32 @@ mod tests {
         let f = fixture(&[("done", &scene1()), ("done", &scene2())]);
         let m = merge_records(&f.records, &MergeOptions::default()).unwrap();
         assert_eq!(m.file, "x0_tiny-test.csv");
-        assert_eq!((m.rows, m.duplicates_dropped), (5, 1));
+        assert_eq!((m.rows, m.duplicates_dropped), (6, 2));
         assert_eq!((m.target_images, m.covered_images, m.coverage), (4, 4, 1.0));
         assert!(!m.partial && m.missing_images.is_empty());
         let text = std::fs::read_to_string(&m.csv_path).unwrap();
-        let rows: Vec<(u32, u32, u32)> = parse_results(&text)
+        let rows: Vec<(u32, u32, u32, f64)> = parse_results(&text)
             .rows
             .iter()
-            .map(|(_, e)| (e.scene_id, e.im_id, e.obj_id))
+            .map(|(_, e)| (e.scene_id, e.im_id, e.obj_id, e.score))
             .collect();
-        assert_eq!(
-            rows,
-            [(1, 0, 1), (1, 0, 2), (1, 1, 1), (2, 0, 1), (2, 1, 1)]
-        );
+        // By image and object, then the higher score first.
+        let want = [
+            (1, 0, 1, 0.7),
+            (1, 0, 2, 0.5),
+            (1, 1, 1, 0.9),
+            (1, 1, 1, 0.3),
+            (2, 0, 1, 0.8),
+            (2, 1, 1, 0.6),
+        ];
+        assert_eq!(rows, want);
         assert_eq!(m.sha256, x0_core::fsutil::sha256_hex(text.as_bytes()));
         let per: Vec<(u32, usize, usize, usize)> = m
             .scenes
             .iter()
             .map(|s| (s.scene_id, s.target_images, s.covered_images, s.rows))
             .collect();
-        assert_eq!(per, [(1, 2, 2, 3), (2, 2, 2, 2)]);
+        assert_eq!(per, [(1, 2, 2, 4), (2, 2, 2, 2)]);
         assert!(
             m.scenes
                 .iter()
@@ -499,7 +507,7 @@ mod tests {
         );
         let side: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&m.sidecar_path).unwrap()).unwrap();
-        assert_eq!(side["rows"], 5);
+        assert_eq!(side["rows"], 6);
         assert_eq!(side["coverage"], 1.0);
         // The same records give the same bytes.
         let again = merge_records(&f.records, &MergeOptions::default()).unwrap();
@@ -577,6 +585,34 @@ mod tests {
             matches!(&e, MergeError::NotValid(p) if p.len() == 1 && p[0].contains("reflection")),
             "{e}"
         );
+        // An object the dataset does not have: the validator is given the dataset.
+        let text = format!("{HEAD}{}{}", row(2, 0, 3, 0.8, I), row(2, 1, 1, 0.6, I));
+        std::fs::write(&p, &text).unwrap();
+        f.records.artifacts[1].size = text.len() as i64;
+        f.records.artifacts[1].sha256 = x0_core::fsutil::sha256_hex(text.as_bytes());
+        let e = merge_records(&f.records, &MergeOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("object 3 is not in the dataset"), "{e}");
+        // More than 20 problems: the first 20 and a count of the rest.
+        let mut text = HEAD.to_string();
+        for k in 0..22 {
+            text += &format!(
+                "2,{},1,0.{k},-1 0 0 0 1 0 0 0 1,0 0 {},0.5\n",
+                k % 2,
+                100 + k
+            );
+        }
+        std::fs::write(&p, &text).unwrap();
+        f.records.artifacts[1].size = text.len() as i64;
+        f.records.artifacts[1].sha256 = x0_core::fsutil::sha256_hex(text.as_bytes());
+        let Err(MergeError::NotValid(problems)) =
+            merge_records(&f.records, &MergeOptions::default())
+        else {
+            panic!("22 reflections are not valid");
+        };
+        assert_eq!(problems.len(), 21);
+        assert_eq!(problems[20], "  ... and 2 more");
         assert!(!f.records.run.join("results").exists(), "nothing written");
     }
 
