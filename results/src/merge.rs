@@ -654,4 +654,28 @@ mod tests {
             .to_string();
         assert!(e.contains("recorded no results.csv"), "{e}");
     }
+
+    /// `ordered` is the IEEE total order on the values merge sorts: it agrees with `<` on
+    /// every pair, negatives, zeros, subnormals and infinities included.
+    #[test]
+    fn ordered_follows_the_order_of_the_floats() {
+        let xs = [
+            f64::NEG_INFINITY,
+            -1e300,
+            -2.5,
+            -1e-310,
+            -0.0,
+            0.0,
+            1e-310,
+            0.3,
+            2.5,
+            1e300,
+            f64::INFINITY,
+        ];
+        for (i, a) in xs.iter().enumerate() {
+            for (j, b) in xs.iter().enumerate() {
+                assert_eq!(i.cmp(&j), ordered(*a).cmp(&ordered(*b)), "{a} vs {b}");
+            }
+        }
+    }
 }

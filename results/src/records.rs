@@ -231,3 +231,62 @@ impl RunRecords {
             .find(|a| a.kind == kind && a.key == key && a.path == path)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Today's rule (the reliability issue asks for a generation counter instead): of this
+    /// host's database and the newest snapshot, the one modified last is read; either alone is
+    /// read; neither is a `NoDatabase` error naming both places.
+    #[test]
+    fn the_newer_of_database_and_snapshot_is_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let rd = RunDir::new(dir.path());
+        let db = dir.path().join("local/queue.db");
+        rd.write_config(&RunConfig {
+            dataset: None,
+            split: None,
+            task: None,
+            db_path: db.clone(),
+            created_at_ms: 0,
+        })
+        .unwrap();
+        let e = database_path(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("queue.db") && e.contains("snapshots"), "{e}");
+        std::fs::create_dir_all(db.parent().unwrap()).unwrap();
+        std::fs::write(&db, b"db").unwrap();
+        assert_eq!(database_path(dir.path()).unwrap().1, db);
+        std::fs::create_dir_all(rd.snapshots_dir()).unwrap();
+        let snap = rd.snapshots_dir().join("queue-000001.db");
+        std::fs::write(&snap, b"snapshot").unwrap();
+        let age = |p: &Path, secs: u64| {
+            let t = std::time::SystemTime::now() - std::time::Duration::from_secs(secs);
+            std::fs::File::options()
+                .write(true)
+                .open(p)
+                .unwrap()
+                .set_modified(t)
+                .unwrap();
+        };
+        age(&db, 100);
+        age(&snap, 10);
+        assert_eq!(
+            database_path(dir.path()).unwrap().1,
+            snap,
+            "the newer snapshot"
+        );
+        age(&snap, 200);
+        assert_eq!(
+            database_path(dir.path()).unwrap().1,
+            db,
+            "the newer database"
+        );
+        std::fs::remove_file(&db).unwrap();
+        assert_eq!(
+            database_path(dir.path()).unwrap().1,
+            snap,
+            "the snapshot alone"
+        );
+    }
+}
