@@ -163,8 +163,18 @@ fn a_missing_object_scores_zero_and_the_pool_counts_targets() {
             e.error,
             e.average
         );
-        // Per scene: the mean recall of its targets.
+        // Per scene: the share of its targets found.
         assert_eq!(e.per_scene.len(), 2);
+        for (scene, v) in &e.per_scene {
+            let here: Vec<&Estimate> = rows.iter().filter(|r| r.scene_id == *scene).collect();
+            let found = here.iter().filter(|r| r.obj_id != lost).count();
+            let want = found as f64 / here.len() as f64;
+            assert!(
+                (v - want).abs() < 1e-12,
+                "{} scene {scene}: {v} vs {want}",
+                e.error
+            );
+        }
     }
     // bop24: AP per object, mean over objects: the lost object's AP is 0.
     let rows24 = gt(Task::Bop24);
@@ -175,6 +185,10 @@ fn a_missing_object_scores_zero_and_the_pool_counts_targets() {
         .collect();
     let r = score(&kept24, Task::Bop24, &[ErrorKind::Mssd], None);
     let n_obj = r.errors[0].per_object.len() as f64;
+    // Each threshold's value is the mean AP over the objects.
+    for v in &r.errors[0].per_threshold {
+        assert!((v - (n_obj - 1.0) / n_obj).abs() < 1e-12, "{v}");
+    }
     assert_eq!(r.errors[0].per_object[&lost], 0.0);
     assert!(
         (key(&r, "bop24_mAP_mssd") - (n_obj - 1.0) / n_obj).abs() < 1e-12,
