@@ -430,4 +430,43 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
         !run.join("slurm").exists(),
         "a dry run writes nothing into the run"
     );
+
+    // A run path with what bash would expand: the scripts' exports give it back literally and
+    // run nothing.
+    let odd = tmp
+        .path()
+        .join("r $(touch PWNED) `touch PWNED2` \"q\" 'x' $HOME");
+    let o = common::run(&[
+        "plan",
+        "--run",
+        odd.to_str().unwrap(),
+        "--compute",
+        "1",
+        "--db",
+        tmp.path().join("odd.db").to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = x0()
+        .args(["slurm", "submit", odd.to_str().unwrap(), "--dry-run"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let exports: Vec<String> = stdout(&o)
+        .lines()
+        .filter(|l| l.starts_with("export X0_"))
+        .map(String::from)
+        .collect();
+    assert_eq!(exports.len(), 2, "{}", stdout(&o));
+    let o = Command::new("bash")
+        .arg("-c")
+        .arg(format!("{}\nprintf %s \"$X0_RUN\"", exports.join("\n")))
+        .current_dir(tmp.path())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let want = odd.canonicalize().unwrap();
+    assert_eq!(stdout(&o), want.to_str().unwrap());
+    for m in ["PWNED", "PWNED2"] {
+        assert!(!tmp.path().join(m).exists(), "the run path ran a command");
+    }
 }

@@ -71,12 +71,18 @@ fn with_env(script: &str, run: &Path, exe: &Path) -> String {
     lines.insert(
         at,
         format!(
-            "export X0_RUN={:?}\nexport X0_BIN={:?}",
-            run.display().to_string(),
-            exe.display().to_string()
+            "export X0_RUN={}\nexport X0_BIN={}",
+            shell_quote(&run.display().to_string()),
+            shell_quote(&exe.display().to_string())
         ),
     );
     lines.join("\n") + "\n"
+}
+
+/// `s` as one bash word that expands to nothing but itself: single quotes, each `'` inside
+/// written as `'\''`. (Rust's `{:?}` gives double quotes, in which `$(...)` and backticks run.)
+fn shell_quote(s: &str) -> String {
+    format!("'{}'", s.replace('\'', "'\\''"))
 }
 
 fn render(a: &SubmitArgs, run: &Path, exe: &Path) -> Vec<(&'static str, String)> {
@@ -170,6 +176,25 @@ pub fn run(s: Slurm) -> anyhow::Result<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn shell_quoting_keeps_every_character_literal() {
+        assert_eq!(shell_quote("/runs/a b"), "'/runs/a b'");
+        assert_eq!(shell_quote("it's"), "'it'\\''s'");
+        let dir = tempfile::tempdir().unwrap();
+        let marker = dir.path().join("pwned");
+        let nasty = format!(
+            "/runs/$(touch {}) `touch {0}` \"q\" 'x' $HOME",
+            marker.display()
+        );
+        let o = std::process::Command::new("bash")
+            .arg("-c")
+            .arg(format!("printf %s {}", shell_quote(&nasty)))
+            .output()
+            .unwrap();
+        assert_eq!(String::from_utf8_lossy(&o.stdout), nasty);
+        assert!(!marker.exists(), "a command in the path ran");
+    }
 
     #[test]
     fn header_lines_are_replaced_or_added() {
