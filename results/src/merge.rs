@@ -549,6 +549,14 @@ mod tests {
         assert!(m.scenes[1].sha256.is_none());
     }
 
+    /// Replaces job `i`'s results with `text`, as if the coordinator had recorded them so.
+    fn recorded(records: &mut RunRecords, i: usize, text: &str) {
+        let a = &mut records.artifacts[i];
+        std::fs::write(records.run.join(&a.path), text).unwrap();
+        a.size = text.len() as i64;
+        a.sha256 = x0_core::fsutil::sha256_hex(text.as_bytes());
+    }
+
     #[test]
     fn a_changed_artifact_a_foreign_row_and_an_invalid_row_are_refused() {
         let mut f = fixture(&[("done", &scene1()), ("done", &scene2())]);
@@ -561,9 +569,7 @@ mod tests {
         assert!(e.contains("the file changed after its job finished"), "{e}");
         // A row of another scene in scene 2's file.
         let text = format!("{HEAD}{}{}", row(2, 0, 1, 0.8, I), row(1, 1, 1, 0.6, I));
-        std::fs::write(&p, &text).unwrap();
-        f.records.artifacts[1].size = text.len() as i64;
-        f.records.artifacts[1].sha256 = x0_core::fsutil::sha256_hex(text.as_bytes());
+        recorded(&mut f.records, 1, &text);
         let e = merge_records(&f.records, &MergeOptions::default())
             .unwrap_err()
             .to_string();
@@ -577,9 +583,7 @@ mod tests {
             row(2, 0, 1, 0.8, "-1 0 0 0 1 0 0 0 1"),
             row(2, 1, 1, 0.6, I)
         );
-        std::fs::write(&p, &text).unwrap();
-        f.records.artifacts[1].size = text.len() as i64;
-        f.records.artifacts[1].sha256 = x0_core::fsutil::sha256_hex(text.as_bytes());
+        recorded(&mut f.records, 1, &text);
         let e = merge_records(&f.records, &MergeOptions::default()).unwrap_err();
         assert!(
             matches!(&e, MergeError::NotValid(p) if p.len() == 1 && p[0].contains("reflection")),
@@ -587,9 +591,7 @@ mod tests {
         );
         // An object the dataset does not have: the validator is given the dataset.
         let text = format!("{HEAD}{}{}", row(2, 0, 3, 0.8, I), row(2, 1, 1, 0.6, I));
-        std::fs::write(&p, &text).unwrap();
-        f.records.artifacts[1].size = text.len() as i64;
-        f.records.artifacts[1].sha256 = x0_core::fsutil::sha256_hex(text.as_bytes());
+        recorded(&mut f.records, 1, &text);
         let e = merge_records(&f.records, &MergeOptions::default())
             .unwrap_err()
             .to_string();
@@ -603,9 +605,7 @@ mod tests {
                 100 + k
             );
         }
-        std::fs::write(&p, &text).unwrap();
-        f.records.artifacts[1].size = text.len() as i64;
-        f.records.artifacts[1].sha256 = x0_core::fsutil::sha256_hex(text.as_bytes());
+        recorded(&mut f.records, 1, &text);
         let Err(MergeError::NotValid(problems)) =
             merge_records(&f.records, &MergeOptions::default())
         else {
