@@ -88,6 +88,25 @@ fn scores(
         .scores
 }
 
+/// `out/results.csv` copied as `METHOD_DATASET-test.csv` (the name the validator and the
+/// scorer read), after it passes the strict validator against `dataset` and `targets`.
+fn validated_copy(out: &Path, method: &str, dataset: &Path, targets: &Path) -> PathBuf {
+    let name = format!("{method}_{}-test.csv", DatasetLayout::new(dataset).name());
+    let csv = out.join(name);
+    std::fs::copy(out.join("results.csv"), &csv).unwrap();
+    let report = x0_bop::validate::validate_file(
+        &csv,
+        &x0_bop::validate::ValidateOptions {
+            dataset: Some(dataset.to_path_buf()),
+            targets: Some(targets.to_path_buf()),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert!(report.valid, "{:?}", report.problems);
+    csv
+}
+
 /// One eval job's configuration: route policy, temporal block, detections.
 struct Case {
     route: &'static str,
@@ -250,22 +269,9 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
             assert!(stats.smoothed.is_none() && stats.overruled.is_none());
         }
         // The CSV passes the strict validator against the dataset and its targets.
-        let name = format!(
-            "x0{route}{temporal}_{}-test.csv",
-            DatasetLayout::new(&root).name()
-        );
-        std::fs::copy(out.join("results.csv"), out.join(&name)).unwrap();
-        let report = x0_bop::validate::validate_file(
-            &out.join(&name),
-            &x0_bop::validate::ValidateOptions {
-                dataset: Some(root.clone()),
-                targets: Some(DatasetLayout::new(&root).targets_bop19_path()),
-                ..Default::default()
-            },
-        )
-        .unwrap();
-        assert!(report.valid, "{:?}", report.problems);
-        let s = scores(&out.join(&name), &root, x0_bop::Task::Bop19);
+        let targets = DatasetLayout::new(&root).targets_bop19_path();
+        let csv = validated_copy(&out, &format!("x0{route}{temporal}"), &root, &targets);
+        let s = scores(&csv, &root, x0_bop::Task::Bop19);
         let ar = s["bop19_average_recall"];
         eprintln!("{route}/{temporal} oracle={oracle}: {s:?}");
         assert!(
@@ -295,19 +301,7 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
     std::fs::create_dir_all(&out).unwrap();
     let stats = eval_scene(&engine, &p, &onb, &out, &|| false, &|_| {}).unwrap();
     assert!(stats.estimates >= 1, "{stats:?}");
-    let layout = DatasetLayout::new(&bare);
-    let name = format!("x0bare_{}-test.csv", layout.name());
-    std::fs::copy(out.join("results.csv"), out.join(&name)).unwrap();
-    let report = x0_bop::validate::validate_file(
-        &out.join(&name),
-        &x0_bop::validate::ValidateOptions {
-            dataset: Some(bare.clone()),
-            targets: Some(bare.join("test_targets_bop24.json")),
-            ..Default::default()
-        },
-    )
-    .unwrap();
-    assert!(report.valid, "{:?}", report.problems);
+    validated_copy(&out, "x0bare", &bare, &bare.join("test_targets_bop24.json"));
     // Scored against the full dataset's annotations: the bop24 mAP of the default detections.
     let scored = out.join(format!(
         "x0bare_{}-test.csv",
