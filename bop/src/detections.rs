@@ -74,8 +74,18 @@ impl Rle {
     pub fn decode(&self) -> std::result::Result<Vec<bool>, String> {
         let [h, w] = self.size;
         let n = h as u64 * w as u64;
+        if n > crate::MAX_PIXELS {
+            return Err(format!(
+                "RLE size {h}x{w} is {n} pixels; at most {} are decoded",
+                crate::MAX_PIXELS
+            ));
+        }
         let counts = self.counts()?;
-        let total: u64 = counts.iter().sum();
+        // Checked: runs that wrap a u64 must not pass for a mask of the right size.
+        let total = counts
+            .iter()
+            .try_fold(0u64, |a, &c| a.checked_add(c))
+            .ok_or_else(|| "RLE runs sum past 2^64 pixels".to_string())?;
         if total != n {
             return Err(format!(
                 "RLE runs cover {total} pixels; expected height*width = {h}*{w} = {n}"
@@ -149,12 +159,13 @@ fn decode_coco_string(s: &str) -> std::result::Result<Vec<u64>, String> {
                 ));
             }
             let c = (b - 48) as i64;
-            x |= (c & 0x1f) << (5 * k);
+            x |= (c & 0x1f).checked_shl(5 * k).unwrap_or(0);
             p += 1;
             k += 1;
             if c & 0x20 == 0 {
                 if c & 0x10 != 0 {
-                    x |= -1i64 << (5 * k);
+                    // Sign extension; past 64 bits there is nothing left to extend.
+                    x |= (-1i64).checked_shl(5 * k).unwrap_or(0);
                 }
                 break;
             }
@@ -164,7 +175,9 @@ fn decode_coco_string(s: &str) -> std::result::Result<Vec<u64>, String> {
         }
         let m = counts.len();
         if m > 2 {
-            x += counts[m - 2];
+            x = x
+                .checked_add(counts[m - 2])
+                .ok_or("compressed RLE count overflows")?;
         }
         if x < 0 {
             return Err(format!("compressed RLE decodes to a negative run ({x})"));

@@ -69,6 +69,7 @@ struct Decoded {
 
 fn decode(path: &Path, expand: bool) -> Result<Decoded> {
     let bytes = std::fs::read(path).map_err(|e| BopError::io(path, e))?;
+    let file_len = bytes.len() as u64;
     let mut dec = png::Decoder::new(Cursor::new(bytes));
     dec.set_transformations(if expand {
         Transformations::EXPAND
@@ -77,9 +78,30 @@ fn decode(path: &Path, expand: bool) -> Result<Decoded> {
     });
     let bad = |e: png::DecodingError| BopError::invalid(path, format!("not a readable PNG: {e}"));
     let mut reader = dec.read_info().map_err(bad)?;
+    let (w, h) = (reader.info().width, reader.info().height);
+    if w as u64 * h as u64 > super::MAX_PIXELS {
+        return Err(BopError::invalid(
+            path,
+            format!(
+                "PNG header (IHDR) claims {w}x{h} pixels; at most {} are read",
+                super::MAX_PIXELS
+            ),
+        ));
+    }
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| BopError::invalid(path, "PNG too large"))?;
+    // Deflate expands at most about 1032:1: a frame larger than that cannot be in the file.
+    let possible = file_len.saturating_mul(1100).saturating_add(1 << 20);
+    if size as u64 > possible {
+        return Err(BopError::invalid(
+            path,
+            format!(
+                "PNG header (IHDR) claims {w}x{h} pixels ({size} bytes decoded), more than \
+                 the file's {file_len} bytes can hold; the file is truncated or corrupt"
+            ),
+        ));
+    }
     let mut data = vec![0; size];
     let info = reader.next_frame(&mut data).map_err(bad)?;
     data.truncate(info.line_size * info.height as usize);

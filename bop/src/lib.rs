@@ -23,6 +23,10 @@ use std::path::{Path, PathBuf};
 
 pub use layout::DatasetLayout;
 
+/// The most pixels an image or mask read from a file may claim (16384², 268 M): a size a file
+/// states is checked against this before anything is allocated for it.
+pub const MAX_PIXELS: u64 = 1 << 28;
+
 /// A BOP Challenge task: which targets file a run, an evaluation or a score reads.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -267,12 +267,14 @@ impl Ply {
                         .ok_or_else(|| err("property without a name".into()))?;
                     let data = match &ty {
                         PropertyType::Scalar(s) if s.is_float() && *s == ScalarType::F32 => {
-                            Column::F32(Vec::with_capacity(el.count))
+                            Column::F32(Vec::with_capacity(el.count.min(bytes.len())))
                         }
                         PropertyType::Scalar(ScalarType::F64) => {
-                            Column::F64(Vec::with_capacity(el.count))
+                            Column::F64(Vec::with_capacity(el.count.min(bytes.len())))
                         }
-                        PropertyType::Scalar(_) => Column::Int(Vec::with_capacity(el.count)),
+                        PropertyType::Scalar(_) => {
+                            Column::Int(Vec::with_capacity(el.count.min(bytes.len())))
+                        }
                         PropertyType::List { .. } => Column::List {
                             offsets: vec![0],
                             values: Vec::new(),
@@ -293,6 +295,9 @@ impl Ply {
         let format =
             format.ok_or_else(|| BopError::invalid(path, "PLY header has no format line"))?;
         let body = &bytes[header_end..];
+        if format != Format::Ascii {
+            check_binary_sizes(path, body.len(), &elements)?;
+        }
         match format {
             Format::Ascii => read_ascii(path, header.lines().count(), body, &mut elements)?,
             _ => read_binary(path, format == Format::BinaryBigEndian, body, &mut elements)?,
@@ -459,6 +464,34 @@ fn split_header<'a>(path: &Path, bytes: &'a [u8]) -> Result<(usize, &'a str)> {
     let header = std::str::from_utf8(&bytes[..pos + needle.len()])
         .map_err(|_| BopError::invalid(path, "PLY header is not valid UTF-8"))?;
     Ok((end, header))
+}
+
+/// Refuse a binary body shorter than its elements' counts need (each row at least its scalars
+/// and its lists' lengths), before reading a row: a header may claim any count.
+fn check_binary_sizes(path: &Path, body_len: usize, elements: &[Element]) -> Result<()> {
+    let mut need = 0u128;
+    for el in elements {
+        let row: u128 = el
+            .properties
+            .iter()
+            .map(|p| match p.ty {
+                PropertyType::Scalar(s) => s.size() as u128,
+                PropertyType::List { count, .. } => count.size() as u128,
+            })
+            .sum();
+        need += row * el.count as u128;
+        if need > body_len as u128 {
+            return Err(BopError::invalid(
+                path,
+                format!(
+                    "header claims `element {} {}` ({row} bytes a row at least), but the binary \
+                     body has only {body_len} bytes; the file is truncated or its header is wrong",
+                    el.name, el.count
+                ),
+            ));
+        }
+    }
+    Ok(())
 }
 
 fn read_binary(path: &Path, be: bool, body: &[u8], elements: &mut [Element]) -> Result<()> {
@@ -641,7 +674,8 @@ fn read_ascii(
                                 });
                             }
                         };
-                        let mut vals = Vec::with_capacity(n);
+                        // At most one value per body byte, whatever the length claims.
+                        let mut vals = Vec::with_capacity(n.min(text.len()));
                         for _ in 0..n {
                             let (line, tok) =
                                 toks.next(path, &el_name, row, &p.name, "a list item")?;
