@@ -463,3 +463,41 @@ fn a_malformed_dataset_file_is_named_with_its_json_path() {
         "{e}"
     );
 }
+
+#[test]
+fn a_reader_that_stops_reading_ends_the_output_quietly() {
+    // `x0 validate BIG.csv | head -1`: the first line comes after parsing, the rest after the
+    // checks, by which time the reader has gone. Before, the next `println!` panicked on EPIPE
+    // (exit 101, a backtrace on stderr).
+    let dir = tempfile::tempdir().unwrap();
+    let mut text = String::from("scene_id,im_id,obj_id,score,R,t,time\n");
+    for i in 0..200_000 {
+        text.push_str(&format!("1,{i},1,0.9,1 0 0 0 1 0 0 0 1,0 0 500,-{i}\n"));
+    }
+    let csv = dir.path().join("big.csv");
+    std::fs::write(&csv, text).unwrap();
+    let mut child = x0()
+        .args(["validate", csv.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    {
+        use std::io::BufRead;
+        let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+        out.read_line(&mut first).unwrap();
+    } // the pipe's read end closes here
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(first.contains("big.csv"), "{first}");
+    assert!(!err.contains("panicked"), "{err}");
+    use std::os::unix::process::ExitStatusExt;
+    // Killed by SIGPIPE as `head`'s writers are, or done before the reader left (1: the
+    // times are invalid).
+    assert!(
+        o.status.signal() == Some(13) || o.status.code() == Some(1),
+        "{:?} {err}",
+        o.status
+    );
+}

@@ -140,6 +140,9 @@ pub fn main() -> ExitCode {
         _ => "info",
     };
     init_logging(cli.log_format, level);
+    if !cli.command.serves() {
+        exit_quietly_on_broken_pipe();
+    }
     let result = match cli.command {
         Command::Demo(a) => demo::run(a),
         Command::Synth(a) => synth::run(a),
@@ -169,6 +172,35 @@ pub fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::from(exit::ERROR)
         }
+    }
+}
+
+impl Command {
+    /// Whether the command serves or runs the job system (coordinator, workers, local runs): it
+    /// writes to sockets and child pipes, where a reader that went away is an error to handle,
+    /// not a reason to stop.
+    fn serves(&self) -> bool {
+        matches!(
+            self,
+            Command::Coordinator(_)
+                | Command::Worker(_)
+                | Command::Run(_)
+                | Command::Resume(_)
+                | Command::Demo(_)
+                | Command::Bench(_)
+                | Command::Slurm(_)
+        )
+    }
+}
+
+/// A command that prints for a reader (`| head`, a pager) ends quietly when the reader stops
+/// reading, as Unix tools do: the default SIGPIPE action, where Rust's runtime ignores the
+/// signal and `println!` then panics on EPIPE (exit 101).
+fn exit_quietly_on_broken_pipe() {
+    #[cfg(unix)]
+    // SAFETY: called once at start-up, before any thread is spawned; SIG_DFL is a valid action.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
 
