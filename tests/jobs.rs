@@ -116,6 +116,17 @@ fn open_db(run: &Path) -> (tokio::runtime::Runtime, Db) {
     (rt, db)
 }
 
+/// A worker registered straight in the database (leases go to registered workers only).
+fn db_worker(rt: &tokio::runtime::Runtime, db: &Db) -> String {
+    rt.block_on(db.register_worker(&x0_protocol::wire::RegisterRequest {
+        host: "test".into(),
+        pid: std::process::id(),
+        device: serde_json::Value::Null,
+        scheduler: Default::default(),
+    }))
+    .unwrap()
+}
+
 /// Every job done exactly once: one accepted completion, one artifact that matches its record.
 fn assert_each_done_once(run: &Path, n: usize) {
     let (rt, db) = open_db(run);
@@ -287,7 +298,8 @@ fn drain_releases_without_consuming_an_attempt_and_exits_0() {
         vec![Some("released".to_string()), Some("released".to_string())]
     );
     // Released attempts were not consumed: the next lease is attempt 1 of 3 again.
-    let job = match rt.block_on(db.lease("t")).unwrap() {
+    let w = db_worker(&rt, &db);
+    let job = match rt.block_on(db.lease(&w)).unwrap() {
         x0_coordinator::db::LeaseOutcome::Job(j) => j,
         _ => panic!("expected a job"),
     };
@@ -476,6 +488,15 @@ fn requests_need_the_token_and_well_formed_bodies() {
             .await
             .unwrap();
         assert_eq!(r.status(), 409);
+        // A worker id the coordinator never issued: no lease (403), nothing changed.
+        let r = http
+            .post(format!("{url}/v1/lease"))
+            .bearer_auth(&token)
+            .json(&lease)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 403);
         assert_eq!(status(&run)["counts"], before["counts"]);
         let m = http
             .get(format!("{url}/metrics"))
@@ -566,7 +587,8 @@ fn planning_a_dataset_makes_onboard_and_eval_jobs_with_dependencies() {
     let (rt, db) = open_db(&run);
     // Onboarding first; an eval job waits until its objects are onboarded.
     let mut keys = Vec::new();
-    while let x0_coordinator::db::LeaseOutcome::Job(j) = rt.block_on(db.lease("t")).unwrap() {
+    let w = db_worker(&rt, &db);
+    while let x0_coordinator::db::LeaseOutcome::Job(j) = rt.block_on(db.lease(&w)).unwrap() {
         keys.push(j.kind.clone());
     }
     assert_eq!(keys, vec!["onboard"; 5]);

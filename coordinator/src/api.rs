@@ -54,7 +54,8 @@ impl IntoResponse for ApiError {
 impl From<DbError> for ApiError {
     fn from(e: DbError) -> Self {
         let code = match &e {
-            DbError::Stale { .. } => StatusCode::CONFLICT,
+            DbError::Stale { .. } | DbError::NotHolder { .. } => StatusCode::CONFLICT,
+            DbError::UnknownWorker(_) => StatusCode::FORBIDDEN,
             DbError::NotFound(_) => StatusCode::NOT_FOUND,
             DbError::Invalid(_) => StatusCode::UNPROCESSABLE_ENTITY,
             _ => StatusCode::INTERNAL_SERVER_ERROR,

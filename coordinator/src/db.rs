@@ -21,6 +21,12 @@ pub enum DbError {
     /// The fencing token does not match the job's current lease: a late or duplicate call.
     #[error("stale lease: job {job_id} attempt {attempt} is not the current lease")]
     Stale { job_id: i64, attempt: i64 },
+    /// The call names the current lease, but another worker holds it.
+    #[error("job {job_id} is leased to another worker than {worker_id}")]
+    NotHolder { job_id: i64, worker_id: String },
+    /// A lease asked for by a worker id the coordinator never issued.
+    #[error("worker {0} is not registered with this coordinator; register first")]
+    UnknownWorker(String),
     #[error("{0}")]
     NotFound(String),
     #[error("{0}")]
@@ -28,6 +34,9 @@ pub enum DbError {
 }
 
 pub type Result<T> = std::result::Result<T, DbError>;
+
+/// The longest failure message stored (characters); the log tail keeps the rest.
+pub const MAX_ERROR_MESSAGE_CHARS: usize = 2000;
 
 pub const STATES: [&str; 5] = ["pending", "leased", "done", "failed", "cancelled"];
 
@@ -195,6 +204,13 @@ impl Db {
     /// statement: the choice and the claim are atomic; the `jobs_leased` trigger records the
     /// attempt and the worker's current job.
     pub async fn lease(&self, worker_id: &str) -> Result<LeaseOutcome> {
+        let known: Option<i64> = sqlx::query_scalar("SELECT 1 FROM workers WHERE id = ?")
+            .bind(worker_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        if known.is_none() {
+            return Err(DbError::UnknownWorker(worker_id.to_string()));
+        }
         let now = now_ms();
         let expires = now + self.cfg.lease_ttl_ms as i64;
         let row = sqlx::query(
@@ -252,18 +268,26 @@ impl Db {
 
     /// Check that (job, attempt) is the current lease inside a transaction.
     async fn guard(tx: &mut Transaction<'static, Sqlite>, r: &JobRef) -> Result<(String, String)> {
-        let row = sqlx::query("SELECT state, attempt, kind, key FROM jobs WHERE id = ?")
-            .bind(r.job_id)
-            .fetch_optional(&mut **tx)
-            .await?;
+        let row =
+            sqlx::query("SELECT state, attempt, kind, key, lease_owner FROM jobs WHERE id = ?")
+                .bind(r.job_id)
+                .fetch_optional(&mut **tx)
+                .await?;
         let Some(row) = row else {
             return Err(DbError::NotFound(format!("no job {}", r.job_id)));
         };
-        let (state, attempt): (String, i64) = (row.get(0), row.get(1));
+        let (state, attempt, owner): (String, i64, Option<String>) =
+            (row.get(0), row.get(1), row.get(4));
         if state != "leased" || attempt != r.attempt {
             return Err(DbError::Stale {
                 job_id: r.job_id,
                 attempt: r.attempt,
+            });
+        }
+        if owner.as_deref() != Some(r.worker_id.as_str()) {
+            return Err(DbError::NotHolder {
+                job_id: r.job_id,
+                worker_id: r.worker_id.clone(),
             });
         }
         Ok((row.get(2), row.get(3)))
@@ -298,11 +322,12 @@ impl Db {
         // The worker's liveness is the lease itself; `workers.last_heartbeat` moves with leases
         // and completions.
         let n = sqlx::query(
-            "UPDATE jobs SET lease_expires = ? WHERE id = ? AND attempt = ? AND state = 'leased'",
+            "UPDATE jobs SET lease_expires = ? WHERE id = ? AND attempt = ? AND state = 'leased' AND lease_owner = ?",
         )
         .bind(now_ms() + self.cfg.lease_ttl_ms as i64)
         .bind(r.job_id)
         .bind(r.attempt)
+        .bind(&r.worker_id)
         .execute(&self.pool)
         .await?
         .rows_affected();
@@ -329,9 +354,9 @@ impl Db {
         // closes the attempt and frees the worker.
         let row = sqlx::query(
             "UPDATE jobs SET state = 'done', lease_owner = NULL, lease_expires = NULL, done_at = ?1, updated_at = ?1, error_class = NULL, error_message = NULL, stage_ms = ?4
-             WHERE id = ?2 AND attempt = ?3 AND state = 'leased' RETURNING kind, key",
+             WHERE id = ?2 AND attempt = ?3 AND state = 'leased' AND lease_owner = ?5 RETURNING kind, key",
         )
-        .bind(now).bind(req.job_id).bind(req.attempt).bind(&stage)
+        .bind(now).bind(req.job_id).bind(req.attempt).bind(&stage).bind(&req.worker_id)
         .fetch_optional(&mut *tx)
         .await?;
         let Some(row) = row else {
@@ -405,16 +430,18 @@ impl Db {
             (row.get(0), row.get(1))
         };
         let tail: String = tail_chars(&req.log_tail, 64 * 1024);
+        // The message is returned in every status: a bounded head of it.
+        let message: String = req.message.chars().take(MAX_ERROR_MESSAGE_CHARS).collect();
         sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'failed', error_class = ?, log_tail = ? WHERE job_id = ? AND attempt = ?")
             .bind(now).bind(req.error_class.as_str()).bind(&tail).bind(req.job_id).bind(req.attempt).execute(&mut *tx).await?;
         let permanent = used >= max || !req.error_class.retryable();
         if permanent {
             sqlx::query("UPDATE jobs SET state = 'failed', lease_owner = NULL, lease_expires = NULL, error_class = ?, error_message = ?, log_tail = ?, updated_at = ? WHERE id = ?")
-                .bind(req.error_class.as_str()).bind(&req.message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
+                .bind(req.error_class.as_str()).bind(&message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
             Self::cancel_dependents(&mut tx, req.job_id, &key, now).await?;
         } else {
             sqlx::query("UPDATE jobs SET state = 'pending', lease_owner = NULL, lease_expires = NULL, not_before = ?, error_class = ?, error_message = ?, log_tail = ?, updated_at = ? WHERE id = ?")
-                .bind(now + self.backoff(used)).bind(req.error_class.as_str()).bind(&req.message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
+                .bind(now + self.backoff(used)).bind(req.error_class.as_str()).bind(&message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
         }
         sqlx::query("UPDATE workers SET current_job = NULL WHERE id = ?")
             .bind(&req.worker_id)
@@ -799,6 +826,87 @@ mod tests {
         assert_eq!(tail.as_deref(), Some("last lines"));
         assert_eq!(db.retry(Some("a")).await.unwrap(), 1);
         assert_eq!(lease(&db, &w).await.attempts_used, 1);
+    }
+
+    #[tokio::test]
+    async fn only_the_worker_holding_a_lease_can_heartbeat_complete_fail_or_release_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        db.add_jobs(&[job("a", 3)]).await.unwrap();
+        let (holder, other) = (worker(&db).await, worker(&db).await);
+        let j = lease(&db, &holder).await;
+        let r = |w: &str| JobRef {
+            worker_id: w.into(),
+            job_id: j.job_id,
+            attempt: j.attempt,
+        };
+        let fail = |w: &str| FailRequest {
+            worker_id: w.into(),
+            job_id: j.job_id,
+            attempt: j.attempt,
+            error_class: x0_protocol::job::ErrorClass::BadInput,
+            message: "forged".into(),
+            log_tail: String::new(),
+        };
+        // Another registered worker with the right job id and attempt: refused every way.
+        assert!(matches!(
+            db.heartbeat(&r(&other)).await,
+            Err(DbError::Stale { .. })
+        ));
+        assert!(matches!(
+            db.fail(&fail(&other)).await,
+            Err(DbError::NotHolder { .. })
+        ));
+        assert!(matches!(
+            db.release(&r(&other)).await,
+            Err(DbError::NotHolder { .. })
+        ));
+        let promoted = std::sync::atomic::AtomicBool::new(false);
+        let forged = db
+            .complete(&complete(&other, &j), |_, _| {
+                promoted.store(true, std::sync::atomic::Ordering::SeqCst);
+                Ok(vec![])
+            })
+            .await;
+        assert!(matches!(forged, Err(DbError::Stale { .. })), "{forged:?}");
+        assert!(
+            !promoted.load(std::sync::atomic::Ordering::SeqCst),
+            "promoted for a forger"
+        );
+        // The lease is untouched: its holder heartbeats and completes it.
+        assert_eq!(db.status().await.unwrap().counts["leased"], 1);
+        db.heartbeat(&r(&holder)).await.unwrap();
+        db.complete(&complete(&holder, &j), |_, _| Ok(vec![]))
+            .await
+            .unwrap();
+        assert_eq!(db.status().await.unwrap().counts["done"], 1);
+    }
+
+    #[tokio::test]
+    async fn a_worker_id_never_issued_gets_no_lease_and_failure_messages_are_bounded() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        db.add_jobs(&[job("a", 3)]).await.unwrap();
+        assert!(matches!(
+            db.lease("w9999-forged-1").await,
+            Err(DbError::UnknownWorker(_))
+        ));
+        assert_eq!(db.status().await.unwrap().counts["pending"], 1);
+        let w = worker(&db).await;
+        let j = lease(&db, &w).await;
+        db.fail(&FailRequest {
+            worker_id: w.clone(),
+            job_id: j.job_id,
+            attempt: j.attempt,
+            error_class: x0_protocol::job::ErrorClass::BadInput,
+            message: "x".repeat(1 << 20),
+            log_tail: String::new(),
+        })
+        .await
+        .unwrap();
+        let s = db.status().await.unwrap();
+        let stored = s.failures[0].message.as_deref().unwrap_or_default();
+        assert_eq!(stored.chars().count(), MAX_ERROR_MESSAGE_CHARS);
     }
 
     #[tokio::test]

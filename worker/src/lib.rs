@@ -16,6 +16,7 @@ pub mod shutdown;
 
 use attempt::JobAttempt;
 use client::{CallError, Client};
+use reqwest::StatusCode;
 use shutdown::Shutdown;
 use std::collections::BTreeMap;
 use std::future::Future;
@@ -117,26 +118,11 @@ pub async fn run(
         cfg: cfg.clone(),
         url: tokio::sync::RwLock::new(loc),
     };
-    let host = x0_protocol::rundir::hostname();
-    let reg = RegisterRequest {
-        host: host.clone(),
-        pid: std::process::id(),
-        device: cfg.device.clone(),
-        scheduler: scheduler_ids(),
+    let reg = match register(&client, &cfg).await {
+        Ok(r) => r,
+        Err(code) => return code,
     };
-    let reg: RegisterResponse = match client.call("/register", Some(&reg)).await {
-        Ok(Some(r)) => r,
-        Ok(None) => return exit::TRANSIENT,
-        Err(CallError::Unauthorized) => {
-            tracing::error!("the coordinator refused the token: check RUN/token or --token-file");
-            return exit::CONFIG;
-        }
-        Err(e) => {
-            tracing::error!("register: {e}");
-            return exit::TRANSIENT;
-        }
-    };
-    let wid = reg.worker_id.clone();
+    let mut wid = reg.worker_id.clone();
     tracing::info!(worker = %wid, "registered");
     let client = Arc::new(client);
     loop {
@@ -157,6 +143,16 @@ pub async fn run(
             Err(CallError::Unreachable(e)) => {
                 tracing::error!("coordinator unreachable: {e}");
                 return exit::TRANSIENT;
+            }
+            Err(CallError::Status(StatusCode::FORBIDDEN, e)) => {
+                // A coordinator restored from a snapshot older than our registration does not
+                // know us: register again, under a new id.
+                tracing::warn!("lease refused ({e}); registering again");
+                match register(&client, &cfg).await {
+                    Ok(r) => wid = r.worker_id,
+                    Err(code) => return code,
+                }
+                continue;
             }
             Err(e) => {
                 tracing::warn!("lease: {e}");
@@ -189,6 +185,28 @@ pub async fn run(
         };
         if let Err(code) = attempt.run(&runner, &shutdown).await {
             return code;
+        }
+    }
+}
+
+/// Register with the coordinator: the worker id that leases carry. `Err` is the exit code.
+async fn register(client: &Client, cfg: &WorkerConfig) -> Result<RegisterResponse, i32> {
+    let req = RegisterRequest {
+        host: x0_protocol::rundir::hostname(),
+        pid: std::process::id(),
+        device: cfg.device.clone(),
+        scheduler: scheduler_ids(),
+    };
+    match client.call("/register", Some(&req)).await {
+        Ok(Some(r)) => Ok(r),
+        Ok(None) => Err(exit::TRANSIENT),
+        Err(CallError::Unauthorized) => {
+            tracing::error!("the coordinator refused the token: check RUN/token or --token-file");
+            Err(exit::CONFIG)
+        }
+        Err(e) => {
+            tracing::error!("register: {e}");
+            Err(exit::TRANSIENT)
         }
     }
 }
