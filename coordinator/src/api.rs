@@ -193,8 +193,52 @@ fn stale(s: &Shared, e: &DbError) {
     }
 }
 
-/// Check a manifest against the files in `dir`: exist, size and SHA-256 match, no escaping path.
+/// Refuse an attempt folder that is, or holds, anything but regular files and folders: a
+/// symbolic link would have the coordinator checksum, promote and `x0 merge` read a file
+/// outside the run. Nothing is followed, and nothing about a link's target is reported.
+fn plain_tree(dir: &Path) -> Result<(), String> {
+    let meta = match std::fs::symlink_metadata(dir) {
+        Ok(m) => m,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(format!("{}: {e}", dir.display())),
+    };
+    let kind = meta.file_type();
+    if kind.is_symlink() {
+        return Err(format!(
+            "{} is a symbolic link; an attempt folder may hold only regular files and folders",
+            dir.display()
+        ));
+    }
+    if !kind.is_dir() {
+        return Err(format!("{} is not a folder", dir.display()));
+    }
+    let entries = std::fs::read_dir(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    for entry in entries {
+        let entry = entry.map_err(|e| format!("{}: {e}", dir.display()))?;
+        let kind = entry
+            .file_type()
+            .map_err(|e| format!("{}: {e}", entry.path().display()))?;
+        if kind.is_dir() {
+            plain_tree(&entry.path())?;
+        } else if !kind.is_file() {
+            return Err(format!(
+                "{} is {}; an attempt folder may hold only regular files and folders",
+                entry.path().display(),
+                if kind.is_symlink() {
+                    "a symbolic link"
+                } else {
+                    "not a regular file"
+                }
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Check a manifest against the files in `dir`: exist, size and SHA-256 match, no escaping
+/// path, and nothing in the folder that is not a regular file or folder ([`plain_tree`]).
 fn verify_manifest(dir: &Path, arts: &[ArtifactEntry]) -> Result<(), String> {
+    plain_tree(dir)?;
     for a in arts {
         let rel = Path::new(&a.path);
         if rel.is_absolute()
@@ -208,7 +252,11 @@ fn verify_manifest(dir: &Path, arts: &[ArtifactEntry]) -> Result<(), String> {
             ));
         }
         let p = dir.join(rel);
-        let meta = std::fs::metadata(&p).map_err(|e| format!("artifact {}: {e}", p.display()))?;
+        let meta =
+            std::fs::symlink_metadata(&p).map_err(|e| format!("artifact {}: {e}", p.display()))?;
+        if !meta.is_file() {
+            return Err(format!("artifact {} is not a regular file", p.display()));
+        }
         if meta.len() != a.size {
             return Err(format!(
                 "artifact {}: size {} on disk, {} in the manifest",
@@ -361,4 +409,56 @@ async fn metrics(State(s): State<Shared>) -> Result<Response, ApiError> {
     ));
     out.push_str(&format!("x0_lease_latency_seconds_count {n}\n"));
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn entry(dir: &Path, path: &str) -> ArtifactEntry {
+        let p = dir.join(path);
+        ArtifactEntry {
+            path: path.into(),
+            size: std::fs::metadata(&p).unwrap().len(),
+            sha256: x0_core::fsutil::sha256_file(&p).unwrap(),
+        }
+    }
+
+    #[test]
+    fn a_manifest_of_regular_files_passes_and_no_link_is_followed() {
+        let run = tempfile::tempdir().unwrap();
+        let outside = tempfile::tempdir().unwrap();
+        let secret = outside.path().join("secret.txt");
+        std::fs::write(&secret, "outside the run, 27 bytes.\n").unwrap();
+        let attempt = run.path().join("a.attempt-1.tmp");
+        std::fs::create_dir_all(attempt.join("sub")).unwrap();
+        std::fs::write(attempt.join("sub/ok.txt"), "fine").unwrap();
+        let ok = entry(&attempt, "sub/ok.txt");
+        assert_eq!(verify_manifest(&attempt, std::slice::from_ref(&ok)), Ok(()));
+
+        // A link listed in the manifest, with the target's true size and hash.
+        std::os::unix::fs::symlink(&secret, attempt.join("link")).unwrap();
+        let forged = entry(&attempt, "link");
+        let e = verify_manifest(&attempt, &[ok.clone(), forged]).unwrap_err();
+        assert!(e.contains("symbolic link"), "{e}");
+        assert!(
+            !e.contains("27") && !e.contains("secret"),
+            "reports the target: {e}"
+        );
+        // An unlisted link is refused too: the whole folder is promoted and merged.
+        let e = verify_manifest(&attempt, std::slice::from_ref(&ok)).unwrap_err();
+        assert!(e.contains("symbolic link"), "{e}");
+        std::fs::remove_file(attempt.join("link")).unwrap();
+        std::os::unix::fs::symlink(outside.path(), attempt.join("sub/dir")).unwrap();
+        assert!(verify_manifest(&attempt, std::slice::from_ref(&ok)).is_err());
+        std::fs::remove_file(attempt.join("sub/dir")).unwrap();
+
+        // An attempt folder that is itself a link to a folder outside the run.
+        std::fs::write(outside.path().join("ok.txt"), "fine").unwrap();
+        let linked = run.path().join("b.attempt-1.tmp");
+        std::os::unix::fs::symlink(outside.path(), &linked).unwrap();
+        let e = verify_manifest(&linked, &[entry(outside.path(), "ok.txt")]).unwrap_err();
+        assert!(e.contains("symbolic link"), "{e}");
+        assert_eq!(verify_manifest(&attempt, &[ok]), Ok(()));
+    }
 }
