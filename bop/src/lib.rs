@@ -98,7 +98,39 @@ pub enum BopError {
     Invalid { path: PathBuf, message: String },
 }
 
+/// Whether an I/O error is the storage's, not the file's: a full disk or quota, a stale NFS
+/// handle, a device I/O error, a timeout or an interrupted call. Retrying may succeed; a file
+/// that is missing, unreadable by permission or malformed will not change.
+pub fn io_is_transient(e: &std::io::Error) -> bool {
+    use std::io::ErrorKind::*;
+    /// EIO on Linux and the BSDs; the standard library leaves it uncategorised.
+    const EIO: i32 = 5;
+    matches!(
+        e.kind(),
+        StorageFull
+            | QuotaExceeded
+            | StaleNetworkFileHandle
+            | TimedOut
+            | Interrupted
+            | WouldBlock
+            | ResourceBusy
+            | NetworkDown
+            | NetworkUnreachable
+            | HostUnreachable
+            | ConnectionReset
+            | ConnectionAborted
+    ) || (cfg!(unix) && e.raw_os_error() == Some(EIO))
+}
+
 impl BopError {
+    /// Whether retrying could succeed ([`io_is_transient`]); content errors never are.
+    pub fn is_transient(&self) -> bool {
+        match self {
+            BopError::Io { source, .. } => io_is_transient(source),
+            _ => false,
+        }
+    }
+
     pub fn io(path: &Path, source: std::io::Error) -> Self {
         BopError::Io {
             path: path.to_path_buf(),
@@ -184,6 +216,21 @@ pub fn to_bop_json_string<T: Serialize>(value: &T) -> serde_json::Result<String>
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn storage_errors_are_transient_and_content_errors_are_not() {
+        let p = std::path::Path::new("scene_gt.json");
+        let io = |code: i32| super::BopError::io(p, std::io::Error::from_raw_os_error(code));
+        // ENOSPC, EDQUOT, ESTALE, EIO, ETIMEDOUT on Linux.
+        for code in [28, 122, 116, 5, 110] {
+            assert!(io(code).is_transient(), "errno {code}");
+        }
+        // ENOENT, EACCES, EISDIR: the file, not the storage.
+        for code in [2, 13, 21] {
+            assert!(!io(code).is_transient(), "errno {code}");
+        }
+        assert!(!super::BopError::invalid(p, "bad").is_transient());
+    }
+
     use super::*;
     use std::collections::BTreeMap;
 

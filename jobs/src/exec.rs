@@ -97,7 +97,7 @@ fn run_onboard(
         x0_onboard::OnboardError::Cancelled => {
             JobError::new(ErrorClass::Interrupted, "interrupted by a drain")
         }
-        x0_onboard::OnboardError::Bop(b) => JobError::new(ErrorClass::BadInput, b.to_string()),
+        x0_onboard::OnboardError::Bop(b) => bop_error(&b),
         x0_onboard::OnboardError::BadInput(m) => JobError::new(ErrorClass::BadInput, m),
         x0_onboard::OnboardError::Timeout(m) => JobError::new(ErrorClass::Timeout, m),
         other => JobError::new(ErrorClass::Internal, other.to_string()),
@@ -137,7 +137,7 @@ fn run_eval(
     )
     .map_err(|e| match e {
         EvalError::Cancelled => JobError::new(ErrorClass::Interrupted, "interrupted by a drain"),
-        EvalError::Bop(b) => JobError::new(ErrorClass::BadInput, b.to_string()),
+        EvalError::Bop(b) => bop_error(&b),
         EvalError::BadInput(m) => JobError::new(ErrorClass::BadInput, m),
         other => JobError::new(ErrorClass::Internal, other.to_string()),
     })?;
@@ -191,4 +191,31 @@ fn run_compute(spec: &JobSpec, ctx: &JobContext) -> Result<JobOutcome, JobError>
         .stage_ms
         .insert("compute".into(), start.elapsed().as_secs_f64() * 1e3);
     Ok(outcome)
+}
+
+/// A dataset or artifact error as a job error: `storage` (retried) where the storage failed,
+/// `bad_input` (never retried, dependents cancelled) where the content is at fault.
+fn bop_error(b: &x0_bop::BopError) -> JobError {
+    let class = if b.is_transient() {
+        ErrorClass::Storage
+    } else {
+        ErrorClass::BadInput
+    };
+    JobError::new(class, b.to_string())
+}
+
+#[cfg(test)]
+mod error_class_tests {
+    use super::*;
+
+    #[test]
+    fn a_full_disk_is_retried_and_a_bad_file_is_not() {
+        let p = std::path::Path::new("results.csv");
+        let full = x0_bop::BopError::io(p, std::io::Error::from_raw_os_error(28));
+        assert_eq!(bop_error(&full).class, ErrorClass::Storage);
+        assert!(bop_error(&full).class.retryable());
+        let bad = x0_bop::BopError::invalid(p, "not a CSV");
+        assert_eq!(bop_error(&bad).class, ErrorClass::BadInput);
+        assert!(!bop_error(&bad).class.retryable());
+    }
 }

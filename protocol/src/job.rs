@@ -97,6 +97,9 @@ pub fn attempt_log(kind: &str, key: &str, attempt: i64) -> String {
 #[serde(rename_all = "snake_case")]
 pub enum ErrorClass {
     BadInput,
+    /// The storage failed (disk or quota full, stale NFS handle, I/O error, timeout): retried
+    /// with backoff, as the content may well be fine.
+    Storage,
     Oom,
     DeviceError,
     Timeout,
@@ -109,6 +112,7 @@ impl ErrorClass {
     pub fn as_str(self) -> &'static str {
         match self {
             ErrorClass::BadInput => "bad_input",
+            ErrorClass::Storage => "storage",
             ErrorClass::Oom => "oom",
             ErrorClass::DeviceError => "device_error",
             ErrorClass::Timeout => "timeout",
