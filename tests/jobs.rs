@@ -690,3 +690,57 @@ fn queue_benchmark_runs_every_job_and_reports() {
         assert!(stderr(&o).contains(bad[0]), "{bad:?}: {}", stderr(&o));
     }
 }
+
+#[test]
+fn a_pending_long_poll_does_not_hold_up_the_coordinators_shutdown() {
+    // One job, leased by a first worker; a second worker's lease then waits (up to 60 s) for
+    // work. SIGTERM must end that wait at once: before, the exit took 59 s, longer than a
+    // Kubernetes grace period, and the final snapshot was lost.
+    let tmp = tempfile::tempdir().unwrap();
+    let run = plan_compute(tmp.path(), 1, 100);
+    let coord = start_coordinator(&run, &[]);
+    let rd = RunDir::new(&run);
+    let url = rd.read_rendezvous().unwrap().url;
+    let token = rd.read_token().unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async move {
+        let http = reqwest::Client::new();
+        let post = |path: &str, body: serde_json::Value| {
+            http.post(format!("{url}/v1/{path}"))
+                .bearer_auth(&token)
+                .json(&body)
+                .send()
+        };
+        let json = |r: reqwest::Response| async move { r.json::<serde_json::Value>().await.unwrap() };
+        let register = serde_json::json!({"host": "t", "pid": 1, "device": null, "scheduler": {}});
+        let w1 = json(post("register", register.clone()).await.unwrap()).await;
+        let lease = |w: &serde_json::Value, wait: u64| {
+            serde_json::json!({"worker_id": w["worker_id"], "wait_ms": wait})
+        };
+        let r = json(post("lease", lease(&w1, 0)).await.unwrap()).await;
+        assert!(r["job"].is_object(), "{r}");
+        let w2 = json(post("register", register).await.unwrap()).await;
+        let waiting = tokio::spawn(post("lease", lease(&w2, 60_000)));
+        // Let the long-poll start waiting, then stop the coordinator.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let t0 = Instant::now();
+        signal(&coord, "TERM");
+        let mut coord = coord;
+        let status = tokio::task::spawn_blocking(move || coord.wait().unwrap())
+            .await
+            .unwrap();
+        let took = t0.elapsed();
+        assert!(status.success(), "{status:?}");
+        assert!(took < Duration::from_secs(10), "shutdown took {took:?}");
+        let answer = waiting.await.unwrap().unwrap();
+        assert_eq!(answer.status(), 200);
+        let body = json(answer).await;
+        assert!(body["job"].is_null(), "{body}");
+    });
+    // The final snapshot was written.
+    assert!(std::fs::read_dir(rd.snapshots_dir()).unwrap().count() >= 1);
+}

@@ -39,6 +39,9 @@ pub struct AppState {
     pub heartbeat_ms: u64,
     /// job id → (kind, key) of leased jobs, to find the attempt's folder without a query.
     pub jobs: std::sync::Mutex<std::collections::HashMap<i64, (String, String)>>,
+    /// Turns true when the coordinator stops: pending long-polls answer at once, so that the
+    /// graceful shutdown (and its final snapshot) does not wait out their 60 s.
+    pub stopping: tokio::sync::watch::Receiver<bool>,
 }
 
 pub type Shared = Arc<AppState>;
@@ -129,7 +132,17 @@ async fn lease(
 ) -> Result<Json<LeaseResponse>, ApiError> {
     let req = body(b)?;
     let deadline = Instant::now() + Duration::from_millis(req.wait_ms.min(60_000));
+    let mut stopping = s.stopping.clone();
+    let no_job = || {
+        Json(LeaseResponse {
+            job: None,
+            drained: false,
+        })
+    };
     loop {
+        if *stopping.borrow() {
+            return Ok(no_job());
+        }
         let notified = s.notify.notified();
         tokio::pin!(notified);
         notified.as_mut().enable();
@@ -172,7 +185,10 @@ async fn lease(
                     let ms = (nb - crate::db::now_ms()).max(1) as u64;
                     until = until.min(now + Duration::from_millis(ms));
                 }
-                let _ = tokio::time::timeout_at(until.into(), notified).await;
+                tokio::select! {
+                    _ = tokio::time::timeout_at(until.into(), notified) => {}
+                    _ = stopping.wait_for(|s| *s) => return Ok(no_job()),
+                }
             }
         }
     }

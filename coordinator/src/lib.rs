@@ -108,6 +108,7 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
             )));
         }
     }
+    let (stop, stop_rx) = tokio::sync::watch::channel(false);
     let state = Arc::new(api::AppState {
         db: db.clone(),
         token,
@@ -116,6 +117,7 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
         metrics: api::Metrics::default(),
         heartbeat_ms: cfg.heartbeat_ms,
         jobs: Default::default(),
+        stopping: stop_rx.clone(),
     });
     let addr = SocketAddr::new(cfg.bind, cfg.port);
     let listener = tokio::net::TcpListener::bind(addr)
@@ -131,7 +133,6 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
         cfg.bind.to_string()
     };
     let url = format!("http://{url_host}:{}", addr.port());
-    let (stop, stop_rx) = tokio::sync::watch::channel(false);
     let mut tasks = Vec::new();
     let app = api::router(state.clone());
     let mut rx = stop_rx.clone();
