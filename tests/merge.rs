@@ -179,6 +179,17 @@ fn merge_and_report_a_real_run() {
     assert!(err.contains("SHA-256"), "{err}");
     // The earlier merged file is untouched.
     assert_eq!(std::fs::read(&csv).unwrap(), first.0);
+    // The way out the message names: the done scene goes back to pending (a plain retry
+    // refuses a done job), and the merge then refuses for coverage, not by checksum.
+    assert!(err.contains("--force"), "{err}");
+    let o = run(&["retry", r, "--job", "000001"]);
+    assert_ne!(o.status.code(), Some(0), "a done job without --force");
+    assert!(x0_ok(&["retry", r, "--job", "000001", "--force"]).contains("000001"));
+    let st: serde_json::Value = serde_json::from_str(&x0_ok(&["status", r, "--json"])).unwrap();
+    assert_eq!(st["counts"]["pending"], 1, "{st}");
+    let o = run(&["merge", r]);
+    assert_ne!(o.status.code(), Some(0));
+    assert!(!stderr(&o).contains("SHA-256"), "{}", stderr(&o));
 }
 
 #[test]

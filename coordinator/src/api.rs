@@ -382,6 +382,13 @@ async fn retry(
     b: Result<Json<RetryRequest>, JsonRejection>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let r = body(b)?;
+    if r.force {
+        let keys = s.db.invalidate(&r.key).await?;
+        s.notify.notify_waiters();
+        return Ok(Json(
+            serde_json::json!({ "retried": keys.len(), "keys": keys }),
+        ));
+    }
     let n = s.db.retry(Some(&r.key)).await?;
     s.notify.notify_waiters();
     Ok(Json(serde_json::json!({ "retried": n })))

@@ -121,6 +121,14 @@ impl Db {
         &self.pool
     }
 
+    /// The time of the queue's last job state change (ms; `None` without jobs): which of two
+    /// copies of a queue is newer, by content.
+    pub async fn last_change(&self) -> Result<Option<i64>> {
+        Ok(sqlx::query_scalar("SELECT MAX(updated_at) FROM jobs")
+            .fetch_one(&self.pool)
+            .await?)
+    }
+
     pub async fn close(&self) {
         self.pool.close().await;
     }
@@ -522,6 +530,75 @@ impl Db {
         Ok(n)
     }
 
+    /// `x0 retry --force`: put the job `key` back to pending whatever it finished as (done
+    /// included: its artifact changed or went missing), and with it every job that depends on
+    /// it, transitively, that finished too; their artifact records are dropped and each
+    /// change is recorded in `invalidations`. Refused while the job or a dependent is pending
+    /// or leased (nothing to force, or a result on its way). Returns the keys re-queued.
+    pub async fn invalidate(&self, key: &str) -> Result<Vec<String>> {
+        let now = now_ms();
+        let mut tx = begin(&self.pool).await?;
+        let ids: Vec<(i64, String)> = sqlx::query_as("SELECT id, state FROM jobs WHERE key = ?")
+            .bind(key)
+            .fetch_all(&mut *tx)
+            .await?;
+        let (id, state) = match ids.as_slice() {
+            [] => return Err(DbError::NotFound(format!("no job with key {key}"))),
+            [one] => one.clone(),
+            _ => return Err(DbError::Invalid(format!("several jobs have the key {key}"))),
+        };
+        if state == "pending" || state == "leased" {
+            return Err(DbError::Invalid(format!(
+                "job {key} is {state}; --force re-queues finished jobs"
+            )));
+        }
+        let affected: Vec<(i64, String, String)> = sqlx::query_as(
+            "WITH RECURSIVE dep(id) AS (SELECT ?1 UNION SELECT d.job_id FROM job_deps d JOIN dep ON d.dep_id = dep.id)
+             SELECT j.id, j.key, j.state FROM jobs j WHERE j.id IN dep ORDER BY j.id",
+        )
+        .bind(id)
+        .fetch_all(&mut *tx)
+        .await?;
+        if let Some((_, k, _)) = affected
+            .iter()
+            .find(|(i, _, st)| *i != id && st == "leased")
+        {
+            return Err(DbError::Invalid(format!(
+                "job {k}, which depends on {key}, is leased; retry once it has finished"
+            )));
+        }
+        let mut keys = Vec::new();
+        for (jid, k, st) in affected.iter().filter(|(_, _, st)| st != "pending") {
+            sqlx::query("UPDATE jobs SET state = 'pending', attempts_used = 0, not_before = 0, done_at = NULL, error_class = NULL, error_message = NULL, updated_at = ? WHERE id = ?")
+                .bind(now).bind(jid).execute(&mut *tx).await?;
+            sqlx::query("DELETE FROM artifacts WHERE job_id = ?")
+                .bind(jid)
+                .execute(&mut *tx)
+                .await?;
+            sqlx::query(
+                "INSERT INTO invalidations (job_id, prior_state, cause, at) VALUES (?, ?, ?, ?)",
+            )
+            .bind(jid)
+            .bind(st)
+            .bind(key)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+            keys.push(k.clone());
+        }
+        tx.commit().await?;
+        Ok(keys)
+    }
+
+    /// The `invalidations` history: (job key, prior state, the key named), oldest first.
+    pub async fn invalidations(&self) -> Result<Vec<(String, String, String)>> {
+        Ok(sqlx::query_as(
+            "SELECT j.key, i.prior_state, i.cause FROM invalidations i JOIN jobs j ON j.id = i.job_id ORDER BY i.id",
+        )
+        .fetch_all(&self.pool)
+        .await?)
+    }
+
     pub async fn status(&self) -> Result<Status> {
         let mut counts: BTreeMap<String, i64> = STATES.iter().map(|s| (s.to_string(), 0)).collect();
         let mut by_kind: BTreeMap<String, BTreeMap<String, i64>> = BTreeMap::new();
@@ -907,6 +984,63 @@ mod tests {
         let s = db.status().await.unwrap();
         let stored = s.failures[0].message.as_deref().unwrap_or_default();
         assert_eq!(stored.chars().count(), MAX_ERROR_MESSAGE_CHARS);
+    }
+
+    #[tokio::test]
+    async fn force_requeues_a_done_job_and_its_finished_dependents_and_records_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        let mut b = job("b", 3);
+        b.deps = vec![("compute".into(), "a".into())];
+        let mut c = job("c", 3);
+        c.deps = vec![("compute".into(), "b".into())];
+        db.add_jobs(&[job("a", 3), b, c, job("d", 3)])
+            .await
+            .unwrap();
+        let w = worker(&db).await;
+        for _ in 0..4 {
+            let j = lease(&db, &w).await;
+            db.complete(&complete(&w, &j), |_, _| {
+                Ok(vec![("x".into(), 1, "00".into())])
+            })
+            .await
+            .unwrap();
+        }
+        assert_eq!(db.status().await.unwrap().counts["done"], 4);
+        // The plain retry refuses a done job; --force takes it and what depends on it.
+        assert!(matches!(
+            db.retry(Some("b")).await,
+            Err(DbError::Invalid(_))
+        ));
+        assert_eq!(db.invalidate("b").await.unwrap(), vec!["b", "c"]);
+        let s = db.status().await.unwrap();
+        assert_eq!((s.counts["done"], s.counts["pending"]), (2, 2));
+        let arts: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM artifacts")
+            .fetch_one(&db.pool)
+            .await
+            .unwrap();
+        assert_eq!(arts, 2, "the re-queued jobs' artifact records are gone");
+        assert_eq!(
+            db.invalidations().await.unwrap(),
+            vec![
+                ("b".to_string(), "done".to_string(), "b".to_string()),
+                ("c".to_string(), "done".to_string(), "b".to_string())
+            ]
+        );
+        // Pending now: nothing to force. A job with a leased dependent is refused.
+        assert!(matches!(db.invalidate("b").await, Err(DbError::Invalid(_))));
+        let j = lease(&db, &w).await;
+        assert_eq!(j.key, "b");
+        db.complete(&complete(&w, &j), |_, _| Ok(vec![]))
+            .await
+            .unwrap();
+        let j = lease(&db, &w).await;
+        assert_eq!(j.key, "c");
+        assert!(matches!(db.invalidate("a").await, Err(DbError::Invalid(_))));
+        assert!(matches!(
+            db.invalidate("zz").await,
+            Err(DbError::NotFound(_))
+        ));
     }
 
     #[tokio::test]

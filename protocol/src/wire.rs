@@ -95,6 +95,9 @@ pub struct FailRequest {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct RetryRequest {
     pub key: String,
+    /// Re-queue a job that finished (done included) and its finished dependents.
+    #[serde(default)]
+    pub force: bool,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

@@ -209,7 +209,7 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
         let sha = x0_core::fsutil::sha256_hex(&bytes);
         if bytes.len() as i64 != art.size || sha != art.sha256 {
             return Err(MergeError::Invalid(format!(
-                "{}: {} bytes with SHA-256 {sha}, but the coordinator recorded {} bytes with SHA-256 {}; the file changed after its job finished. Restore it or re-run the scene (`x0 retry RUN --job {}` after marking it failed)",
+                "{}: {} bytes with SHA-256 {sha}, but the coordinator recorded {} bytes with SHA-256 {}; the file changed after its job finished. Restore it or re-run the scene (`x0 retry RUN --job {} --force`)",
                 path.display(),
                 bytes.len(),
                 art.size,

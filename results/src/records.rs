@@ -96,18 +96,20 @@ fn json_or_null(s: Option<String>) -> serde_json::Value {
         .unwrap_or(serde_json::Value::Null)
 }
 
-/// The newer of this host's queue database and the run's newest snapshot: the coordinator may
-/// have run on another node, in which case only its snapshots are here.
-pub fn database_path(run: &Path) -> Result<(RunConfig, PathBuf), RecordsError> {
+/// The newer of this host's queue database and the run's newest snapshot, by content: the
+/// later last state change (`jobs.updated_at`), this host's database on a tie. The coordinator
+/// may have run on another node, in which case only its snapshots are here; and file times do
+/// not tell (in WAL mode `queue.db` keeps its last checkpoint's time, so after a crash an older
+/// snapshot looked newer than the database that had moved on).
+pub async fn database_path(run: &Path) -> Result<(RunConfig, PathBuf), RecordsError> {
     let rd = RunDir::new(run);
     let cfg = rd.read_config()?;
-    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
     let path = match (
         cfg.db_path.exists().then(|| cfg.db_path.clone()),
         rd.newest_snapshot(),
     ) {
         (Some(db), Some(snap)) => {
-            if mtime(&snap) > mtime(&db) {
+            if last_change(&snap).await? > last_change(&db).await? {
                 snap
             } else {
                 db
@@ -126,9 +128,17 @@ pub fn database_path(run: &Path) -> Result<(RunConfig, PathBuf), RecordsError> {
     Ok((cfg, path))
 }
 
+/// When the queue at `path` last changed a job (ms since the epoch; `None` without jobs).
+async fn last_change(path: &Path) -> Result<Option<i64>, RecordsError> {
+    let db = Db::open(path, false, QueueConfig::default()).await?;
+    let t = db.last_change().await;
+    db.close().await;
+    Ok(t?)
+}
+
 impl RunRecords {
     pub async fn load(run: &Path) -> Result<RunRecords, RecordsError> {
-        let (config, source) = database_path(run)?;
+        let (config, source) = database_path(run).await?;
         let db = Db::open(&source, false, QueueConfig::default()).await?;
         let r = Self::read(&db).await;
         db.close().await;
@@ -239,8 +249,30 @@ mod tests {
     /// Today's rule (the reliability issue asks for a generation counter instead): of this
     /// host's database and the newest snapshot, the one modified last is read; either alone is
     /// read; neither is a `NoDatabase` error naming both places.
-    #[test]
-    fn the_newer_of_database_and_snapshot_is_read() {
+    /// A queue at `path` whose one job last changed at `at` ms.
+    async fn queue_changed_at(path: &Path, at: i64) {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        let db = Db::open(path, true, QueueConfig::default()).await.unwrap();
+        db.add_jobs(&[x0_coordinator::db::NewJob {
+            kind: "compute".into(),
+            key: "c000001".into(),
+            params: serde_json::json!({"ms": 0}),
+            max_attempts: 1,
+            priority: 0,
+            deps: vec![],
+        }])
+        .await
+        .unwrap();
+        sqlx::query("UPDATE jobs SET updated_at = ?")
+            .bind(at)
+            .execute(db.pool())
+            .await
+            .unwrap();
+        db.close().await;
+    }
+
+    #[tokio::test]
+    async fn the_newer_of_database_and_snapshot_is_read_by_content_not_file_time() {
         let dir = tempfile::tempdir().unwrap();
         let rd = RunDir::new(dir.path());
         let db = dir.path().join("local/queue.db");
@@ -252,14 +284,14 @@ mod tests {
             created_at_ms: 0,
         })
         .unwrap();
-        let e = database_path(dir.path()).unwrap_err().to_string();
+        let e = database_path(dir.path()).await.unwrap_err().to_string();
         assert!(e.contains("queue.db") && e.contains("snapshots"), "{e}");
-        std::fs::create_dir_all(db.parent().unwrap()).unwrap();
-        std::fs::write(&db, b"db").unwrap();
-        assert_eq!(database_path(dir.path()).unwrap().1, db);
-        std::fs::create_dir_all(rd.snapshots_dir()).unwrap();
+        queue_changed_at(&db, 2_000).await;
+        assert_eq!(database_path(dir.path()).await.unwrap().1, db);
         let snap = rd.snapshots_dir().join("queue-000001.db");
-        std::fs::write(&snap, b"snapshot").unwrap();
+        queue_changed_at(&snap, 1_000).await;
+        // The snapshot's file is the newer (as after a crash in WAL mode, where queue.db
+        // keeps its last checkpoint's time), its content the older: the database is read.
         let age = |p: &Path, secs: u64| {
             let t = std::time::SystemTime::now() - std::time::Duration::from_secs(secs);
             std::fs::File::options()
@@ -272,19 +304,20 @@ mod tests {
         age(&db, 100);
         age(&snap, 10);
         assert_eq!(
-            database_path(dir.path()).unwrap().1,
-            snap,
-            "the newer snapshot"
+            database_path(dir.path()).await.unwrap().1,
+            db,
+            "the database that moved on"
         );
+        queue_changed_at(&snap, 3_000).await;
         age(&snap, 200);
         assert_eq!(
-            database_path(dir.path()).unwrap().1,
-            db,
-            "the newer database"
+            database_path(dir.path()).await.unwrap().1,
+            snap,
+            "the snapshot that moved on, though its file is older"
         );
         std::fs::remove_file(&db).unwrap();
         assert_eq!(
-            database_path(dir.path()).unwrap().1,
+            database_path(dir.path()).await.unwrap().1,
             snap,
             "the snapshot alone"
         );

@@ -547,6 +547,7 @@ async fn fetch_status(run: &Path) -> anyhow::Result<Status> {
     // The newer of this host's database and the newest snapshot (the coordinator may have run
     // on another node).
     let (_, path) = x0_results::records::database_path(run)
+        .await
         .with_context(|| format!("{} is not a run folder", run.display()))?;
     let db = Db::open(&path, false, QueueConfig::default()).await?;
     let s = db.status().await?;
@@ -595,6 +596,10 @@ pub struct RetryArgs {
     /// Job key (e.g. obj_000001, 000048, c000001).
     #[arg(long)]
     pub job: String,
+    /// Also re-queue a job that finished as done (its artifact changed or went missing), with
+    /// every finished job that depends on it; recorded in the queue's history.
+    #[arg(long)]
+    pub force: bool,
 }
 
 pub fn run_retry(a: RetryArgs) -> anyhow::Result<u8> {
@@ -607,12 +612,16 @@ pub fn run_retry(a: RetryArgs) -> anyhow::Result<u8> {
             if let Ok(resp) = http
                 .post(format!("{}/v1/retry", r.url))
                 .bearer_auth(&token)
-                .json(&serde_json::json!({"key": a.job}))
+                .json(&serde_json::json!({"key": a.job, "force": a.force}))
                 .send()
                 .await
             {
                 if resp.status().is_success() {
-                    println!("job {} is pending again", a.job);
+                    let v: serde_json::Value = resp.json().await.unwrap_or_default();
+                    match v["keys"].as_array() {
+                        Some(keys) => println!("pending again: {}", join_keys(keys)),
+                        None => println!("job {} is pending again", a.job),
+                    }
                     return Ok(());
                 }
                 let t = resp.text().await.unwrap_or_default();
@@ -621,9 +630,14 @@ pub fn run_retry(a: RetryArgs) -> anyhow::Result<u8> {
         }
         let cfg = rd.read_config()?;
         let db = Db::open(&cfg.db_path, false, QueueConfig::default()).await?;
-        db.retry(Some(&a.job)).await?;
+        if a.force {
+            let keys = db.invalidate(&a.job).await?;
+            println!("pending again: {}", keys.join(", "));
+        } else {
+            db.retry(Some(&a.job)).await?;
+            println!("job {} is pending again", a.job);
+        }
         db.close().await;
-        println!("job {} is pending again", a.job);
         Ok(())
     })?;
     Ok(super::exit::OK)
@@ -669,4 +683,11 @@ pub fn run_logs(a: LogsArgs) -> anyhow::Result<u8> {
         return Ok(super::exit::OK);
     }
     bail!("no logs for job {} under {}", a.job, logs.display())
+}
+
+fn join_keys(keys: &[serde_json::Value]) -> String {
+    keys.iter()
+        .filter_map(|k| k.as_str())
+        .collect::<Vec<_>>()
+        .join(", ")
 }
