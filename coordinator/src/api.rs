@@ -341,6 +341,9 @@ async fn complete(
             if tmp.exists() {
                 std::fs::rename(&tmp, &dest)
                     .map_err(|e| format!("promoting {}: {e}", tmp.display()))?;
+                // Durable before the commit records the job done.
+                x0_core::fsutil::sync_parent(&dest)
+                    .map_err(|e| format!("promoting {}: {e}", dest.display()))?;
             } else if !arts.is_empty() {
                 return Err(format!("{} does not exist", tmp.display()));
             }

@@ -84,7 +84,7 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
                 std::fs::create_dir_all(p)
                     .map_err(|e| CoordinatorError::Other(format!("{}: {e}", p.display())))?;
             }
-            std::fs::copy(&snap, &cfg.db_path).map_err(|e| {
+            x0_core::fsutil::atomic_copy(&snap, &cfg.db_path).map_err(|e| {
                 CoordinatorError::Other(format!("restoring {}: {e}", snap.display()))
             })?;
         } else {

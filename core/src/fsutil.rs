@@ -29,7 +29,41 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> io::Result<()> {
         let mut f = fs::File::create(&tmp)?;
         f.write_all(bytes)?;
         f.sync_all()?;
-        fs::rename(&tmp, path)
+        fs::rename(&tmp, path)?;
+        sync_parent(path)
+    })();
+    if result.is_err() {
+        let _ = fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// fsync the folder holding `path`, so that a rename or a new entry there survives a crash
+/// (the rename itself is only in the folder's metadata until then). A no-op off Unix.
+pub fn sync_parent(path: &Path) -> io::Result<()> {
+    match path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        Some(dir) => sync_dir(dir),
+        None => sync_dir(Path::new(".")),
+    }
+}
+
+/// fsync a folder ([`sync_parent`]).
+pub fn sync_dir(dir: &Path) -> io::Result<()> {
+    if cfg!(unix) {
+        fs::File::open(dir)?.sync_all()?;
+    }
+    Ok(())
+}
+
+/// Copy `from` to `to` atomically: a temporary copy beside `to`, fsynced, renamed into place,
+/// the folder fsynced. A crash leaves `to` absent or whole, never a partial copy.
+pub fn atomic_copy(from: &Path, to: &Path) -> io::Result<()> {
+    let tmp = temp_path(to);
+    let result = (|| {
+        fs::copy(from, &tmp)?;
+        fs::File::open(&tmp)?.sync_all()?;
+        fs::rename(&tmp, to)?;
+        sync_parent(to)
     })();
     if result.is_err() {
         let _ = fs::remove_file(&tmp);
@@ -66,6 +100,20 @@ pub fn sha256_file(p: &Path) -> io::Result<String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn atomic_copy_makes_a_whole_copy_and_leaves_no_temp() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a.db"), dir.path().join("b.db"));
+        fs::write(&a, vec![7u8; 100_000]).unwrap();
+        atomic_copy(&a, &b).unwrap();
+        assert_eq!(fs::read(&b).unwrap(), fs::read(&a).unwrap());
+        assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 2);
+        // A failed copy leaves neither the target nor a temporary file.
+        let missing = dir.path().join("missing.db");
+        assert!(atomic_copy(&missing, &dir.path().join("c.db")).is_err());
+        assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 2);
+    }
 
     #[test]
     fn atomic_write_replaces_and_leaves_no_temp() {
