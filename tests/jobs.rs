@@ -744,3 +744,102 @@ fn a_pending_long_poll_does_not_hold_up_the_coordinators_shutdown() {
     // The final snapshot was written.
     assert!(std::fs::read_dir(rd.snapshots_dir()).unwrap().count() >= 1);
 }
+
+#[test]
+fn a_coordinator_restored_from_an_older_snapshot_fences_off_every_earlier_token() {
+    // Job 1 is done and in the snapshot the graceful stop writes; job 2 is leased by worker
+    // w1 after it. The coordinator is then killed (no final snapshot) and its database lost:
+    // the restart restores the older snapshot. Before, its counters went back: job 2 was
+    // leased again as the same (job, attempt) -- the same attempt folder -- to a worker given
+    // w1's very id, and w1's heartbeat was accepted (204).
+    let tmp = tempfile::tempdir().unwrap();
+    let run = plan_compute(tmp.path(), 2, 100);
+    let db_path = RunDir::new(&run).read_config().unwrap().db_path;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let http = reqwest::Client::new();
+    let call = |path: &str, body: serde_json::Value| {
+        let rd = RunDir::new(&run);
+        let (url, token) = (rd.read_rendezvous().unwrap().url, rd.read_token().unwrap());
+        rt.block_on(async {
+            let r = http
+                .post(format!("{url}/v1/{path}"))
+                .bearer_auth(token)
+                .json(&body)
+                .send()
+                .await
+                .unwrap();
+            let code = r.status().as_u16();
+            (
+                code,
+                r.json::<serde_json::Value>().await.unwrap_or_default(),
+            )
+        })
+    };
+    // The same host and pid for every registration: ids may differ only by what the
+    // coordinator puts in them.
+    let register = || {
+        call(
+            "register",
+            serde_json::json!({"host": "t", "pid": 1, "device": null, "scheduler": {}}),
+        )
+        .1["worker_id"]
+            .clone()
+    };
+    let lease = |w: &serde_json::Value| {
+        let (code, r) = call("lease", serde_json::json!({"worker_id": w, "wait_ms": 0}));
+        assert_eq!(code, 200, "{r}");
+        r["job"].clone()
+    };
+    let token = |w: &serde_json::Value, j: &serde_json::Value| serde_json::json!({"worker_id": w, "job_id": j["job_id"], "attempt": j["attempt"]});
+    let complete = |w: &serde_json::Value, j: &serde_json::Value| {
+        let mut t = token(w, j);
+        t["artifacts"] = serde_json::json!([]);
+        t["stage_ms"] = serde_json::json!({});
+        call("complete", t).0
+    };
+
+    let mut coord = start_coordinator(&run, &[]);
+    let w0 = register();
+    let j1 = lease(&w0);
+    assert_eq!(complete(&w0, &j1), 204);
+    signal(&coord, "TERM");
+    assert!(coord.wait().unwrap().success());
+
+    let mut coord = start_coordinator(&run, &[]);
+    let w1 = register();
+    let j2 = lease(&w1);
+    assert_ne!(j2["job_id"], j1["job_id"]);
+    signal(&coord, "KILL");
+    let _ = coord.wait();
+    for ext in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(format!("{}{ext}", db_path.display()));
+    }
+
+    let mut coord = start_coordinator(&run, &[]);
+    let w2 = register();
+    assert_ne!(w2, w1, "a worker id issued again");
+    let again = lease(&w2);
+    assert_eq!(again["job_id"], j2["job_id"]);
+    assert_ne!(
+        again["attempt"], j2["attempt"],
+        "the same token issued twice"
+    );
+    assert_ne!(
+        again["out_dir"], j2["out_dir"],
+        "two workers in one attempt folder"
+    );
+    // Every call with the pre-restore token: 409.
+    assert_eq!(call("heartbeat", token(&w1, &j2)).0, 409);
+    assert_eq!(complete(&w1, &j2), 409);
+    // The re-leased job completes once; what the snapshot had done stays done.
+    assert_eq!(complete(&w2, &again), 204);
+    assert_eq!(complete(&w2, &again), 409);
+    let s = status(&run);
+    assert_eq!(count(&s, "done"), 2, "{s}");
+    signal(&coord, "TERM");
+    assert!(coord.wait().unwrap().success());
+}

@@ -91,7 +91,15 @@ pub use x0_protocol::job::job_dir;
 pub struct Db {
     pool: SqlitePool,
     pub cfg: QueueConfig,
+    /// The coordinator's start count ([`Db::with_epoch`]): part of every worker id issued, so
+    /// that ids are never issued twice, even by a coordinator restored from an old snapshot.
+    epoch: u64,
 }
+
+/// Fencing tokens (`jobs.attempt`) of a restored queue start above `epoch << EPOCH_SHIFT`,
+/// above every token any earlier coordinator can have issued (fewer than 2^20 leases of one
+/// job between two restores).
+pub const EPOCH_SHIFT: u32 = 20;
 
 async fn begin(pool: &SqlitePool) -> Result<Transaction<'static, Sqlite>> {
     Ok(pool.begin_with("BEGIN IMMEDIATE").await?)
@@ -113,7 +121,43 @@ impl Db {
             .connect_with(opts)
             .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
-        Ok(Db { pool, cfg })
+        Ok(Db {
+            pool,
+            cfg,
+            epoch: 0,
+        })
+    }
+
+    /// This database as served by the coordinator's `epoch`-th start.
+    pub fn with_epoch(mut self, epoch: u64) -> Db {
+        self.epoch = epoch;
+        self
+    }
+
+    /// After restoring this queue from a snapshot: a coordinator that died may have leased
+    /// jobs after the snapshot was taken, and the restored counters would issue the same
+    /// (job, attempt) again, to a second worker writing into the same attempt folder. Every
+    /// fencing token jumps above `epoch << EPOCH_SHIFT`, so each call carrying a token from
+    /// before the restore gets 409; the leases the snapshot holds are released (not counting
+    /// as attempts), their holders fenced off like the rest. Work done in the lost window is
+    /// run again, cleanly: its new attempt has a folder of its own.
+    pub async fn fence_restored(&self, epoch: u64) -> Result<()> {
+        let now = now_ms();
+        let floor = (epoch as i64) << EPOCH_SHIFT;
+        let mut tx = begin(&self.pool).await?;
+        sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'released' WHERE ended_at IS NULL AND job_id IN (SELECT id FROM jobs WHERE state = 'leased')")
+            .bind(now).execute(&mut *tx).await?;
+        sqlx::query("UPDATE jobs SET state = 'pending', attempts_used = MAX(attempts_used - 1, 0), lease_owner = NULL, lease_expires = NULL, updated_at = ? WHERE state = 'leased'")
+            .bind(now).execute(&mut *tx).await?;
+        sqlx::query("UPDATE jobs SET attempt = MAX(attempt, ?)")
+            .bind(floor)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("UPDATE workers SET current_job = NULL")
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
     }
 
     /// The connection pool, for read-only queries elsewhere in this crate (`records`).
@@ -200,7 +244,7 @@ impl Db {
         let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM workers")
             .fetch_one(&mut *tx)
             .await?;
-        let id = format!("w{:04}-{}-{}", n + 1, req.host, req.pid);
+        let id = format!("w{:04}-{}-{}-e{}", n + 1, req.host, req.pid, self.epoch);
         sqlx::query("INSERT INTO workers (id, host, pid, device, scheduler_ids, registered_at, last_heartbeat) VALUES (?, ?, ?, ?, ?, ?, ?)")
             .bind(&id).bind(&req.host).bind(req.pid as i64).bind(req.device.to_string()).bind(serde_json::to_string(&req.scheduler).unwrap_or_default()).bind(now).bind(now)
             .execute(&mut *tx).await?;
@@ -1170,7 +1214,16 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let db = db(&dir, 10_000).await;
         let (w1, w2) = (worker(&db).await, worker(&db).await);
-        assert_eq!((w1.as_str(), w2.as_str()), ("w0001-h-1", "w0002-h-1"));
+        assert_eq!((w1.as_str(), w2.as_str()), ("w0001-h-1-e0", "w0002-h-1-e0"));
+        // A later coordinator start (a restore from a snapshot that lacks w2) never issues
+        // w2's id again.
+        let db3 = db.clone().with_epoch(3);
+        sqlx::query("DELETE FROM workers WHERE id = ?")
+            .bind(&w2)
+            .execute(&db.pool)
+            .await
+            .unwrap();
+        assert_eq!(worker(&db3).await, "w0002-h-1-e3");
         assert_eq!(db.run_dir().await.unwrap(), None);
         db.init_run("/runs/r1", Some("/data/lmo"), Some("test"), Some("bop19"))
             .await

@@ -77,7 +77,9 @@ pub struct Coordinator {
 pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorError> {
     let run = RunDir::new(&cfg.run_dir);
     let token = run.read_token()?;
-    if !cfg.db_path.exists() {
+    let epoch = run.next_epoch()?;
+    let restored = !cfg.db_path.exists();
+    if restored {
         if let Some(snap) = run.newest_snapshot() {
             tracing::info!(snapshot = %snap.display(), db = %cfg.db_path.display(), "database missing on this host: restoring the newest snapshot");
             if let Some(p) = cfg.db_path.parent() {
@@ -95,7 +97,16 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
             )));
         }
     }
-    let db = Db::open(&cfg.db_path, false, cfg.queue.clone()).await?;
+    let db = Db::open(&cfg.db_path, false, cfg.queue.clone())
+        .await?
+        .with_epoch(epoch);
+    if restored {
+        db.fence_restored(epoch).await?;
+        tracing::warn!(
+            epoch,
+            "restored from a snapshot: every lease token from before is fenced off; work done after the snapshot runs again"
+        );
+    }
     // Never serve another run's queue (job ids and temp paths repeat across clusters).
     if let Some(owner) = db.run_dir().await? {
         let canon = |p: &std::path::Path| p.canonicalize().unwrap_or_else(|_| p.to_path_buf());

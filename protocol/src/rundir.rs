@@ -131,6 +131,29 @@ impl RunDir {
         x0_core::fsutil::atomic_write(&p, text.as_bytes()).map_err(io(&p))
     }
 
+    /// `coordinator.epoch`: how many times a coordinator has started on this run. It lives in
+    /// the run folder (shared storage on a cluster), not in the database, so that it survives a
+    /// database restored from an older snapshot.
+    pub fn epoch_path(&self) -> PathBuf {
+        self.root.join("coordinator.epoch")
+    }
+
+    /// Count one more coordinator start and return its epoch (1 for the first start).
+    pub fn next_epoch(&self) -> Result<u64> {
+        let p = self.epoch_path();
+        let last = match std::fs::read_to_string(&p) {
+            Ok(t) => t.trim().parse::<u64>().map_err(|e| RunDirError::Invalid {
+                path: p.clone(),
+                message: format!("{e}; expected the number of coordinator starts"),
+            })?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => 0,
+            Err(e) => return Err(io(&p)(e)),
+        };
+        let next = last + 1;
+        x0_core::fsutil::atomic_write(&p, format!("{next}\n").as_bytes()).map_err(io(&p))?;
+        Ok(next)
+    }
+
     pub fn read_config(&self) -> Result<RunConfig> {
         let p = self.config_path();
         let text = std::fs::read_to_string(&p).map_err(io(&p))?;
