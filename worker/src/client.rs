@@ -51,7 +51,8 @@ impl Client {
         body: Option<&B>,
     ) -> Result<Option<R>, CallError> {
         let start = Instant::now();
-        let mut delay = Duration::from_millis(100);
+        let mut backoff =
+            crate::backoff::Backoff::new(Duration::from_millis(100), Duration::from_secs(2));
         loop {
             let (url, token) = self.url.read().await.clone();
             let req = match body {
@@ -84,8 +85,7 @@ impl Client {
                     if start.elapsed() > self.cfg.connect_timeout {
                         return Err(CallError::Unreachable(e.to_string()));
                     }
-                    tokio::time::sleep(delay).await;
-                    delay = (delay * 2).min(Duration::from_secs(2));
+                    tokio::time::sleep(backoff.next_delay()).await;
                     // The coordinator may have restarted elsewhere: read the rendezvous again.
                     if let Ok(loc) = Self::locate(&self.cfg).await {
                         *self.url.write().await = loc;

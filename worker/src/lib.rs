@@ -11,6 +11,7 @@
 
 mod artifacts;
 mod attempt;
+mod backoff;
 mod client;
 pub mod shutdown;
 
@@ -125,6 +126,9 @@ pub async fn run(
     let mut wid = reg.worker_id.clone();
     tracing::info!(worker = %wid, "registered");
     let client = Arc::new(client);
+    // Failed leases back off (0.25 s doubling to 10 s, jittered), reset by an answer.
+    let lease_first = Duration::from_millis(250);
+    let mut lease_backoff = backoff::Backoff::new(lease_first, Duration::from_secs(10));
     loop {
         if shutdown.is_requested() {
             tracing::info!("drained by signal; exiting");
@@ -156,10 +160,11 @@ pub async fn run(
             }
             Err(e) => {
                 tracing::warn!("lease: {e}");
-                tokio::time::sleep(Duration::from_millis(500)).await;
+                tokio::time::sleep(lease_backoff.next_delay()).await;
                 continue;
             }
         };
+        lease_backoff.reset(lease_first);
         if resp.drained {
             tracing::info!("queue drained; exiting");
             return exit::OK;
