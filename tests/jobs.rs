@@ -843,3 +843,66 @@ fn a_coordinator_restored_from_an_older_snapshot_fences_off_every_earlier_token(
     signal(&coord, "TERM");
     assert!(coord.wait().unwrap().success());
 }
+
+#[test]
+fn idle_and_half_sent_connections_are_closed_and_workers_are_still_served() {
+    // 300 sockets that never send a request, and one that sends half a header: before, they
+    // stayed open (70 s and more) with no limit. Now each is closed after the header timeout,
+    // and meanwhile the coordinator serves a worker; over the connection cap, a new socket is
+    // closed at once.
+    use std::io::{Read, Write};
+    let tmp = tempfile::tempdir().unwrap();
+    let run = plan_compute(tmp.path(), 1, 100);
+    let mut coord = start_coordinator(
+        &run,
+        &["--header-timeout-s", "2", "--max-connections", "310"],
+    );
+    let rd = RunDir::new(&run);
+    let url = rd.read_rendezvous().unwrap().url;
+    let addr = url.trim_start_matches("http://").to_string();
+    let mut idle: Vec<std::net::TcpStream> = (0..300)
+        .map(|_| std::net::TcpStream::connect(&addr).unwrap())
+        .collect();
+    let mut half = std::net::TcpStream::connect(&addr).unwrap();
+    half.write_all(b"POST /v1/lease HTTP/1.1\r\nHost: x\r\n")
+        .unwrap();
+    idle.push(half);
+    // Served meanwhile: the status needs a request of its own.
+    assert_eq!(count(&status(&run), "pending"), 1);
+    // Over the cap: closed at once (the accepted connections above hold their slots).
+    let extra: Vec<std::net::TcpStream> = (0..20)
+        .map(|_| std::net::TcpStream::connect(&addr).unwrap())
+        .collect();
+    let closed_now = extra
+        .into_iter()
+        .filter(|s| {
+            s.set_read_timeout(Some(Duration::from_millis(500)))
+                .unwrap();
+            let mut b = [0u8; 1];
+            match (&*s).read(&mut b) {
+                Ok(0) => true,
+                Err(e) => e.kind() == std::io::ErrorKind::ConnectionReset,
+                Ok(_) => false,
+            }
+        })
+        .count();
+    assert!(closed_now >= 10, "{closed_now} of 20 closed over the cap");
+    // After the header timeout, every idle socket has been closed by the coordinator.
+    std::thread::sleep(Duration::from_secs(3));
+    for s in &mut idle {
+        s.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        let mut b = [0u8; 64];
+        match s.read(&mut b) {
+            Ok(0) => {}
+            // A 408 before the close is fine too.
+            Ok(_) => assert_eq!(s.read(&mut b).unwrap_or(0), 0),
+            Err(e) => assert!(
+                e.kind() == std::io::ErrorKind::ConnectionReset,
+                "an idle socket still open: {e}"
+            ),
+        }
+    }
+    assert_eq!(count(&status(&run), "pending"), 1);
+    signal(&coord, "TERM");
+    assert!(coord.wait().unwrap().success());
+}

@@ -11,6 +11,7 @@
 
 pub mod api;
 pub mod db;
+pub mod serve;
 
 use db::{Db, QueueConfig};
 use std::net::{IpAddr, SocketAddr};
@@ -45,6 +46,8 @@ pub struct CoordinatorConfig {
     pub reap_every: Duration,
     pub snapshot_every: Duration,
     pub heartbeat_ms: u64,
+    /// Connection cap and header timeout of the HTTP server.
+    pub limits: serve::ServerLimits,
 }
 
 impl CoordinatorConfig {
@@ -58,6 +61,7 @@ impl CoordinatorConfig {
             reap_every: Duration::from_millis(500),
             snapshot_every: Duration::from_secs(60),
             heartbeat_ms: 5_000,
+            limits: serve::ServerLimits::default(),
         }
     }
 }
@@ -146,14 +150,8 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
     let url = format!("http://{url_host}:{}", addr.port());
     let mut tasks = Vec::new();
     let app = api::router(state.clone());
-    let mut rx = stop_rx.clone();
-    tasks.push(tokio::spawn(async move {
-        let _ = axum::serve(listener, app)
-            .with_graceful_shutdown(async move {
-                let _ = rx.wait_for(|s| *s).await;
-            })
-            .await;
-    }));
+    let (rx, limits) = (stop_rx.clone(), cfg.limits);
+    tasks.push(tokio::spawn(serve::serve(listener, app, rx, limits)));
     // Reaper.
     let (st, mut rx) = (state.clone(), stop_rx.clone());
     let every = cfg.reap_every;

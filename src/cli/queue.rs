@@ -192,6 +192,12 @@ pub struct ServeArgs {
     /// Seconds between database snapshots to RUN/snapshots/.
     #[arg(long, default_value_t = 60)]
     pub snapshot_every_s: u64,
+    /// Open HTTP connections at most (each worker keeps one); more are closed at once.
+    #[arg(long, default_value_t = 4096, value_parser = clap::value_parser!(u64).range(1..))]
+    pub max_connections: u64,
+    /// Seconds a client has to send a request's headers before its connection is closed.
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
+    pub header_timeout_s: u64,
 }
 
 fn coordinator_config(run: &Path, s: &ServeArgs) -> anyhow::Result<CoordinatorConfig> {
@@ -207,6 +213,10 @@ fn coordinator_config(run: &Path, s: &ServeArgs) -> anyhow::Result<CoordinatorCo
         backoff_max_ms: 60_000,
     };
     c.snapshot_every = Duration::from_secs(s.snapshot_every_s.max(1));
+    c.limits = x0_coordinator::serve::ServerLimits {
+        max_connections: s.max_connections as usize,
+        header_timeout: Duration::from_secs(s.header_timeout_s),
+    };
     c.heartbeat_ms = (s.lease_ttl_ms / 4).clamp(50, 5_000);
     Ok(c)
 }
