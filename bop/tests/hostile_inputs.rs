@@ -85,6 +85,9 @@ fn mutate(rng: &mut Rng, bytes: &[u8]) -> Vec<u8> {
     out
 }
 
+/// A reader under test: `Ok` or an error naming the file.
+type Reader = fn(&Path) -> x0_bop::Result<()>;
+
 /// The error must name the file.
 fn names_file(e: &BopError, path: &Path) {
     let name = path.file_name().unwrap().to_string_lossy().to_string();
@@ -270,50 +273,46 @@ fn mutated_files_get_errors_that_name_them_and_never_a_panic() {
         report.push((name, r));
     }
 
-    // PNG: RGB, 16-bit depth, mask.
-    let rgb = RgbImage {
-        width: 5,
-        height: 4,
-        data: (0..60).map(|i| (i * 7) as u8).collect(),
-    };
+    // PNG: RGB, 16-bit depth, mask; each seed written by the writer its reader pairs with.
     let seed = d.join("seed.png");
-    rgb.write_png(&seed).unwrap();
-    let r = fuzz(
-        d,
-        "rgb.png",
-        &std::fs::read(&seed).unwrap(),
-        budget(),
-        |p| RgbImage::read_png(p).map(|_| ()),
-    );
-    report.push(("rgb.png", r));
-    let depth = Gray16Image {
-        width: 4,
-        height: 3,
-        data: (0..12).map(|i| i * 5000).collect(),
+    let png_bytes = |write: &dyn Fn(&Path) -> x0_bop::Result<()>| {
+        write(&seed).unwrap();
+        std::fs::read(&seed).unwrap()
     };
-    depth.write_png(&seed).unwrap();
-    let r = fuzz(
-        d,
-        "depth.png",
-        &std::fs::read(&seed).unwrap(),
-        budget(),
-        |p| Gray16Image::read_png(p).map(|_| ()),
-    );
-    report.push(("depth.png", r));
-    let mask = Mask {
-        width: 3,
-        height: 2,
-        data: vec![true, false, false, true, true, true],
-    };
-    mask.write_png(&seed).unwrap();
-    let r = fuzz(
-        d,
-        "mask.png",
-        &std::fs::read(&seed).unwrap(),
-        budget(),
-        |p| Mask::read_png(p).map(|_| ()),
-    );
-    report.push(("mask.png", r));
+    let rgb = png_bytes(&|p| {
+        RgbImage {
+            width: 5,
+            height: 4,
+            data: (0..60).map(|i| (i * 7) as u8).collect(),
+        }
+        .write_png(p)
+    });
+    let depth = png_bytes(&|p| {
+        Gray16Image {
+            width: 4,
+            height: 3,
+            data: (0..12).map(|i| i * 5000).collect(),
+        }
+        .write_png(p)
+    });
+    let mask = png_bytes(&|p| {
+        Mask {
+            width: 3,
+            height: 2,
+            data: vec![true, false, false, true, true, true],
+        }
+        .write_png(p)
+    });
+    let readers: [(&str, &[u8], Reader); 3] = [
+        ("rgb.png", &rgb, |p| RgbImage::read_png(p).map(|_| ())),
+        ("depth.png", &depth, |p| {
+            Gray16Image::read_png(p).map(|_| ())
+        }),
+        ("mask.png", &mask, |p| Mask::read_png(p).map(|_| ())),
+    ];
+    for (name, bytes, read) in readers {
+        report.push((name, fuzz(d, name, bytes, budget(), read)));
+    }
 
     // Detections with both RLE forms.
     let dets = br#"[{"scene_id": 1, "image_id": 0, "category_id": 1, "score": 0.9, "bbox": [0, 0, 3, 2], "segmentation": {"counts": [1, 2, 3], "size": [2, 3]}, "time": 0.5},

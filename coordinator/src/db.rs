@@ -805,6 +805,18 @@ mod tests {
         }
     }
 
+    /// A `bad_input` failure of `j` by `w`.
+    fn bad_input(w: &str, j: &LeasedJob, message: impl Into<String>) -> FailRequest {
+        FailRequest {
+            worker_id: w.into(),
+            job_id: j.job_id,
+            attempt: j.attempt,
+            error_class: x0_protocol::job::ErrorClass::BadInput,
+            message: message.into(),
+            log_tail: String::new(),
+        }
+    }
+
     fn complete(w: &str, j: &LeasedJob) -> CompleteRequest {
         CompleteRequest {
             worker_id: w.into(),
@@ -961,14 +973,7 @@ mod tests {
             job_id: j.job_id,
             attempt: j.attempt,
         };
-        let fail = |w: &str| FailRequest {
-            worker_id: w.into(),
-            job_id: j.job_id,
-            attempt: j.attempt,
-            error_class: x0_protocol::job::ErrorClass::BadInput,
-            message: "forged".into(),
-            log_tail: String::new(),
-        };
+        let fail = |w: &str| bad_input(w, &j, "forged");
         // Another registered worker with the right job id and attempt: refused every way.
         assert!(matches!(
             db.heartbeat(&r(&other)).await,
@@ -1015,16 +1020,9 @@ mod tests {
         assert_eq!(db.status().await.unwrap().counts["pending"], 1);
         let w = worker(&db).await;
         let j = lease(&db, &w).await;
-        db.fail(&FailRequest {
-            worker_id: w.clone(),
-            job_id: j.job_id,
-            attempt: j.attempt,
-            error_class: x0_protocol::job::ErrorClass::BadInput,
-            message: "x".repeat(1 << 20),
-            log_tail: String::new(),
-        })
-        .await
-        .unwrap();
+        db.fail(&bad_input(&w, &j, "x".repeat(1 << 20)))
+            .await
+            .unwrap();
         let s = db.status().await.unwrap();
         let stored = s.failures[0].message.as_deref().unwrap_or_default();
         assert_eq!(stored.chars().count(), MAX_ERROR_MESSAGE_CHARS);
@@ -1096,16 +1094,9 @@ mod tests {
         db.add_jobs(&[job("a", 3), b]).await.unwrap();
         let w = worker(&db).await;
         let j = lease(&db, &w).await;
-        db.fail(&FailRequest {
-            worker_id: w.clone(),
-            job_id: j.job_id,
-            attempt: j.attempt,
-            error_class: x0_protocol::job::ErrorClass::BadInput,
-            message: "scene_gt.json: ...".into(),
-            log_tail: String::new(),
-        })
-        .await
-        .unwrap();
+        db.fail(&bad_input(&w, &j, "scene_gt.json: ..."))
+            .await
+            .unwrap();
         let s = db.status().await.unwrap();
         assert_eq!((s.counts["failed"], s.counts["cancelled"]), (1, 1));
         assert!(matches!(db.lease(&w).await.unwrap(), LeaseOutcome::Drained));
