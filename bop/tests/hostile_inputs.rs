@@ -133,7 +133,7 @@ fn fuzz(
 }
 
 fn budget() -> Duration {
-    Duration::from_millis(800)
+    Duration::from_millis(500)
 }
 
 fn tmp() -> tempfile::TempDir {
@@ -322,12 +322,42 @@ fn mutated_files_get_errors_that_name_them_and_never_a_panic() {
     });
     report.push(("dets.json", r));
 
-    // Scene GT JSON.
-    let gt = br#"{"0": [{"cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0, 0, 500], "obj_id": 1}]}"#;
-    let r = fuzz(d, "scene_gt.json", gt, budget(), |p| {
-        x0_bop::scene::read_scene_gt(p).map(|_| ())
-    });
-    report.push(("scene_gt.json", r));
+    // The dataset's JSON files.
+    let json: [(&str, &[u8], Reader); 6] = [
+        (
+            "scene_gt.json",
+            br#"{"0": [{"cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0, 0, 500], "obj_id": 1}]}"#,
+            |p| x0_bop::scene::read_scene_gt(p).map(|_| ()),
+        ),
+        (
+            "scene_gt_info.json",
+            br#"{"0": [{"bbox_obj": [1, 2, 30, 40], "bbox_visib": [1, 2, 30, 40], "px_count_all": 900, "px_count_valid": 900, "px_count_visib": 800, "visib_fract": 0.89}]}"#,
+            |p| x0_bop::scene::read_scene_gt_info(p).map(|_| ()),
+        ),
+        (
+            "scene_camera.json",
+            br#"{"0": {"cam_K": [600, 0, 320, 0, 600, 240, 0, 0, 1], "depth_scale": 1.0}}"#,
+            |p| x0_bop::scene::read_scene_camera(p).map(|_| ()),
+        ),
+        (
+            "models_info.json",
+            br#"{"1": {"diameter": 160.9, "min_x": -75, "min_y": -25, "min_z": -15, "size_x": 150, "size_y": 50, "size_z": 30, "symmetries_discrete": [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]}}"#,
+            |p| x0_bop::models::read_models_info(p).map(|_| ()),
+        ),
+        (
+            "test_targets_bop19.json",
+            br#"[{"im_id": 0, "inst_count": 1, "obj_id": 1, "scene_id": 1}]"#,
+            |p| x0_bop::scene::read_targets_bop19(p).map(|_| ()),
+        ),
+        (
+            "test_targets_bop24.json",
+            br#"[{"im_id": 0, "scene_id": 1}]"#,
+            |p| x0_bop::scene::read_targets_bop24(p).map(|_| ()),
+        ),
+    ];
+    for (name, bytes, read) in json {
+        report.push((name, fuzz(d, name, bytes, budget(), read)));
+    }
 
     // Results CSV.
     let csv = b"scene_id,im_id,obj_id,score,R,t,time\n1,0,1,0.9,1 0 0 0 1 0 0 0 1,0 0 500,0.5\n1,1,2,0.8,1 0 0 0 1 0 0 0 1,10 0 600,0.5\n";
