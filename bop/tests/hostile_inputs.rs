@@ -1,11 +1,11 @@
 //! Hostile and corrupt inputs: every reader of a file a user or a worker hands us (PLY, PNG,
-//! detections JSON with RLE masks, scene JSON, results CSV) must answer with an error that
+//! detections JSON with RLE masks, the dataset JSON files, results CSV) must answer with an error that
 //! names the file, never a panic or an abort, whatever the file claims about its own size.
 //!
 //! Two parts: the sizes the reliability audit found (a PLY claiming 1e17 vertices or a 4e9-long
 //! list, a PNG header of 200000² 16-bit pixels, an RLE of 300000² pixels, RLE runs whose sum
 //! wraps a u64), and a seeded mutation loop over valid files of each kind (byte flips,
-//! truncations, repeated spans, numbers swapped for huge ones), bounded to about a second per
+//! truncations, repeated spans, numbers swapped for huge ones), bounded to half a second per
 //! reader.
 
 use std::path::{Path, PathBuf};
