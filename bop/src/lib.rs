@@ -216,6 +216,9 @@ pub fn to_bop_json_string<T: Serialize>(value: &T) -> serde_json::Result<String>
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+
     #[test]
     fn storage_errors_are_transient_and_content_errors_are_not() {
         let p = std::path::Path::new("scene_gt.json");
@@ -230,9 +233,6 @@ mod tests {
         }
         assert!(!super::BopError::invalid(p, "bad").is_transient());
     }
-
-    use super::*;
-    use std::collections::BTreeMap;
 
     #[test]
     fn json_errors_name_file_and_path() {

@@ -256,18 +256,12 @@ impl Db {
     /// statement: the choice and the claim are atomic; the `jobs_leased` trigger records the
     /// attempt and the worker's current job.
     pub async fn lease(&self, worker_id: &str) -> Result<LeaseOutcome> {
-        let known: Option<i64> = sqlx::query_scalar("SELECT 1 FROM workers WHERE id = ?")
-            .bind(worker_id)
-            .fetch_optional(&self.pool)
-            .await?;
-        if known.is_none() {
-            return Err(DbError::UnknownWorker(worker_id.to_string()));
-        }
         let now = now_ms();
         let expires = now + self.cfg.lease_ttl_ms as i64;
         let row = sqlx::query(
             "UPDATE jobs SET state = 'leased', attempt = attempt + 1, attempts_used = attempts_used + 1, lease_owner = ?1, lease_expires = ?2, updated_at = ?3
-             WHERE id = (SELECT j.id FROM jobs j WHERE j.state = 'pending' AND j.not_before <= ?3
+             WHERE EXISTS (SELECT 1 FROM workers WHERE id = ?1)
+               AND id = (SELECT j.id FROM jobs j WHERE j.state = 'pending' AND j.not_before <= ?3
                          AND NOT EXISTS (SELECT 1 FROM job_deps d JOIN jobs dj ON dj.id = d.dep_id WHERE d.job_id = j.id AND dj.state != 'done')
                          ORDER BY j.priority DESC, j.id LIMIT 1)
              RETURNING id, kind, key, params, attempt, attempts_used, max_attempts",
@@ -276,11 +270,18 @@ impl Db {
         .fetch_optional(&self.pool)
         .await?;
         let Some(r) = row else {
-            let row = sqlx::query("SELECT (SELECT COUNT(*) FROM jobs WHERE state IN ('pending', 'leased')), (SELECT MIN(not_before) FROM jobs WHERE state = 'pending' AND not_before > ?)")
+            // No lease: for a worker never issued (the claim above requires a registered one),
+            // or nothing runnable now.
+            let row = sqlx::query("SELECT (SELECT COUNT(*) FROM jobs WHERE state IN ('pending', 'leased')), (SELECT MIN(not_before) FROM jobs WHERE state = 'pending' AND not_before > ?1), EXISTS (SELECT 1 FROM workers WHERE id = ?2)")
                 .bind(now)
+                .bind(worker_id)
                 .fetch_one(&self.pool)
                 .await?;
-            let (active, next): (i64, Option<i64>) = (row.get(0), row.get(1));
+            let (active, next, known): (i64, Option<i64>, bool) =
+                (row.get(0), row.get(1), row.get(2));
+            if !known {
+                return Err(DbError::UnknownWorker(worker_id.to_string()));
+            }
             return Ok(if active == 0 {
                 LeaseOutcome::Drained
             } else {

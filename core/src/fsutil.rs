@@ -24,11 +24,20 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> io::Result<()> {
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         fs::create_dir_all(parent)?;
     }
+    replace_via_temp(path, |tmp| {
+        let mut f = fs::File::create(tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()
+    })
+}
+
+/// Fill a temporary file beside `path` with `fill` (which must leave it synced), rename it over
+/// `path` and fsync the folder; on any error the temporary file is removed and `path` is as it
+/// was.
+fn replace_via_temp(path: &Path, fill: impl FnOnce(&Path) -> io::Result<()>) -> io::Result<()> {
     let tmp = temp_path(path);
     let result = (|| {
-        let mut f = fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
+        fill(&tmp)?;
         fs::rename(&tmp, path)?;
         sync_parent(path)
     })();
@@ -58,17 +67,10 @@ pub fn sync_dir(dir: &Path) -> io::Result<()> {
 /// Copy `from` to `to` atomically: a temporary copy beside `to`, fsynced, renamed into place,
 /// the folder fsynced. A crash leaves `to` absent or whole, never a partial copy.
 pub fn atomic_copy(from: &Path, to: &Path) -> io::Result<()> {
-    let tmp = temp_path(to);
-    let result = (|| {
-        fs::copy(from, &tmp)?;
-        fs::File::open(&tmp)?.sync_all()?;
-        fs::rename(&tmp, to)?;
-        sync_parent(to)
-    })();
-    if result.is_err() {
-        let _ = fs::remove_file(&tmp);
-    }
-    result
+    replace_via_temp(to, |tmp| {
+        fs::copy(from, tmp)?;
+        fs::File::open(tmp)?.sync_all()
+    })
 }
 
 /// SHA-256 of bytes, lower-case hex.

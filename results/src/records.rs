@@ -96,50 +96,61 @@ fn json_or_null(s: Option<String>) -> serde_json::Value {
         .unwrap_or(serde_json::Value::Null)
 }
 
+/// A run's queue as read after (or beside) the coordinator: which file, opened.
+pub struct NewestQueue {
+    pub config: RunConfig,
+    /// This host's database or the run's newest snapshot.
+    pub path: PathBuf,
+    pub db: Db,
+}
+
 /// The newer of this host's queue database and the run's newest snapshot, by content: the
 /// later last state change (`jobs.updated_at`), this host's database on a tie. The coordinator
 /// may have run on another node, in which case only its snapshots are here; and file times do
 /// not tell (in WAL mode `queue.db` keeps its last checkpoint's time, so after a crash an older
-/// snapshot looked newer than the database that had moved on).
-pub async fn database_path(run: &Path) -> Result<(RunConfig, PathBuf), RecordsError> {
+/// snapshot looked newer than the database that had moved on). Each file is opened once; the
+/// one chosen is returned open.
+pub async fn open_newest(run: &Path) -> Result<NewestQueue, RecordsError> {
     let rd = RunDir::new(run);
-    let cfg = rd.read_config()?;
-    let path = match (
-        cfg.db_path.exists().then(|| cfg.db_path.clone()),
+    let config = rd.read_config()?;
+    let open = |p: PathBuf| async move {
+        let db = Db::open(&p, false, QueueConfig::default()).await?;
+        Ok::<_, RecordsError>((p, db))
+    };
+    let (path, db) = match (
+        config.db_path.exists().then(|| config.db_path.clone()),
         rd.newest_snapshot(),
     ) {
-        (Some(db), Some(snap)) => {
-            if last_change(&snap).await? > last_change(&db).await? {
-                snap
+        (Some(local), Some(snap)) => {
+            let (local, snap) = (open(local).await?, open(snap).await?);
+            let (keep, other) = if snap.1.last_change().await? > local.1.last_change().await? {
+                (snap, local)
             } else {
-                db
-            }
+                (local, snap)
+            };
+            other.1.close().await;
+            keep
         }
-        (Some(db), None) => db,
-        (None, Some(snap)) => snap,
+        (Some(local), None) => open(local).await?,
+        (None, Some(snap)) => open(snap).await?,
         (None, None) => {
             return Err(RecordsError::NoDatabase {
                 run: run.to_path_buf(),
-                db: cfg.db_path.clone(),
+                db: config.db_path.clone(),
                 snapshots: rd.snapshots_dir(),
             });
         }
     };
-    Ok((cfg, path))
-}
-
-/// When the queue at `path` last changed a job (ms since the epoch; `None` without jobs).
-async fn last_change(path: &Path) -> Result<Option<i64>, RecordsError> {
-    let db = Db::open(path, false, QueueConfig::default()).await?;
-    let t = db.last_change().await;
-    db.close().await;
-    Ok(t?)
+    Ok(NewestQueue { config, path, db })
 }
 
 impl RunRecords {
     pub async fn load(run: &Path) -> Result<RunRecords, RecordsError> {
-        let (config, source) = database_path(run).await?;
-        let db = Db::open(&source, false, QueueConfig::default()).await?;
+        let NewestQueue {
+            config,
+            path: source,
+            db,
+        } = open_newest(run).await?;
         let r = Self::read(&db).await;
         db.close().await;
         let (jobs, attempts, workers, artifacts) = r?;
@@ -246,9 +257,6 @@ impl RunRecords {
 mod tests {
     use super::*;
 
-    /// Today's rule (the reliability issue asks for a generation counter instead): of this
-    /// host's database and the newest snapshot, the one modified last is read; either alone is
-    /// read; neither is a `NoDatabase` error naming both places.
     /// A queue at `path` whose one job last changed at `at` ms.
     async fn queue_changed_at(path: &Path, at: i64) {
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
@@ -271,6 +279,15 @@ mod tests {
         db.close().await;
     }
 
+    /// The file `open_newest` reads (closed again).
+    async fn database_path(run: &Path) -> Result<(RunConfig, PathBuf), RecordsError> {
+        let q = open_newest(run).await?;
+        q.db.close().await;
+        Ok((q.config, q.path))
+    }
+
+    /// Of this host's database and the newest snapshot, the one whose jobs changed last is
+    /// read; either alone is read; neither is a `NoDatabase` error naming both places.
     #[tokio::test]
     async fn the_newer_of_database_and_snapshot_is_read_by_content_not_file_time() {
         let dir = tempfile::tempdir().unwrap();

@@ -556,10 +556,10 @@ async fn fetch_status(run: &Path) -> anyhow::Result<Status> {
     }
     // The newer of this host's database and the newest snapshot (the coordinator may have run
     // on another node).
-    let (_, path) = x0_results::records::database_path(run)
+    let db = x0_results::records::open_newest(run)
         .await
-        .with_context(|| format!("{} is not a run folder", run.display()))?;
-    let db = Db::open(&path, false, QueueConfig::default()).await?;
+        .with_context(|| format!("{} is not a run folder", run.display()))?
+        .db;
     let s = db.status().await?;
     db.close().await;
     Ok(s)

@@ -6,6 +6,7 @@ use std::time::Duration;
 /// Delays that double from `first` up to `cap`, each drawn uniformly from its upper half
 /// ("equal jitter"), so that retries spread out but never shrink below half the schedule.
 pub struct Backoff {
+    first: Duration,
     next: Duration,
     cap: Duration,
     /// xorshift state, seeded per process and per backoff.
@@ -24,6 +25,7 @@ impl Backoff {
     /// A backoff with a fixed seed (tests).
     pub fn seeded(first: Duration, cap: Duration, seed: u64) -> Self {
         Backoff {
+            first: first.min(cap),
             next: first.min(cap),
             cap,
             rng: seed | 1,
@@ -42,8 +44,8 @@ impl Backoff {
     }
 
     /// Back to the first delay after a success.
-    pub fn reset(&mut self, first: Duration) {
-        self.next = first.min(self.cap);
+    pub fn reset(&mut self) {
+        self.next = self.first;
     }
 }
 
@@ -66,7 +68,7 @@ mod tests {
             schedule = (schedule * 2).min(cap);
         }
         assert!(b.next_delay() <= cap);
-        b.reset(first);
+        b.reset();
         assert!(b.next_delay() <= first);
     }
 

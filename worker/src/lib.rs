@@ -127,8 +127,8 @@ pub async fn run(
     tracing::info!(worker = %wid, "registered");
     let client = Arc::new(client);
     // Failed leases back off (0.25 s doubling to 10 s, jittered), reset by an answer.
-    let lease_first = Duration::from_millis(250);
-    let mut lease_backoff = backoff::Backoff::new(lease_first, Duration::from_secs(10));
+    let mut lease_backoff =
+        backoff::Backoff::new(Duration::from_millis(250), Duration::from_secs(10));
     loop {
         if shutdown.is_requested() {
             tracing::info!("drained by signal; exiting");
@@ -164,7 +164,7 @@ pub async fn run(
                 continue;
             }
         };
-        lease_backoff.reset(lease_first);
+        lease_backoff.reset();
         if resp.drained {
             tracing::info!("queue drained; exiting");
             return exit::OK;
