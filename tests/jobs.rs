@@ -3,105 +3,12 @@
 
 mod common;
 
+use common::procs::*;
 use common::*;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
 use std::time::{Duration, Instant};
 use x0_coordinator::db::{Db, QueueConfig};
 use x0_protocol::rundir::RunDir;
-
-fn spawn(args: &[&str], log: &Path) -> Child {
-    let f = std::fs::File::create(log).unwrap();
-    x0().args(args)
-        .stdout(f.try_clone().unwrap())
-        .stderr(f)
-        .stdin(Stdio::null())
-        .spawn()
-        .expect("spawn x0")
-}
-
-fn wait_for(what: &str, timeout: Duration, mut f: impl FnMut() -> bool) {
-    let t = Instant::now();
-    while !f() {
-        assert!(t.elapsed() < timeout, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-fn wait_exit(c: &mut Child, timeout: Duration) -> i32 {
-    let t = Instant::now();
-    loop {
-        if let Some(s) = c.try_wait().unwrap() {
-            return s.code().unwrap_or(-1);
-        }
-        if t.elapsed() > timeout {
-            let _ = c.kill();
-            panic!("process did not exit within {timeout:?}");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-fn signal(c: &Child, sig: &str) {
-    assert!(
-        Command::new("kill")
-            .args([&format!("-{sig}"), &c.id().to_string()])
-            .status()
-            .unwrap()
-            .success()
-    );
-}
-
-fn plan(run: &Path, extra: &[&str]) {
-    let mut args = vec!["plan", "--run", run.to_str().unwrap()];
-    args.extend_from_slice(extra);
-    let o = run_x0(&args);
-    assert!(o.status.success(), "plan: {}", stderr(&o));
-}
-
-/// A run of `n` compute jobs of `ms` each in `dir/run`, its queue in `dir/db`.
-fn plan_compute(dir: &Path, n: usize, ms: u64) -> PathBuf {
-    let run = dir.join("run");
-    let db = dir.join("db/q.db");
-    plan(
-        &run,
-        &[
-            "--compute",
-            &n.to_string(),
-            "--compute-ms",
-            &ms.to_string(),
-            "--db",
-            db.to_str().unwrap(),
-        ],
-    );
-    run
-}
-
-fn run_x0(args: &[&str]) -> std::process::Output {
-    run(args)
-}
-
-/// `x0 status RUN --json`.
-fn status(run: &Path) -> serde_json::Value {
-    let o = run_x0(&["status", run.to_str().unwrap(), "--json"]);
-    assert!(o.status.success(), "status: {}", stderr(&o));
-    serde_json::from_str(&stdout(&o)).unwrap()
-}
-
-fn count(s: &serde_json::Value, state: &str) -> i64 {
-    s["counts"][state].as_i64().unwrap()
-}
-
-fn start_coordinator(run: &Path, extra: &[&str]) -> Child {
-    let _ = std::fs::remove_file(run.join("coordinator.json"));
-    let mut args = vec!["coordinator", "--run", run.to_str().unwrap()];
-    args.extend_from_slice(extra);
-    let c = spawn(&args, &run.join("coordinator.log"));
-    wait_for("coordinator.json", Duration::from_secs(20), || {
-        run.join("coordinator.json").is_file()
-    });
-    c
-}
 
 /// Open the queue after the coordinator has exited (tests only).
 fn open_db(run: &Path) -> (tokio::runtime::Runtime, Db) {
@@ -428,7 +335,7 @@ fn requests_need_the_token_and_well_formed_bodies() {
         .build()
         .unwrap();
     rt.block_on(async {
-        let http = reqwest::Client::new();
+        let http = x0_tls::http_client("http://", None, None).unwrap();
         let before = status(&run);
         let lease = serde_json::json!({"worker_id": "x", "wait_ms": 0});
         for auth in [None, Some("wrong"), Some("")] {
@@ -483,7 +390,7 @@ fn requests_need_the_token_and_well_formed_bodies() {
         let r = http
             .post(format!("{url}/v1/heartbeat"))
             .bearer_auth(&token)
-            .json(&serde_json::json!({"worker_id": "x", "job_id": 1, "attempt": 7}))
+            .json(&serde_json::json!({"worker_id": "x", "job_id": 1, "attempt": 7, "lease_secret": "00"}))
             .send()
             .await
             .unwrap();
@@ -708,7 +615,7 @@ fn a_pending_long_poll_does_not_hold_up_the_coordinators_shutdown() {
         .build()
         .unwrap();
     rt.block_on(async move {
-        let http = reqwest::Client::new();
+        let http = x0_tls::http_client("http://", None, None).unwrap();
         let post = |path: &str, body: serde_json::Value| {
             http.post(format!("{url}/v1/{path}"))
                 .bearer_auth(&token)
@@ -760,7 +667,7 @@ fn a_coordinator_restored_from_an_older_snapshot_fences_off_every_earlier_token(
         .enable_all()
         .build()
         .unwrap();
-    let http = reqwest::Client::new();
+    let http = x0_tls::http_client("http://", None, None).unwrap();
     let call = |path: &str, body: serde_json::Value| {
         let rd = RunDir::new(&run);
         let (url, token) = (rd.read_rendezvous().unwrap().url, rd.read_token().unwrap());
@@ -794,7 +701,7 @@ fn a_coordinator_restored_from_an_older_snapshot_fences_off_every_earlier_token(
         assert_eq!(code, 200, "{r}");
         r["job"].clone()
     };
-    let token = |w: &serde_json::Value, j: &serde_json::Value| serde_json::json!({"worker_id": w, "job_id": j["job_id"], "attempt": j["attempt"]});
+    let token = |w: &serde_json::Value, j: &serde_json::Value| serde_json::json!({"worker_id": w, "job_id": j["job_id"], "attempt": j["attempt"], "lease_secret": j["lease_secret"]});
     let complete = |w: &serde_json::Value, j: &serde_json::Value| {
         let mut t = token(w, j);
         t["artifacts"] = serde_json::json!([]);
@@ -905,4 +812,70 @@ fn idle_and_half_sent_connections_are_closed_and_workers_are_still_served() {
     assert_eq!(count(&status(&run), "pending"), 1);
     signal(&coord, "TERM");
     assert!(coord.wait().unwrap().success());
+}
+
+#[test]
+fn a_job_that_becomes_available_wakes_one_long_poll_not_all() {
+    // Eight workers long-poll an empty queue; the one job comes back (a release). Before, every
+    // waiter woke and queried the database (8 queries for 1 job); now one waiter wakes, takes
+    // the job and passes the wake-up on to one more, which finds nothing.
+    let tmp = tempfile::tempdir().unwrap();
+    let run = plan_compute(tmp.path(), 1, 100);
+    let mut coord = start_coordinator(&run, &[]);
+    let rd = RunDir::new(&run);
+    let (url, token) = (rd.read_rendezvous().unwrap().url, rd.read_token().unwrap());
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let http = x0_tls::http_client(&url, None, None).unwrap();
+        let post = |path: &str, body: serde_json::Value| {
+            let req = http.post(format!("{url}/v1/{path}")).bearer_auth(&token).json(&body);
+            async move {
+                let r = req.send().await.unwrap();
+                r.json::<serde_json::Value>().await.unwrap_or_default()
+            }
+        };
+        let queries = || {
+            let req = http.get(format!("{url}/metrics")).bearer_auth(&token);
+            async move {
+                let text = req.send().await.unwrap().text().await.unwrap();
+                text.lines()
+                    .find_map(|l| l.strip_prefix("x0_lease_queries_total "))
+                    .map(|n| n.parse::<u64>().unwrap())
+                    .expect("x0_lease_queries_total")
+            }
+        };
+        let reg = serde_json::json!({"host": "t", "pid": 1, "device": null, "scheduler": {}});
+        let w0 = post("register", reg.clone()).await["worker_id"].clone();
+        let job = post("lease", serde_json::json!({"worker_id": w0, "wait_ms": 0})).await["job"].clone();
+        assert!(job.is_object(), "{job}");
+        let mut waiters = tokio::task::JoinSet::new();
+        for _ in 0..8 {
+            let w = post("register", reg.clone()).await["worker_id"].clone();
+            let lease = post("lease", serde_json::json!({"worker_id": w, "wait_ms": 8000}));
+            waiters.spawn(lease);
+        }
+        let t0 = Instant::now();
+        while queries().await < 9 {
+            assert!(t0.elapsed() < Duration::from_secs(10), "the waiters never asked");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        // Settled: every waiter is waiting (the first lease's wake-up, with no one to take it,
+        // may have given one waiter a second look).
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let before = queries().await;
+        let release = serde_json::json!({"worker_id": w0, "job_id": job["job_id"], "attempt": job["attempt"], "lease_secret": job["lease_secret"]});
+        post("release", release).await;
+        let first = waiters.join_next().await.unwrap().unwrap();
+        assert_eq!(first["job"]["job_id"], job["job_id"], "{first}");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let woken = queries().await - before;
+        assert!((1..=2).contains(&woken), "{woken} waiters queried for one job");
+        waiters.abort_all();
+    });
+    signal(&coord, "TERM");
+    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
 }

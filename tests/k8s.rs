@@ -210,7 +210,17 @@ fn rendered_overlays_keep_the_invariants() {
             vec!["ReadWriteOnce"]
         );
         find(&d, "Service", "x0-coordinator");
-        // The worker finds the coordinator through the Service and the token through the Secret.
+        // HTTPS with the Secret's pair: the coordinator serves it, the probe speaks HTTPS.
+        let coord = &dep["spec"]["template"]["spec"]["containers"][0];
+        let script = coord["args"][0].as_str().unwrap();
+        assert!(
+            script
+                .contains("--tls on --tls-cert /secrets/x0/cert.pem --tls-key /secrets/x0/key.pem"),
+            "{script}"
+        );
+        assert_eq!(coord["readinessProbe"]["httpGet"]["scheme"], "HTTPS");
+        // The worker finds the coordinator through the Service, the token through the Secret,
+        // and pins the Secret's certificate.
         let cmd: Vec<&str> = containers[0]["command"]
             .as_sequence()
             .unwrap()
@@ -219,7 +229,11 @@ fn rendered_overlays_keep_the_invariants() {
             .collect();
         assert!(
             cmd.windows(2)
-                .any(|w| w == ["--coordinator", "http://x0-coordinator:8080"])
+                .any(|w| w == ["--coordinator", "https://x0-coordinator:8080"])
+        );
+        assert!(
+            cmd.windows(2)
+                .any(|w| w == ["--tls-cert", "/secrets/x0/cert.pem"])
         );
         assert!(
             pod["volumes"]

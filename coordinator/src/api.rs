@@ -23,6 +23,8 @@ const LATENCY_BUCKETS_MS: [f64; 10] =
 #[derive(Default)]
 pub struct Metrics {
     leases: AtomicU64,
+    /// Lease queries run (one per `/lease` call, one more per wake-up of a long-poll).
+    lease_queries: AtomicU64,
     lease_buckets: [AtomicU64; 10],
     lease_sum_us: AtomicU64,
     completions: AtomicU64,
@@ -34,6 +36,9 @@ pub struct AppState {
     pub db: Db,
     pub token: String,
     pub run_dir: PathBuf,
+    /// Wakes one pending long-poll per job that became available (completion, failure,
+    /// release, retry, expiry); a long-poll that gets a job wakes the next, so a burst of
+    /// available jobs reaches as many waiters, and one job wakes one waiter, not all.
     pub notify: Notify,
     pub metrics: Metrics,
     pub heartbeat_ms: u64,
@@ -147,8 +152,11 @@ async fn lease(
         tokio::pin!(notified);
         notified.as_mut().enable();
         let t0 = Instant::now();
+        s.metrics.lease_queries.fetch_add(1, Ordering::Relaxed);
         match s.db.lease(&req.worker_id).await? {
             LeaseOutcome::Job(job) => {
+                // More may be runnable: pass the wake-up on to the next waiter.
+                s.notify.notify_one();
                 let us = t0.elapsed().as_micros() as u64;
                 s.metrics.leases.fetch_add(1, Ordering::Relaxed);
                 s.metrics.lease_sum_us.fetch_add(us, Ordering::Relaxed);
@@ -356,7 +364,7 @@ async fn complete(
     result.inspect_err(|e| stale(&s, e))?;
     s.jobs.lock().expect("lock").remove(&req.job_id);
     s.metrics.completions.fetch_add(1, Ordering::Relaxed);
-    s.notify.notify_waiters();
+    s.notify.notify_one();
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -366,7 +374,7 @@ async fn fail(
 ) -> Result<StatusCode, ApiError> {
     let req = body(b)?;
     s.db.fail(&req).await.inspect_err(|e| stale(&s, e))?;
-    s.notify.notify_waiters();
+    s.notify.notify_one();
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -376,7 +384,7 @@ async fn release(
 ) -> Result<StatusCode, ApiError> {
     let r = body(b)?;
     s.db.release(&r).await.inspect_err(|e| stale(&s, e))?;
-    s.notify.notify_waiters();
+    s.notify.notify_one();
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -387,13 +395,13 @@ async fn retry(
     let r = body(b)?;
     if r.force {
         let keys = s.db.invalidate(&r.key).await?;
-        s.notify.notify_waiters();
+        s.notify.notify_one();
         return Ok(Json(
             serde_json::json!({ "retried": keys.len(), "keys": keys }),
         ));
     }
     let n = s.db.retry(Some(&r.key)).await?;
-    s.notify.notify_waiters();
+    s.notify.notify_one();
     Ok(Json(serde_json::json!({ "retried": n })))
 }
 
@@ -414,6 +422,7 @@ async fn metrics(State(s): State<Shared>) -> Result<Response, ApiError> {
         st.workers.len()
     ));
     out.push_str(&format!("# HELP x0_leases_total Leases handed out.\n# TYPE x0_leases_total counter\nx0_leases_total {}\n", m.leases.load(Ordering::Relaxed)));
+    out.push_str(&format!("# HELP x0_lease_queries_total Lease queries run (calls and long-poll wake-ups).\n# TYPE x0_lease_queries_total counter\nx0_lease_queries_total {}\n", m.lease_queries.load(Ordering::Relaxed)));
     out.push_str(&format!("# HELP x0_completions_total Completions accepted.\n# TYPE x0_completions_total counter\nx0_completions_total {}\n", m.completions.load(Ordering::Relaxed)));
     out.push_str(&format!("# HELP x0_stale_total Calls refused with 409 (stale lease).\n# TYPE x0_stale_total counter\nx0_stale_total {}\n", m.stale.load(Ordering::Relaxed)));
     out.push_str(&format!("# HELP x0_unauthorized_total Calls refused with 401.\n# TYPE x0_unauthorized_total counter\nx0_unauthorized_total {}\n", m.unauthorized.load(Ordering::Relaxed)));

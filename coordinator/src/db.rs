@@ -258,15 +258,17 @@ impl Db {
     pub async fn lease(&self, worker_id: &str) -> Result<LeaseOutcome> {
         let now = now_ms();
         let expires = now + self.cfg.lease_ttl_ms as i64;
+        let secret = x0_protocol::rundir::random_hex(16)
+            .map_err(|e| DbError::Invalid(format!("/dev/urandom: {e}")))?;
         let row = sqlx::query(
-            "UPDATE jobs SET state = 'leased', attempt = attempt + 1, attempts_used = attempts_used + 1, lease_owner = ?1, lease_expires = ?2, updated_at = ?3
+            "UPDATE jobs SET state = 'leased', attempt = attempt + 1, attempts_used = attempts_used + 1, lease_owner = ?1, lease_expires = ?2, updated_at = ?3, lease_secret = ?4
              WHERE EXISTS (SELECT 1 FROM workers WHERE id = ?1)
                AND id = (SELECT j.id FROM jobs j WHERE j.state = 'pending' AND j.not_before <= ?3
                          AND NOT EXISTS (SELECT 1 FROM job_deps d JOIN jobs dj ON dj.id = d.dep_id WHERE d.job_id = j.id AND dj.state != 'done')
                          ORDER BY j.priority DESC, j.id LIMIT 1)
              RETURNING id, kind, key, params, attempt, attempts_used, max_attempts",
         )
-        .bind(worker_id).bind(expires).bind(now)
+        .bind(worker_id).bind(expires).bind(now).bind(&secret)
         .fetch_optional(&self.pool)
         .await?;
         let Some(r) = row else {
@@ -313,6 +315,7 @@ impl Db {
             kind,
             key,
             attempt,
+            lease_secret: secret,
             attempts_used,
             max_attempts,
             lease_ttl_ms: self.cfg.lease_ttl_ms,
@@ -321,11 +324,12 @@ impl Db {
 
     /// Check that (job, attempt) is the current lease inside a transaction.
     async fn guard(tx: &mut Transaction<'static, Sqlite>, r: &JobRef) -> Result<(String, String)> {
-        let row =
-            sqlx::query("SELECT state, attempt, kind, key, lease_owner FROM jobs WHERE id = ?")
-                .bind(r.job_id)
-                .fetch_optional(&mut **tx)
-                .await?;
+        let row = sqlx::query(
+            "SELECT state, attempt, kind, key, lease_owner, lease_secret FROM jobs WHERE id = ?",
+        )
+        .bind(r.job_id)
+        .fetch_optional(&mut **tx)
+        .await?;
         let Some(row) = row else {
             return Err(DbError::NotFound(format!("no job {}", r.job_id)));
         };
@@ -337,7 +341,11 @@ impl Db {
                 attempt: r.attempt,
             });
         }
-        if owner.as_deref() != Some(r.worker_id.as_str()) {
+        let secret: Option<String> = row.get(5);
+        let shown = secret.as_deref().is_some_and(|s| {
+            x0_protocol::rundir::constant_time_eq(s.as_bytes(), r.lease_secret.as_bytes())
+        });
+        if owner.as_deref() != Some(r.worker_id.as_str()) || !shown {
             return Err(DbError::NotHolder {
                 job_id: r.job_id,
                 worker_id: r.worker_id.clone(),
@@ -375,12 +383,13 @@ impl Db {
         // The worker's liveness is the lease itself; `workers.last_heartbeat` moves with leases
         // and completions.
         let n = sqlx::query(
-            "UPDATE jobs SET lease_expires = ? WHERE id = ? AND attempt = ? AND state = 'leased' AND lease_owner = ?",
+            "UPDATE jobs SET lease_expires = ? WHERE id = ? AND attempt = ? AND state = 'leased' AND lease_owner = ? AND lease_secret = ?",
         )
         .bind(now_ms() + self.cfg.lease_ttl_ms as i64)
         .bind(r.job_id)
         .bind(r.attempt)
         .bind(&r.worker_id)
+        .bind(&r.lease_secret)
         .execute(&self.pool)
         .await?
         .rows_affected();
@@ -407,9 +416,9 @@ impl Db {
         // closes the attempt and frees the worker.
         let row = sqlx::query(
             "UPDATE jobs SET state = 'done', lease_owner = NULL, lease_expires = NULL, done_at = ?1, updated_at = ?1, error_class = NULL, error_message = NULL, stage_ms = ?4
-             WHERE id = ?2 AND attempt = ?3 AND state = 'leased' AND lease_owner = ?5 RETURNING kind, key",
+             WHERE id = ?2 AND attempt = ?3 AND state = 'leased' AND lease_owner = ?5 AND lease_secret = ?6 RETURNING kind, key",
         )
-        .bind(now).bind(req.job_id).bind(req.attempt).bind(&stage).bind(&req.worker_id)
+        .bind(now).bind(req.job_id).bind(req.attempt).bind(&stage).bind(&req.worker_id).bind(&req.lease_secret)
         .fetch_optional(&mut *tx)
         .await?;
         let Some(row) = row else {
@@ -473,6 +482,7 @@ impl Db {
             worker_id: req.worker_id.clone(),
             job_id: req.job_id,
             attempt: req.attempt,
+            lease_secret: req.lease_secret.clone(),
         };
         let (_, key) = Self::guard(&mut tx, &r).await?;
         let (used, max): (i64, i64) = {
@@ -812,6 +822,7 @@ mod tests {
             worker_id: w.into(),
             job_id: j.job_id,
             attempt: j.attempt,
+            lease_secret: j.lease_secret.clone(),
             error_class: x0_protocol::job::ErrorClass::BadInput,
             message: message.into(),
             log_tail: String::new(),
@@ -823,6 +834,7 @@ mod tests {
             worker_id: w.into(),
             job_id: j.job_id,
             attempt: j.attempt,
+            lease_secret: j.lease_secret.clone(),
             artifacts: vec![],
             stage_ms: Default::default(),
         }
@@ -870,11 +882,7 @@ mod tests {
         let before = db.status().await.unwrap();
         assert_eq!(before.counts["pending"], 1);
         // The expired worker comes back: heartbeat, complete, fail and release are all stale.
-        let r1 = JobRef {
-            worker_id: w1.clone(),
-            job_id: first.job_id,
-            attempt: first.attempt,
-        };
+        let r1 = JobRef::of(&w1, &first);
         assert!(matches!(
             db.heartbeat(&r1).await,
             Err(DbError::Stale { .. })
@@ -926,13 +934,7 @@ mod tests {
         db.add_jobs(&[job("a", 2)]).await.unwrap();
         let w = worker(&db).await;
         let j = lease(&db, &w).await;
-        db.release(&JobRef {
-            worker_id: w.clone(),
-            job_id: j.job_id,
-            attempt: j.attempt,
-        })
-        .await
-        .unwrap();
+        db.release(&JobRef::of(&w, &j)).await.unwrap();
         let j = lease(&db, &w).await;
         assert_eq!(
             (j.attempt, j.attempts_used),
@@ -943,6 +945,7 @@ mod tests {
             worker_id: w.clone(),
             job_id: j.job_id,
             attempt: j.attempt,
+            lease_secret: j.lease_secret.clone(),
             error_class: x0_protocol::job::ErrorClass::Internal,
             message: "boom".into(),
             log_tail: "last lines".into(),
@@ -963,17 +966,14 @@ mod tests {
     }
 
     #[tokio::test]
-    async fn only_the_worker_holding_a_lease_can_heartbeat_complete_fail_or_release_it() {
+    async fn only_the_worker_holding_a_lease_and_its_secret_can_heartbeat_complete_fail_or_release_it()
+     {
         let dir = tempfile::tempdir().unwrap();
         let db = db(&dir, 10_000).await;
         db.add_jobs(&[job("a", 3)]).await.unwrap();
         let (holder, other) = (worker(&db).await, worker(&db).await);
         let j = lease(&db, &holder).await;
-        let r = |w: &str| JobRef {
-            worker_id: w.into(),
-            job_id: j.job_id,
-            attempt: j.attempt,
-        };
+        let r = |w: &str| JobRef::of(w, &j);
         let fail = |w: &str| bad_input(w, &j, "forged");
         // Another registered worker with the right job id and attempt: refused every way.
         assert!(matches!(
@@ -1000,6 +1000,30 @@ mod tests {
             !promoted.load(std::sync::atomic::Ordering::SeqCst),
             "promoted for a forger"
         );
+        // The holder's own id (it shows in statuses and logs) without the lease's secret:
+        // refused every way too.
+        let mut guessed = j.clone();
+        guessed.lease_secret = "0".repeat(32);
+        let g = JobRef::of(&holder, &guessed);
+        assert!(matches!(db.heartbeat(&g).await, Err(DbError::Stale { .. })));
+        assert!(matches!(
+            db.fail(&bad_input(&holder, &guessed, "forged")).await,
+            Err(DbError::NotHolder { .. })
+        ));
+        assert!(matches!(
+            db.release(&g).await,
+            Err(DbError::NotHolder { .. })
+        ));
+        let forged = db
+            .complete(&complete(&holder, &guessed), |_, _| {
+                promoted.store(true, std::sync::atomic::Ordering::SeqCst);
+                Ok(vec![])
+            })
+            .await;
+        assert!(matches!(forged, Err(DbError::Stale { .. })), "{forged:?}");
+        assert!(!promoted.load(std::sync::atomic::Ordering::SeqCst));
+        // 128 random bits, as hex.
+        assert_eq!(j.lease_secret.len(), 32);
         // The lease is untouched: its holder heartbeats and completes it.
         assert_eq!(db.status().await.unwrap().counts["leased"], 1);
         db.heartbeat(&r(&holder)).await.unwrap();
@@ -1186,11 +1210,7 @@ mod tests {
         );
         db.check_lease(a.job_id, a.attempt).await.unwrap();
         // A heartbeat extends the lease by the TTL from now.
-        let r = JobRef {
-            worker_id: w.clone(),
-            job_id: a.job_id,
-            attempt: a.attempt,
-        };
+        let r = JobRef::of(&w, &a);
         db.heartbeat(&r).await.unwrap();
         assert_eq!(db.reap(now_ms() + 59_000).await.unwrap(), 0);
         assert_eq!(db.reap(now_ms() + 61_000).await.unwrap(), 1);

@@ -31,6 +31,8 @@ pub enum CoordinatorError {
         addr: SocketAddr,
         source: std::io::Error,
     },
+    #[error(transparent)]
+    Tls(#[from] x0_tls::TlsError),
     #[error("{0}")]
     Other(String),
 }
@@ -48,6 +50,31 @@ pub struct CoordinatorConfig {
     pub heartbeat_ms: u64,
     /// Connection cap and header timeout of the HTTP server.
     pub limits: serve::ServerLimits,
+    /// HTTPS or plain HTTP ([`TlsMode::Auto`]: HTTPS unless bound to loopback).
+    pub tls: TlsMode,
+    /// The certificate and key to serve; `None`: the run's own pair in `RUN/tls/`, generated
+    /// at the first start that needs it.
+    pub tls_identity: Option<x0_tls::Identity>,
+}
+
+/// Whether the coordinator serves HTTPS.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TlsMode {
+    /// HTTPS when bound beyond loopback (a cluster network), plain HTTP on loopback.
+    #[default]
+    Auto,
+    On,
+    Off,
+}
+
+impl TlsMode {
+    pub fn enabled(self, bind: IpAddr) -> bool {
+        match self {
+            TlsMode::Auto => !bind.is_loopback(),
+            TlsMode::On => true,
+            TlsMode::Off => false,
+        }
+    }
 }
 
 impl CoordinatorConfig {
@@ -62,6 +89,8 @@ impl CoordinatorConfig {
             snapshot_every: Duration::from_secs(60),
             heartbeat_ms: 5_000,
             limits: serve::ServerLimits::default(),
+            tls: TlsMode::Auto,
+            tls_identity: None,
         }
     }
 }
@@ -147,11 +176,13 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
     } else {
         cfg.bind.to_string()
     };
-    let url = format!("http://{url_host}:{}", addr.port());
+    let tls = server_tls(&cfg, &run, &host)?;
+    let scheme = if tls.is_some() { "https" } else { "http" };
+    let url = format!("{scheme}://{url_host}:{}", addr.port());
     let mut tasks = Vec::new();
     let app = api::router(state.clone());
     let (rx, limits) = (stop_rx.clone(), cfg.limits);
-    tasks.push(tokio::spawn(serve::serve(listener, app, rx, limits)));
+    tasks.push(tokio::spawn(serve::serve(listener, app, rx, limits, tls)));
     // Reaper.
     let (st, mut rx) = (state.clone(), stop_rx.clone());
     let every = cfg.reap_every;
@@ -164,7 +195,7 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
             match st.db.reap(db::now_ms()).await {
                 Ok(n) if n > 0 => {
                     tracing::warn!(expired = n, "leases expired");
-                    st.notify.notify_waiters();
+                    st.notify.notify_one();
                 }
                 Ok(_) => {}
                 Err(e) => tracing::error!("reaper: {e}"),
@@ -201,6 +232,28 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
         tasks,
         run,
     })
+}
+
+/// The TLS configuration to serve, when [`CoordinatorConfig::tls`] asks for it: the given
+/// pair, or the run's own (made now if missing, before the rendezvous names an HTTPS URL).
+fn server_tls(
+    cfg: &CoordinatorConfig,
+    run: &RunDir,
+    host: &str,
+) -> Result<Option<Arc<x0_tls::ServerConfig>>, CoordinatorError> {
+    if !cfg.tls.enabled(cfg.bind) {
+        return Ok(None);
+    }
+    let id = match &cfg.tls_identity {
+        Some(id) => id.clone(),
+        None => {
+            let id = x0_tls::Identity::in_dir(&run.tls_dir());
+            id.ensure(&[host.to_string(), cfg.bind.to_string()])?;
+            id
+        }
+    };
+    tracing::info!(cert = %id.cert.display(), "serving HTTPS");
+    Ok(Some(x0_tls::server_config(&id)?))
 }
 
 /// Copy the database to `RUN/snapshots/queue-<time>.db`, keeping the newest three.

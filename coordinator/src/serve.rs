@@ -1,7 +1,8 @@
 //! The coordinator's HTTP server, bounded: at most `max_connections` open connections (one
 //! more is closed at once), and a connection that does not send a request's headers within
-//! `header_timeout` is closed, so idle or half-sent sockets cannot pile up before auth. On
-//! stop, every connection finishes its request in flight and closes.
+//! `header_timeout` is closed, so idle or half-sent sockets cannot pile up before auth (with
+//! TLS, the handshake must end within that time too). On stop, every connection finishes its
+//! request in flight and closes.
 
 use axum::Router;
 use hyper::server::conn::http1;
@@ -30,13 +31,15 @@ impl Default for ServerLimits {
     }
 }
 
-/// Serve `app` on `listener` until `stop` turns true.
+/// Serve `app` on `listener` until `stop` turns true; over TLS when `tls` is given.
 pub async fn serve(
     listener: TcpListener,
     app: Router,
     mut stop: watch::Receiver<bool>,
     limits: ServerLimits,
+    tls: Option<Arc<x0_tls::ServerConfig>>,
 ) {
+    let acceptor = tls.map(x0_tls::acceptor);
     let slots = Arc::new(Semaphore::new(limits.max_connections));
     let mut conns = tokio::task::JoinSet::new();
     loop {
@@ -59,25 +62,44 @@ pub async fn serve(
             );
             continue;
         };
-        let service = TowerToHyperService::new(app.clone());
-        let mut stop = stop.clone();
+        let (app, stop, acceptor) = (app.clone(), stop.clone(), acceptor.clone());
         conns.spawn(async move {
             let _slot = slot;
-            let conn = http1::Builder::new()
-                .timer(TokioTimer::new())
-                .header_read_timeout(limits.header_timeout)
-                .serve_connection(TokioIo::new(stream), service);
-            tokio::pin!(conn);
-            tokio::select! {
-                _ = conn.as_mut() => {}
-                _ = async { let _ = stop.wait_for(|s| *s).await; } => {
-                    conn.as_mut().graceful_shutdown();
-                    let _ = conn.await;
-                }
+            let Some(acceptor) = acceptor else {
+                return connection(stream, app, stop, limits).await;
+            };
+            match tokio::time::timeout(limits.header_timeout, acceptor.accept(stream)).await {
+                Ok(Ok(tls)) => connection(tls, app, stop, limits).await,
+                Ok(Err(e)) => tracing::debug!("TLS handshake: {e}"),
+                Err(_) => tracing::debug!("TLS handshake timed out"),
             }
         });
         // Reap the finished connections' tasks as we go.
         while conns.try_join_next().is_some() {}
     }
     while conns.join_next().await.is_some() {}
+}
+
+/// Serve HTTP/1.1 on one connection until the client closes it or the server stops.
+async fn connection<S>(
+    stream: S,
+    app: Router,
+    mut stop: watch::Receiver<bool>,
+    limits: ServerLimits,
+) where
+    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    let service = TowerToHyperService::new(app);
+    let conn = http1::Builder::new()
+        .timer(TokioTimer::new())
+        .header_read_timeout(limits.header_timeout)
+        .serve_connection(TokioIo::new(stream), service);
+    tokio::pin!(conn);
+    tokio::select! {
+        _ = conn.as_mut() => {}
+        _ = async { let _ = stop.wait_for(|s| *s).await; } => {
+            conn.as_mut().graceful_shutdown();
+            let _ = conn.await;
+        }
+    }
 }

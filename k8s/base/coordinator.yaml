@@ -19,13 +19,15 @@ spec:
         - name: coordinator
           image: x0-coordinator:latest
           command: ["/bin/sh", "-c"]
-          # Plan (idempotent) with the Secret's token, then serve. The queue is on the RWO
-          # volume; the run folder on the shared one. SIGTERM snapshots and exits.
+          # Plan (idempotent) with the Secret's token, then serve HTTPS with the Secret's
+          # certificate (workers pin the same file). The queue is on the RWO volume; the run
+          # folder on the shared one. SIGTERM snapshots and exits.
           args:
             - >-
               install -m 600 /secrets/x0/token /run-dir/token &&
               x0 plan --run /run-dir --dataset "$X0_DATASET" --split "$X0_SPLIT" --task "$X0_TASK" --db /queue/queue.db &&
               exec x0 coordinator --run /run-dir --bind 0.0.0.0 --port 8080 --log-format json
+              --tls on --tls-cert /secrets/x0/cert.pem --tls-key /secrets/x0/key.pem
           env:
             - name: X0_DATASET
               value: /data/hopev2
@@ -34,12 +36,13 @@ spec:
             - name: X0_TASK
               value: bop24
           ports:
-            - name: http
+            - name: https
               containerPort: 8080
           readinessProbe:
             httpGet:
               path: /healthz
-              port: http
+              port: https
+              scheme: HTTPS
           resources:
             requests:
               cpu: "1"
@@ -71,6 +74,7 @@ spec:
         - name: token
           secret:
             secretName: x0-token
+            defaultMode: 256  # 0400: the token and the TLS key, readable by the owner only
 ---
 apiVersion: v1
 kind: Service
@@ -80,6 +84,6 @@ spec:
   selector:
     app.kubernetes.io/component: coordinator
   ports:
-    - name: http
+    - name: https
       port: 8080
-      targetPort: http
+      targetPort: https

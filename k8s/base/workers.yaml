@@ -35,8 +35,9 @@ spec:
       containers:
         - name: worker
           image: x0-worker-wgpu:latest
-          command: ["x0", "worker", "--run", "/run-dir", "--coordinator", "http://x0-coordinator:8080",
-                    "--token-file", "/secrets/x0/token", "--grace", "90", "--log-format", "json"]
+          command: ["x0", "worker", "--run", "/run-dir", "--coordinator", "https://x0-coordinator:8080",
+                    "--token-file", "/secrets/x0/token", "--tls-cert", "/secrets/x0/cert.pem",
+                    "--grace", "90", "--log-format", "json"]
           resources:
             requests:
               cpu: "4"
@@ -62,3 +63,4 @@ spec:
         - name: token
           secret:
             secretName: x0-token
+            defaultMode: 256  # 0400: the token and the TLS key, readable by the owner only

@@ -1,4 +1,4 @@
-//! The run folder on shared storage: `run.toml`, `token` (0600),
+//! The run folder on shared storage: `run.toml`, `token` (0600), `tls/` (certificate and key),
 //! `coordinator.json` (rendezvous), `snapshots/`, job artifacts and logs. The database itself
 //! lives on the coordinator's local disk (`run.toml` says where).
 
@@ -77,6 +77,11 @@ impl RunDir {
     pub fn snapshots_dir(&self) -> PathBuf {
         self.root.join("snapshots")
     }
+    /// `tls/`: the run's self-signed certificate (`cert.pem`) and its key (`key.pem`, 0600),
+    /// made at the first coordinator start that serves HTTPS; workers pin `cert.pem`.
+    pub fn tls_dir(&self) -> PathBuf {
+        self.root.join("tls")
+    }
 
     /// The default database location: node-local `$TMPDIR/x0-queue-<hash of the run path>/`.
     pub fn default_db_path(&self) -> PathBuf {
@@ -98,11 +103,7 @@ impl RunDir {
         if p.exists() {
             return self.read_token();
         }
-        let mut bytes = [0u8; 32];
-        std::fs::File::open("/dev/urandom")
-            .and_then(|mut f| f.read_exact(&mut bytes))
-            .map_err(io(Path::new("/dev/urandom")))?;
-        let token: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+        let token = random_hex(32).map_err(io(Path::new("/dev/urandom")))?;
         std::fs::create_dir_all(&self.root).map_err(io(&self.root))?;
         {
             use std::io::Write;
@@ -206,6 +207,13 @@ pub fn read_token_file(p: &Path) -> Result<String> {
         });
     }
     Ok(t)
+}
+
+/// `n` random bytes from the kernel, as hex: the token, lease secrets.
+pub fn random_hex(n: usize) -> std::io::Result<String> {
+    let mut bytes = vec![0u8; n];
+    std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut bytes))?;
+    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
 }
 
 /// Constant-time comparison of two secrets.

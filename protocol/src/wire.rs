@@ -39,6 +39,8 @@ pub struct LeasedJob {
     pub params: serde_json::Value,
     /// The fencing token: send it back with every heartbeat, completion, failure or release.
     pub attempt: i64,
+    /// This lease's secret (only its holder has it): sent back with the fencing token.
+    pub lease_secret: String,
     pub attempts_used: i64,
     pub max_attempts: i64,
     /// Relative to the run folder: where to write artifacts (promoted on completion).
@@ -55,11 +57,25 @@ pub struct LeaseResponse {
     pub drained: bool,
 }
 
+/// A lease as its holder names it in heartbeat and release.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct JobRef {
     pub worker_id: String,
     pub job_id: i64,
     pub attempt: i64,
+    pub lease_secret: String,
+}
+
+impl JobRef {
+    /// The lease `job`, held by `worker_id`.
+    pub fn of(worker_id: &str, job: &LeasedJob) -> JobRef {
+        JobRef {
+            worker_id: worker_id.to_string(),
+            job_id: job.job_id,
+            attempt: job.attempt,
+            lease_secret: job.lease_secret.clone(),
+        }
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -75,6 +91,7 @@ pub struct CompleteRequest {
     pub worker_id: String,
     pub job_id: i64,
     pub attempt: i64,
+    pub lease_secret: String,
     pub artifacts: Vec<ArtifactEntry>,
     #[serde(default)]
     pub stage_ms: BTreeMap<String, f64>,
@@ -85,6 +102,7 @@ pub struct FailRequest {
     pub worker_id: String,
     pub job_id: i64,
     pub attempt: i64,
+    pub lease_secret: String,
     /// Decides the retry: `bad_input` is permanent.
     pub error_class: crate::job::ErrorClass,
     pub message: String,

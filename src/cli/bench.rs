@@ -102,13 +102,14 @@ async fn bench_workers(
     n: usize,
     work: &BenchWork,
 ) -> anyhow::Result<Vec<f64>> {
-    let shared = reqwest::Client::new();
+    let client = || x0_tls::http_client(url, None, None);
+    let shared = client()?;
     let mut tasks = Vec::new();
     for w in 0..n {
         let http = if work.shared_client {
             shared.clone()
         } else {
-            reqwest::Client::new()
+            client()?
         };
         let (url, token) = (url.to_string(), token.to_string());
         let (heartbeat, job_ms, idle_ms) = (work.heartbeat, work.job_ms, work.idle_ms);
@@ -147,11 +148,7 @@ async fn bench_workers(
                     continue;
                 };
                 lat.push(t.elapsed().as_secs_f64() * 1e3);
-                let jr = JobRef {
-                    worker_id: reg.worker_id.clone(),
-                    job_id: job.job_id,
-                    attempt: job.attempt,
-                };
+                let jr = JobRef::of(&reg.worker_id, &job);
                 if heartbeat {
                     let s = post("/heartbeat").json(&jr).send().await?.status();
                     anyhow::ensure!(s.is_success(), "heartbeat {s}");
@@ -164,6 +161,7 @@ async fn bench_workers(
                         worker_id: jr.worker_id,
                         job_id: jr.job_id,
                         attempt: jr.attempt,
+                        lease_secret: jr.lease_secret,
                         artifacts: vec![],
                         stage_ms: Default::default(),
                     })

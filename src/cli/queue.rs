@@ -198,6 +198,35 @@ pub struct ServeArgs {
     /// Seconds a client has to send a request's headers before its connection is closed.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
     pub header_timeout_s: u64,
+    /// HTTPS: auto (on unless --bind is loopback), on, or off. The certificate is
+    /// RUN/tls/cert.pem (made at the first start that needs it), which workers pin.
+    #[arg(long, value_enum, default_value_t = TlsArg::Auto)]
+    pub tls: TlsArg,
+    /// Serve this certificate (PEM) instead of RUN/tls/cert.pem, e.g. from a Kubernetes
+    /// Secret; workers then pin the same file (`x0 worker --tls-cert`).
+    #[arg(long, requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+}
+
+/// `--tls`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TlsArg {
+    Auto,
+    On,
+    Off,
+}
+
+impl From<TlsArg> for x0_coordinator::TlsMode {
+    fn from(a: TlsArg) -> Self {
+        match a {
+            TlsArg::Auto => x0_coordinator::TlsMode::Auto,
+            TlsArg::On => x0_coordinator::TlsMode::On,
+            TlsArg::Off => x0_coordinator::TlsMode::Off,
+        }
+    }
 }
 
 fn coordinator_config(run: &Path, s: &ServeArgs) -> anyhow::Result<CoordinatorConfig> {
@@ -218,6 +247,17 @@ fn coordinator_config(run: &Path, s: &ServeArgs) -> anyhow::Result<CoordinatorCo
         header_timeout: Duration::from_secs(s.header_timeout_s),
     };
     c.heartbeat_ms = (s.lease_ttl_ms / 4).clamp(50, 5_000);
+    c.tls = s.tls.into();
+    if let (Some(cert), Some(key)) = (&s.tls_cert, &s.tls_key) {
+        if s.tls == TlsArg::Off {
+            bail!("--tls off with --tls-cert: say which one you mean");
+        }
+        c.tls = x0_coordinator::TlsMode::On;
+        c.tls_identity = Some(x0_tls::Identity {
+            cert: cert.clone(),
+            key: key.clone(),
+        });
+    }
     Ok(c)
 }
 
@@ -274,6 +314,10 @@ pub struct WorkerArgs {
     pub coordinator: Option<String>,
     #[arg(long)]
     pub token_file: Option<PathBuf>,
+    /// The coordinator's certificate (PEM) to pin when --coordinator is an https:// URL (with
+    /// the run folder, RUN/tls/cert.pem is pinned).
+    #[arg(long, requires = "coordinator")]
+    pub tls_cert: Option<PathBuf>,
     /// Seconds the current job may run on after a drain signal before it is interrupted.
     #[arg(long, default_value_t = 30.0)]
     pub grace: f64,
@@ -291,6 +335,7 @@ pub fn run_worker(a: WorkerArgs) -> anyhow::Result<u8> {
             Ok(token) => x0_worker::Endpoint::Url {
                 url: url.clone(),
                 token,
+                tls_cert: a.tls_cert.clone(),
             },
             Err(e) => {
                 eprintln!("error: {e}");
@@ -537,22 +582,65 @@ pub struct StatusArgs {
     pub json: bool,
 }
 
+/// Send a request to the run's live coordinator (the rendezvous's URL and token, pinning
+/// RUN/tls/cert.pem, 5 s): its answer, or `None` after saying why there was none (it may have
+/// stopped), so that the caller reads the queue database instead.
+async fn ask_coordinator(
+    rd: &RunDir,
+    request: impl FnOnce(&reqwest::Client, &str) -> reqwest::RequestBuilder,
+) -> Option<reqwest::Response> {
+    let (Ok(r), Ok(token)) = (rd.read_rendezvous(), rd.read_token()) else {
+        return None;
+    };
+    let pin = x0_tls::Identity::in_dir(&rd.tls_dir()).cert;
+    let sent = match x0_tls::http_client(&r.url, Some(&pin), Some(Duration::from_secs(5))) {
+        Ok(http) => request(&http, &r.url).bearer_auth(&token).send().await,
+        Err(e) => {
+            not_answered(&r.url, &e.to_string());
+            return None;
+        }
+    };
+    match sent {
+        Ok(resp) => Some(resp),
+        Err(e) => {
+            // Refused: the coordinator has stopped, the usual case after a run; say nothing.
+            if !refused(&e) {
+                not_answered(&r.url, &x0_tls::chain(&e));
+            }
+            None
+        }
+    }
+}
+
+/// Whether nothing listens where the error tried to connect.
+fn refused(e: &(dyn std::error::Error + 'static)) -> bool {
+    let mut cur = Some(e);
+    while let Some(err) = cur {
+        if err
+            .downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::ConnectionRefused)
+        {
+            return true;
+        }
+        cur = err.source();
+    }
+    false
+}
+
+/// Say that the coordinator named in the rendezvous did not answer.
+fn not_answered(url: &str, why: &str) {
+    eprintln!("note: the coordinator at {url} did not answer ({why}); reading the queue database");
+}
+
 /// Status from the live coordinator, else from the local database, else the newest snapshot.
 async fn fetch_status(run: &Path) -> anyhow::Result<Status> {
     let rd = RunDir::new(run);
-    if let (Ok(r), Ok(token)) = (rd.read_rendezvous(), rd.read_token()) {
-        let http = reqwest::Client::builder()
-            .timeout(Duration::from_secs(5))
-            .build()?;
-        if let Ok(resp) = http
-            .get(format!("{}/v1/status", r.url))
-            .bearer_auth(&token)
-            .send()
-            .await
-            && resp.status().is_success()
-        {
+    let ask = |http: &reqwest::Client, url: &str| http.get(format!("{url}/v1/status"));
+    if let Some(resp) = ask_coordinator(&rd, ask).await {
+        if resp.status().is_success() {
             return Ok(resp.json().await?);
         }
+        not_answered(resp.url().as_str(), &resp.status().to_string());
     }
     // The newer of this host's database and the newest snapshot (the coordinator may have run
     // on another node).
@@ -615,28 +703,20 @@ pub struct RetryArgs {
 pub fn run_retry(a: RetryArgs) -> anyhow::Result<u8> {
     rt()?.block_on(async {
         let rd = RunDir::new(&a.run);
-        if let (Ok(r), Ok(token)) = (rd.read_rendezvous(), rd.read_token()) {
-            let http = reqwest::Client::builder()
-                .timeout(Duration::from_secs(5))
-                .build()?;
-            if let Ok(resp) = http
-                .post(format!("{}/v1/retry", r.url))
-                .bearer_auth(&token)
-                .json(&serde_json::json!({"key": a.job, "force": a.force}))
-                .send()
-                .await
-            {
-                if resp.status().is_success() {
-                    let v: serde_json::Value = resp.json().await.unwrap_or_default();
-                    match v["keys"].as_array() {
-                        Some(keys) => println!("pending again: {}", join_keys(keys)),
-                        None => println!("job {} is pending again", a.job),
-                    }
-                    return Ok(());
+        let body = serde_json::json!({"key": a.job, "force": a.force});
+        let ask =
+            |http: &reqwest::Client, url: &str| http.post(format!("{url}/v1/retry")).json(&body);
+        if let Some(resp) = ask_coordinator(&rd, ask).await {
+            if resp.status().is_success() {
+                let v: serde_json::Value = resp.json().await.unwrap_or_default();
+                match v["keys"].as_array() {
+                    Some(keys) => println!("pending again: {}", join_keys(keys)),
+                    None => println!("job {} is pending again", a.job),
                 }
-                let t = resp.text().await.unwrap_or_default();
-                bail!("retry {}: {t}", a.job);
+                return Ok(());
             }
+            let t = resp.text().await.unwrap_or_default();
+            bail!("retry {}: {t}", a.job);
         }
         let cfg = rd.read_config()?;
         let db = Db::open(&cfg.db_path, false, QueueConfig::default()).await?;

@@ -1,6 +1,8 @@
 //! Helpers shared by the end-to-end tests: the `x0` binary and cached synthetic datasets.
 #![allow(dead_code)]
 
+pub mod procs;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 

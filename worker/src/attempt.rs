@@ -203,6 +203,7 @@ impl JobAttempt<'_> {
             worker_id: self.r.worker_id.clone(),
             job_id: self.r.job_id,
             attempt: self.r.attempt,
+            lease_secret: self.r.lease_secret.clone(),
             artifacts,
             stage_ms: outcome.stage_ms,
         };
@@ -219,6 +220,10 @@ impl JobAttempt<'_> {
             Err(CallError::Unreachable(e)) => {
                 tracing::error!("complete: {e}");
                 return Err(exit::TRANSIENT);
+            }
+            Err(e @ CallError::Untrusted(_)) => {
+                tracing::error!("complete: {e}");
+                return Err(exit::CONFIG);
             }
             Err(e) => {
                 tracing::error!(key = %key, "completion refused: {e}");
@@ -239,6 +244,7 @@ impl JobAttempt<'_> {
             worker_id: self.r.worker_id.clone(),
             job_id: self.r.job_id,
             attempt: self.r.attempt,
+            lease_secret: self.r.lease_secret.clone(),
             error_class: class,
             message,
             log_tail,

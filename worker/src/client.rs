@@ -1,11 +1,14 @@
 //! The coordinator's HTTP API as the worker calls it: bearer auth, retries with backoff while
 //! the coordinator is unreachable (re-reading the rendezvous, which moves on a restart), and
-//! status codes mapped to [`CallError`]s (401 unauthorized, 409 stale lease).
+//! status codes mapped to [`CallError`]s (401 unauthorized, 409 stale lease). An `https://`
+//! coordinator is reached with its certificate pinned (`x0_tls`): `RUN/tls/cert.pem`, or the
+//! file given with the URL.
 
 use crate::{Endpoint, WorkerConfig};
 use reqwest::StatusCode;
 use serde::Serialize;
 use serde::de::DeserializeOwned;
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use x0_protocol::rundir::RunDir;
 use x0_protocol::wire::API;
@@ -20,27 +23,90 @@ pub(crate) enum CallError {
     Status(StatusCode, String),
     #[error("coordinator unreachable: {0}")]
     Unreachable(String),
+    #[error(
+        "{0}; check --tls-cert (or RUN/tls/cert.pem): it must be the certificate this run's coordinator serves"
+    )]
+    Untrusted(String),
 }
 
-pub(crate) struct Client {
-    /// The HTTP client (90 s timeout per call).
-    pub(crate) http: reqwest::Client,
-    /// Where the coordinator is and how long to keep trying to reach it.
-    pub(crate) cfg: WorkerConfig,
-    /// The coordinator's URL and token, re-read from the run folder when it moves.
-    pub(crate) url: tokio::sync::RwLock<(String, String)>,
+/// Where the coordinator is, and how to trust it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub(crate) struct Location {
+    pub(crate) url: String,
+    pub(crate) token: String,
+    /// The certificate an `https://` coordinator must present.
+    pub(crate) pin: Option<PathBuf>,
 }
 
-impl Client {
-    pub(crate) async fn locate(cfg: &WorkerConfig) -> Result<(String, String), String> {
+impl Location {
+    /// The coordinator as the configuration names it, or as the run folder says now.
+    pub(crate) fn find(cfg: &WorkerConfig) -> Result<Location, String> {
         match &cfg.endpoint {
-            Endpoint::Url { url, token } => Ok((url.clone(), token.clone())),
+            Endpoint::Url {
+                url,
+                token,
+                tls_cert,
+            } => Ok(Location {
+                url: url.clone(),
+                token: token.clone(),
+                pin: tls_cert.clone(),
+            }),
             Endpoint::RunDir => {
                 let run = RunDir::new(&cfg.run_dir);
                 let token = run.read_token().map_err(|e| e.to_string())?;
                 let r = run.read_rendezvous().map_err(|e| e.to_string())?;
-                Ok((r.url, token))
+                Ok(Location {
+                    url: r.url,
+                    token,
+                    pin: Some(x0_tls::Identity::in_dir(&run.tls_dir()).cert),
+                })
             }
+        }
+    }
+
+    /// The HTTP client for this location (90 s timeout per call).
+    pub(crate) fn connect(self) -> Result<Connection, x0_tls::TlsError> {
+        let http = x0_tls::http_client(
+            &self.url,
+            self.pin.as_deref(),
+            Some(Duration::from_secs(90)),
+        )?;
+        Ok(Connection { at: self, http })
+    }
+}
+
+/// A location and the HTTP client that reaches it.
+pub(crate) struct Connection {
+    pub(crate) at: Location,
+    pub(crate) http: reqwest::Client,
+}
+
+pub(crate) struct Client {
+    /// Where the coordinator is and how long to keep trying to reach it.
+    pub(crate) cfg: WorkerConfig,
+    /// The coordinator as last found, re-read from the run folder when it moves.
+    pub(crate) conn: tokio::sync::RwLock<Connection>,
+}
+
+impl Client {
+    pub(crate) fn new(cfg: &WorkerConfig, at: Location) -> Result<Client, x0_tls::TlsError> {
+        Ok(Client {
+            cfg: cfg.clone(),
+            conn: tokio::sync::RwLock::new(at.connect()?),
+        })
+    }
+
+    /// Read the location again; a moved coordinator gets a new HTTP client.
+    async fn relocate(&self) {
+        let Ok(at) = Location::find(&self.cfg) else {
+            return;
+        };
+        if at == self.conn.read().await.at {
+            return;
+        }
+        match at.connect() {
+            Ok(c) => *self.conn.write().await = c,
+            Err(e) => tracing::warn!("the coordinator moved, but: {e}"),
         }
     }
 
@@ -54,12 +120,16 @@ impl Client {
         let mut backoff =
             crate::backoff::Backoff::new(Duration::from_millis(100), Duration::from_secs(2));
         loop {
-            let (url, token) = self.url.read().await.clone();
-            let req = match body {
-                Some(b) => self.http.post(format!("{url}{API}{path}")).json(b),
-                None => self.http.get(format!("{url}{API}{path}")),
+            let req = {
+                let c = self.conn.read().await;
+                let url = format!("{}{API}{path}", c.at.url);
+                let req = match body {
+                    Some(b) => c.http.post(url).json(b),
+                    None => c.http.get(url),
+                };
+                req.bearer_auth(&c.at.token)
             };
-            match req.bearer_auth(&token).send().await {
+            match req.send().await {
                 Ok(resp) => {
                     let code = resp.status();
                     if code == StatusCode::UNAUTHORIZED {
@@ -82,14 +152,15 @@ impl Client {
                         .map_err(|e| CallError::Status(code, e.to_string()));
                 }
                 Err(e) => {
+                    if x0_tls::is_untrusted(&e) {
+                        return Err(CallError::Untrusted(x0_tls::chain(&e)));
+                    }
                     if start.elapsed() > self.cfg.connect_timeout {
-                        return Err(CallError::Unreachable(e.to_string()));
+                        return Err(CallError::Unreachable(x0_tls::chain(&e)));
                     }
                     tokio::time::sleep(backoff.next_delay()).await;
                     // The coordinator may have restarted elsewhere: read the rendezvous again.
-                    if let Ok(loc) = Self::locate(&self.cfg).await {
-                        *self.url.write().await = loc;
-                    }
+                    self.relocate().await;
                 }
             }
         }

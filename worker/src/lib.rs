@@ -16,7 +16,7 @@ mod client;
 pub mod shutdown;
 
 use attempt::JobAttempt;
-use client::{CallError, Client};
+use client::{CallError, Client, Location};
 use reqwest::StatusCode;
 use shutdown::Shutdown;
 use std::collections::BTreeMap;
@@ -32,7 +32,8 @@ use x0_protocol::wire::*;
 pub mod exit {
     /// Drained: the queue is empty, or a drain signal was handled.
     pub const OK: i32 = 0;
-    /// Configuration error (bad token, unreadable run folder): retrying will not help.
+    /// Configuration error (bad token, a certificate that is not the pinned one, unreadable run
+    /// folder): retrying will not help.
     pub const CONFIG: i32 = 3;
     /// Transient: the coordinator stayed unreachable. Retrying later may help.
     pub const TRANSIENT: i32 = 4;
@@ -47,6 +48,8 @@ pub enum Endpoint {
     Url {
         url: String,
         token: String,
+        /// The certificate to pin when `url` is `https://`.
+        tls_cert: Option<PathBuf>,
     },
 }
 
@@ -89,35 +92,9 @@ pub async fn run(
 ) -> i32 {
     let shutdown = Shutdown::new();
     shutdown.trigger_on(drain);
-    // Wait for the rendezvous (the coordinator may start after us).
-    let start = Instant::now();
-    let loc = loop {
-        match Client::locate(&cfg).await {
-            Ok(l) => break l,
-            Err(e) => {
-                if matches!(cfg.endpoint, Endpoint::RunDir)
-                    && RunDir::new(&cfg.run_dir).token_path().exists()
-                    && start.elapsed() < cfg.connect_timeout
-                {
-                    tokio::time::sleep(Duration::from_millis(200)).await;
-                    continue;
-                }
-                tracing::error!("cannot find the coordinator: {e}");
-                return if start.elapsed() >= cfg.connect_timeout {
-                    exit::TRANSIENT
-                } else {
-                    exit::CONFIG
-                };
-            }
-        }
-    };
-    let client = Client {
-        http: reqwest::Client::builder()
-            .timeout(Duration::from_secs(90))
-            .build()
-            .expect("http client"),
-        cfg: cfg.clone(),
-        url: tokio::sync::RwLock::new(loc),
+    let client = match wait_for_coordinator(&cfg).await {
+        Ok(c) => c,
+        Err(code) => return code,
     };
     let reg = match register(&client, &cfg).await {
         Ok(r) => r,
@@ -144,6 +121,10 @@ pub async fn run(
             Ok(Some(r)) => r,
             Ok(None) => continue,
             Err(CallError::Unauthorized) => return exit::CONFIG,
+            Err(e @ CallError::Untrusted(_)) => {
+                tracing::error!("{e}");
+                return exit::CONFIG;
+            }
             Err(CallError::Unreachable(e)) => {
                 tracing::error!("coordinator unreachable: {e}");
                 return exit::TRANSIENT;
@@ -170,11 +151,7 @@ pub async fn run(
             return exit::OK;
         }
         let Some(job) = resp.job else { continue };
-        let r = JobRef {
-            worker_id: wid.clone(),
-            job_id: job.job_id,
-            attempt: job.attempt,
-        };
+        let r = JobRef::of(&wid, &job);
         if shutdown.is_requested() {
             let _ = client
                 .call::<_, serde_json::Value>("/release", Some(&r))
@@ -194,6 +171,33 @@ pub async fn run(
     }
 }
 
+/// Find the coordinator: wait for its rendezvous (and, for HTTPS, its certificate) while the
+/// run folder has a token, since the coordinator may start after us. `Err` is the exit code.
+async fn wait_for_coordinator(cfg: &WorkerConfig) -> Result<Client, i32> {
+    let start = Instant::now();
+    loop {
+        let found =
+            Location::find(cfg).and_then(|at| Client::new(cfg, at).map_err(|e| e.to_string()));
+        let e = match found {
+            Ok(c) => return Ok(c),
+            Err(e) => e,
+        };
+        if matches!(cfg.endpoint, Endpoint::RunDir)
+            && RunDir::new(&cfg.run_dir).token_path().exists()
+            && start.elapsed() < cfg.connect_timeout
+        {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            continue;
+        }
+        tracing::error!("cannot find the coordinator: {e}");
+        return Err(if start.elapsed() >= cfg.connect_timeout {
+            exit::TRANSIENT
+        } else {
+            exit::CONFIG
+        });
+    }
+}
+
 /// Register with the coordinator: the worker id that leases carry. `Err` is the exit code.
 async fn register(client: &Client, cfg: &WorkerConfig) -> Result<RegisterResponse, i32> {
     let req = RegisterRequest {
@@ -207,6 +211,10 @@ async fn register(client: &Client, cfg: &WorkerConfig) -> Result<RegisterRespons
         Ok(None) => Err(exit::TRANSIENT),
         Err(CallError::Unauthorized) => {
             tracing::error!("the coordinator refused the token: check RUN/token or --token-file");
+            Err(exit::CONFIG)
+        }
+        Err(e @ CallError::Untrusted(_)) => {
+            tracing::error!("register: {e}");
             Err(exit::CONFIG)
         }
         Err(e) => {
