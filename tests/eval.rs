@@ -285,6 +285,64 @@ fn missing_images_extra_objects_duplicates_and_nan() {
     assert!(e.contains("non-finite"), "{e}");
 }
 
+/// Targets that cannot be scored are bad input (exit 2, the file named), not an invalid results
+/// file (exit 1): an empty list, for either task, and bop24 targets given to bop19. `x0 plan`
+/// refuses an empty list too, rather than planning a run with no eval job.
+#[test]
+fn empty_or_mismatched_targets_are_bad_input() {
+    let ds = small_dataset();
+    let tmp = tempfile::tempdir().unwrap();
+    let gt = gt_results(
+        &ds,
+        tmp.path(),
+        "gt_small11-test.csv",
+        "test_targets_bop19.json",
+    );
+    let empty = tmp.path().join("empty_targets.json");
+    std::fs::write(&empty, "[]").unwrap();
+    for task in ["bop19", "bop24"] {
+        let args = [
+            "--task",
+            task,
+            "--errors",
+            "mssd",
+            "--targets",
+            empty.to_str().unwrap(),
+        ];
+        let (code, _, e) = eval_json(&gt, &ds, &args);
+        assert_eq!(code, 2, "{task}: {e}");
+        assert!(
+            e.contains("empty_targets.json") && e.contains("empty"),
+            "{e}"
+        );
+    }
+    let bop24 = ds.join("test_targets_bop24.json");
+    let args = ["--task", "bop19", "--targets", bop24.to_str().unwrap()];
+    let (code, _, e) = eval_json(&gt, &ds, &args);
+    assert_eq!(code, 2, "{e}");
+    assert!(e.contains("test_targets_bop24.json"), "{e}");
+
+    let copy = tmp.path().join("ds");
+    copy_tree(&ds, &copy);
+    std::fs::write(copy.join("test_targets_bop19.json"), "[]").unwrap();
+    let run_dir = tmp.path().join("run");
+    let o = run(&[
+        "plan",
+        "--run",
+        run_dir.to_str().unwrap(),
+        "--dataset",
+        copy.to_str().unwrap(),
+        "--task",
+        "bop19",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("test_targets_bop19.json"),
+        "{}",
+        stderr(&o)
+    );
+}
+
 /// Jitter over consecutive video frames: zero for the GT itself, positive for noisy poses, and
 /// switching between symmetric equivalents does not count.
 #[test]

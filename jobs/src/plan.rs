@@ -155,6 +155,12 @@ fn scene_objects(
             }
         }
     }
+    if scene_objs.is_empty() {
+        return Err(BopError::Invalid {
+            path: targets,
+            message: "the targets list is empty; expected the test images (and, for bop19, objects) to evaluate".into(),
+        });
+    }
     Ok(scene_objs)
 }
 

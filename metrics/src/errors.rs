@@ -62,7 +62,7 @@ fn view(l: &Loaded, t: &TargetImage) -> Result<View, EvalError> {
         let sl = x0_bop::layout::SceneLayout::new(l.layout.scene_dir(&l.split, t.scene_id));
         let depth = x0_bop::image::Gray16Image::read_png(&sl.depth(t.im_id))?;
         if (depth.width, depth.height) != l.im_size {
-            return Err(EvalError::Invalid(format!(
+            return Err(EvalError::Input(format!(
                 "{}: depth is {}x{}, the dataset's image size is {}x{}",
                 sl.depth(t.im_id).display(),
                 depth.width,

@@ -21,8 +21,12 @@ use x0_bop::BopError;
 pub enum EvalError {
     #[error(transparent)]
     Bop(#[from] BopError),
+    /// The results file is not valid (`x0 eval` exits 1, as `x0 validate` does).
     #[error("{0}")]
     Invalid(String),
+    /// The dataset, the targets or the options cannot be scored as given (exit 2).
+    #[error("{0}")]
+    Input(String),
 }
 
 pub use x0_bop::Task;

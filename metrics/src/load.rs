@@ -95,7 +95,7 @@ pub(crate) fn load(opts: &EvalOptions) -> Result<Loaded, EvalError> {
         Task::Bop24 => vec![ErrorKind::Mssd, ErrorKind::Mspd],
     });
     if opts.task == Task::Bop24 && kinds.contains(&ErrorKind::Vsd) {
-        return Err(EvalError::Invalid(
+        return Err(EvalError::Input(
             "the detection task (bop24) has no VSD; use --errors mssd,mspd".into(),
         ));
     }
@@ -267,9 +267,15 @@ fn read_targets(
     task: Task,
     targets_path: &std::path::Path,
 ) -> Result<(Vec<TargetImage>, Vec<u32>), EvalError> {
+    if x0_bop::scene::read_target_images(targets_path)?.is_empty() {
+        return Err(EvalError::Input(format!(
+            "{}: the targets list is empty; expected the test images to score",
+            targets_path.display()
+        )));
+    }
     let is19 = targets_are_bop19(targets_path)?;
     if task == Task::Bop19 && !is19 {
-        return Err(EvalError::Invalid(format!(
+        return Err(EvalError::Input(format!(
             "{}: localization (bop19) needs targets with obj_id and inst_count",
             targets_path.display()
         )));

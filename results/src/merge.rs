@@ -359,15 +359,86 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
         csv_path: csv_path.clone(),
         sidecar_path: sidecar_path.clone(),
     };
-    let io = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| MergeError::Io { path, source }
-    };
-    x0_core::fsutil::atomic_write(&csv_path, text.as_bytes()).map_err(io(&csv_path))?;
     let mut json = serde_json::to_string_pretty(&out).expect("serialisable");
     json.push('\n');
-    x0_core::fsutil::atomic_write(&sidecar_path, json.as_bytes()).map_err(io(&sidecar_path))?;
+    let pair = Pair::of(&csv_path);
+    pair.stage(json.as_bytes())?;
+    pair.commit(text.as_bytes())?;
     Ok(out)
+}
+
+/// The merged CSV and its sidecar, written so that a crash at any point leaves the CSV on disk
+/// with a sidecar that describes it (its `sha256` is the CSV's): [`Pair::stage`] keeps the
+/// current pair's sidecar as `.NAME.json.prev` and writes the new sidecar; [`Pair::commit`]
+/// renames the new CSV into place (the commit point) and drops the kept sidecar. Between the
+/// two, the CSV is the old one and `.prev` describes it; [`read_sidecar`] finds it.
+struct Pair {
+    csv: PathBuf,
+    sidecar: PathBuf,
+    kept: PathBuf,
+}
+
+impl Pair {
+    fn of(csv: &Path) -> Pair {
+        let sidecar = csv.with_extension("json");
+        let name = sidecar.file_name().unwrap_or_default().to_string_lossy();
+        let kept = sidecar.with_file_name(format!(".{name}.prev"));
+        Pair {
+            csv: csv.to_path_buf(),
+            sidecar,
+            kept,
+        }
+    }
+
+    fn stage(&self, sidecar: &[u8]) -> Result<(), MergeError> {
+        if describes(&self.sidecar, &self.csv) {
+            x0_core::fsutil::atomic_copy(&self.sidecar, &self.kept).map_err(io(&self.kept))?;
+        }
+        x0_core::fsutil::atomic_write(&self.sidecar, sidecar).map_err(io(&self.sidecar))
+    }
+
+    fn commit(&self, csv: &[u8]) -> Result<(), MergeError> {
+        x0_core::fsutil::atomic_write(&self.csv, csv).map_err(io(&self.csv))?;
+        match std::fs::remove_file(&self.kept) {
+            Ok(()) => x0_core::fsutil::sync_parent(&self.kept).map_err(io(&self.kept)),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            Err(e) => Err(io(&self.kept)(e)),
+        }
+    }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> MergeError + use<> {
+    let path = path.to_path_buf();
+    move |source| MergeError::Io { path, source }
+}
+
+/// Whether the sidecar at `sidecar` names the SHA-256 of the file at `csv`.
+fn describes(sidecar: &Path, csv: &Path) -> bool {
+    let Ok(text) = std::fs::read_to_string(sidecar) else {
+        return false;
+    };
+    let named = serde_json::from_str::<serde_json::Value>(&text)
+        .ok()
+        .and_then(|v| v["sha256"].as_str().map(str::to_string));
+    named.is_some_and(|n| x0_core::fsutil::sha256_file(csv).is_ok_and(|h| h == n))
+}
+
+/// The sidecar JSON of the merged CSV at `csv`: `NAME.json`, or the one a merge interrupted
+/// before its commit kept; whichever names the CSV's SHA-256.
+pub fn read_sidecar(csv: &Path) -> Result<serde_json::Value, MergeError> {
+    let pair = Pair::of(csv);
+    for p in [&pair.sidecar, &pair.kept] {
+        if describes(p, csv) {
+            let text = std::fs::read_to_string(p).map_err(io(p))?;
+            return serde_json::from_str(&text)
+                .map_err(|e| MergeError::Invalid(format!("{}: {e}", p.display())));
+        }
+    }
+    Err(MergeError::Invalid(format!(
+        "{}: no sidecar names this CSV's SHA-256 (it was changed after the merge, or its sidecar {} is missing); run `x0 merge` again",
+        csv.display(),
+        pair.sidecar.display()
+    )))
 }
 
 /// f64 → a totally ordered integer (IEEE total order).
@@ -677,5 +748,40 @@ mod tests {
                 assert_eq!(i.cmp(&j), ordered(*a).cmp(&ordered(*b)), "{a} vs {b}");
             }
         }
+    }
+
+    #[test]
+    fn a_merge_interrupted_between_sidecar_and_csv_leaves_a_csv_with_its_sidecar() {
+        let dir = tempfile::tempdir().unwrap();
+        let csv = dir.path().join("results/x0_tiny-test.csv");
+        let side = |sha: &str| format!("{{\"sha256\": \"{sha}\"}}\n").into_bytes();
+        let (old, new) = ("scene_id,old\n", "scene_id,new\n");
+        let sha = |t: &str| x0_core::fsutil::sha256_hex(t.as_bytes());
+        let pair = Pair::of(&csv);
+        pair.stage(&side(&sha(old))).unwrap();
+        pair.commit(old.as_bytes()).unwrap();
+        assert_eq!(read_sidecar(&csv).unwrap()["sha256"], sha(old));
+        // The next merge dies after writing its sidecar, before its CSV (the commit point):
+        // the CSV on disk is the old one, and its sidecar is still found.
+        pair.stage(&side(&sha(new))).unwrap();
+        assert_eq!(std::fs::read_to_string(&csv).unwrap(), old);
+        assert_eq!(read_sidecar(&csv).unwrap()["sha256"], sha(old));
+        // Merging again (or finishing) commits the new pair and drops the kept sidecar.
+        pair.stage(&side(&sha(new))).unwrap();
+        pair.commit(new.as_bytes()).unwrap();
+        assert_eq!(read_sidecar(&csv).unwrap()["sha256"], sha(new));
+        assert!(!pair.kept.exists());
+        let names: Vec<_> = std::fs::read_dir(csv.parent().unwrap())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        assert_eq!(names.len(), 2, "{names:?}");
+        // A CSV edited after the merge has no sidecar: a clear error, not a wrong one.
+        std::fs::write(&csv, "scene_id,edited\n").unwrap();
+        let e = read_sidecar(&csv).unwrap_err().to_string();
+        assert!(
+            e.contains("x0 merge") && e.contains("x0_tiny-test.csv"),
+            "{e}"
+        );
     }
 }

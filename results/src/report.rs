@@ -308,12 +308,17 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
         .and_then(|rd| {
             let mut v: Vec<PathBuf> = rd
                 .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.extension().is_some_and(|e| e == "json"))
+                .filter(|p| p.extension().is_some_and(|e| e == "csv"))
                 .collect();
             v.sort();
             v.into_iter().next()
         })
-        .map(|p| read_json::<serde_json::Value>(&p))
+        .map(|csv| {
+            crate::merge::read_sidecar(&csv).map_err(|e| ReportError::Invalid {
+                path: csv.clone(),
+                message: e.to_string(),
+            })
+        })
         .transpose()?;
     let scaling_path = scaling
         .map(Path::to_path_buf)
