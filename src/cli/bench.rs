@@ -71,6 +71,10 @@ pub struct QueueArgs {
     /// Print `jobs_per_s`, `lease_p50_ms`, `lease_p99_ms` (and more) as JSON.
     #[arg(long)]
     json: bool,
+    /// Serve HTTPS (the run's own certificate, pinned by the workers), as a coordinator bound
+    /// beyond loopback does; compare with a run without it.
+    #[arg(long)]
+    tls: bool,
 }
 
 pub fn run(b: Bench) -> anyhow::Result<u8> {
@@ -92,6 +96,8 @@ struct BenchWork {
     job_ms: u64,
     /// Pause before asking again when no job is ready.
     idle_ms: u64,
+    /// The certificate to pin when the coordinator serves HTTPS.
+    pin: Option<std::path::PathBuf>,
 }
 
 /// `n` workers as tasks: register, then lease → (heartbeat) → (sleep) → complete until the
@@ -102,7 +108,7 @@ async fn bench_workers(
     n: usize,
     work: &BenchWork,
 ) -> anyhow::Result<Vec<f64>> {
-    let client = || x0_tls::http_client(url, None, None);
+    let client = || x0_tls::http_client(url, work.pin.as_deref(), None);
     let shared = client()?;
     let mut tasks = Vec::new();
     for w in 0..n {
@@ -186,6 +192,7 @@ async fn bench_coordinator(
     name: &str,
     n: usize,
     params: &serde_json::Value,
+    tls: bool,
 ) -> anyhow::Result<(x0_coordinator::Coordinator, String, std::path::PathBuf)> {
     let tmp = std::env::temp_dir().join(format!("x0-bench-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
@@ -216,6 +223,9 @@ async fn bench_coordinator(
     db.close().await;
     let mut cfg = x0_coordinator::CoordinatorConfig::new(run.root.clone(), db_path);
     cfg.snapshot_every = Duration::from_secs(3600);
+    if tls {
+        cfg.tls = x0_coordinator::TlsMode::On;
+    }
     Ok((x0_coordinator::start(cfg).await?, token, tmp))
 }
 
@@ -233,9 +243,10 @@ fn queue(a: QueueArgs) -> anyhow::Result<u8> {
         .build()?;
     rt.block_on(async {
         let params = serde_json::json!({"ms": 0});
-        let (c, token, tmp) = bench_coordinator("queue", a.jobs, &params).await?;
+        let (c, token, tmp) = bench_coordinator("queue", a.jobs, &params, a.tls).await?;
+        let pin = a.tls.then(|| x0_tls::Identity::in_dir(&tmp.join("run/tls")).cert);
         let t0 = Instant::now();
-        let mut lat = bench_workers(&c.url, &token, a.workers, &BenchWork { shared_client: false, heartbeat: true, job_ms: 0, idle_ms: 0 }).await?;
+        let mut lat = bench_workers(&c.url, &token, a.workers, &BenchWork { shared_client: false, heartbeat: true, job_ms: 0, idle_ms: 0, pin }).await?;
         let secs = t0.elapsed().as_secs_f64();
         let st = c.state.db.status().await?;
         anyhow::ensure!(st.counts["done"] as usize == a.jobs, "only {} of {} jobs done", st.counts["done"], a.jobs);
@@ -246,12 +257,12 @@ fn queue(a: QueueArgs) -> anyhow::Result<u8> {
         let out = serde_json::json!({
             "workers": a.workers, "jobs": a.jobs, "seconds": secs, "jobs_per_s": jobs_per_s,
             "lease_p50_ms": p50, "lease_p99_ms": p99, "coordinator_ms_per_job": secs * 1e3 / a.jobs as f64,
-            "requests_per_job": 3,
+            "requests_per_job": 3, "tls": a.tls,
         });
         if a.json {
             println!("{}", serde_json::to_string_pretty(&out)?);
         } else {
-            println!("{} no-op jobs (lease → heartbeat → complete over loopback HTTP), {} workers: {:.0} jobs/s, lease latency p50 {:.2} ms, p99 {:.2} ms, {:.3} ms of coordinator time per job", a.jobs, a.workers, jobs_per_s, p50, p99, secs * 1e3 / a.jobs as f64);
+            println!("{} no-op jobs (lease → heartbeat → complete over loopback {}), {} workers: {:.0} jobs/s, lease latency p50 {:.2} ms, p99 {:.2} ms, {:.3} ms of coordinator time per job", a.jobs, if a.tls { "HTTPS" } else { "HTTP" }, a.workers, jobs_per_s, p50, p99, secs * 1e3 / a.jobs as f64);
         }
         Ok::<_, anyhow::Error>(())
     })?;
@@ -395,6 +406,7 @@ async fn simulate(k: usize, job_ms: u64) -> anyhow::Result<serde_json::Value> {
         &format!("sim-{k}"),
         n,
         &serde_json::json!({"ms": job_ms, "sleep": true}),
+        false,
     )
     .await?;
     let t0 = Instant::now();
@@ -407,6 +419,7 @@ async fn simulate(k: usize, job_ms: u64) -> anyhow::Result<serde_json::Value> {
             heartbeat: false,
             job_ms,
             idle_ms: 20,
+            pin: None,
         },
     )
     .await?;
