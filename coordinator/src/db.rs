@@ -10,6 +10,7 @@ use sqlx::{Row, Sqlite, Transaction};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
+use x0_protocol::job::ErrorClass;
 use x0_protocol::wire::*;
 
 #[derive(Debug, thiserror::Error)]
@@ -466,9 +467,9 @@ impl Db {
     ) -> Result<()> {
         sqlx::query(
             "WITH RECURSIVE dep(id) AS (SELECT job_id FROM job_deps WHERE dep_id = ? UNION SELECT d.job_id FROM job_deps d JOIN dep ON d.dep_id = dep.id)
-             UPDATE jobs SET state = 'cancelled', error_class = 'dependency_failed', error_message = ?, updated_at = ? WHERE id IN dep AND state = 'pending'",
+             UPDATE jobs SET state = 'cancelled', error_class = ?, error_message = ?, updated_at = ? WHERE id IN dep AND state = 'pending'",
         )
-        .bind(job_id).bind(format!("dependency {key} failed")).bind(now)
+        .bind(job_id).bind(ErrorClass::DependencyFailed.as_str()).bind(format!("dependency {key} failed")).bind(now)
         .execute(&mut **tx).await?;
         Ok(())
     }
@@ -538,17 +539,17 @@ impl Db {
         for row in &rows {
             let (id, attempt, used, max, key): (i64, i64, i64, i64, String) =
                 (row.get(0), row.get(1), row.get(2), row.get(3), row.get(4));
-            sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'expired', error_class = 'timeout' WHERE job_id = ? AND attempt = ?").bind(now).bind(id).bind(attempt).execute(&mut *tx).await?;
+            sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'expired', error_class = ? WHERE job_id = ? AND attempt = ?").bind(now).bind(ErrorClass::Timeout.as_str()).bind(id).bind(attempt).execute(&mut *tx).await?;
             let msg = format!(
                 "lease of attempt {attempt} expired (no heartbeat): the worker died or lost contact"
             );
             if used >= max {
-                sqlx::query("UPDATE jobs SET state = 'failed', lease_owner = NULL, lease_expires = NULL, error_class = 'timeout', error_message = ?, updated_at = ? WHERE id = ?")
-                    .bind(&msg).bind(now).bind(id).execute(&mut *tx).await?;
+                sqlx::query("UPDATE jobs SET state = 'failed', lease_owner = NULL, lease_expires = NULL, error_class = ?, error_message = ?, updated_at = ? WHERE id = ?")
+                    .bind(ErrorClass::Timeout.as_str()).bind(&msg).bind(now).bind(id).execute(&mut *tx).await?;
                 Self::cancel_dependents(&mut tx, id, &key, now).await?;
             } else {
-                sqlx::query("UPDATE jobs SET state = 'pending', lease_owner = NULL, lease_expires = NULL, not_before = ?, error_class = 'timeout', error_message = ?, updated_at = ? WHERE id = ?")
-                    .bind(now + self.backoff(used)).bind(&msg).bind(now).bind(id).execute(&mut *tx).await?;
+                sqlx::query("UPDATE jobs SET state = 'pending', lease_owner = NULL, lease_expires = NULL, not_before = ?, error_class = ?, error_message = ?, updated_at = ? WHERE id = ?")
+                    .bind(now + self.backoff(used)).bind(ErrorClass::Timeout.as_str()).bind(&msg).bind(now).bind(id).execute(&mut *tx).await?;
             }
             sqlx::query("UPDATE workers SET current_job = NULL WHERE current_job = ?")
                 .bind(id)
@@ -668,7 +669,7 @@ impl Db {
         let failures = sqlx::query("SELECT kind, key, error_class, error_message, attempts_used FROM jobs WHERE state IN ('failed', 'cancelled') ORDER BY id")
             .fetch_all(&self.pool).await?
             .iter()
-            .map(|r| Failure { kind: r.get(0), key: r.get(1), error_class: r.get(2), message: r.get(3), attempts_used: r.get(4) })
+            .map(|r| Failure { kind: r.get(0), key: r.get(1), error_class: r.get::<Option<String>, _>(2).as_deref().and_then(ErrorClass::parse), message: r.get(3), attempts_used: r.get(4) })
             .collect();
         let now = now_ms();
         let workers = sqlx::query("SELECT w.id, w.host, j.key, w.last_heartbeat, (SELECT COUNT(*) FROM attempts a WHERE a.worker_id = w.id AND a.outcome = 'done') FROM workers w LEFT JOIN jobs j ON j.id = w.current_job ORDER BY w.registered_at")
@@ -957,7 +958,7 @@ mod tests {
         db.fail(&fail(&j)).await.unwrap();
         let s = db.status().await.unwrap();
         assert_eq!(s.counts["failed"], 1);
-        assert_eq!(s.failures[0].error_class.as_deref(), Some("internal"));
+        assert_eq!(s.failures[0].error_class, Some(ErrorClass::Internal));
         assert!(matches!(db.lease(&w).await.unwrap(), LeaseOutcome::Drained));
         let (_, _, tail) = db.attempt_log("a", None).await.unwrap();
         assert_eq!(tail.as_deref(), Some("last lines"));
@@ -1031,6 +1032,30 @@ mod tests {
             .await
             .unwrap();
         assert_eq!(db.status().await.unwrap().counts["done"], 1);
+    }
+
+    #[tokio::test]
+    async fn error_classes_are_typed_in_the_database() {
+        for c in ErrorClass::ALL {
+            assert_eq!(ErrorClass::parse(c.as_str()), Some(c));
+            // The wire's name is the database's.
+            assert_eq!(serde_json::to_value(c).unwrap(), c.as_str());
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        db.add_jobs(&[job("a", 1)]).await.unwrap();
+        let e = sqlx::query("UPDATE jobs SET error_class = 'bad input' WHERE key = 'a'")
+            .execute(&db.pool)
+            .await
+            .unwrap_err();
+        assert!(e.to_string().contains("must be an ErrorClass"), "{e}");
+        for c in ErrorClass::ALL {
+            sqlx::query("UPDATE jobs SET error_class = ? WHERE key = 'a'")
+                .bind(c.as_str())
+                .execute(&db.pool)
+                .await
+                .unwrap();
+        }
     }
 
     #[tokio::test]
@@ -1138,7 +1163,7 @@ mod tests {
         db.reap(now_ms()).await.unwrap();
         let s = db.status().await.unwrap();
         assert_eq!(s.counts["failed"], 1);
-        assert_eq!(s.failures[0].error_class.as_deref(), Some("timeout"));
+        assert_eq!(s.failures[0].error_class, Some(ErrorClass::Timeout));
     }
 
     #[tokio::test]

@@ -106,6 +106,8 @@ pub enum ErrorClass {
     Internal,
     /// The worker was asked to stop (drain); the lease is released, not failed.
     Interrupted,
+    /// Set by the coordinator on the jobs it cancels because one they depend on failed.
+    DependencyFailed,
 }
 
 impl ErrorClass {
@@ -118,7 +120,25 @@ impl ErrorClass {
             ErrorClass::Timeout => "timeout",
             ErrorClass::Internal => "internal",
             ErrorClass::Interrupted => "interrupted",
+            ErrorClass::DependencyFailed => "dependency_failed",
         }
+    }
+
+    /// Every class, in declaration order.
+    pub const ALL: [ErrorClass; 8] = [
+        ErrorClass::BadInput,
+        ErrorClass::Storage,
+        ErrorClass::Oom,
+        ErrorClass::DeviceError,
+        ErrorClass::Timeout,
+        ErrorClass::Internal,
+        ErrorClass::Interrupted,
+        ErrorClass::DependencyFailed,
+    ];
+
+    /// The class named `s` (its `as_str`), as the database stores it.
+    pub fn parse(s: &str) -> Option<ErrorClass> {
+        ErrorClass::ALL.into_iter().find(|c| c.as_str() == s)
     }
     pub fn retryable(self) -> bool {
         !matches!(self, ErrorClass::BadInput)

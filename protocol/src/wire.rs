@@ -122,7 +122,7 @@ pub struct RetryRequest {
 pub struct Failure {
     pub kind: String,
     pub key: String,
-    pub error_class: Option<String>,
+    pub error_class: Option<crate::job::ErrorClass>,
     pub message: Option<String>,
     pub attempts_used: i64,
 }

@@ -539,7 +539,7 @@ async fn local_run(
             "  {} {} {}: {}",
             f.kind,
             f.key,
-            f.error_class.as_deref().unwrap_or("-"),
+            f.error_class.map_or("-", |c| c.as_str()),
             f.message.as_deref().unwrap_or("")
         );
     }
@@ -680,7 +680,7 @@ pub fn run_status(a: StatusArgs) -> anyhow::Result<u8> {
             "  {} {} {} after {} attempts: {}",
             f.kind,
             f.key,
-            f.error_class.as_deref().unwrap_or("-"),
+            f.error_class.map_or("-", |c| c.as_str()),
             f.attempts_used,
             f.message.as_deref().unwrap_or("")
         );
