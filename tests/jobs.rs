@@ -879,3 +879,38 @@ fn a_job_that_becomes_available_wakes_one_long_poll_not_all() {
     signal(&coord, "TERM");
     assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
 }
+
+#[test]
+fn a_worker_that_starts_after_the_coordinator_finished_exits_0_at_once() {
+    // A Slurm array task that starts once the queue is done: before, it found the old
+    // rendezvous, waited --connect-timeout (120 s) for a coordinator that had exited, and
+    // failed with 4. Now a coordinator that stops with nothing pending or leased marks the
+    // rendezvous finished.
+    let tmp = tempfile::tempdir().unwrap();
+    let run = plan_compute(tmp.path(), 2, 20);
+    let mut coord = start_coordinator(&run, &[]);
+    let w = run_x0(&["worker", "--run", run.to_str().unwrap()]);
+    assert_eq!(w.status.code(), Some(0), "{}", stderr(&w));
+    signal(&coord, "TERM");
+    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    assert!(RunDir::new(&run).read_rendezvous().unwrap().finished);
+    let t0 = Instant::now();
+    let w = run_x0(&["worker", "--run", run.to_str().unwrap()]);
+    assert_eq!(w.status.code(), Some(0), "{}", stderr(&w));
+    assert!(t0.elapsed() < Duration::from_secs(10), "{:?}", t0.elapsed());
+    assert!(stderr(&w).contains("finished"), "{}", stderr(&w));
+    // Stopped with work left: not finished, and a worker keeps looking for it.
+    plan(&run, &["--compute", "3", "--compute-ms", "20"]);
+    let mut coord = start_coordinator(&run, &[]);
+    signal(&coord, "TERM");
+    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    assert!(!RunDir::new(&run).read_rendezvous().unwrap().finished);
+    let w = run_x0(&[
+        "worker",
+        "--run",
+        run.to_str().unwrap(),
+        "--connect-timeout",
+        "1",
+    ]);
+    assert_eq!(w.status.code(), Some(4), "{}", stderr(&w));
+}

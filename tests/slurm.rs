@@ -98,9 +98,13 @@ impl Drop for LocalSlurm {
     }
 }
 
-/// `x0 slurm submit RUN --gpus 2`; `grace` is the workers' X0_GRACE (sbatch exports the
-/// environment).
+/// `x0 slurm submit RUN --gpus 2 EXTRA`; `grace` is the workers' X0_GRACE (sbatch exports the
+/// environment). Returns the last job id it printed.
 fn submit(slurm: &LocalSlurm, run: &Path, grace: &str) -> String {
+    submit_with(slurm, run, grace, &[])
+}
+
+fn submit_with(slurm: &LocalSlurm, run: &Path, grace: &str, extra: &[&str]) -> String {
     let o = x0()
         .env("SLURM_CONF", &slurm.conf)
         .env("X0_GRACE", grace)
@@ -115,6 +119,7 @@ fn submit(slurm: &LocalSlurm, run: &Path, grace: &str) -> String {
             "--time",
             "00:10:00",
         ])
+        .args(extra)
         .output()
         .unwrap();
     assert!(o.status.success(), "x0 slurm submit: {}", stderr(&o));
@@ -322,6 +327,60 @@ fn slurm_run_and_requeue() {
     assert_eq!(rep["summary"]["preemptions"], released as u64);
     assert_eq!(rep["summary"]["jobs_by_state"]["done"], 20);
     assert!(read(&run.join("report/index.html")).contains("released (preempted)"));
+
+    // 3. `--array`: the coordinator as a CPU job, the workers as an array that starts after
+    // it. On this 2-CPU node one worker task runs beside the coordinator at a time; the
+    // coordinator job ends itself once the queue is drained and no job is leased.
+    let run = tmp.path().join("run3");
+    let o = common::run(&[
+        "plan",
+        "--run",
+        run.to_str().unwrap(),
+        "--compute",
+        "6",
+        "--compute-ms",
+        "200",
+        "--db",
+        tmp.path().join("plan3.db").to_str().unwrap(),
+    ]);
+    assert!(o.status.success());
+    let args = ["--array", "--coordinator-cpus", "1", "--cpus-per-task", "1"];
+    let workers = submit_with(&slurm, &run, "30", &args);
+    let listed = slurm
+        .cmd("squeue")
+        .args(["--noheader", "--format=%i %j"])
+        .output()
+        .unwrap();
+    let listed = String::from_utf8_lossy(&listed.stdout).into_owned();
+    let coord = listed
+        .lines()
+        .find_map(|l| l.strip_suffix(" x0-coordinator"))
+        .unwrap_or_else(|| panic!("no coordinator job in squeue:\n{listed}"))
+        .trim()
+        .to_string();
+    let st = slurm.wait_state(
+        &coord,
+        &["COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"],
+        Duration::from_secs(240),
+    );
+    assert_eq!(st, "COMPLETED", "{}", slurm_out(&run));
+    check_exactly_once(&run, 6);
+    for task in 0..2 {
+        let id = format!("{workers}_{task}");
+        let st = slurm.wait_state(
+            &id,
+            &["COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"],
+            Duration::from_secs(120),
+        );
+        assert_eq!(st, "COMPLETED", "task {id}: {}", slurm_out(&run));
+    }
+    // The array's workers reached the coordinator over HTTPS, pinning the run's certificate.
+    assert!(read(&run.join("coordinator.json")).contains("\"url\": \"https://"));
+    assert!(
+        slurm_out(&run).contains("queue drained"),
+        "{}",
+        slurm_out(&run)
+    );
 }
 
 /// `x0 slurm submit --dry-run`, one allocation and `--array`: the scripts it would submit,
@@ -396,7 +455,7 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
         );
     }
     let mut args = common.to_vec();
-    args.extend(["--array", "--cpus-per-task", "4"]);
+    args.extend(["--array", "--cpus-per-task", "4", "--coordinator-cpus", "3"]);
     let arr = submit(&args);
     let names: Vec<&str> = arr.iter().map(|(n, _)| n.as_str()).collect();
     assert_eq!(names, ["x0-coordinator.sbatch", "x0-workers-array.sbatch"]);
@@ -419,7 +478,8 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
         "{coord}"
     );
     assert!(
-        coord.lines().any(|l| l == "#SBATCH --time=01:30:00"),
+        coord.lines().any(|l| l == "#SBATCH --time=01:30:00")
+            && coord.lines().any(|l| l == "#SBATCH --cpus-per-task=3"),
         "{coord}"
     );
     assert!(

@@ -222,6 +222,7 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
         port: addr.port(),
         pid: std::process::id(),
         started_at_ms: db::now_ms(),
+        finished: false,
     })?;
     tracing::info!(%url, db = %cfg.db_path.display(), "coordinator listening");
     Ok(Coordinator {
@@ -278,13 +279,23 @@ pub async fn snapshot(db: &Db, run: &RunDir) -> Result<PathBuf, CoordinatorError
 }
 
 impl Coordinator {
-    /// Stop serving, take a final snapshot, close the database.
+    /// Stop serving, take a final snapshot, close the database. With the queue drained, the
+    /// rendezvous is marked finished, so that workers starting later exit at once.
     pub async fn shutdown(self) -> Result<(), CoordinatorError> {
         let _ = self.stop.send(true);
         for t in self.tasks {
             let _ = t.await;
         }
         snapshot(&self.state.db, &self.run).await?;
+        let st = self.state.db.status().await?;
+        let open = |s: &str| st.counts.get(s).copied().unwrap_or(0);
+        if open("pending") == 0 && open("leased") == 0 {
+            let mut r = self.run.read_rendezvous()?;
+            if r.pid == std::process::id() {
+                r.finished = true;
+                self.run.write_rendezvous(&r)?;
+            }
+        }
         self.state.db.close().await;
         Ok(())
     }

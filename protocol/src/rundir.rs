@@ -45,6 +45,10 @@ pub struct Rendezvous {
     pub port: u16,
     pub pid: u32,
     pub started_at_ms: i64,
+    /// The coordinator stopped with nothing pending or leased: a worker that finds this exits
+    /// 0 at once (an array task that starts late) instead of waiting for it.
+    #[serde(default)]
+    pub finished: bool,
 }
 
 #[derive(Clone, Debug)]

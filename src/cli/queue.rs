@@ -592,6 +592,9 @@ async fn ask_coordinator(
     let (Ok(r), Ok(token)) = (rd.read_rendezvous(), rd.read_token()) else {
         return None;
     };
+    if r.finished {
+        return None;
+    }
     let pin = x0_tls::Identity::in_dir(&rd.tls_dir()).cert;
     let sent = match x0_tls::http_client(&r.url, Some(&pin), Some(Duration::from_secs(5))) {
         Ok(http) => request(&http, &r.url).bearer_auth(&token).send().await,

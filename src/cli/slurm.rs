@@ -28,8 +28,12 @@ pub struct SubmitArgs {
     time: String,
     #[arg(long)]
     partition: Option<String>,
-    #[arg(long, default_value_t = 1)]
+    /// CPUs per worker task.
+    #[arg(long, default_value_t = 1, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     cpus_per_task: usize,
+    /// CPUs of the coordinator job (with --array; in one allocation it shares the batch step).
+    #[arg(long, default_value_t = 2, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    coordinator_cpus: usize,
     /// A coordinator CPU job plus a worker array (--array=0-(GPUS-1)) instead of one allocation.
     #[arg(long)]
     array: bool,
@@ -98,7 +102,12 @@ fn render(a: &SubmitArgs, run: &Path, exe: &Path) -> Vec<(&'static str, String)>
         s
     };
     if a.array {
-        let coord = with_env(&common(COORD_SBATCH), run, exe);
+        let coord = header_set(
+            &common(COORD_SBATCH),
+            "cpus-per-task",
+            &a.coordinator_cpus.to_string(),
+        );
+        let coord = with_env(&coord, run, exe);
         let mut w = header_set(&common(ARRAY_SBATCH), "gpus", &gpu("1"));
         w = header_set(&w, "cpus-per-task", &a.cpus_per_task.to_string());
         w = header_set(&w, "array", &format!("0-{}", a.gpus.saturating_sub(1)));

@@ -23,6 +23,8 @@ pub(crate) enum CallError {
     Status(StatusCode, String),
     #[error("coordinator unreachable: {0}")]
     Unreachable(String),
+    #[error("the coordinator has finished: the queue is drained")]
+    Finished,
     #[error(
         "{0}; check --tls-cert (or RUN/tls/cert.pem): it must be the certificate this run's coordinator serves"
     )]
@@ -36,6 +38,8 @@ pub(crate) struct Location {
     pub(crate) token: String,
     /// The certificate an `https://` coordinator must present.
     pub(crate) pin: Option<PathBuf>,
+    /// The rendezvous says the coordinator finished with the queue drained.
+    pub(crate) finished: bool,
 }
 
 impl Location {
@@ -50,6 +54,7 @@ impl Location {
                 url: url.clone(),
                 token: token.clone(),
                 pin: tls_cert.clone(),
+                finished: false,
             }),
             Endpoint::RunDir => {
                 let run = RunDir::new(&cfg.run_dir);
@@ -59,6 +64,7 @@ impl Location {
                     url: r.url,
                     token,
                     pin: Some(x0_tls::Identity::in_dir(&run.tls_dir()).cert),
+                    finished: r.finished,
                 })
             }
         }
@@ -159,8 +165,12 @@ impl Client {
                         return Err(CallError::Unreachable(x0_tls::chain(&e)));
                     }
                     tokio::time::sleep(backoff.next_delay()).await;
-                    // The coordinator may have restarted elsewhere: read the rendezvous again.
+                    // The coordinator may have restarted elsewhere (or finished): read the
+                    // rendezvous again.
                     self.relocate().await;
+                    if self.conn.read().await.at.finished {
+                        return Err(CallError::Finished);
+                    }
                 }
             }
         }

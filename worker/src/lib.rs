@@ -121,6 +121,10 @@ pub async fn run(
             Ok(Some(r)) => r,
             Ok(None) => continue,
             Err(CallError::Unauthorized) => return exit::CONFIG,
+            Err(CallError::Finished) => {
+                tracing::info!("the coordinator has finished: the queue is drained; exiting");
+                return exit::OK;
+            }
             Err(e @ CallError::Untrusted(_)) => {
                 tracing::error!("{e}");
                 return exit::CONFIG;
@@ -179,6 +183,10 @@ async fn wait_for_coordinator(cfg: &WorkerConfig) -> Result<Client, i32> {
         let found =
             Location::find(cfg).and_then(|at| Client::new(cfg, at).map_err(|e| e.to_string()));
         let e = match found {
+            Ok(c) if c.conn.read().await.at.finished => {
+                tracing::info!("the coordinator has finished: the queue is drained; exiting");
+                return Err(exit::OK);
+            }
             Ok(c) => return Ok(c),
             Err(e) => e,
         };
@@ -216,6 +224,10 @@ async fn register(client: &Client, cfg: &WorkerConfig) -> Result<RegisterRespons
         Err(e @ CallError::Untrusted(_)) => {
             tracing::error!("register: {e}");
             Err(exit::CONFIG)
+        }
+        Err(CallError::Finished) => {
+            tracing::info!("{}; exiting", CallError::Finished);
+            Err(exit::OK)
         }
         Err(e) => {
             tracing::error!("register: {e}");
