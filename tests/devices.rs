@@ -88,6 +88,33 @@ fn devices_lists_vulkan_and_selects_by_the_rules() {
                 .unwrap()
                 .contains("only software devices")
         );
+        // `--backend gpu` (what `x0 slurm submit` exports) never falls back to the CPU: an
+        // error, which a worker turns into exit 3; with the software device allowed, it is used.
+        let gpu = common::x0()
+            .args(["devices", "--backend", "gpu"])
+            .output()
+            .unwrap();
+        assert_eq!(gpu.status.code(), Some(2));
+        let text = String::from_utf8_lossy(&gpu.stdout).into_owned()
+            + &String::from_utf8_lossy(&gpu.stderr);
+        assert!(text.contains("does not fall back"), "{text}");
+        let w = common::x0()
+            .args(["worker", "--run", "/nonexistent", "--backend", "gpu"])
+            .output()
+            .unwrap();
+        assert_eq!(w.status.code(), Some(3));
+        let sw = common::x0()
+            .args([
+                "devices",
+                "--json",
+                "--backend",
+                "gpu",
+                "--allow-software-device",
+            ])
+            .output()
+            .unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&sw.stdout).unwrap();
+        assert_eq!(v["selected"]["backend"], "vulkan", "{v}");
     }
 }
 

@@ -108,12 +108,15 @@ fn submit_with(slurm: &LocalSlurm, run: &Path, grace: &str, extra: &[&str]) -> S
     let o = x0()
         .env("SLURM_CONF", &slurm.conf)
         .env("X0_GRACE", grace)
-        // The GRES GPUs are fake: the workers compute on the CPU reference backend.
-        .env("X0_BACKEND", "cpu")
         .args([
             "slurm",
             "submit",
             run.to_str().unwrap(),
+            // The GRES GPUs are fake: the workers compute on the CPU reference backend.
+            "--backend",
+            "cpu",
+            "--cpus-per-task",
+            "1",
             "--gpus",
             "2",
             "--time",
@@ -344,7 +347,7 @@ fn slurm_run_and_requeue() {
         tmp.path().join("plan3.db").to_str().unwrap(),
     ]);
     assert!(o.status.success());
-    let args = ["--array", "--coordinator-cpus", "1", "--cpus-per-task", "1"];
+    let args = ["--array", "--coordinator-cpus", "1"];
     let workers = submit_with(&slurm, &run, "30", &args);
     let listed = slurm
         .cmd("squeue")
@@ -446,7 +449,8 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
         "#SBATCH --gpus-per-task=a100_80gb:1",
         "#SBATCH --time=01:30:00",
         "#SBATCH --partition=gpu",
-        "#SBATCH --cpus-per-task=1",
+        "#SBATCH --cpus-per-task=4",
+        "export X0_BACKEND='gpu'",
     ] {
         assert!(
             one[0].1.lines().any(|l| l == line),
@@ -454,6 +458,75 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
             one[0].1
         );
     }
+    // The scheduler's options: memory, account, QoS, node features, node-local disk, the
+    // backend, and lines passed through verbatim.
+    let mut args = common.to_vec();
+    args.extend([
+        "--mem",
+        "32G",
+        "--account",
+        "es_lab",
+        "--qos",
+        "normal",
+        "--constraint",
+        "gpu_mem:24g",
+        "--tmp",
+        "20G",
+        "--backend",
+        "cuda",
+        "--sbatch-arg=--mail-type=END",
+        "--sbatch-arg",
+        "--exclusive",
+    ]);
+    let opt = submit(&args);
+    for line in [
+        "#SBATCH --mem=32G",
+        "#SBATCH --account=es_lab",
+        "#SBATCH --qos=normal",
+        "#SBATCH --constraint=gpu_mem:24g",
+        "#SBATCH --tmp=20G",
+        "#SBATCH --mail-type=END",
+        "#SBATCH --exclusive",
+        "export X0_BACKEND='cuda'",
+    ] {
+        assert!(
+            opt[0].1.lines().any(|l| l == line),
+            "no {line:?}:\n{}",
+            opt[0].1
+        );
+    }
+    let bad = x0()
+        .args(["slurm", "submit", run.to_str().unwrap(), "--dry-run"])
+        .args(["--mem", "1G", "--mem-per-cpu", "1G"])
+        .output()
+        .unwrap();
+    assert_eq!(
+        bad.status.code(),
+        Some(2),
+        "--mem and --mem-per-cpu together"
+    );
+    args.push("--array");
+    let arr = submit(&args);
+    let (coord, workers) = (&arr[0].1, &arr[1].1);
+    // The coordinator job: account, QoS, its disk; no GPU memory or features.
+    for line in [
+        "#SBATCH --account=es_lab",
+        "#SBATCH --tmp=20G",
+        "#SBATCH --cpus-per-task=1",
+    ] {
+        assert!(coord.lines().any(|l| l == line), "no {line:?}:\n{coord}");
+    }
+    assert!(
+        !coord.contains("--mem=") && !coord.contains("--constraint"),
+        "{coord}"
+    );
+    assert!(
+        workers
+            .lines()
+            .any(|l| l == "#SBATCH --constraint=gpu_mem:24g"),
+        "{workers}"
+    );
+    assert!(!workers.contains("--tmp="), "{workers}");
     let mut args = common.to_vec();
     args.extend(["--array", "--cpus-per-task", "4", "--coordinator-cpus", "3"]);
     let arr = submit(&args);
@@ -516,7 +589,7 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
         .filter(|l| l.starts_with("export X0_"))
         .map(String::from)
         .collect();
-    assert_eq!(exports.len(), 2, "{}", stdout(&o));
+    assert_eq!(exports.len(), 3, "{}", stdout(&o));
     let o = Command::new("bash")
         .arg("-c")
         .arg(format!("{}\nprintf %s \"$X0_RUN\"", exports.join("\n")))

@@ -18,6 +18,9 @@ use crate::splat::{Camera, GaussianGrads, Gaussians, PixelGrads, Pose, RenderOut
 pub enum BackendChoice {
     /// CUDA, then HIP, then Vulkan, whichever is compiled in and has a device; else the CPU.
     Auto,
+    /// As `Auto`, but no GPU is an error, never the CPU reference: what a job that asked a
+    /// scheduler for a GPU wants (`x0 slurm submit` sets it).
+    Gpu,
     Vulkan,
     Cuda,
     Hip,
@@ -29,13 +32,14 @@ impl std::str::FromStr for BackendChoice {
     fn from_str(s: &str) -> Result<Self, String> {
         Ok(match s.to_ascii_lowercase().as_str() {
             "auto" => BackendChoice::Auto,
+            "gpu" => BackendChoice::Gpu,
             "vulkan" | "wgpu" => BackendChoice::Vulkan,
             "cuda" => BackendChoice::Cuda,
             "hip" | "rocm" => BackendChoice::Hip,
             "cpu" => BackendChoice::Cpu,
             other => {
                 return Err(format!(
-                    "unknown backend {other:?}: expected auto, vulkan, cuda, hip or cpu"
+                    "unknown backend {other:?}: expected auto, gpu, vulkan, cuda, hip or cpu"
                 ));
             }
         })
@@ -169,8 +173,12 @@ impl Engine {
             BackendChoice::Vulkan => &[Backend::Vulkan],
             BackendChoice::Cuda => &[Backend::Cuda],
             BackendChoice::Hip => &[Backend::Hip],
-            BackendChoice::Auto => &[Backend::Cuda, Backend::Hip, Backend::Vulkan],
+            BackendChoice::Auto | BackendChoice::Gpu => {
+                &[Backend::Cuda, Backend::Hip, Backend::Vulkan]
+            }
         };
+        // Auto and Gpu try every backend in turn; the others need theirs.
+        let tries_all = matches!(opts.backend, BackendChoice::Auto | BackendChoice::Gpu);
         let mut why = Vec::new();
         for &b in order {
             let report = backend::enumerate(b);
@@ -180,7 +188,7 @@ impl Engine {
                     report.backend,
                     report.error.clone().unwrap_or_default()
                 );
-                if opts.backend != BackendChoice::Auto {
+                if !tries_all {
                     return Err(GpuError::NoDevice(msg));
                 }
                 why.push(msg);
@@ -194,7 +202,7 @@ impl Engine {
                     return open_device(b, &report, device.ordinal, reason);
                 }
                 Selection::CpuReference { reason } => {
-                    if opts.backend != BackendChoice::Auto {
+                    if !tries_all {
                         return Err(GpuError::NoDevice(format!("{}: {reason}", report.backend)));
                     }
                     let reason = reason
@@ -203,6 +211,12 @@ impl Engine {
                     why.push(format!("{}: {reason}", report.backend));
                 }
             }
+        }
+        if opts.backend == BackendChoice::Gpu {
+            return Err(GpuError::NoDevice(format!(
+                "no usable GPU ({}); --backend gpu does not fall back to the CPU reference (--backend auto does)",
+                why.join("; ")
+            )));
         }
         let reason = format!(
             "no usable GPU ({}); using the CPU reference backend",

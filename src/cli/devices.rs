@@ -7,8 +7,8 @@ use x0_kernels::engine::{BackendChoice, Engine, EngineOptions};
 /// Device selection flags shared by `devices`, `worker` and `bench kernels`.
 #[derive(clap::Args, Clone, Debug)]
 pub struct DeviceArgs {
-    /// GPU backend: auto (CUDA, then HIP, then Vulkan, else the CPU reference), vulkan, cuda,
-    /// hip or cpu.
+    /// GPU backend: auto (CUDA, then HIP, then Vulkan, else the CPU reference), gpu (as auto,
+    /// but no GPU is an error: exit 3 for a worker), vulkan, cuda, hip or cpu.
     #[arg(long, env = "X0_BACKEND", default_value = "auto", value_parser = parse_backend)]
     pub backend: BackendChoice,
     /// Explicit device: UUID (as `nvidia-smi -L` prints it), PCI bus id or ordinal. Without it

@@ -28,12 +28,41 @@ pub struct SubmitArgs {
     time: String,
     #[arg(long)]
     partition: Option<String>,
-    /// CPUs per worker task.
-    #[arg(long, default_value_t = 1, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    /// CPUs per worker task (COLMAP's feature extraction, image decoding and the CPU side of
+    /// the fit use them).
+    #[arg(long, default_value_t = 4, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     cpus_per_task: usize,
     /// CPUs of the coordinator job (with --array; in one allocation it shares the batch step).
-    #[arg(long, default_value_t = 2, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    #[arg(long, default_value_t = 1, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     coordinator_cpus: usize,
+    /// Memory per node of a worker job (`--mem`, e.g. 32G).
+    #[arg(long, conflicts_with = "mem_per_cpu")]
+    mem: Option<String>,
+    /// Memory per CPU of a worker job (`--mem-per-cpu`, e.g. 8G).
+    #[arg(long)]
+    mem_per_cpu: Option<String>,
+    /// Account to charge (`--account`), every job.
+    #[arg(long)]
+    account: Option<String>,
+    /// Quality of service (`--qos`), every job.
+    #[arg(long)]
+    qos: Option<String>,
+    /// Node features the worker jobs need (`--constraint`, e.g. "gpu_mem:24g").
+    #[arg(long)]
+    constraint: Option<String>,
+    /// Node-local disk for the queue database (`--tmp`, e.g. 10G), on the job that runs the
+    /// coordinator.
+    #[arg(long)]
+    tmp: Option<String>,
+    /// The workers' GPU backend (exported as X0_BACKEND). The default, gpu, refuses a node
+    /// without a usable GPU (exit 3) rather than computing on the CPU reference; auto falls
+    /// back to it.
+    #[arg(long, default_value = "gpu", value_parser = ["gpu", "auto", "vulkan", "cuda", "hip", "cpu"])]
+    backend: String,
+    /// A line `#SBATCH ARG` added verbatim to every script (repeatable), e.g.
+    /// --sbatch-arg=--mail-type=END.
+    #[arg(long = "sbatch-arg", allow_hyphen_values = true)]
+    sbatch_args: Vec<String>,
     /// A coordinator CPU job plus a worker array (--array=0-(GPUS-1)) instead of one allocation.
     #[arg(long)]
     array: bool,
@@ -66,7 +95,35 @@ fn header_set(script: &str, key: &str, value: &str) -> String {
     out.join("\n") + "\n"
 }
 
-fn with_env(script: &str, run: &Path, exe: &Path) -> String {
+/// The options every script gets (account, QoS, verbatim lines), then those of the job that
+/// runs the coordinator (`coord`: node-local disk) or runs workers (`workers`: memory, node
+/// features).
+fn options(a: &SubmitArgs, script: &str, coord: bool, workers: bool) -> String {
+    let mut s = header_set(script, "time", &a.time);
+    let mut set = |key: &str, value: &Option<String>, on: bool| {
+        if let (Some(v), true) = (value, on) {
+            s = header_set(&s, key, v);
+        }
+    };
+    set("partition", &a.partition, true);
+    set("account", &a.account, true);
+    set("qos", &a.qos, true);
+    set("tmp", &a.tmp, coord);
+    set("mem", &a.mem, workers);
+    set("mem-per-cpu", &a.mem_per_cpu, workers);
+    set("constraint", &a.constraint, workers);
+    let mut lines: Vec<String> = s.lines().map(String::from).collect();
+    let at = lines
+        .iter()
+        .rposition(|l| l.starts_with("#SBATCH"))
+        .map_or(1, |i| i + 1);
+    for (i, arg) in a.sbatch_args.iter().enumerate() {
+        lines.insert(at + i, format!("#SBATCH {arg}"));
+    }
+    lines.join("\n") + "\n"
+}
+
+fn with_env(script: &str, run: &Path, exe: &Path, backend: &str) -> String {
     let mut lines: Vec<String> = script.lines().map(String::from).collect();
     let at = lines
         .iter()
@@ -75,9 +132,10 @@ fn with_env(script: &str, run: &Path, exe: &Path) -> String {
     lines.insert(
         at,
         format!(
-            "export X0_RUN={}\nexport X0_BIN={}",
+            "export X0_RUN={}\nexport X0_BIN={}\nexport X0_BACKEND={}",
             shell_quote(&run.display().to_string()),
-            shell_quote(&exe.display().to_string())
+            shell_quote(&exe.display().to_string()),
+            shell_quote(backend)
         ),
     );
     lines.join("\n") + "\n"
@@ -94,32 +152,23 @@ fn render(a: &SubmitArgs, run: &Path, exe: &Path) -> Vec<(&'static str, String)>
         Some(t) => format!("{t}:{n}"),
         None => n.to_string(),
     };
-    let common = |s: &str| {
-        let mut s = header_set(s, "time", &a.time);
-        if let Some(p) = &a.partition {
-            s = header_set(&s, "partition", p);
-        }
-        s
-    };
+    let env = |s: &str| with_env(s, run, exe, &a.backend);
     if a.array {
-        let coord = header_set(
-            &common(COORD_SBATCH),
-            "cpus-per-task",
-            &a.coordinator_cpus.to_string(),
-        );
-        let coord = with_env(&coord, run, exe);
-        let mut w = header_set(&common(ARRAY_SBATCH), "gpus", &gpu("1"));
+        let coord = options(a, COORD_SBATCH, true, false);
+        let coord = header_set(&coord, "cpus-per-task", &a.coordinator_cpus.to_string());
+        let mut w = header_set(&options(a, ARRAY_SBATCH, false, true), "gpus", &gpu("1"));
         w = header_set(&w, "cpus-per-task", &a.cpus_per_task.to_string());
         w = header_set(&w, "array", &format!("0-{}", a.gpus.saturating_sub(1)));
         vec![
-            ("x0-coordinator.sbatch", coord),
-            ("x0-workers-array.sbatch", with_env(&w, run, exe)),
+            ("x0-coordinator.sbatch", env(&coord)),
+            ("x0-workers-array.sbatch", env(&w)),
         ]
     } else {
-        let mut s = header_set(&common(RUN_SBATCH), "ntasks", &a.gpus.to_string());
+        let s = options(a, RUN_SBATCH, true, true);
+        let mut s = header_set(&s, "ntasks", &a.gpus.to_string());
         s = header_set(&s, "gpus-per-task", &gpu("1"));
         s = header_set(&s, "cpus-per-task", &a.cpus_per_task.to_string());
-        vec![("x0-run.sbatch", with_env(&s, run, exe))]
+        vec![("x0-run.sbatch", env(&s))]
     }
 }
 
