@@ -211,6 +211,55 @@ fn colmap_missing_or_too_slow_fails_with_the_reason() {
     );
 }
 
+/// COLMAP 3.13 renamed `SiftExtraction.use_gpu` / `SiftMatching.use_gpu` (and kept no alias).
+/// A stand-in with 3.13's names over Debian's 3.8 (it refuses the old names and translates the
+/// new ones) recovers the poses too: x0 asks each COLMAP which names it takes.
+#[test]
+fn a_colmap_with_the_new_option_names_is_driven_with_them() {
+    if !colmap() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let layout = broken_copy(tmp.path());
+    let new = tmp.path().join("colmap-3.13");
+    std::fs::write(
+        &new,
+        r#"#!/bin/bash
+args=()
+for a in "$@"; do
+  case $a in
+    --SiftExtraction.use_gpu|--SiftMatching.use_gpu)
+      echo "Failed to parse options - unrecognised option '$a'." >&2; exit 1 ;;
+    --FeatureExtraction.*) args+=("--SiftExtraction.${a#--FeatureExtraction.}") ;;
+    --FeatureMatching.*) args+=("--SiftMatching.${a#--FeatureMatching.}") ;;
+    *) args+=("$a") ;;
+  esac
+done
+if [ "${2:-}" = "-h" ]; then
+  colmap "$1" -h | sed -E 's/--SiftExtraction\.(use_gpu|gpu_index)/--FeatureExtraction.\1/; s/--SiftMatching\.(use_gpu|gpu_index)/--FeatureMatching.\1/'
+  exit 0
+fi
+exec colmap "${args[@]}"
+"#,
+    )
+    .unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&new, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let cfg = SfmConfig {
+        colmap: new,
+        ..Default::default()
+    };
+    let out = tmp.path().join("out");
+    run_dynamic(&layout, &cfg, &out).unwrap_or_else(|e| panic!("{e}"));
+    let log = std::fs::read_to_string(out.join("sfm/colmap.log")).unwrap();
+    assert!(
+        log.contains("--FeatureExtraction.use_gpu 0")
+            && log.contains("--FeatureMatching.use_gpu 0"),
+        "the new names were not used:\n{log}"
+    );
+    assert!(!log.contains("--SiftExtraction.use_gpu"), "{log}");
+}
+
 /// Textureless frames: COLMAP runs but reconstructs nothing. Through the job runner, so the
 /// class the coordinator records is checked too.
 #[test]

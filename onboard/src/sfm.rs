@@ -224,6 +224,82 @@ fn run_stage(
     }
 }
 
+/// The options one COLMAP command accepts, as `colmap COMMAND -h` lists them. COLMAP 3.13
+/// moved `use_gpu` (with `gpu_index`) from `SiftExtraction`/`SiftMatching` to
+/// `FeatureExtraction`/`FeatureMatching` and refuses the old names; 3.8 knows only those.
+struct Accepted {
+    command: String,
+    help: String,
+}
+
+impl Accepted {
+    fn probe(cfg: &SfmConfig, command: &str) -> Result<Accepted, SfmFailure> {
+        let o = Command::new(&cfg.colmap)
+            .args([command, "-h"])
+            .env("QT_QPA_PLATFORM", "offscreen")
+            .stdin(Stdio::null())
+            .output()
+            .map_err(|e| {
+                SfmFailure::Colmap(format!(
+                    "cannot start COLMAP (`{}`): {e}; install it (Debian: apt-get install colmap) or set X0_COLMAP to the program",
+                    cfg.colmap.display()
+                ))
+            })?;
+        let mut help = String::from_utf8_lossy(&o.stdout).into_owned();
+        help.push_str(&String::from_utf8_lossy(&o.stderr));
+        Ok(Accepted {
+            command: command.to_string(),
+            help,
+        })
+    }
+
+    /// `--NAME VALUE` for the first of `names` this COLMAP accepts.
+    fn option(&self, names: &[&str], value: String) -> Result<[String; 2], SfmFailure> {
+        let known = |n: &&&str| {
+            let flag = format!("--{n} ");
+            self.help.lines().any(|l| l.trim_start().starts_with(&flag))
+        };
+        match names.iter().find(known) {
+            Some(n) => Ok([format!("--{n}"), value]),
+            None => Err(SfmFailure::Colmap(format!(
+                "`colmap {} -h` lists none of --{}: x0 drives COLMAP 3.8 and later; check X0_COLMAP",
+                self.command,
+                names.join(", --")
+            ))),
+        }
+    }
+}
+
+/// SIFT on the CPU with `threads` threads and x0's peak threshold, named as this COLMAP
+/// names them.
+fn extraction_options(cfg: &SfmConfig, threads: &str) -> Result<Vec<String>, SfmFailure> {
+    let a = Accepted::probe(cfg, "feature_extractor")?;
+    let gpu = ["FeatureExtraction.use_gpu", "SiftExtraction.use_gpu"];
+    let n = [
+        "FeatureExtraction.num_threads",
+        "SiftExtraction.num_threads",
+    ];
+    let peak = ["SiftExtraction.peak_threshold"];
+    Ok([
+        a.option(&gpu, "0".into())?,
+        a.option(&n, threads.into())?,
+        a.option(&peak, cfg.peak_threshold.to_string())?,
+    ]
+    .concat())
+}
+
+/// Matching on the CPU with `threads` threads, named as this COLMAP's `command` names them.
+fn matching_options(
+    cfg: &SfmConfig,
+    command: &str,
+    threads: &str,
+) -> Result<Vec<String>, SfmFailure> {
+    let a = Accepted::probe(cfg, command)?;
+    let gpu = ["FeatureMatching.use_gpu", "SiftMatching.use_gpu"];
+    let n = ["FeatureMatching.num_threads", "SiftMatching.num_threads"];
+    Ok([a.option(&gpu, "0".into())?, a.option(&n, threads.into())?].concat())
+}
+
 /// One frame of the dynamic video, loaded.
 struct Frame {
     im_id: u32,
@@ -442,30 +518,25 @@ pub fn recover_views(
             "1".into(),
             "--ImageReader.camera_params".into(),
             format!("{},{},{},{}", k0[0], k0[4], k0[2], k0[5]),
-            "--SiftExtraction.use_gpu".into(),
-            "0".into(),
-            "--SiftExtraction.num_threads".into(),
-            threads.clone(),
-            "--SiftExtraction.peak_threshold".into(),
-            cfg.peak_threshold.to_string(),
-        ],
+        ]
+        .into_iter()
+        .chain(extraction_options(cfg, &threads)?)
+        .collect::<Vec<_>>(),
         &log,
         cancel,
     )?;
     stage_s.insert("features".to_string(), t);
-    let mut margs = vec![
-        "--database_path".to_string(),
-        s(&db),
-        "--SiftMatching.use_gpu".into(),
-        "0".into(),
-        "--SiftMatching.num_threads".into(),
-        threads.clone(),
-    ];
     let kind = match cfg.matcher {
         Matcher::Auto if n <= cfg.exhaustive_max_frames => Matcher::Exhaustive,
         Matcher::Auto => Matcher::Sequential,
         m => m,
     };
+    let command = match kind {
+        Matcher::Exhaustive | Matcher::Auto => "exhaustive_matcher",
+        Matcher::Sequential => "sequential_matcher",
+    };
+    let mut margs = vec!["--database_path".to_string(), s(&db)];
+    margs.extend(matching_options(cfg, command, &threads)?);
     let matcher = match kind {
         Matcher::Exhaustive | Matcher::Auto => "exhaustive_matcher",
         Matcher::Sequential => {
