@@ -914,3 +914,100 @@ fn a_worker_that_starts_after_the_coordinator_finished_exits_0_at_once() {
     ]);
     assert_eq!(w.status.code(), Some(4), "{}", stderr(&w));
 }
+
+#[test]
+fn plan_takes_detections_and_eval_settings_and_replans_only_when_asked() {
+    let ds = small_dataset();
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let db_path = tmp.path().join("db/q.db");
+    let base = [
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--db",
+        db_path.to_str().unwrap(),
+    ];
+    plan(&run, &base);
+    // A detections file outside the dataset, named as the official ones are.
+    let src = std::fs::read_dir(ds.join("default_detections"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let dets = tmp.path().join("cnos-fastsam_small11-test_0a1b2c3d.json");
+    std::fs::copy(&src, &dets).unwrap();
+    let cfg = tmp.path().join("eval.json");
+    std::fs::write(&cfg, r#"{"eps_c": 0.5}"#).unwrap();
+    let mut args = base.to_vec();
+    args.extend([
+        "--detections",
+        dets.to_str().unwrap(),
+        "--route",
+        "never",
+        "--eval-config",
+        cfg.to_str().unwrap(),
+    ]);
+    let mut full = vec!["plan", "--run", run.to_str().unwrap()];
+    full.extend_from_slice(&args);
+    // Other parameters without --replan: said loudly, nothing changed.
+    let o = run_x0(&full);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("--replan") && stderr(&o).contains("eval 000001"),
+        "{}",
+        stderr(&o)
+    );
+    let params = |kind: &str, key: &str| {
+        let (rt, db) = open_db(&run);
+        let p = rt.block_on(db.params(kind, key)).unwrap();
+        rt.block_on(db.close());
+        p
+    };
+    assert!(params("eval", "000001").get("detections").is_none());
+    // --replan: the eval jobs take the new parameters; the onboarding is unchanged.
+    full.push("--replan");
+    let o = run_x0(&full);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("re-planned 2 jobs"), "{}", stdout(&o));
+    let p = params("eval", "000001");
+    assert_eq!(
+        p["detections"],
+        dets.canonicalize().unwrap().to_str().unwrap()
+    );
+    assert_eq!(p["config"]["route"], "never");
+    assert_eq!(p["config"]["eps_c"], 0.5);
+    // Planning the same again changes nothing and says nothing.
+    let o = run_x0(&full);
+    assert!(!stderr(&o).contains("warning"), "{}", stderr(&o));
+    assert!(!stdout(&o).contains("re-planned"), "{}", stdout(&o));
+    // Bad settings: exit 2, the file named.
+    let missing = tmp.path().join("nope.json");
+    let o = run_x0(&[
+        "plan",
+        "--run",
+        run.to_str().unwrap(),
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--detections",
+        missing.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("nope.json"), "{}", stderr(&o));
+    std::fs::write(&cfg, r#"{"eps": 0.5}"#).unwrap();
+    let o = run_x0(&[
+        "plan",
+        "--run",
+        run.to_str().unwrap(),
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--eval-config",
+        cfg.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("eval.json") && stderr(&o).contains("eps"),
+        "{}",
+        stderr(&o)
+    );
+}

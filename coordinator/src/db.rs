@@ -608,12 +608,27 @@ impl Db {
                 "job {key} is {state}; --force re-queues finished jobs"
             )));
         }
+        let keys = Self::requeue_with_dependents(&mut tx, id, key, key, now).await?;
+        tx.commit().await?;
+        Ok(keys)
+    }
+
+    /// Put job `id` (`key`) and every finished job that depends on it back to pending, their
+    /// artifacts forgotten, each recorded in `invalidations` with `cause`. A leased dependent
+    /// refuses it all.
+    async fn requeue_with_dependents(
+        tx: &mut Transaction<'static, Sqlite>,
+        id: i64,
+        key: &str,
+        cause: &str,
+        now: i64,
+    ) -> Result<Vec<String>> {
         let affected: Vec<(i64, String, String)> = sqlx::query_as(
             "WITH RECURSIVE dep(id) AS (SELECT ?1 UNION SELECT d.job_id FROM job_deps d JOIN dep ON d.dep_id = dep.id)
              SELECT j.id, j.key, j.state FROM jobs j WHERE j.id IN dep ORDER BY j.id",
         )
         .bind(id)
-        .fetch_all(&mut *tx)
+        .fetch_all(&mut **tx)
         .await?;
         if let Some((_, k, _)) = affected
             .iter()
@@ -626,21 +641,91 @@ impl Db {
         let mut keys = Vec::new();
         for (jid, k, st) in affected.iter().filter(|(_, _, st)| st != "pending") {
             sqlx::query("UPDATE jobs SET state = 'pending', attempts_used = 0, not_before = 0, done_at = NULL, error_class = NULL, error_message = NULL, updated_at = ? WHERE id = ?")
-                .bind(now).bind(jid).execute(&mut *tx).await?;
+                .bind(now).bind(jid).execute(&mut **tx).await?;
             sqlx::query("DELETE FROM artifacts WHERE job_id = ?")
                 .bind(jid)
-                .execute(&mut *tx)
+                .execute(&mut **tx)
                 .await?;
             sqlx::query(
                 "INSERT INTO invalidations (job_id, prior_state, cause, at) VALUES (?, ?, ?, ?)",
             )
             .bind(jid)
             .bind(st)
-            .bind(key)
+            .bind(cause)
             .bind(now)
-            .execute(&mut *tx)
+            .execute(&mut **tx)
             .await?;
             keys.push(k.clone());
+        }
+        Ok(keys)
+    }
+
+    /// A planned job's parameters.
+    pub async fn params(&self, kind: &str, key: &str) -> Result<serde_json::Value> {
+        let text: Option<String> =
+            sqlx::query_scalar("SELECT params FROM jobs WHERE kind = ? AND key = ?")
+                .bind(kind)
+                .bind(key)
+                .fetch_optional(&self.pool)
+                .await?;
+        let text = text.ok_or_else(|| DbError::NotFound(format!("no {kind} job {key}")))?;
+        serde_json::from_str(&text).map_err(|e| DbError::Invalid(format!("{kind} {key}: {e}")))
+    }
+
+    /// Of `jobs`, those already planned with other parameters: (kind, key) in the given order.
+    pub async fn changed_params(&self, jobs: &[NewJob]) -> Result<Vec<(String, String)>> {
+        let mut changed = Vec::new();
+        for j in jobs {
+            let stored: Option<String> =
+                sqlx::query_scalar("SELECT params FROM jobs WHERE kind = ? AND key = ?")
+                    .bind(&j.kind)
+                    .bind(&j.key)
+                    .fetch_optional(&self.pool)
+                    .await?;
+            let differs = stored.is_some_and(|t| {
+                serde_json::from_str::<serde_json::Value>(&t).ok().as_ref() != Some(&j.params)
+            });
+            if differs {
+                changed.push((j.kind.clone(), j.key.clone()));
+            }
+        }
+        Ok(changed)
+    }
+
+    /// `x0 plan --replan`: give the planned job (`kind`, `key`) new parameters and put it back
+    /// to pending with every finished job that depends on it, recorded in `invalidations`
+    /// (cause `replan`). A leased job is refused. Returns the keys re-queued.
+    pub async fn replan(
+        &self,
+        kind: &str,
+        key: &str,
+        params: &serde_json::Value,
+    ) -> Result<Vec<String>> {
+        let now = now_ms();
+        let mut tx = begin(&self.pool).await?;
+        let row: Option<(i64, String)> =
+            sqlx::query_as("SELECT id, state FROM jobs WHERE kind = ? AND key = ?")
+                .bind(kind)
+                .bind(key)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let Some((id, state)) = row else {
+            return Err(DbError::NotFound(format!("no {kind} job {key}")));
+        };
+        if state == "leased" {
+            return Err(DbError::Invalid(format!(
+                "job {key} is leased; replan once it has finished (or stop its worker)"
+            )));
+        }
+        sqlx::query("UPDATE jobs SET params = ?, updated_at = ? WHERE id = ?")
+            .bind(params.to_string())
+            .bind(now)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        let mut keys = Self::requeue_with_dependents(&mut tx, id, key, "replan", now).await?;
+        if state == "pending" {
+            keys.insert(0, key.to_string());
         }
         tx.commit().await?;
         Ok(keys)
@@ -1032,6 +1117,49 @@ mod tests {
             .await
             .unwrap();
         assert_eq!(db.status().await.unwrap().counts["done"], 1);
+    }
+
+    #[tokio::test]
+    async fn a_replan_gives_new_parameters_and_requeues_the_finished_with_their_dependents() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        let mut b = job("b", 3);
+        b.deps = vec![("compute".into(), "a".into())];
+        db.add_jobs(&[job("a", 3), b]).await.unwrap();
+        let w = worker(&db).await;
+        for _ in 0..2 {
+            let j = lease(&db, &w).await;
+            db.complete(&complete(&w, &j), |_, _| Ok(vec![]))
+                .await
+                .unwrap();
+        }
+        let mut new_a = job("a", 3);
+        new_a.params = serde_json::json!({"ms": 5});
+        let changed = db
+            .changed_params(&[new_a.clone(), job("b", 3)])
+            .await
+            .unwrap();
+        assert_eq!(changed, vec![("compute".to_string(), "a".to_string())]);
+        let keys = db.replan("compute", "a", &new_a.params).await.unwrap();
+        assert_eq!(keys, vec!["a", "b"]);
+        assert_eq!(db.params("compute", "a").await.unwrap(), new_a.params);
+        assert_eq!(db.status().await.unwrap().counts["pending"], 2);
+        let history = db.invalidations().await.unwrap();
+        assert_eq!(
+            history,
+            vec![
+                ("a".to_string(), "done".to_string(), "replan".to_string()),
+                ("b".to_string(), "done".to_string(), "replan".to_string())
+            ]
+        );
+        // A leased job is not replanned.
+        let _j = lease(&db, &w).await;
+        assert!(matches!(
+            db.replan("compute", "a", &serde_json::json!({"ms": 7}))
+                .await,
+            Err(DbError::Invalid(_))
+        ));
+        assert!(db.changed_params(&[new_a]).await.unwrap().is_empty());
     }
 
     #[tokio::test]

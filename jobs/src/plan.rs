@@ -62,6 +62,10 @@ pub struct PlanRequest {
     pub compute_sleep: bool,
     /// Attempts per job before it is failed.
     pub max_attempts: i64,
+    /// The eval jobs' detections file (default: the dataset's default detections).
+    pub detections: Option<PathBuf>,
+    /// The eval jobs' settings (default: `EvalConfig::default()` when the job runs).
+    pub eval_config: Option<x0_localize::scene::EvalConfig>,
 }
 
 /// One job of the plan, ready for the queue.
@@ -204,10 +208,10 @@ fn eval_job(
         split: req.split.clone(),
         scene_id,
         task: req.task,
-        detections: None,
+        detections: req.detections.clone(),
         oracle_masks: req.oracle_masks,
         onboarding: None,
-        config: None,
+        config: req.eval_config.clone(),
     };
     let key = JobKind::eval_key(scene_id);
     Ok(PlannedJob {

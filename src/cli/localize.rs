@@ -30,6 +30,16 @@ pub struct Args {
     /// Use the GT visible masks as detections (diagnostics).
     #[arg(long)]
     pub oracle_masks: bool,
+    #[command(flatten)]
+    pub eval: EvalConfigArgs,
+    #[command(flatten)]
+    pub select: DeviceArgs,
+}
+
+/// The eval job's settings from the command line (`x0 localize`, and `x0 plan` for every eval
+/// job of a run).
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct EvalConfigArgs {
     /// Routing: adaptive (Algorithm 1; the default), always (refine all) or never (coarse
     /// only).
     #[arg(long, value_enum)]
@@ -39,9 +49,9 @@ pub struct Args {
     #[arg(long, value_enum)]
     pub temporal: Option<x0_localize::temporal::TemporalMode>,
     /// The eval job's settings as JSON (`EvalConfig`: coarse, refine, routing thresholds,
-    /// temporal; missing fields take their defaults). --route, --temporal, --no-depth and
-    /// --refine-iterations override it where given.
-    #[arg(long)]
+    /// temporal; missing fields take their defaults, unknown ones are refused). --route,
+    /// --temporal, --no-depth and --refine-iterations override it where given.
+    #[arg(long = "eval-config", alias = "config", value_name = "FILE.json")]
     pub config: Option<PathBuf>,
     /// Ignore the scene's depth images (RGB only: translation from the silhouette's scale).
     #[arg(long)]
@@ -49,39 +59,53 @@ pub struct Args {
     /// Refinement iterations (default 30).
     #[arg(long)]
     pub refine_iterations: Option<usize>,
-    #[command(flatten)]
-    pub select: DeviceArgs,
+}
+
+impl EvalConfigArgs {
+    /// The settings these flags give, or `None` when none was given (the defaults).
+    pub fn config(&self) -> anyhow::Result<Option<EvalConfig>> {
+        let given = self.route.is_some()
+            || self.temporal.is_some()
+            || self.config.is_some()
+            || self.no_depth
+            || self.refine_iterations.is_some();
+        if !given {
+            return Ok(None);
+        }
+        let mut cfg: EvalConfig = match &self.config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+                EvalConfig::from_json(&text).map_err(|e| {
+                    anyhow::anyhow!(
+                        "{}: not an eval config ({e}); expected JSON such as \
+                         {{\"coarse\": {{\"turn_seeds\": 3}}, \"eps_c\": 0.85}}",
+                        p.display()
+                    )
+                })?
+            }
+            None => EvalConfig::default(),
+        };
+        if let Some(r) = self.route {
+            cfg.route = r;
+        }
+        if let Some(n) = self.refine_iterations {
+            cfg.refine.iterations = n;
+        }
+        if let Some(t) = self.temporal {
+            cfg.temporal.mode = t;
+        }
+        if self.no_depth {
+            cfg.use_depth = false;
+        }
+        Ok(Some(cfg))
+    }
 }
 
 pub fn run(a: Args) -> anyhow::Result<u8> {
     x0_kernels::engine::prepare_process_env();
     let engine = Engine::open(&a.select.options())?;
-    let mut cfg: EvalConfig = match &a.config {
-        Some(p) => {
-            let text =
-                std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
-            EvalConfig::from_json(&text).map_err(|e| {
-                anyhow::anyhow!(
-                    "{}: not an eval config ({e}); expected JSON such as \
-                     {{\"coarse\": {{\"turn_seeds\": 3}}, \"eps_c\": 0.85}}",
-                    p.display()
-                )
-            })?
-        }
-        None => EvalConfig::default(),
-    };
-    if let Some(r) = a.route {
-        cfg.route = r;
-    }
-    if let Some(n) = a.refine_iterations {
-        cfg.refine.iterations = n;
-    }
-    if let Some(t) = a.temporal {
-        cfg.temporal.mode = t;
-    }
-    if a.no_depth {
-        cfg.use_depth = false;
-    }
+    let cfg = a.eval.config()?.unwrap_or_default();
     let p = EvalParams {
         dataset: a.dataset.clone(),
         split: a.split.clone(),

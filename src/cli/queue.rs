@@ -55,11 +55,34 @@ pub struct PlanArgs {
     /// Queue database on this host's local disk (default: $TMPDIR/x0-queue-HASH/queue.db).
     #[arg(long)]
     pub db: Option<PathBuf>,
+    /// Detections file (BOP default detections JSON, e.g. cnos-fastsam_ycbv-test_....json)
+    /// for every eval job, instead of DATASET/default_detections/*-SPLIT.json; it may live
+    /// outside the (read-only) dataset.
+    #[arg(long, conflicts_with = "oracle_masks")]
+    pub detections: Option<PathBuf>,
+    #[command(flatten)]
+    pub eval: super::localize::EvalConfigArgs,
+    /// Jobs planned before with other parameters (another --route, --detections, onboarding
+    /// iterations, ...) are re-queued with the new ones, with every finished job that depends
+    /// on them; the history keeps the change (`invalidations`, cause `replan`).
+    #[arg(long)]
+    pub replan: bool,
 }
 
 /// The typed plan request of the command's options.
-fn plan_request(a: &PlanArgs) -> x0_jobs::plan::PlanRequest {
-    x0_jobs::plan::PlanRequest {
+fn plan_request(a: &PlanArgs) -> anyhow::Result<x0_jobs::plan::PlanRequest> {
+    let detections = match &a.detections {
+        Some(d) => Some(d.canonicalize().with_context(|| {
+            format!(
+                "--detections {}: expected a BOP detections JSON file",
+                d.display()
+            )
+        })?),
+        None => None,
+    };
+    Ok(x0_jobs::plan::PlanRequest {
+        detections,
+        eval_config: a.eval.config()?,
         dataset: a.dataset.clone(),
         split: a.split.clone(),
         task: a.task,
@@ -72,11 +95,11 @@ fn plan_request(a: &PlanArgs) -> x0_jobs::plan::PlanRequest {
         compute_fail: a.compute_fail,
         compute_sleep: a.compute_sleep,
         max_attempts: a.max_attempts,
-    }
+    })
 }
 
 fn plan_jobs(a: &PlanArgs) -> anyhow::Result<Vec<NewJob>> {
-    let jobs = x0_jobs::plan::plan(&plan_request(a))?;
+    let jobs = x0_jobs::plan::plan(&plan_request(a)?)?;
     Ok(jobs
         .into_iter()
         .map(|j| NewJob {
@@ -92,6 +115,47 @@ fn plan_jobs(a: &PlanArgs) -> anyhow::Result<Vec<NewJob>> {
                 .collect(),
         })
         .collect())
+}
+
+/// Planned jobs whose parameters changed since they were first planned: re-queued with the new
+/// ones under `--replan`, else kept as they were, said loudly.
+async fn replan_changed(
+    db: &Db,
+    jobs: &[NewJob],
+    changed: &[(String, String)],
+    replan: bool,
+) -> anyhow::Result<()> {
+    if changed.is_empty() {
+        return Ok(());
+    }
+    let names: Vec<String> = changed
+        .iter()
+        .map(|(k, key)| format!("{k} {key}"))
+        .collect();
+    if !replan {
+        eprintln!(
+            "warning: {} planned jobs have other parameters than this plan gives them ({}); they keep their old ones. Pass --replan to re-queue them (and what depends on them) with the new ones",
+            changed.len(),
+            names.join(", ")
+        );
+        return Ok(());
+    }
+    let mut requeued = Vec::new();
+    for (kind, key) in changed {
+        let job = jobs
+            .iter()
+            .find(|j| &j.kind == kind && &j.key == key)
+            .expect("changed jobs come from the plan");
+        requeued.extend(db.replan(kind, key, &job.params).await?);
+    }
+    requeued.sort();
+    requeued.dedup();
+    println!(
+        "re-planned {} jobs with new parameters; pending again: {}",
+        changed.len(),
+        requeued.join(", ")
+    );
+    Ok(())
 }
 
 /// Create or extend the run. Returns the run config.
@@ -151,7 +215,9 @@ pub async fn plan(a: &PlanArgs) -> anyhow::Result<RunConfig> {
         cfg.task.as_deref(),
     )
     .await?;
+    let changed = db.changed_params(&jobs).await?;
     let (added, existing) = db.add_jobs(&jobs).await?;
+    replan_changed(&db, &jobs, &changed, a.replan).await?;
     // A snapshot lets a coordinator on another host (a Slurm batch node) start from the plan.
     x0_coordinator::snapshot(&db, &run).await?;
     db.close().await;

@@ -155,7 +155,17 @@ pub(super) struct Det {
     pub mask: Vec<bool>,
 }
 
-/// The default detections file of `split`, e.g. `default_detections/..._test.json`.
+/// Whether a detections file's stem names `split`: `METHOD_DATASET-SPLIT`, or the official
+/// files' `METHOD_DATASET-SPLIT_ID` (e.g. `cnos-fastsam_ycbv-test_8fe0af7b-….json`).
+fn names_split(stem: &str, split: &str) -> bool {
+    let Some((_, rest)) = stem.split_once('_') else {
+        return false;
+    };
+    let tail = format!("-{split}");
+    rest.ends_with(&tail) || rest.contains(&format!("{tail}_"))
+}
+
+/// The default detections file of `split` in `default_detections/` (the first by name).
 pub fn default_detections(layout: &DatasetLayout, split: &str) -> Result<PathBuf, EvalError> {
     let dir = layout.default_detections_dir();
     let mut found: Vec<PathBuf> = std::fs::read_dir(&dir)
@@ -169,13 +179,13 @@ pub fn default_detections(layout: &DatasetLayout, split: &str) -> Result<PathBuf
         .filter(|p| {
             p.extension().is_some_and(|x| x == "json")
                 && p.file_stem()
-                    .is_some_and(|s| s.to_string_lossy().ends_with(&format!("-{split}")))
+                    .is_some_and(|s| names_split(&s.to_string_lossy(), split))
         })
         .collect();
     found.sort();
     found.into_iter().next().ok_or_else(|| {
         EvalError::BadInput(format!(
-            "{}: no detections file ending in -{split}.json",
+            "{}: no detections file named METHOD_DATASET-{split}[_ID].json; pass --detections FILE",
             dir.display()
         ))
     })
@@ -212,4 +222,22 @@ pub(super) fn read_depth(
     Ok(Some(
         d.data.iter().map(|&v| (v as f64 * scale) as f32).collect(),
     ))
+}
+
+#[cfg(test)]
+mod name_tests {
+    use super::names_split;
+
+    #[test]
+    fn official_and_short_detection_file_names_name_their_split() {
+        assert!(names_split("x0synth-gtnoise_tiny-test", "test"));
+        assert!(names_split(
+            "cnos-fastsam_ycbv-test_8fe0af7b-eb2c-4f39-a4d9-5f4a1d2e8d7c",
+            "test"
+        ));
+        assert!(names_split("cnos-fastsamsam_hopev2-val_ab12", "val"));
+        assert!(!names_split("cnos-fastsam_ycbv-test_8fe0af7b", "val"));
+        assert!(!names_split("cnos-fastsam_ycbv-testx", "test"));
+        assert!(!names_split("no-underscore-test", "test"));
+    }
 }
