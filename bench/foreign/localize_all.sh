@@ -4,7 +4,7 @@
 #
 #   bench/foreign/localize_all.sh X0 DATASET ONBOARDING OUT [x0 localize options...]
 #
-# e.g. ... --oracle-masks, or --config tuned.json. OUT/x0_NAME-test.csv is the joined file and
+# e.g. ... --oracle-masks, or --eval-config tuned.json. OUT/x0_NAME-test.csv is the joined file and
 # OUT/scene_N/ each scene's results.csv, routes.jsonl and stats.json.
 set -euo pipefail
 x0=$(realpath "$1"); dataset=$2; onboarding=$3; out=$4; shift 4
