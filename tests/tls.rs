@@ -44,6 +44,7 @@ fn off_loopback_the_coordinator_serves_https_and_workers_pin_the_runs_certificat
     let rv = rd.read_rendezvous().unwrap();
     assert!(rv.url.starts_with("https://"), "{}", rv.url);
     let tls = rd.tls_dir();
+    // Made by `x0 plan`, with the token.
     assert_eq!(mode(&tls.join("key.pem")), 0o600);
     let cert = tls.join("cert.pem");
     let token = rd.read_token().unwrap();
@@ -165,11 +166,12 @@ fn a_certificate_made_by_openssl_is_served_and_pinned_as_on_kubernetes() {
         ],
     );
     let rd = RunDir::new(&run);
-    assert!(
-        !rd.tls_dir().exists(),
-        "the Secret's pair is served, none is made"
-    );
     let url = format!("https://127.0.0.1:{}", rd.read_rendezvous().unwrap().port);
+    // The Secret's pair is served, not the run's own (which `x0 plan` made with the token).
+    let token = rd.read_token().unwrap();
+    assert_eq!(get_status(&url, Some(&cert), &token), Ok(200));
+    let e = get_status(&url, Some(&rd.tls_dir().join("cert.pem")), &token).unwrap_err();
+    assert!(e.contains("not the pinned one"), "{e}");
     let w = run_x0(&[
         "worker",
         "--run",

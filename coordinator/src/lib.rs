@@ -52,8 +52,8 @@ pub struct CoordinatorConfig {
     pub limits: serve::ServerLimits,
     /// HTTPS or plain HTTP ([`TlsMode::Auto`]: HTTPS unless bound to loopback).
     pub tls: TlsMode,
-    /// The certificate and key to serve; `None`: the run's own pair in `RUN/tls/`, generated
-    /// at the first start that needs it.
+    /// The certificate and key to serve; `None`: the run's own pair in `RUN/tls/` (made by
+    /// `x0 plan`, or here when missing).
     pub tls_identity: Option<x0_tls::Identity>,
 }
 

@@ -82,7 +82,8 @@ impl RunDir {
         self.root.join("snapshots")
     }
     /// `tls/`: the run's self-signed certificate (`cert.pem`) and its key (`key.pem`, 0600),
-    /// made at the first coordinator start that serves HTTPS; workers pin `cert.pem`.
+    /// made by `x0 plan` with the token (or by a coordinator that finds none); clients pin
+    /// `cert.pem`.
     pub fn tls_dir(&self) -> PathBuf {
         self.root.join("tls")
     }

@@ -163,6 +163,9 @@ pub async fn plan(a: &PlanArgs) -> anyhow::Result<RunConfig> {
     let run = RunDir::new(&a.run);
     std::fs::create_dir_all(&a.run).with_context(|| format!("creating {}", a.run.display()))?;
     run.ensure_token()?;
+    // The run's TLS pair, beside the token: what a coordinator serving HTTPS presents and
+    // every client pins (a coordinator makes it too, for runs planned before it existed).
+    x0_tls::Identity::in_dir(&run.tls_dir()).ensure(&[x0_protocol::rundir::hostname()])?;
     let cfg = match run.read_config() {
         Ok(c) => c,
         Err(_) => {
