@@ -434,6 +434,54 @@ fn help_lists_exit_codes_and_subcommands() {
     }
 }
 
+/// Completions, man pages and the settings' defaults come from the same definitions as the
+/// commands: every subcommand is completed and has a page, and `x0 config show` prints JSON
+/// that the config files take back unchanged.
+#[test]
+fn completions_man_pages_and_config_defaults() {
+    let tmp = tempfile::tempdir().unwrap();
+    let o = run(&["completions", "bash"]);
+    assert!(o.status.success());
+    let script = tmp.path().join("x0.bash");
+    std::fs::write(&script, stdout(&o)).unwrap();
+    let ok = std::process::Command::new("bash")
+        .arg("-n")
+        .arg(&script)
+        .status()
+        .unwrap();
+    assert!(ok.success(), "not valid bash");
+    for sub in [
+        "plan",
+        "coordinator",
+        "worker",
+        "merge",
+        "localize",
+        "slurm",
+    ] {
+        assert!(stdout(&o).contains(sub), "no {sub} in the completions");
+    }
+    let o = run(&["man", "--out", tmp.path().join("man").to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for page in ["x0.1", "x0-plan.1", "x0-slurm-submit.1"] {
+        let text = read(&tmp.path().join("man").join(page));
+        assert!(text.contains(".TH"), "{page}: {text}");
+    }
+    assert!(read(&tmp.path().join("man/x0-plan.1")).contains("replan"));
+    let o = run(&["config", "show", "eval"]);
+    assert!(o.status.success());
+    let cfg = x0_localize::scene::EvalConfig::from_json(&stdout(&o)).unwrap();
+    let again = serde_json::to_value(&cfg).unwrap();
+    let shown: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(again, shown);
+    assert!(shown["coarse"]["structure_weight"].is_number(), "{shown}");
+    let o = run(&["config", "show", "onboard"]);
+    let shown: serde_json::Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert!(
+        shown["fit"]["iterations"].is_u64() && shown["sfm"]["matcher"].is_string(),
+        "{shown}"
+    );
+}
+
 #[test]
 fn a_malformed_dataset_file_is_named_with_its_json_path() {
     let f = fixture();

@@ -10,6 +10,7 @@ mod devices;
 mod eval;
 mod gt_results;
 mod localize;
+mod meta;
 mod onboard;
 mod outputs;
 mod queue;
@@ -116,6 +117,13 @@ enum Command {
     /// Benchmarks (numbers, not tests).
     #[command(subcommand)]
     Bench(bench::Bench),
+    /// Every setting of the eval or onboard config with its default (`x0 config show eval`).
+    #[command(subcommand)]
+    Config(meta::Config),
+    /// Print a shell completion script (bash, zsh, fish, elvish, powershell).
+    Completions(meta::CompletionsArgs),
+    /// Print x0's man page, or write one per subcommand with --out DIR.
+    Man(meta::ManArgs),
 }
 
 fn init_logging(format: LogFormat, default_level: &str) {
@@ -165,6 +173,9 @@ pub fn main() -> ExitCode {
         Command::Localize(a) => localize::run(a),
         Command::Bank(a) => bank::run(a),
         Command::Slurm(s) => slurm::run(s),
+        Command::Config(c) => meta::run_config(c),
+        Command::Completions(a) => meta::run_completions(a),
+        Command::Man(a) => meta::run_man(a),
     };
     match result {
         Ok(code) => ExitCode::from(code),

@@ -123,7 +123,7 @@ impl Default for EvalConfig {
 }
 
 impl EvalConfig {
-    /// An eval config from JSON (`x0 localize --config`): missing fields take their defaults,
+    /// An eval config from JSON (`x0 localize --eval-config`, `x0 plan --eval-config`): missing fields take their defaults,
     /// an unknown or mistyped one is an error naming its JSON path.
     pub fn from_json(text: &str) -> Result<EvalConfig, ConfigError> {
         let de = &mut serde_json::Deserializer::from_str(text);
