@@ -1011,3 +1011,67 @@ fn plan_takes_detections_and_eval_settings_and_replans_only_when_asked() {
         stderr(&o)
     );
 }
+
+#[test]
+fn metrics_show_durations_failures_and_liveness_to_a_scrape_token() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let db = tmp.path().join("db/q.db");
+    let args = [
+        "--compute",
+        "4",
+        "--compute-ms",
+        "20",
+        "--compute-fail",
+        "1",
+        "--max-attempts",
+        "1",
+    ];
+    let mut with_db = args.to_vec();
+    with_db.extend(["--db", db.to_str().unwrap()]);
+    plan(&run, &with_db);
+    let scrape = tmp.path().join("scrape-token");
+    std::fs::write(&scrape, "a-read-only-scrape-token\n").unwrap();
+    let mut coord = start_coordinator(&run, &["--metrics-token-file", scrape.to_str().unwrap()]);
+    let w = run_x0(&["worker", "--run", run.to_str().unwrap()]);
+    assert_eq!(w.status.code(), Some(0), "{}", stderr(&w));
+    let url = RunDir::new(&run).read_rendezvous().unwrap().url;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let (metrics, status) = rt.block_on(async {
+        let http = x0_tls::http_client(&url, None, None).unwrap();
+        let get = |path: &str| {
+            http.get(format!("{url}{path}"))
+                .bearer_auth("a-read-only-scrape-token")
+                .send()
+        };
+        let m = get("/metrics").await.unwrap();
+        assert_eq!(m.status(), 200);
+        (
+            m.text().await.unwrap(),
+            get("/v1/status").await.unwrap().status(),
+        )
+    });
+    // The scrape token reads the metrics and nothing else.
+    assert_eq!(status, 401);
+    for line in [
+        "x0_job_duration_seconds_count{kind=\"compute\"} 3",
+        "x0_job_duration_seconds_bucket{kind=\"compute\",le=\"+Inf\"} 3",
+        "x0_failures_total{class=\"internal\"} 1",
+        "x0_failures_total{class=\"bad_input\"} 0",
+        "x0_workers_alive 1",
+    ] {
+        assert!(
+            metrics.lines().any(|l| l == line),
+            "no {line:?} in:\n{metrics}"
+        );
+    }
+    assert!(
+        metrics.contains("x0_worker_last_seen_seconds{worker=\"w0001-"),
+        "{metrics}"
+    );
+    signal(&coord, "TERM");
+    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+}

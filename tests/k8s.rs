@@ -209,7 +209,15 @@ fn rendered_overlays_keep_the_invariants() {
                 .collect::<Vec<_>>(),
             vec!["ReadWriteOnce"]
         );
-        find(&d, "Service", "x0-coordinator");
+        let svc = find(&d, "Service", "x0-coordinator");
+        assert_eq!(
+            svc["metadata"]["annotations"]["prometheus.io/scrape"],
+            "true"
+        );
+        assert_eq!(
+            svc["metadata"]["annotations"]["prometheus.io/scheme"],
+            "https"
+        );
         // HTTPS with the Secret's pair: the coordinator serves it, the probe speaks HTTPS.
         let coord = &dep["spec"]["template"]["spec"]["containers"][0];
         let script = coord["args"][0].as_str().unwrap();
@@ -219,6 +227,10 @@ fn rendered_overlays_keep_the_invariants() {
             "{script}"
         );
         assert_eq!(coord["readinessProbe"]["httpGet"]["scheme"], "HTTPS");
+        assert!(
+            script.contains("--metrics-token-file /secrets/x0/metrics-token"),
+            "{script}"
+        );
         // The worker finds the coordinator through the Service, the token through the Secret,
         // and pins the Secret's certificate.
         let cmd: Vec<&str> = containers[0]["command"]

@@ -20,6 +20,45 @@ use x0_protocol::wire::*;
 const LATENCY_BUCKETS_MS: [f64; 10] =
     [1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0];
 
+/// Upper bounds (s) of the job-duration histogram: a compute job's milliseconds to an onboarding
+/// of an hour and more.
+const DURATION_BUCKETS_S: [f64; 12] = [
+    0.1, 0.5, 1.0, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0, 1800.0, 3600.0,
+];
+
+/// One histogram: counts per bucket (not cumulative), the sum and the count.
+#[derive(Default)]
+struct Histogram {
+    buckets: [u64; DURATION_BUCKETS_S.len()],
+    sum: f64,
+    count: u64,
+}
+
+impl Histogram {
+    fn observe(&mut self, x: f64) {
+        if let Some(i) = DURATION_BUCKETS_S.iter().position(|b| x <= *b) {
+            self.buckets[i] += 1;
+        }
+        self.sum += x;
+        self.count += 1;
+    }
+
+    /// Prometheus text lines of `name{labels,le=...}`.
+    fn render(&self, name: &str, labels: &str, out: &mut String) {
+        let mut cum = 0;
+        for (b, n) in DURATION_BUCKETS_S.iter().zip(self.buckets) {
+            cum += n;
+            out.push_str(&format!("{name}_bucket{{{labels},le=\"{b}\"}} {cum}\n"));
+        }
+        out.push_str(&format!(
+            "{name}_bucket{{{labels},le=\"+Inf\"}} {}\n",
+            self.count
+        ));
+        out.push_str(&format!("{name}_sum{{{labels}}} {}\n", self.sum));
+        out.push_str(&format!("{name}_count{{{labels}}} {}\n", self.count));
+    }
+}
+
 #[derive(Default)]
 pub struct Metrics {
     leases: AtomicU64,
@@ -30,6 +69,10 @@ pub struct Metrics {
     completions: AtomicU64,
     stale: AtomicU64,
     unauthorized: AtomicU64,
+    /// Lease-to-completion time of done attempts, per job kind.
+    durations: std::sync::Mutex<std::collections::BTreeMap<String, Histogram>>,
+    /// Failed attempts reported by workers, per error class.
+    failures: std::sync::Mutex<std::collections::BTreeMap<&'static str, u64>>,
 }
 
 pub struct AppState {
@@ -42,8 +85,12 @@ pub struct AppState {
     pub notify: Notify,
     pub metrics: Metrics,
     pub heartbeat_ms: u64,
-    /// job id → (kind, key) of leased jobs, to find the attempt's folder without a query.
-    pub jobs: std::sync::Mutex<std::collections::HashMap<i64, (String, String)>>,
+    /// job id → (kind, key, when leased) of leased jobs: the attempt's folder without a query,
+    /// and the job-duration histogram.
+    pub jobs: std::sync::Mutex<std::collections::HashMap<i64, (String, String, Instant)>>,
+    /// A second, read-only bearer token that `/metrics` (and nothing else) accepts, for a
+    /// Prometheus scrape that must not hold the run's token.
+    pub metrics_token: Option<String>,
     /// Turns true when the coordinator stops: pending long-polls answer at once, so that the
     /// graceful shutdown (and its final snapshot) does not wait out their 60 s.
     pub stopping: tokio::sync::watch::Receiver<bool>,
@@ -81,13 +128,17 @@ fn body<T>(r: Result<Json<T>, JsonRejection>) -> Result<T, ApiError> {
     })
 }
 
-async fn auth(State(s): State<Shared>, req: Request, next: Next) -> Response {
-    let ok = req
-        .headers()
+/// The request's bearer token, if it has one.
+fn bearer(req: &Request) -> Option<&str> {
+    req.headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer "))
-        .is_some_and(|t| constant_time_eq(t.trim().as_bytes(), s.token.as_bytes()));
+        .map(str::trim)
+}
+
+async fn auth(State(s): State<Shared>, req: Request, next: Next) -> Response {
+    let ok = bearer(&req).is_some_and(|t| constant_time_eq(t.as_bytes(), s.token.as_bytes()));
     if !ok {
         s.metrics.unauthorized.fetch_add(1, Ordering::Relaxed);
         return ApiError(
@@ -97,6 +148,17 @@ async fn auth(State(s): State<Shared>, req: Request, next: Next) -> Response {
         .into_response();
     }
     next.run(req).await
+}
+
+/// `/metrics`: the run's token or the read-only metrics token.
+async fn metrics_auth(State(s): State<Shared>, req: Request, next: Next) -> Response {
+    let scrape = s.metrics_token.as_deref().is_some_and(|m| {
+        bearer(&req).is_some_and(|t| constant_time_eq(t.as_bytes(), m.as_bytes()))
+    });
+    if scrape {
+        return next.run(req).await;
+    }
+    auth(State(s), req, next).await
 }
 
 pub fn router(state: Shared) -> Router {
@@ -109,10 +171,13 @@ pub fn router(state: Shared) -> Router {
         .route("/release", post(release))
         .route("/retry", post(retry))
         .route("/status", get(status));
+    let v1 = v1.route_layer(middleware::from_fn_with_state(state.clone(), auth));
+    let scrape = Router::new()
+        .route("/metrics", get(metrics))
+        .route_layer(middleware::from_fn_with_state(state.clone(), metrics_auth));
     Router::new()
         .nest(API, v1)
-        .route("/metrics", get(metrics))
-        .route_layer(middleware::from_fn_with_state(state.clone(), auth))
+        .merge(scrape)
         .route("/healthz", get(|| async { "ok" }))
         .with_state(state)
 }
@@ -165,10 +230,10 @@ async fn lease(
                         s.metrics.lease_buckets[i].fetch_add(1, Ordering::Relaxed);
                     }
                 }
-                s.jobs
-                    .lock()
-                    .expect("lock")
-                    .insert(job.job_id, (job.kind.clone(), job.key.clone()));
+                s.jobs.lock().expect("lock").insert(
+                    job.job_id,
+                    (job.kind.clone(), job.key.clone(), Instant::now()),
+                );
                 return Ok(Json(LeaseResponse {
                     job: Some(*job),
                     drained: false,
@@ -310,7 +375,7 @@ async fn complete(
     // The attempt's folder is derived here, never taken from the worker.
     let cached = s.jobs.lock().expect("lock").get(&req.job_id).cloned();
     let (kind, key) = match cached {
-        Some(kk) => kk,
+        Some((kind, key, _)) => (kind, key),
         None => s.db.job_kind_key(req.job_id).await?,
     };
     let rel = job_dir(&kind, &key);
@@ -362,7 +427,12 @@ async fn complete(
         })
         .await;
     result.inspect_err(|e| stale(&s, e))?;
-    s.jobs.lock().expect("lock").remove(&req.job_id);
+    if let Some((kind, _, since)) = s.jobs.lock().expect("lock").remove(&req.job_id) {
+        let mut d = s.metrics.durations.lock().expect("lock");
+        d.entry(kind)
+            .or_default()
+            .observe(since.elapsed().as_secs_f64());
+    }
     s.metrics.completions.fetch_add(1, Ordering::Relaxed);
     s.notify.notify_one();
     Ok(StatusCode::NO_CONTENT)
@@ -374,6 +444,13 @@ async fn fail(
 ) -> Result<StatusCode, ApiError> {
     let req = body(b)?;
     s.db.fail(&req).await.inspect_err(|e| stale(&s, e))?;
+    s.jobs.lock().expect("lock").remove(&req.job_id);
+    *s.metrics
+        .failures
+        .lock()
+        .expect("lock")
+        .entry(req.error_class.as_str())
+        .or_default() += 1;
     s.notify.notify_one();
     Ok(StatusCode::NO_CONTENT)
 }
@@ -407,6 +484,13 @@ async fn retry(
 
 async fn status(State(s): State<Shared>) -> Result<Json<Status>, ApiError> {
     Ok(Json(s.db.status().await?))
+}
+
+/// A Prometheus label value: backslash, quote and newline escaped (a worker names its host).
+fn label(v: &str) -> String {
+    v.replace('\\', "\\\\")
+        .replace('"', "\\\"")
+        .replace('\n', "\\n")
 }
 
 async fn metrics(State(s): State<Shared>) -> Result<Response, ApiError> {
@@ -443,6 +527,45 @@ async fn metrics(State(s): State<Shared>) -> Result<Response, ApiError> {
         m.lease_sum_us.load(Ordering::Relaxed) as f64 / 1e6
     ));
     out.push_str(&format!("x0_lease_latency_seconds_count {n}\n"));
+    out.push_str("# HELP x0_job_duration_seconds Lease to accepted completion, per job kind.\n# TYPE x0_job_duration_seconds histogram\n");
+    for (kind, h) in m.durations.lock().expect("lock").iter() {
+        h.render(
+            "x0_job_duration_seconds",
+            &format!("kind=\"{kind}\""),
+            &mut out,
+        );
+    }
+    out.push_str("# HELP x0_failures_total Failed attempts reported by workers, per error class.\n# TYPE x0_failures_total counter\n");
+    for class in x0_protocol::job::ErrorClass::ALL {
+        let n = m
+            .failures
+            .lock()
+            .expect("lock")
+            .get(class.as_str())
+            .copied()
+            .unwrap_or(0);
+        out.push_str(&format!(
+            "x0_failures_total{{class=\"{}\"}} {n}\n",
+            class.as_str()
+        ));
+    }
+    let ttl = s.db.cfg.lease_ttl_ms as i64;
+    // Holding a lease (the reaper ends it when heartbeats stop), or heard from lately.
+    let alive = st
+        .workers
+        .iter()
+        .filter(|w| w.current_job.is_some() || w.last_heartbeat_ms_ago <= 3 * ttl)
+        .count();
+    out.push_str(&format!("# HELP x0_workers_alive Workers heard from within three lease lifetimes.\n# TYPE x0_workers_alive gauge\nx0_workers_alive {alive}\n"));
+    out.push_str("# HELP x0_worker_last_seen_seconds Seconds since each worker was last heard from.\n# TYPE x0_worker_last_seen_seconds gauge\n");
+    for w in &st.workers {
+        out.push_str(&format!(
+            "x0_worker_last_seen_seconds{{worker=\"{}\",host=\"{}\"}} {}\n",
+            label(&w.worker_id),
+            label(&w.host),
+            w.last_heartbeat_ms_ago as f64 / 1000.0
+        ));
+    }
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response())
 }
 

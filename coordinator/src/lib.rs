@@ -52,6 +52,8 @@ pub struct CoordinatorConfig {
     pub limits: serve::ServerLimits,
     /// HTTPS or plain HTTP ([`TlsMode::Auto`]: HTTPS unless bound to loopback).
     pub tls: TlsMode,
+    /// A read-only token `/metrics` accepts besides the run's (for a Prometheus scrape).
+    pub metrics_token: Option<String>,
     /// The certificate and key to serve; `None`: the run's own pair in `RUN/tls/` (made by
     /// `x0 plan`, or here when missing).
     pub tls_identity: Option<x0_tls::Identity>,
@@ -91,6 +93,7 @@ impl CoordinatorConfig {
             limits: serve::ServerLimits::default(),
             tls: TlsMode::Auto,
             tls_identity: None,
+            metrics_token: None,
         }
     }
 }
@@ -161,6 +164,7 @@ pub async fn start(cfg: CoordinatorConfig) -> Result<Coordinator, CoordinatorErr
         metrics: api::Metrics::default(),
         heartbeat_ms: cfg.heartbeat_ms,
         jobs: Default::default(),
+        metrics_token: cfg.metrics_token.clone(),
         stopping: stop_rx.clone(),
     });
     let addr = SocketAddr::new(cfg.bind, cfg.port);

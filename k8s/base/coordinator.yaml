@@ -28,6 +28,7 @@ spec:
               x0 plan --run /run-dir --dataset "$X0_DATASET" --split "$X0_SPLIT" --task "$X0_TASK" --db /queue/queue.db &&
               exec x0 coordinator --run /run-dir --bind 0.0.0.0 --port 8080 --log-format json
               --tls on --tls-cert /secrets/x0/cert.pem --tls-key /secrets/x0/key.pem
+              $([ -f /secrets/x0/metrics-token ] && echo --metrics-token-file /secrets/x0/metrics-token)
           env:
             - name: X0_DATASET
               value: /data/hopev2
@@ -80,6 +81,13 @@ apiVersion: v1
 kind: Service
 metadata:
   name: x0-coordinator
+  # Prometheus: scrape /metrics over HTTPS with the Secret's read-only `metrics-token` as the
+  # bearer (and its cert.pem as the CA); see k8s/README.md.
+  annotations:
+    prometheus.io/scrape: "true"
+    prometheus.io/scheme: https
+    prometheus.io/port: "8080"
+    prometheus.io/path: /metrics
 spec:
   selector:
     app.kubernetes.io/component: coordinator

@@ -278,6 +278,10 @@ pub struct ServeArgs {
     /// The private key (PEM) of --tls-cert.
     #[arg(long, requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
+    /// A second bearer token, read from this file, that `/metrics` accepts and nothing else
+    /// (for a Prometheus scrape that must not hold the run's token).
+    #[arg(long)]
+    pub metrics_token_file: Option<PathBuf>,
 }
 
 /// `--tls`.
@@ -317,6 +321,9 @@ fn coordinator_config(run: &Path, s: &ServeArgs) -> anyhow::Result<CoordinatorCo
     };
     c.heartbeat_ms = (s.lease_ttl_ms / 4).clamp(50, 5_000);
     c.tls = s.tls.into();
+    if let Some(f) = &s.metrics_token_file {
+        c.metrics_token = Some(x0_protocol::rundir::read_token_file(f)?);
+    }
     if let (Some(cert), Some(key)) = (&s.tls_cert, &s.tls_key) {
         if s.tls == TlsArg::Off {
             bail!("--tls off with --tls-cert: say which one you mean");
