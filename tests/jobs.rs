@@ -456,18 +456,7 @@ fn worker_exit_codes_for_configuration_errors() {
     signal(&coord, "TERM");
     wait_exit(&mut coord, Duration::from_secs(20));
     // Nobody listening: transient.
-    let good = RunDir::new(&run).token_path();
-    let o = run_x0(&[
-        "worker",
-        "--run",
-        run.to_str().unwrap(),
-        "--coordinator",
-        "http://127.0.0.1:9",
-        "--token-file",
-        good.to_str().unwrap(),
-        "--connect-timeout",
-        "1",
-    ]);
+    let o = worker_at(&run, "http://127.0.0.1:9", &["--connect-timeout", "1"]);
     assert_eq!(o.status.code(), Some(4), "{}", stderr(&o));
 }
 

@@ -61,31 +61,15 @@ fn off_loopback_the_coordinator_serves_https_and_workers_pin_the_runs_certificat
 
     // The rendezvous names this host, which need not resolve here: reach it on loopback,
     // pinning RUN/tls/cert.pem as given.
-    let w = run_x0(&[
-        "worker",
-        "--run",
-        run.to_str().unwrap(),
-        "--coordinator",
-        &local,
-        "--token-file",
-        rd.token_path().to_str().unwrap(),
-        "--tls-cert",
-        cert.to_str().unwrap(),
-    ]);
+    let w = worker_at(&run, &local, &["--tls-cert", cert.to_str().unwrap()]);
     assert_eq!(w.status.code(), Some(0), "{}", stderr(&w));
     assert_eq!(count(&status(&run), "done"), 4);
     // The same worker pinning the other certificate: exit 3 at once, not a retry loop.
-    let w = run_x0(&[
-        "worker",
-        "--run",
-        run.to_str().unwrap(),
-        "--coordinator",
+    let w = worker_at(
+        &run,
         &local,
-        "--token-file",
-        rd.token_path().to_str().unwrap(),
-        "--tls-cert",
-        other.join("cert.pem").to_str().unwrap(),
-    ]);
+        &["--tls-cert", other.join("cert.pem").to_str().unwrap()],
+    );
     assert_eq!(w.status.code(), Some(3), "{}", stderr(&w));
     assert!(stderr(&w).contains("--tls-cert"), "{}", stderr(&w));
     signal(&coord, "TERM");
@@ -172,28 +156,10 @@ fn a_certificate_made_by_openssl_is_served_and_pinned_as_on_kubernetes() {
     assert_eq!(get_status(&url, Some(&cert), &token), Ok(200));
     let e = get_status(&url, Some(&rd.tls_dir().join("cert.pem")), &token).unwrap_err();
     assert!(e.contains("not the pinned one"), "{e}");
-    let w = run_x0(&[
-        "worker",
-        "--run",
-        run.to_str().unwrap(),
-        "--coordinator",
-        &url,
-        "--token-file",
-        rd.token_path().to_str().unwrap(),
-        "--tls-cert",
-        cert.to_str().unwrap(),
-    ]);
+    let w = worker_at(&run, &url, &["--tls-cert", cert.to_str().unwrap()]);
     assert_eq!(w.status.code(), Some(0), "{}", stderr(&w));
     // An https:// URL without a certificate to pin is a configuration error.
-    let w = run_x0(&[
-        "worker",
-        "--run",
-        run.to_str().unwrap(),
-        "--coordinator",
-        &url,
-        "--token-file",
-        rd.token_path().to_str().unwrap(),
-    ]);
+    let w = worker_at(&run, &url, &[]);
     assert_eq!(w.status.code(), Some(3), "{}", stderr(&w));
     assert!(stderr(&w).contains("--tls-cert"), "{}", stderr(&w));
     signal(&coord, "TERM");

@@ -884,6 +884,14 @@ mod tests {
         }
     }
 
+    /// Jobs `a` and `b`, `b` waiting for `a`; and a registered worker.
+    async fn a_then_b(db: &Db) -> String {
+        let mut b = job("b", 3);
+        b.deps = vec![("compute".into(), "a".into())];
+        db.add_jobs(&[job("a", 3), b]).await.unwrap();
+        worker(db).await
+    }
+
     async fn worker(db: &Db) -> String {
         db.register_worker(&RegisterRequest {
             host: "h".into(),
@@ -1123,10 +1131,7 @@ mod tests {
     async fn a_replan_gives_new_parameters_and_requeues_the_finished_with_their_dependents() {
         let dir = tempfile::tempdir().unwrap();
         let db = db(&dir, 10_000).await;
-        let mut b = job("b", 3);
-        b.deps = vec![("compute".into(), "a".into())];
-        db.add_jobs(&[job("a", 3), b]).await.unwrap();
-        let w = worker(&db).await;
+        let w = a_then_b(&db).await;
         for _ in 0..2 {
             let j = lease(&db, &w).await;
             db.complete(&complete(&w, &j), |_, _| Ok(vec![]))
@@ -1267,10 +1272,7 @@ mod tests {
     async fn bad_input_fails_at_once_and_cancels_dependents() {
         let dir = tempfile::tempdir().unwrap();
         let db = db(&dir, 10_000).await;
-        let mut b = job("b", 3);
-        b.deps = vec![("compute".into(), "a".into())];
-        db.add_jobs(&[job("a", 3), b]).await.unwrap();
-        let w = worker(&db).await;
+        let w = a_then_b(&db).await;
         let j = lease(&db, &w).await;
         db.fail(&bad_input(&w, &j, "scene_gt.json: ..."))
             .await

@@ -98,3 +98,19 @@ pub fn start_coordinator(run: &Path, extra: &[&str]) -> Child {
     });
     c
 }
+
+/// `x0 worker --run RUN --coordinator URL --token-file RUN/token EXTRA...`.
+pub fn worker_at(run: &Path, url: &str, extra: &[&str]) -> std::process::Output {
+    let token = run.join("token");
+    let mut args = vec![
+        "worker",
+        "--run",
+        run.to_str().unwrap(),
+        "--coordinator",
+        url,
+        "--token-file",
+        token.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    run_x0(&args)
+}
