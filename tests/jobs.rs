@@ -1064,3 +1064,70 @@ fn metrics_show_durations_failures_and_liveness_to_a_scrape_token() {
     signal(&coord, "TERM");
     assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
 }
+
+#[test]
+fn status_watch_shows_the_running_jobs_until_the_queue_is_done() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = plan_compute(tmp.path(), 4, 400);
+    let mut coord = start_coordinator(&run, &[]);
+    let mut worker = spawn(
+        &["worker", "--run", run.to_str().unwrap()],
+        &tmp.path().join("w.log"),
+    );
+    let o = run_x0(&["status", run.to_str().unwrap(), "--watch", "0.2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(out.matches(" jobs\n").count() >= 2, "printed once:\n{out}");
+    assert!(out.contains("  running c00000"), "{out}");
+    let last = out.rsplit(": 4 jobs").next().unwrap();
+    assert!(last.contains("  done       4"), "{last}");
+    assert_eq!(wait_exit(&mut worker, Duration::from_secs(30)), 0);
+    signal(&coord, "TERM");
+    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+}
+
+#[test]
+fn logs_follow_prints_what_a_running_attempt_writes_until_it_ends() {
+    let tmp = tempfile::tempdir().unwrap();
+    let run = tmp.path().join("run");
+    let db = tmp.path().join("db/q.db");
+    let args = [
+        "--compute",
+        "1",
+        "--compute-ms",
+        "1500",
+        "--compute-fail",
+        "1",
+        "--max-attempts",
+        "1",
+    ];
+    let mut with_db = args.to_vec();
+    with_db.extend(["--db", db.to_str().unwrap()]);
+    plan(&run, &with_db);
+    let mut coord = start_coordinator(&run, &[]);
+    let mut worker = spawn(
+        &["worker", "--run", run.to_str().unwrap()],
+        &tmp.path().join("w.log"),
+    );
+    wait_for("the lease", Duration::from_secs(20), || {
+        count(&status(&run), "leased") == 1
+    });
+    let log = run.join("logs/compute/c000001/attempt-1.log");
+    wait_for("the attempt's log", Duration::from_secs(20), || {
+        log.is_file()
+    });
+    let o = run_x0(&[
+        "logs",
+        run.to_str().unwrap(),
+        "--job",
+        "c000001",
+        "--follow",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // The line written at the end of the attempt, after `logs` started.
+    assert!(stdout(&o).contains("burning 1500 ms"), "{}", stdout(&o));
+    assert!(stdout(&o).contains("failing on purpose"), "{}", stdout(&o));
+    assert_eq!(wait_exit(&mut worker, Duration::from_secs(30)), 0);
+    signal(&coord, "TERM");
+    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+}

@@ -656,6 +656,10 @@ pub struct StatusArgs {
     /// Print JSON: an object whose `counts` maps each state to its number.
     #[arg(long)]
     pub json: bool,
+    /// Print again every SECS seconds until nothing is pending or leased (the screen is
+    /// redrawn on a terminal).
+    #[arg(long, value_name = "SECS")]
+    pub watch: Option<f64>,
 }
 
 /// Send a request to the run's live coordinator (the rendezvous's URL and token, pinning
@@ -733,10 +737,33 @@ async fn fetch_status(run: &Path) -> anyhow::Result<Status> {
 }
 
 pub fn run_status(a: StatusArgs) -> anyhow::Result<u8> {
-    let s = rt()?.block_on(fetch_status(&a.run))?;
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&s)?);
+    let rt = rt()?;
+    let Some(every) = a.watch else {
+        let s = rt.block_on(fetch_status(&a.run))?;
+        print_status(&a, &s)?;
         return Ok(super::exit::OK);
+    };
+    use std::io::IsTerminal;
+    let redraw = std::io::stdout().is_terminal() && !a.json;
+    loop {
+        let s = rt.block_on(fetch_status(&a.run))?;
+        if redraw {
+            print!("\x1b[2J\x1b[H");
+        }
+        print_status(&a, &s)?;
+        let open = |k: &str| s.counts.get(k).copied().unwrap_or(0);
+        if open("pending") == 0 && open("leased") == 0 {
+            return Ok(super::exit::OK);
+        }
+        std::thread::sleep(Duration::from_secs_f64(every.max(0.1)));
+    }
+}
+
+/// One status, as text or JSON; with the jobs running now, per worker.
+fn print_status(a: &StatusArgs, s: &Status) -> anyhow::Result<()> {
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(s)?);
+        return Ok(());
     }
     println!("{}: {} jobs", a.run.display(), s.total);
     for (k, n) in &s.counts {
@@ -754,6 +781,15 @@ pub fn run_status(a: StatusArgs) -> anyhow::Result<u8> {
             eta
         );
     }
+    for w in s.workers.iter().filter(|w| w.current_job.is_some()) {
+        println!(
+            "  running {} on {} ({}) for {:.0} s",
+            w.current_job.as_deref().unwrap_or_default(),
+            w.worker_id,
+            w.host,
+            w.last_heartbeat_ms_ago as f64 / 1000.0
+        );
+    }
     for f in &s.failures {
         println!(
             "  {} {} {} after {} attempts: {}",
@@ -764,7 +800,7 @@ pub fn run_status(a: StatusArgs) -> anyhow::Result<u8> {
             f.message.as_deref().unwrap_or("")
         );
     }
-    Ok(super::exit::OK)
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -820,6 +856,9 @@ pub struct LogsArgs {
     /// Attempt number (default: the latest).
     #[arg(long)]
     pub attempt: Option<i64>,
+    /// Keep printing what the attempt writes while the job runs (`tail -f` until it ends).
+    #[arg(long, short = 'f')]
+    pub follow: bool,
 }
 
 pub fn run_logs(a: LogsArgs) -> anyhow::Result<u8> {
@@ -849,9 +888,37 @@ pub fn run_logs(a: LogsArgs) -> anyhow::Result<u8> {
             std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
         println!("== {kind} {} attempt {attempt} ({})", a.job, p.display());
         print!("{text}");
+        if a.follow {
+            follow(&a.run, &a.job, &p, text.len() as u64)?;
+        }
         return Ok(super::exit::OK);
     }
     bail!("no logs for job {} under {}", a.job, logs.display())
+}
+
+/// Print what is appended to `log` after `offset` while a worker runs job `key`, then the rest.
+fn follow(run: &Path, key: &str, log: &Path, mut offset: u64) -> anyhow::Result<()> {
+    use std::io::{Read, Seek, Write};
+    let rt = rt()?;
+    loop {
+        let st = rt.block_on(fetch_status(run))?;
+        let running = st
+            .workers
+            .iter()
+            .any(|w| w.current_job.as_deref() == Some(key));
+        let mut f =
+            std::fs::File::open(log).with_context(|| format!("reading {}", log.display()))?;
+        f.seek(std::io::SeekFrom::Start(offset))?;
+        let mut new = Vec::new();
+        f.read_to_end(&mut new)?;
+        offset += new.len() as u64;
+        std::io::stdout().write_all(&new)?;
+        std::io::stdout().flush()?;
+        if !running {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
 }
 
 fn join_keys(keys: &[serde_json::Value]) -> String {
