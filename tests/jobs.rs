@@ -85,7 +85,7 @@ fn assert_each_done_once(run: &Path, n: usize) {
 fn killed_worker_job_is_leased_again_and_completes_once() {
     let tmp = tempfile::tempdir().unwrap();
     let run = plan_compute(tmp.path(), 3, 1500);
-    let mut coord = start_coordinator(&run, &["--lease-ttl-ms", "1000", "--backoff-ms", "50"]);
+    let coord = start_coordinator(&run, &["--lease-ttl-ms", "1000", "--backoff-ms", "50"]);
     let mut a = spawn(
         &["worker", "--run", run.to_str().unwrap()],
         &tmp.path().join("a.log"),
@@ -106,8 +106,7 @@ fn killed_worker_job_is_leased_again_and_completes_once() {
         "{}",
         read(&tmp.path().join("b.log"))
     );
-    signal(&coord, "TERM");
-    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    stop_coordinator(coord);
     assert_each_done_once(&run, 3);
     let (rt, db) = open_db(&run);
     let outcomes: Vec<_> = rt
@@ -810,7 +809,7 @@ fn a_job_that_becomes_available_wakes_one_long_poll_not_all() {
     // the job and passes the wake-up on to one more, which finds nothing.
     let tmp = tempfile::tempdir().unwrap();
     let run = plan_compute(tmp.path(), 1, 100);
-    let mut coord = start_coordinator(&run, &[]);
+    let coord = start_coordinator(&run, &[]);
     let rd = RunDir::new(&run);
     let (url, token) = (rd.read_rendezvous().unwrap().url, rd.read_token().unwrap());
     let rt = tokio::runtime::Builder::new_multi_thread()
@@ -865,8 +864,7 @@ fn a_job_that_becomes_available_wakes_one_long_poll_not_all() {
         assert!((1..=2).contains(&woken), "{woken} waiters queried for one job");
         waiters.abort_all();
     });
-    signal(&coord, "TERM");
-    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    stop_coordinator(coord);
 }
 
 #[test]
@@ -877,11 +875,10 @@ fn a_worker_that_starts_after_the_coordinator_finished_exits_0_at_once() {
     // rendezvous finished.
     let tmp = tempfile::tempdir().unwrap();
     let run = plan_compute(tmp.path(), 2, 20);
-    let mut coord = start_coordinator(&run, &[]);
+    let coord = start_coordinator(&run, &[]);
     let w = run_x0(&["worker", "--run", run.to_str().unwrap()]);
     assert_eq!(w.status.code(), Some(0), "{}", stderr(&w));
-    signal(&coord, "TERM");
-    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    stop_coordinator(coord);
     assert!(RunDir::new(&run).read_rendezvous().unwrap().finished);
     let t0 = Instant::now();
     let w = run_x0(&["worker", "--run", run.to_str().unwrap()]);
@@ -890,9 +887,8 @@ fn a_worker_that_starts_after_the_coordinator_finished_exits_0_at_once() {
     assert!(stderr(&w).contains("finished"), "{}", stderr(&w));
     // Stopped with work left: not finished, and a worker keeps looking for it.
     plan(&run, &["--compute", "3", "--compute-ms", "20"]);
-    let mut coord = start_coordinator(&run, &[]);
-    signal(&coord, "TERM");
-    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    let coord = start_coordinator(&run, &[]);
+    stop_coordinator(coord);
     assert!(!RunDir::new(&run).read_rendezvous().unwrap().finished);
     let w = run_x0(&[
         "worker",
@@ -1004,24 +1000,12 @@ fn plan_takes_detections_and_eval_settings_and_replans_only_when_asked() {
 #[test]
 fn metrics_show_durations_failures_and_liveness_to_a_scrape_token() {
     let tmp = tempfile::tempdir().unwrap();
-    let run = tmp.path().join("run");
-    let db = tmp.path().join("db/q.db");
-    let args = [
-        "--compute",
-        "4",
-        "--compute-ms",
-        "20",
-        "--compute-fail",
-        "1",
-        "--max-attempts",
-        "1",
-    ];
-    let mut with_db = args.to_vec();
-    with_db.extend(["--db", db.to_str().unwrap()]);
-    plan(&run, &with_db);
+    // One job fails on its only attempt.
+    let fail_once = ["--compute-fail", "1", "--max-attempts", "1"];
+    let run = plan_compute_with(tmp.path(), 4, 20, &fail_once);
     let scrape = tmp.path().join("scrape-token");
     std::fs::write(&scrape, "a-read-only-scrape-token\n").unwrap();
-    let mut coord = start_coordinator(&run, &["--metrics-token-file", scrape.to_str().unwrap()]);
+    let coord = start_coordinator(&run, &["--metrics-token-file", scrape.to_str().unwrap()]);
     let w = run_x0(&["worker", "--run", run.to_str().unwrap()]);
     assert_eq!(w.status.code(), Some(0), "{}", stderr(&w));
     let url = RunDir::new(&run).read_rendezvous().unwrap().url;
@@ -1061,15 +1045,14 @@ fn metrics_show_durations_failures_and_liveness_to_a_scrape_token() {
         metrics.contains("x0_worker_last_seen_seconds{worker=\"w0001-"),
         "{metrics}"
     );
-    signal(&coord, "TERM");
-    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    stop_coordinator(coord);
 }
 
 #[test]
 fn status_watch_shows_the_running_jobs_until_the_queue_is_done() {
     let tmp = tempfile::tempdir().unwrap();
     let run = plan_compute(tmp.path(), 4, 400);
-    let mut coord = start_coordinator(&run, &[]);
+    let coord = start_coordinator(&run, &[]);
     let mut worker = spawn(
         &["worker", "--run", run.to_str().unwrap()],
         &tmp.path().join("w.log"),
@@ -1082,29 +1065,16 @@ fn status_watch_shows_the_running_jobs_until_the_queue_is_done() {
     let last = out.rsplit(": 4 jobs").next().unwrap();
     assert!(last.contains("  done       4"), "{last}");
     assert_eq!(wait_exit(&mut worker, Duration::from_secs(30)), 0);
-    signal(&coord, "TERM");
-    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    stop_coordinator(coord);
 }
 
 #[test]
 fn logs_follow_prints_what_a_running_attempt_writes_until_it_ends() {
     let tmp = tempfile::tempdir().unwrap();
-    let run = tmp.path().join("run");
-    let db = tmp.path().join("db/q.db");
-    let args = [
-        "--compute",
-        "1",
-        "--compute-ms",
-        "1500",
-        "--compute-fail",
-        "1",
-        "--max-attempts",
-        "1",
-    ];
-    let mut with_db = args.to_vec();
-    with_db.extend(["--db", db.to_str().unwrap()]);
-    plan(&run, &with_db);
-    let mut coord = start_coordinator(&run, &[]);
+    // One job fails on its only attempt.
+    let fail_once = ["--compute-fail", "1", "--max-attempts", "1"];
+    let run = plan_compute_with(tmp.path(), 1, 1500, &fail_once);
+    let coord = start_coordinator(&run, &[]);
     let mut worker = spawn(
         &["worker", "--run", run.to_str().unwrap()],
         &tmp.path().join("w.log"),
@@ -1128,6 +1098,5 @@ fn logs_follow_prints_what_a_running_attempt_writes_until_it_ends() {
     assert!(stdout(&o).contains("burning 1500 ms"), "{}", stdout(&o));
     assert!(stdout(&o).contains("failing on purpose"), "{}", stdout(&o));
     assert_eq!(wait_exit(&mut worker, Duration::from_secs(30)), 0);
-    signal(&coord, "TERM");
-    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    stop_coordinator(coord);
 }

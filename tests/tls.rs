@@ -39,7 +39,7 @@ fn off_loopback_the_coordinator_serves_https_and_workers_pin_the_runs_certificat
     let tmp = tempfile::tempdir().unwrap();
     let run = plan_compute(tmp.path(), 4, 20);
     // Bound beyond loopback: HTTPS by default (--tls auto).
-    let mut coord = start_coordinator(&run, &["--bind", "0.0.0.0"]);
+    let coord = start_coordinator(&run, &["--bind", "0.0.0.0"]);
     let rd = RunDir::new(&run);
     let rv = rd.read_rendezvous().unwrap();
     assert!(rv.url.starts_with("https://"), "{}", rv.url);
@@ -72,12 +72,11 @@ fn off_loopback_the_coordinator_serves_https_and_workers_pin_the_runs_certificat
     );
     assert_eq!(w.status.code(), Some(3), "{}", stderr(&w));
     assert!(stderr(&w).contains("--tls-cert"), "{}", stderr(&w));
-    signal(&coord, "TERM");
-    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    stop_coordinator(coord);
 
     // A restart serves the same certificate: workers that pinned it keep working.
     let first = std::fs::read(&cert).unwrap();
-    let mut coord = start_coordinator(&run, &["--tls", "on"]);
+    let coord = start_coordinator(&run, &["--tls", "on"]);
     assert_eq!(std::fs::read(&cert).unwrap(), first);
     let rv = rd.read_rendezvous().unwrap();
     assert!(rv.url.starts_with("https://127.0.0.1:"), "{}", rv.url);
@@ -99,8 +98,7 @@ fn off_loopback_the_coordinator_serves_https_and_workers_pin_the_runs_certificat
     let w = run_x0(&["worker", "--run", run.to_str().unwrap()]);
     assert_eq!(w.status.code(), Some(0), "{}", stderr(&w));
     assert_eq!(count(&status(&run), "done"), 4);
-    signal(&coord, "TERM");
-    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    stop_coordinator(coord);
 }
 
 #[test]
@@ -138,7 +136,7 @@ fn a_certificate_made_by_openssl_is_served_and_pinned_as_on_kubernetes() {
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
     let (cert, key) = (secret.join("cert.pem"), secret.join("key.pem"));
-    let mut coord = start_coordinator(
+    let coord = start_coordinator(
         &run,
         &[
             "--bind",
@@ -162,7 +160,6 @@ fn a_certificate_made_by_openssl_is_served_and_pinned_as_on_kubernetes() {
     let w = worker_at(&run, &url, &[]);
     assert_eq!(w.status.code(), Some(3), "{}", stderr(&w));
     assert!(stderr(&w).contains("--tls-cert"), "{}", stderr(&w));
-    signal(&coord, "TERM");
-    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
+    stop_coordinator(coord);
     assert_eq!(count(&status(&run), "done"), 2);
 }

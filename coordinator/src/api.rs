@@ -71,8 +71,8 @@ pub struct Metrics {
     unauthorized: AtomicU64,
     /// Lease-to-completion time of done attempts, per job kind.
     durations: std::sync::Mutex<std::collections::BTreeMap<String, Histogram>>,
-    /// Failed attempts reported by workers, per error class.
-    failures: std::sync::Mutex<std::collections::BTreeMap<&'static str, u64>>,
+    /// Failed attempts reported by workers, per error class (in `ErrorClass::ALL`'s order).
+    failures: [AtomicU64; x0_protocol::job::ErrorClass::ALL.len()],
 }
 
 pub struct AppState {
@@ -373,15 +373,17 @@ async fn complete(
 ) -> Result<StatusCode, ApiError> {
     let req = body(b)?;
     // The attempt's folder is derived here, never taken from the worker.
-    let cached = s.jobs.lock().expect("lock").get(&req.job_id).cloned();
+    let cached = s.jobs.lock().expect("lock").get(&req.lease.job_id).cloned();
     let (kind, key) = match cached {
         Some((kind, key, _)) => (kind, key),
-        None => s.db.job_kind_key(req.job_id).await?,
+        None => s.db.job_kind_key(req.lease.job_id).await?,
     };
     let rel = job_dir(&kind, &key);
-    let tmp = s
-        .run_dir
-        .join(x0_protocol::job::attempt_dir(&kind, &key, req.attempt));
+    let tmp = s.run_dir.join(x0_protocol::job::attempt_dir(
+        &kind,
+        &key,
+        req.lease.attempt,
+    ));
     let dest = s.run_dir.join(&rel);
     let arts = req.artifacts.clone();
     // Hash outside the transaction: the folder is private to this attempt.
@@ -394,7 +396,7 @@ async fn complete(
     };
     if let Err(m) = check {
         // A stale attempt must not learn anything else; check the fence first.
-        s.db.check_lease(req.job_id, req.attempt)
+        s.db.check_lease(req.lease.job_id, req.lease.attempt)
             .await
             .inspect_err(|e| stale(&s, e))?;
         return Err(ApiError(StatusCode::UNPROCESSABLE_ENTITY, m));
@@ -427,7 +429,7 @@ async fn complete(
         })
         .await;
     result.inspect_err(|e| stale(&s, e))?;
-    if let Some((kind, _, since)) = s.jobs.lock().expect("lock").remove(&req.job_id) {
+    if let Some((kind, _, since)) = s.jobs.lock().expect("lock").remove(&req.lease.job_id) {
         let mut d = s.metrics.durations.lock().expect("lock");
         d.entry(kind)
             .or_default()
@@ -444,13 +446,8 @@ async fn fail(
 ) -> Result<StatusCode, ApiError> {
     let req = body(b)?;
     s.db.fail(&req).await.inspect_err(|e| stale(&s, e))?;
-    s.jobs.lock().expect("lock").remove(&req.job_id);
-    *s.metrics
-        .failures
-        .lock()
-        .expect("lock")
-        .entry(req.error_class.as_str())
-        .or_default() += 1;
+    s.jobs.lock().expect("lock").remove(&req.lease.job_id);
+    s.metrics.failures[req.error_class.index()].fetch_add(1, Ordering::Relaxed);
     s.notify.notify_one();
     Ok(StatusCode::NO_CONTENT)
 }
@@ -536,14 +533,8 @@ async fn metrics(State(s): State<Shared>) -> Result<Response, ApiError> {
         );
     }
     out.push_str("# HELP x0_failures_total Failed attempts reported by workers, per error class.\n# TYPE x0_failures_total counter\n");
-    for class in x0_protocol::job::ErrorClass::ALL {
-        let n = m
-            .failures
-            .lock()
-            .expect("lock")
-            .get(class.as_str())
-            .copied()
-            .unwrap_or(0);
+    for (class, n) in x0_protocol::job::ErrorClass::ALL.iter().zip(&m.failures) {
+        let n = n.load(Ordering::Relaxed);
         out.push_str(&format!(
             "x0_failures_total{{class=\"{}\"}} {n}\n",
             class.as_str()

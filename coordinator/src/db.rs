@@ -419,15 +419,15 @@ impl Db {
             "UPDATE jobs SET state = 'done', lease_owner = NULL, lease_expires = NULL, done_at = ?1, updated_at = ?1, error_class = NULL, error_message = NULL, stage_ms = ?4
              WHERE id = ?2 AND attempt = ?3 AND state = 'leased' AND lease_owner = ?5 AND lease_secret = ?6 RETURNING kind, key",
         )
-        .bind(now).bind(req.job_id).bind(req.attempt).bind(&stage).bind(&req.worker_id).bind(&req.lease_secret)
+        .bind(now).bind(req.lease.job_id).bind(req.lease.attempt).bind(&stage).bind(&req.lease.worker_id).bind(&req.lease.lease_secret)
         .fetch_optional(&mut *tx)
         .await?;
         let Some(row) = row else {
             drop(tx);
-            return Err(match self.job_kind_key(req.job_id).await {
+            return Err(match self.job_kind_key(req.lease.job_id).await {
                 Ok(_) => DbError::Stale {
-                    job_id: req.job_id,
-                    attempt: req.attempt,
+                    job_id: req.lease.job_id,
+                    attempt: req.lease.attempt,
                 },
                 Err(e) => e,
             });
@@ -440,8 +440,8 @@ impl Db {
                 "INSERT INTO artifacts (job_id, attempt, path, size, sha256) ",
             );
             q.push_values(&arts, |mut b, (p, size, sha)| {
-                b.push_bind(req.job_id)
-                    .push_bind(req.attempt)
+                b.push_bind(req.lease.job_id)
+                    .push_bind(req.lease.attempt)
                     .push_bind(p.clone())
                     .push_bind(*size as i64)
                     .push_bind(sha.clone());
@@ -479,16 +479,11 @@ impl Db {
     pub async fn fail(&self, req: &FailRequest) -> Result<()> {
         let now = now_ms();
         let mut tx = begin(&self.pool).await?;
-        let r = JobRef {
-            worker_id: req.worker_id.clone(),
-            job_id: req.job_id,
-            attempt: req.attempt,
-            lease_secret: req.lease_secret.clone(),
-        };
-        let (_, key) = Self::guard(&mut tx, &r).await?;
+        let r = &req.lease;
+        let (_, key) = Self::guard(&mut tx, r).await?;
         let (used, max): (i64, i64) = {
             let row = sqlx::query("SELECT attempts_used, max_attempts FROM jobs WHERE id = ?")
-                .bind(req.job_id)
+                .bind(r.job_id)
                 .fetch_one(&mut *tx)
                 .await?;
             (row.get(0), row.get(1))
@@ -497,18 +492,18 @@ impl Db {
         // The message is returned in every status: a bounded head of it.
         let message: String = req.message.chars().take(MAX_ERROR_MESSAGE_CHARS).collect();
         sqlx::query("UPDATE attempts SET ended_at = ?, outcome = 'failed', error_class = ?, log_tail = ? WHERE job_id = ? AND attempt = ?")
-            .bind(now).bind(req.error_class.as_str()).bind(&tail).bind(req.job_id).bind(req.attempt).execute(&mut *tx).await?;
+            .bind(now).bind(req.error_class.as_str()).bind(&tail).bind(r.job_id).bind(r.attempt).execute(&mut *tx).await?;
         let permanent = used >= max || !req.error_class.retryable();
         if permanent {
             sqlx::query("UPDATE jobs SET state = 'failed', lease_owner = NULL, lease_expires = NULL, error_class = ?, error_message = ?, log_tail = ?, updated_at = ? WHERE id = ?")
-                .bind(req.error_class.as_str()).bind(&message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
-            Self::cancel_dependents(&mut tx, req.job_id, &key, now).await?;
+                .bind(req.error_class.as_str()).bind(&message).bind(&tail).bind(now).bind(r.job_id).execute(&mut *tx).await?;
+            Self::cancel_dependents(&mut tx, r.job_id, &key, now).await?;
         } else {
             sqlx::query("UPDATE jobs SET state = 'pending', lease_owner = NULL, lease_expires = NULL, not_before = ?, error_class = ?, error_message = ?, log_tail = ?, updated_at = ? WHERE id = ?")
-                .bind(now + self.backoff(used)).bind(req.error_class.as_str()).bind(&message).bind(&tail).bind(now).bind(req.job_id).execute(&mut *tx).await?;
+                .bind(now + self.backoff(used)).bind(req.error_class.as_str()).bind(&message).bind(&tail).bind(now).bind(r.job_id).execute(&mut *tx).await?;
         }
         sqlx::query("UPDATE workers SET current_job = NULL WHERE id = ?")
-            .bind(&req.worker_id)
+            .bind(&r.worker_id)
             .execute(&mut *tx)
             .await?;
         tx.commit().await?;
@@ -674,22 +669,25 @@ impl Db {
 
     /// Of `jobs`, those already planned with other parameters: (kind, key) in the given order.
     pub async fn changed_params(&self, jobs: &[NewJob]) -> Result<Vec<(String, String)>> {
-        let mut changed = Vec::new();
-        for j in jobs {
-            let stored: Option<String> =
-                sqlx::query_scalar("SELECT params FROM jobs WHERE kind = ? AND key = ?")
-                    .bind(&j.kind)
-                    .bind(&j.key)
-                    .fetch_optional(&self.pool)
-                    .await?;
-            let differs = stored.is_some_and(|t| {
-                serde_json::from_str::<serde_json::Value>(&t).ok().as_ref() != Some(&j.params)
-            });
-            if differs {
-                changed.push((j.kind.clone(), j.key.clone()));
-            }
-        }
-        Ok(changed)
+        let stored: std::collections::HashMap<(String, String), String> =
+            sqlx::query_as::<_, (String, String, String)>("SELECT kind, key, params FROM jobs")
+                .fetch_all(&self.pool)
+                .await?
+                .into_iter()
+                .map(|(kind, key, params)| ((kind, key), params))
+                .collect();
+        Ok(jobs
+            .iter()
+            .filter(|j| {
+                stored
+                    .get(&(j.kind.clone(), j.key.clone()))
+                    .is_some_and(|t| {
+                        serde_json::from_str::<serde_json::Value>(t).ok().as_ref()
+                            != Some(&j.params)
+                    })
+            })
+            .map(|j| (j.kind.clone(), j.key.clone()))
+            .collect())
     }
 
     /// `x0 plan --replan`: give the planned job (`kind`, `key`) new parameters and put it back
@@ -913,10 +911,7 @@ mod tests {
     /// A `bad_input` failure of `j` by `w`.
     fn bad_input(w: &str, j: &LeasedJob, message: impl Into<String>) -> FailRequest {
         FailRequest {
-            worker_id: w.into(),
-            job_id: j.job_id,
-            attempt: j.attempt,
-            lease_secret: j.lease_secret.clone(),
+            lease: JobRef::of(w, j),
             error_class: x0_protocol::job::ErrorClass::BadInput,
             message: message.into(),
             log_tail: String::new(),
@@ -925,10 +920,7 @@ mod tests {
 
     fn complete(w: &str, j: &LeasedJob) -> CompleteRequest {
         CompleteRequest {
-            worker_id: w.into(),
-            job_id: j.job_id,
-            attempt: j.attempt,
-            lease_secret: j.lease_secret.clone(),
+            lease: JobRef::of(w, j),
             artifacts: vec![],
             stage_ms: Default::default(),
         }
@@ -1036,10 +1028,7 @@ mod tests {
             "token moves on, the attempt was not consumed"
         );
         let fail = |j: &LeasedJob| FailRequest {
-            worker_id: w.clone(),
-            job_id: j.job_id,
-            attempt: j.attempt,
-            lease_secret: j.lease_secret.clone(),
+            lease: JobRef::of(&w, j),
             error_class: x0_protocol::job::ErrorClass::Internal,
             message: "boom".into(),
             log_tail: "last lines".into(),
@@ -1171,6 +1160,7 @@ mod tests {
     async fn error_classes_are_typed_in_the_database() {
         for c in ErrorClass::ALL {
             assert_eq!(ErrorClass::parse(c.as_str()), Some(c));
+            assert_eq!(ErrorClass::ALL[c.index()], c);
             // The wire's name is the database's.
             assert_eq!(serde_json::to_value(c).unwrap(), c.as_str());
         }

@@ -61,6 +61,7 @@ pub struct CoordinatorConfig {
 
 /// Whether the coordinator serves HTTPS.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum TlsMode {
     /// HTTPS when bound beyond loopback (a cluster network), plain HTTP on loopback.
     #[default]
@@ -291,9 +292,7 @@ impl Coordinator {
             let _ = t.await;
         }
         snapshot(&self.state.db, &self.run).await?;
-        let st = self.state.db.status().await?;
-        let open = |s: &str| st.counts.get(s).copied().unwrap_or(0);
-        if open("pending") == 0 && open("leased") == 0 {
+        if self.state.db.status().await?.settled() {
             let mut r = self.run.read_rendezvous()?;
             if r.pid == std::process::id() {
                 r.finished = true;

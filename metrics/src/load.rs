@@ -267,14 +267,18 @@ fn read_targets(
     task: Task,
     targets_path: &std::path::Path,
 ) -> Result<(Vec<TargetImage>, Vec<u32>), EvalError> {
-    if x0_bop::scene::read_target_images(targets_path)?.is_empty() {
-        return Err(EvalError::Input(format!(
+    let empty = || {
+        EvalError::Input(format!(
             "{}: the targets list is empty; expected the test images to score",
             targets_path.display()
-        )));
-    }
+        ))
+    };
     let is19 = targets_are_bop19(targets_path)?;
     if task == Task::Bop19 && !is19 {
+        // An empty list has no `obj_id` either: say what is wrong with it.
+        if x0_bop::scene::read_target_images(targets_path)?.is_empty() {
+            return Err(empty());
+        }
         return Err(EvalError::Input(format!(
             "{}: localization (bop19) needs targets with obj_id and inst_count",
             targets_path.display()
@@ -309,6 +313,9 @@ fn read_targets(
         for x in t {
             push_target(x.scene_id, x.im_id, None);
         }
+    }
+    if targets.is_empty() {
+        return Err(empty());
     }
     let mut scene_order: Vec<u32> = Vec::new();
     for t in &targets {

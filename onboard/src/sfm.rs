@@ -531,24 +531,20 @@ pub fn recover_views(
         Matcher::Auto => Matcher::Sequential,
         m => m,
     };
-    let command = match kind {
+    let matcher = match kind {
         Matcher::Exhaustive | Matcher::Auto => "exhaustive_matcher",
         Matcher::Sequential => "sequential_matcher",
     };
     let mut margs = vec!["--database_path".to_string(), s(&db)];
-    margs.extend(matching_options(cfg, command, &threads)?);
-    let matcher = match kind {
-        Matcher::Exhaustive | Matcher::Auto => "exhaustive_matcher",
-        Matcher::Sequential => {
-            margs.extend([
-                "--SequentialMatching.overlap".into(),
-                cfg.overlap.max(1).to_string(),
-                "--SequentialMatching.loop_detection".into(),
-                "0".into(),
-            ]);
-            "sequential_matcher"
-        }
-    };
+    margs.extend(matching_options(cfg, matcher, &threads)?);
+    if kind == Matcher::Sequential {
+        margs.extend([
+            "--SequentialMatching.overlap".into(),
+            cfg.overlap.max(1).to_string(),
+            "--SequentialMatching.loop_detection".into(),
+            "0".into(),
+        ]);
+    }
     stage_s.insert(
         "matching".into(),
         run_stage(cfg, matcher, &margs, &log, cancel)?,

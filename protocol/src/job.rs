@@ -124,7 +124,7 @@ impl ErrorClass {
         }
     }
 
-    /// Every class, in declaration order.
+    /// Every class, in declaration order (so `ALL[c.index()] == c`).
     pub const ALL: [ErrorClass; 8] = [
         ErrorClass::BadInput,
         ErrorClass::Storage,
@@ -135,6 +135,11 @@ impl ErrorClass {
         ErrorClass::Interrupted,
         ErrorClass::DependencyFailed,
     ];
+
+    /// The class's place in [`ErrorClass::ALL`].
+    pub fn index(self) -> usize {
+        self as usize
+    }
 
     /// The class named `s` (its `as_str`), as the database stores it.
     pub fn parse(s: &str) -> Option<ErrorClass> {

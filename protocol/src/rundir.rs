@@ -214,10 +214,19 @@ pub fn read_token_file(p: &Path) -> Result<String> {
     Ok(t)
 }
 
-/// `n` random bytes from the kernel, as hex: the token, lease secrets.
+/// `n` random bytes from the kernel, as hex: the token, lease secrets (one per lease, so
+/// `/dev/urandom` is opened once per process, not per call).
 pub fn random_hex(n: usize) -> std::io::Result<String> {
+    static URANDOM: std::sync::OnceLock<std::fs::File> = std::sync::OnceLock::new();
+    let f = match URANDOM.get() {
+        Some(f) => f,
+        None => {
+            let opened = std::fs::File::open("/dev/urandom")?;
+            URANDOM.get_or_init(|| opened)
+        }
+    };
     let mut bytes = vec![0u8; n];
-    std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut bytes))?;
+    (&*f).read_exact(&mut bytes)?;
     Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
 }
 

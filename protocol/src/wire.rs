@@ -57,7 +57,7 @@ pub struct LeaseResponse {
     pub drained: bool,
 }
 
-/// A lease as its holder names it in heartbeat and release.
+/// A lease as its holder names it in heartbeat, release, completion and failure.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct JobRef {
     pub worker_id: String,
@@ -88,10 +88,9 @@ pub struct ArtifactEntry {
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct CompleteRequest {
-    pub worker_id: String,
-    pub job_id: i64,
-    pub attempt: i64,
-    pub lease_secret: String,
+    /// The lease completed (its fields sit at the top level of the JSON).
+    #[serde(flatten)]
+    pub lease: JobRef,
     pub artifacts: Vec<ArtifactEntry>,
     #[serde(default)]
     pub stage_ms: BTreeMap<String, f64>,
@@ -99,10 +98,9 @@ pub struct CompleteRequest {
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct FailRequest {
-    pub worker_id: String,
-    pub job_id: i64,
-    pub attempt: i64,
-    pub lease_secret: String,
+    /// The lease failed (its fields sit at the top level of the JSON).
+    #[serde(flatten)]
+    pub lease: JobRef,
     /// Decides the retry: `bad_input` is permanent.
     pub error_class: crate::job::ErrorClass,
     pub message: String,
@@ -148,6 +146,15 @@ pub struct Status {
     /// Seconds to go at the rate of the last minute, when known.
     pub eta_s: Option<f64>,
     pub jobs_per_s: Option<f64>,
+}
+
+impl Status {
+    /// Nothing is pending or leased: the queue has run to its end (done, failed or cancelled).
+    pub fn settled(&self) -> bool {
+        ["pending", "leased"]
+            .iter()
+            .all(|s| self.counts.get(*s).copied().unwrap_or(0) == 0)
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

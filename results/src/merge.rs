@@ -391,7 +391,8 @@ impl Pair {
     }
 
     fn stage(&self, sidecar: &[u8]) -> Result<(), MergeError> {
-        if describes(&self.sidecar, &self.csv) {
+        let current = x0_core::fsutil::sha256_file(&self.csv).ok();
+        if current.is_some_and(|sha| naming(&self.sidecar, &sha).is_some()) {
             x0_core::fsutil::atomic_copy(&self.sidecar, &self.kept).map_err(io(&self.kept))?;
         }
         x0_core::fsutil::atomic_write(&self.sidecar, sidecar).map_err(io(&self.sidecar))
@@ -412,27 +413,23 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> MergeError + use<> {
     move |source| MergeError::Io { path, source }
 }
 
-/// Whether the sidecar at `sidecar` names the SHA-256 of the file at `csv`.
-fn describes(sidecar: &Path, csv: &Path) -> bool {
-    let Ok(text) = std::fs::read_to_string(sidecar) else {
-        return false;
-    };
-    let named = serde_json::from_str::<serde_json::Value>(&text)
-        .ok()
-        .and_then(|v| v["sha256"].as_str().map(str::to_string));
-    named.is_some_and(|n| x0_core::fsutil::sha256_file(csv).is_ok_and(|h| h == n))
+/// The sidecar JSON at `sidecar` if it names `sha` (a CSV's SHA-256) as its file's.
+fn naming(sidecar: &Path, sha: &str) -> Option<serde_json::Value> {
+    let text = std::fs::read_to_string(sidecar).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    (v["sha256"].as_str() == Some(sha)).then_some(v)
 }
 
 /// The sidecar JSON of the merged CSV at `csv`: `NAME.json`, or the one a merge interrupted
 /// before its commit kept; whichever names the CSV's SHA-256.
 pub fn read_sidecar(csv: &Path) -> Result<serde_json::Value, MergeError> {
     let pair = Pair::of(csv);
-    for p in [&pair.sidecar, &pair.kept] {
-        if describes(p, csv) {
-            let text = std::fs::read_to_string(p).map_err(io(p))?;
-            return serde_json::from_str(&text)
-                .map_err(|e| MergeError::Invalid(format!("{}: {e}", p.display())));
-        }
+    let sha = x0_core::fsutil::sha256_file(csv).map_err(io(csv))?;
+    if let Some(v) = [&pair.sidecar, &pair.kept]
+        .into_iter()
+        .find_map(|p| naming(p, &sha))
+    {
+        return Ok(v);
     }
     Err(MergeError::Invalid(format!(
         "{}: no sidecar names this CSV's SHA-256 (it was changed after the merge, or its sidecar {} is missing); run `x0 merge` again",

@@ -164,10 +164,7 @@ async fn bench_workers(
                 }
                 let s = post("/complete")
                     .json(&CompleteRequest {
-                        worker_id: jr.worker_id,
-                        job_id: jr.job_id,
-                        attempt: jr.attempt,
-                        lease_secret: jr.lease_secret,
+                        lease: jr,
                         artifacts: vec![],
                         stage_ms: Default::default(),
                     })
@@ -244,7 +241,7 @@ fn queue(a: QueueArgs) -> anyhow::Result<u8> {
     rt.block_on(async {
         let params = serde_json::json!({"ms": 0});
         let (c, token, tmp) = bench_coordinator("queue", a.jobs, &params, a.tls).await?;
-        let pin = a.tls.then(|| x0_tls::Identity::in_dir(&tmp.join("run/tls")).cert);
+        let pin = a.tls.then(|| x0_tls::Identity::in_dir(&RunDir::new(tmp.join("run")).tls_dir()).cert);
         let t0 = Instant::now();
         let mut lat = bench_workers(&c.url, &token, a.workers, &BenchWork { shared_client: false, heartbeat: true, job_ms: 0, idle_ms: 0, pin }).await?;
         let secs = t0.elapsed().as_secs_f64();

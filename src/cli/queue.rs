@@ -268,9 +268,9 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
     pub header_timeout_s: u64,
     /// HTTPS: auto (on unless --bind is loopback), on, or off. The certificate is
-    /// RUN/tls/cert.pem (made at the first start that needs it), which workers pin.
-    #[arg(long, value_enum, default_value_t = TlsArg::Auto)]
-    pub tls: TlsArg,
+    /// RUN/tls/cert.pem (made by `x0 plan` with the token), which workers pin.
+    #[arg(long, value_enum, default_value_t = x0_coordinator::TlsMode::Auto)]
+    pub tls: x0_coordinator::TlsMode,
     /// Serve this certificate (PEM) instead of RUN/tls/cert.pem, e.g. from a Kubernetes
     /// Secret; workers then pin the same file (`x0 worker --tls-cert`).
     #[arg(long, requires = "tls_key")]
@@ -282,24 +282,6 @@ pub struct ServeArgs {
     /// (for a Prometheus scrape that must not hold the run's token).
     #[arg(long)]
     pub metrics_token_file: Option<PathBuf>,
-}
-
-/// `--tls`.
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum TlsArg {
-    Auto,
-    On,
-    Off,
-}
-
-impl From<TlsArg> for x0_coordinator::TlsMode {
-    fn from(a: TlsArg) -> Self {
-        match a {
-            TlsArg::Auto => x0_coordinator::TlsMode::Auto,
-            TlsArg::On => x0_coordinator::TlsMode::On,
-            TlsArg::Off => x0_coordinator::TlsMode::Off,
-        }
-    }
 }
 
 fn coordinator_config(run: &Path, s: &ServeArgs) -> anyhow::Result<CoordinatorConfig> {
@@ -320,12 +302,12 @@ fn coordinator_config(run: &Path, s: &ServeArgs) -> anyhow::Result<CoordinatorCo
         header_timeout: Duration::from_secs(s.header_timeout_s),
     };
     c.heartbeat_ms = (s.lease_ttl_ms / 4).clamp(50, 5_000);
-    c.tls = s.tls.into();
+    c.tls = s.tls;
     if let Some(f) = &s.metrics_token_file {
         c.metrics_token = Some(x0_protocol::rundir::read_token_file(f)?);
     }
     if let (Some(cert), Some(key)) = (&s.tls_cert, &s.tls_key) {
-        if s.tls == TlsArg::Off {
+        if s.tls == x0_coordinator::TlsMode::Off {
             bail!("--tls off with --tls-cert: say which one you mean");
         }
         c.tls = x0_coordinator::TlsMode::On;
@@ -687,27 +669,12 @@ async fn ask_coordinator(
         Ok(resp) => Some(resp),
         Err(e) => {
             // Refused: the coordinator has stopped, the usual case after a run; say nothing.
-            if !refused(&e) {
+            if !x0_tls::is_refused(&e) {
                 not_answered(&r.url, &x0_tls::chain(&e));
             }
             None
         }
     }
-}
-
-/// Whether nothing listens where the error tried to connect.
-fn refused(e: &(dyn std::error::Error + 'static)) -> bool {
-    let mut cur = Some(e);
-    while let Some(err) = cur {
-        if err
-            .downcast_ref::<std::io::Error>()
-            .is_some_and(|io| io.kind() == std::io::ErrorKind::ConnectionRefused)
-        {
-            return true;
-        }
-        cur = err.source();
-    }
-    false
 }
 
 /// Say that the coordinator named in the rendezvous did not answer.
@@ -751,8 +718,7 @@ pub fn run_status(a: StatusArgs) -> anyhow::Result<u8> {
             print!("\x1b[2J\x1b[H");
         }
         print_status(&a, &s)?;
-        let open = |k: &str| s.counts.get(k).copied().unwrap_or(0);
-        if open("pending") == 0 && open("leased") == 0 {
+        if s.settled() {
             return Ok(super::exit::OK);
         }
         std::thread::sleep(Duration::from_secs_f64(every.max(0.1)));

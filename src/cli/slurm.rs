@@ -57,7 +57,7 @@ pub struct SubmitArgs {
     /// The workers' GPU backend (exported as X0_BACKEND). The default, gpu, refuses a node
     /// without a usable GPU (exit 3) rather than computing on the CPU reference; auto falls
     /// back to it.
-    #[arg(long, default_value = "gpu", value_parser = ["gpu", "auto", "vulkan", "cuda", "hip", "cpu"])]
+    #[arg(long, default_value = "gpu", value_parser = backend_name)]
     backend: String,
     /// A line `#SBATCH ARG` added verbatim to every script (repeatable), e.g.
     /// --sbatch-arg=--mail-type=END.
@@ -69,6 +69,12 @@ pub struct SubmitArgs {
     /// Print the scripts instead of submitting them.
     #[arg(long)]
     dry_run: bool,
+}
+
+/// A backend name the workers' `X0_BACKEND` takes (as `x0 worker --backend` parses it).
+fn backend_name(s: &str) -> Result<String, String> {
+    s.parse::<x0_kernels::engine::BackendChoice>()?;
+    Ok(s.to_string())
 }
 
 fn header_set(script: &str, key: &str, value: &str) -> String {
@@ -112,33 +118,31 @@ fn options(a: &SubmitArgs, script: &str, coord: bool, workers: bool) -> String {
     set("mem", &a.mem, workers);
     set("mem-per-cpu", &a.mem_per_cpu, workers);
     set("constraint", &a.constraint, workers);
-    let mut lines: Vec<String> = s.lines().map(String::from).collect();
-    let at = lines
+    let verbatim = a.sbatch_args.iter().map(|arg| format!("#SBATCH {arg}"));
+    after_header(&s, verbatim)
+}
+
+/// `script` with `lines` inserted after its last `#SBATCH` line.
+fn after_header(script: &str, lines: impl IntoIterator<Item = String>) -> String {
+    let mut out: Vec<String> = script.lines().map(String::from).collect();
+    let at = out
         .iter()
         .rposition(|l| l.starts_with("#SBATCH"))
         .map_or(1, |i| i + 1);
-    for (i, arg) in a.sbatch_args.iter().enumerate() {
-        lines.insert(at + i, format!("#SBATCH {arg}"));
-    }
-    lines.join("\n") + "\n"
+    out.splice(at..at, lines);
+    out.join("\n") + "\n"
 }
 
 fn with_env(script: &str, run: &Path, exe: &Path, backend: &str) -> String {
-    let mut lines: Vec<String> = script.lines().map(String::from).collect();
-    let at = lines
-        .iter()
-        .rposition(|l| l.starts_with("#SBATCH"))
-        .map_or(1, |i| i + 1);
-    lines.insert(
-        at,
-        format!(
-            "export X0_RUN={}\nexport X0_BIN={}\nexport X0_BACKEND={}",
-            shell_quote(&run.display().to_string()),
-            shell_quote(&exe.display().to_string()),
-            shell_quote(backend)
-        ),
-    );
-    lines.join("\n") + "\n"
+    let exports = [
+        ("X0_RUN", run.display().to_string()),
+        ("X0_BIN", exe.display().to_string()),
+        ("X0_BACKEND", backend.to_string()),
+    ];
+    after_header(
+        script,
+        exports.map(|(k, v)| format!("export {k}={}", shell_quote(&v))),
+    )
 }
 
 /// `s` as one bash word that expands to nothing but itself: single quotes, each `'` inside

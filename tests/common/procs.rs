@@ -57,19 +57,24 @@ pub fn plan(run: &Path, extra: &[&str]) {
 
 /// A run of `n` compute jobs of `ms` each in `dir/run`, its queue in `dir/db`.
 pub fn plan_compute(dir: &Path, n: usize, ms: u64) -> PathBuf {
+    plan_compute_with(dir, n, ms, &[])
+}
+
+/// [`plan_compute`] with more `x0 plan` options (e.g. `--compute-fail 1`).
+pub fn plan_compute_with(dir: &Path, n: usize, ms: u64, extra: &[&str]) -> PathBuf {
     let run = dir.join("run");
     let db = dir.join("db/q.db");
-    plan(
-        &run,
-        &[
-            "--compute",
-            &n.to_string(),
-            "--compute-ms",
-            &ms.to_string(),
-            "--db",
-            db.to_str().unwrap(),
-        ],
-    );
+    let (n, ms) = (n.to_string(), ms.to_string());
+    let mut args = vec![
+        "--compute",
+        &n,
+        "--compute-ms",
+        &ms,
+        "--db",
+        db.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    plan(&run, &args);
     run
 }
 
@@ -113,4 +118,10 @@ pub fn worker_at(run: &Path, url: &str, extra: &[&str]) -> std::process::Output 
     ];
     args.extend_from_slice(extra);
     run_x0(&args)
+}
+
+/// SIGTERM to a coordinator; it exits 0 within 20 s (final snapshot written).
+pub fn stop_coordinator(mut coord: Child) {
+    signal(&coord, "TERM");
+    assert_eq!(wait_exit(&mut coord, Duration::from_secs(20)), 0);
 }

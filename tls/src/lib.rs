@@ -218,6 +218,16 @@ impl ServerCertVerifier for Pinned {
     }
 }
 
+/// A client configuration of `provider`'s safe default protocol versions, its trust still to
+/// be chosen.
+fn client_builder(
+    provider: Arc<CryptoProvider>,
+) -> Result<rustls::ConfigBuilder<rustls::ClientConfig, rustls::WantsVerifier>> {
+    rustls::ClientConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .map_err(|e| TlsError::Config(e.to_string()))
+}
+
 /// A client configuration that trusts the certificate in `pin` and nothing else.
 pub fn pinned_client_config(pin: &Path) -> Result<rustls::ClientConfig> {
     let provider = provider();
@@ -225,9 +235,7 @@ pub fn pinned_client_config(pin: &Path) -> Result<rustls::ClientConfig> {
         cert: load_cert(pin)?,
         algorithms: provider.signature_verification_algorithms,
     };
-    let mut cfg = rustls::ClientConfig::builder_with_provider(provider)
-        .with_safe_default_protocol_versions()
-        .map_err(|e| TlsError::Config(e.to_string()))?
+    let mut cfg = client_builder(provider)?
         .dangerous()
         .with_custom_certificate_verifier(Arc::new(verifier))
         .with_no_client_auth();
@@ -252,9 +260,7 @@ pub fn http_client(
         (true, Some(p)) => pinned_client_config(p)?,
         (true, None) => return Err(TlsError::NoPin { url: url.into() }),
         // Plain HTTP: a configuration is still needed to build the client; it trusts nothing.
-        (false, _) => rustls::ClientConfig::builder_with_provider(provider())
-            .with_safe_default_protocol_versions()
-            .map_err(|e| TlsError::Config(e.to_string()))?
+        (false, _) => client_builder(provider())?
             .with_root_certificates(rustls::RootCertStore::empty())
             .with_no_client_auth(),
     };
@@ -263,36 +269,51 @@ pub fn http_client(
         .map_err(|e| TlsError::Client(e.to_string()))
 }
 
+/// `e` and its causes, outermost first. An `io::Error`'s `source` skips the error it wraps
+/// (which may be another `io::Error`, as hyper's connector nests them), so that one is
+/// followed instead.
+pub fn causes<'a>(
+    e: &'a (dyn std::error::Error + 'static),
+) -> impl Iterator<Item = &'a (dyn std::error::Error + 'static)> {
+    std::iter::successors(Some(e), |err| {
+        let wrapped = err
+            .downcast_ref::<std::io::Error>()
+            .and_then(|io| io.get_ref())
+            .map(|inner| inner as &(dyn std::error::Error + 'static));
+        wrapped.or_else(|| err.source())
+    })
+}
+
 /// Whether `e` (an HTTP client error, say) failed because the server's certificate is not the
 /// pinned one: a configuration error that no retry mends.
 pub fn is_untrusted(e: &(dyn std::error::Error + 'static)) -> bool {
-    if let Some(r) = e.downcast_ref::<rustls::Error>() {
-        return matches!(
-            r,
-            rustls::Error::InvalidCertificate(_) | rustls::Error::General(_)
-        );
-    }
-    // An io::Error's `source` skips the error it wraps (which may be another io::Error).
-    if let Some(inner) = e
-        .downcast_ref::<std::io::Error>()
-        .and_then(|io| io.get_ref())
-    {
-        return is_untrusted(inner);
-    }
-    e.source().is_some_and(is_untrusted)
+    causes(e).any(|c| {
+        matches!(
+            c.downcast_ref::<rustls::Error>(),
+            Some(rustls::Error::InvalidCertificate(_) | rustls::Error::General(_))
+        )
+    })
+}
+
+/// Whether nothing listened where `e` tried to connect.
+pub fn is_refused(e: &(dyn std::error::Error + 'static)) -> bool {
+    causes(e).any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::ConnectionRefused)
+    })
 }
 
 /// An error with its causes, `a: b: c` (reqwest's own message leaves them out).
 pub fn chain(e: &(dyn std::error::Error + 'static)) -> String {
-    let mut out = e.to_string();
-    let mut cur = e.source();
-    while let Some(err) = cur {
-        let s = err.to_string();
+    let mut out = String::new();
+    for c in causes(e) {
+        let s = c.to_string();
         if !out.contains(&s) {
-            out.push_str(": ");
+            if !out.is_empty() {
+                out.push_str(": ");
+            }
             out.push_str(&s);
         }
-        cur = err.source();
     }
     out
 }
@@ -303,7 +324,6 @@ pub fn acceptor(cfg: Arc<rustls::ServerConfig>) -> tokio_rustls::TlsAcceptor {
 }
 
 pub use rustls::{ClientConfig, ServerConfig};
-pub use tokio_rustls::server::TlsStream;
 
 #[cfg(test)]
 mod tests {
@@ -414,5 +434,6 @@ mod handshake {
         let closed = http_client("https://127.0.0.1:9", Some(&a.cert), None).unwrap();
         let e = closed.get("https://127.0.0.1:9").send().await.unwrap_err();
         assert!(!is_untrusted(&e), "{}", chain(&e));
+        assert!(is_refused(&e), "{}", chain(&e));
     }
 }

@@ -200,10 +200,7 @@ impl JobAttempt<'_> {
             }
         };
         let c = CompleteRequest {
-            worker_id: self.r.worker_id.clone(),
-            job_id: self.r.job_id,
-            attempt: self.r.attempt,
-            lease_secret: self.r.lease_secret.clone(),
+            lease: self.r.clone(),
             artifacts,
             stage_ms: outcome.stage_ms,
         };
@@ -217,13 +214,8 @@ impl JobAttempt<'_> {
                 tracing::warn!(key = %key, "completion refused: the lease is stale (another attempt owns the job)");
                 let _ = std::fs::remove_dir_all(&paths.out_dir);
             }
-            Err(CallError::Unreachable(e)) => {
-                tracing::error!("complete: {e}");
-                return Err(exit::TRANSIENT);
-            }
-            Err(e @ CallError::Untrusted(_)) => {
-                tracing::error!("complete: {e}");
-                return Err(exit::CONFIG);
+            Err(e @ (CallError::Unreachable(_) | CallError::Untrusted(_))) => {
+                return Err(e.end("complete").unwrap_or(exit::TRANSIENT));
             }
             Err(e) => {
                 tracing::error!(key = %key, "completion refused: {e}");
@@ -241,10 +233,7 @@ impl JobAttempt<'_> {
     /// Report a failure (its class decides the retry); a failed report is logged.
     async fn fail(&self, class: ErrorClass, message: String, log_tail: String) {
         let f = FailRequest {
-            worker_id: self.r.worker_id.clone(),
-            job_id: self.r.job_id,
-            attempt: self.r.attempt,
-            lease_secret: self.r.lease_secret.clone(),
+            lease: self.r.clone(),
             error_class: class,
             message,
             log_tail,

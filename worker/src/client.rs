@@ -4,7 +4,7 @@
 //! coordinator is reached with its certificate pinned (`x0_tls`): `RUN/tls/cert.pem`, or the
 //! file given with the URL.
 
-use crate::{Endpoint, WorkerConfig};
+use crate::{Endpoint, WorkerConfig, exit};
 use reqwest::StatusCode;
 use serde::Serialize;
 use serde::de::DeserializeOwned;
@@ -15,7 +15,7 @@ use x0_protocol::wire::API;
 
 #[derive(Debug, thiserror::Error)]
 pub(crate) enum CallError {
-    #[error("unauthorized: the coordinator refused the token")]
+    #[error("the coordinator refused the token: check RUN/token or --token-file")]
     Unauthorized,
     #[error("stale lease")]
     Stale,
@@ -29,6 +29,26 @@ pub(crate) enum CallError {
         "{0}; check --tls-cert (or RUN/tls/cert.pem): it must be the certificate this run's coordinator serves"
     )]
     Untrusted(String),
+}
+
+impl CallError {
+    /// The worker's exit code when this error ends it (logged here, `what` naming the call):
+    /// a refused token or an untrusted certificate (3), a coordinator that stayed unreachable
+    /// (4), one that has finished (0). `None` for what ends only the call (stale, a status).
+    pub(crate) fn end(&self, what: &str) -> Option<i32> {
+        let code = match self {
+            CallError::Unauthorized | CallError::Untrusted(_) => exit::CONFIG,
+            CallError::Unreachable(_) => exit::TRANSIENT,
+            CallError::Finished => exit::OK,
+            CallError::Stale | CallError::Status(..) => return None,
+        };
+        if code == exit::OK {
+            tracing::info!("{self}; exiting");
+        } else {
+            tracing::error!("{what}: {self}");
+        }
+        Some(code)
+    }
 }
 
 /// Where the coordinator is, and how to trust it.

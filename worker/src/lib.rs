@@ -120,19 +120,6 @@ pub async fn run(
         {
             Ok(Some(r)) => r,
             Ok(None) => continue,
-            Err(CallError::Unauthorized) => return exit::CONFIG,
-            Err(CallError::Finished) => {
-                tracing::info!("the coordinator has finished: the queue is drained; exiting");
-                return exit::OK;
-            }
-            Err(e @ CallError::Untrusted(_)) => {
-                tracing::error!("{e}");
-                return exit::CONFIG;
-            }
-            Err(CallError::Unreachable(e)) => {
-                tracing::error!("coordinator unreachable: {e}");
-                return exit::TRANSIENT;
-            }
             Err(CallError::Status(StatusCode::FORBIDDEN, e)) => {
                 // A coordinator restored from a snapshot older than our registration does not
                 // know us: register again, under a new id.
@@ -144,6 +131,9 @@ pub async fn run(
                 continue;
             }
             Err(e) => {
+                if let Some(code) = e.end("lease") {
+                    return code;
+                }
                 tracing::warn!("lease: {e}");
                 tokio::time::sleep(lease_backoff.next_delay()).await;
                 continue;
@@ -180,14 +170,15 @@ pub async fn run(
 async fn wait_for_coordinator(cfg: &WorkerConfig) -> Result<Client, i32> {
     let start = Instant::now();
     loop {
-        let found =
-            Location::find(cfg).and_then(|at| Client::new(cfg, at).map_err(|e| e.to_string()));
-        let e = match found {
-            Ok(c) if c.conn.read().await.at.finished => {
-                tracing::info!("the coordinator has finished: the queue is drained; exiting");
+        let e = match Location::find(cfg) {
+            Ok(at) if at.finished => {
+                tracing::info!("{}; exiting", CallError::Finished);
                 return Err(exit::OK);
             }
-            Ok(c) => return Ok(c),
+            Ok(at) => match Client::new(cfg, at) {
+                Ok(c) => return Ok(c),
+                Err(e) => e.to_string(),
+            },
             Err(e) => e,
         };
         if matches!(cfg.endpoint, Endpoint::RunDir)
@@ -217,21 +208,9 @@ async fn register(client: &Client, cfg: &WorkerConfig) -> Result<RegisterRespons
     match client.call("/register", Some(&req)).await {
         Ok(Some(r)) => Ok(r),
         Ok(None) => Err(exit::TRANSIENT),
-        Err(CallError::Unauthorized) => {
-            tracing::error!("the coordinator refused the token: check RUN/token or --token-file");
-            Err(exit::CONFIG)
-        }
-        Err(e @ CallError::Untrusted(_)) => {
+        Err(e) => Err(e.end("register").unwrap_or_else(|| {
             tracing::error!("register: {e}");
-            Err(exit::CONFIG)
-        }
-        Err(CallError::Finished) => {
-            tracing::info!("{}; exiting", CallError::Finished);
-            Err(exit::OK)
-        }
-        Err(e) => {
-            tracing::error!("register: {e}");
-            Err(exit::TRANSIENT)
-        }
+            exit::TRANSIENT
+        })),
     }
 }
