@@ -9,6 +9,7 @@ pub mod compare;
 pub mod icp;
 pub mod pnp;
 pub mod refine;
+pub mod relight;
 pub mod scene;
 pub mod symmetry;
 pub mod temporal;

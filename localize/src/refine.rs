@@ -235,6 +235,8 @@ pub struct ScoreWeights {
     pub structure: f64,
     /// Half-width (crop pixels) of the structure's windows.
     pub structure_radius: usize,
+    /// Relight the render to the crop ([`crate::relight`]) before its colour is compared.
+    pub relight: bool,
 }
 
 /// The render-and-compare loss of `g` at `pose` (L1 of the colour on the mask, `w.mask` ×
@@ -254,6 +256,11 @@ pub fn render_score(
 ) -> (f64, f64) {
     let Ok(out) = engine.render(g, &t.cam, pose, [0.0; 3]) else {
         return (f64::INFINITY, 0.0);
+    };
+    let out = if w.relight {
+        crate::relight::relight(&out, &t.cam, t.rgb, t.mask).unwrap_or(out)
+    } else {
+        out
     };
     let (l, _, iou) = loss_and_grads(&out, t, w.mask, None);
     let ncc = if w.ncc > 0.0 {
@@ -593,6 +600,7 @@ mod tests {
             ncc: 0.0,
             structure: 0.0,
             structure_radius: 4,
+            relight: false,
         };
         let score =
             |m: &[bool], d: &[f32]| render_score(&engine, &g, &depth_target(&rgb, m, d), &gt, &w).0;

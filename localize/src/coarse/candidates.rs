@@ -41,7 +41,7 @@ pub struct PnpEvidence {
 }
 
 impl PnpEvidence {
-    const NONE: PnpEvidence = PnpEvidence {
+    pub(super) const NONE: PnpEvidence = PnpEvidence {
         inlier_ratio: 0.0,
         inliers: 0,
         correspondences: 0,

@@ -57,6 +57,9 @@ pub struct CoarseConfig {
     pub structure_weight: f64,
     /// Half-width (crop pixels) of the local structure's windows.
     pub structure_radius: usize,
+    /// Relight each render to the crop before comparing colours ([`crate::relight`]): the
+    /// test light's shading of each face is not taken for the object's print.
+    pub relight: bool,
     /// The best this many proposed candidates are moved by depth ICP ([`crate::icp`]) where
     /// the scene has depth; 0 = none.
     pub icp_candidates: usize,
@@ -70,6 +73,10 @@ pub struct CoarseConfig {
     pub polish_seeds: usize,
     /// Refinement iterations of that polish.
     pub polish_iterations: usize,
+    /// About an axis the model's shape is round about ([`Symmetry::axes`]), the chosen
+    /// candidate is also tried turned by every 360°/`axis_steps`: the shape cannot tell that
+    /// angle, a print can. 0 = no sweep.
+    pub axis_steps: usize,
     /// Candidates whose verification score is within this fraction of the best's count
     /// towards the spread U.
     pub spread_margin: f64,
@@ -102,11 +109,13 @@ impl Default for CoarseConfig {
             ncc_weight: 0.2,
             structure_weight: 0.5,
             structure_radius: 4,
+            relight: true,
             icp_candidates: 8,
             icp: crate::icp::IcpConfig::default(),
             turn_seeds: 3,
             polish_seeds: 2,
             polish_iterations: 10,
+            axis_steps: 24,
             spread_margin: 0.15,
             twin_difference: 0.04,
             symmetry_difference: 0.09,
@@ -124,6 +133,7 @@ impl CoarseConfig {
             ncc: self.ncc_weight,
             structure: self.structure_weight,
             structure_radius: self.structure_radius,
+            relight: self.relight,
         }
     }
 }
@@ -179,7 +189,8 @@ pub struct Coarse {
     pub early_exit: bool,
     /// Wall time of the stage's steps (ms): `match` (describe, retrieve, match, PnP),
     /// `verify` (depth alignment and scoring of the proposed candidates), `turns`, `polish`,
-    /// `turn_best` (the chosen candidate's own turns).
+    /// `turn_best` (the chosen candidate's own turns), `axis_sweep` (the angle about an axis of
+    /// revolution).
     pub stage_ms: Vec<(&'static str, f64)>,
 }
 
@@ -361,6 +372,10 @@ pub fn coarse_pose(
         verifier.turn_best(&centre, &mut cands, &mut scored)?;
     }
     laps.lap("turn_best");
+    if !exit_now {
+        verifier.sweep_axes(&centre, &mut cands, &mut scored)?;
+    }
+    laps.lap("axis_sweep");
     for (c, sc) in cands.iter().zip(&scored) {
         tracing::trace!(source = c.source.as_str(), score = sc.0, iou = sc.1, r = ?c.pose.r, t = ?c.pose.t, "candidate");
     }
@@ -395,6 +410,19 @@ pub fn coarse_pose(
         early_exit: exit_now,
         stage_ms: laps.into_inner(),
     }))
+}
+
+/// The turns about each of `axes` (object frame) by every 360°/`steps`, the identity left out.
+fn axis_turns(axes: &[Vector3<f64>], steps: usize) -> Vec<Matrix3<f64>> {
+    axes.iter()
+        .flat_map(|a| {
+            let axis = nalgebra::Unit::new_normalize(*a);
+            (1..steps).map(move |k| {
+                let angle = std::f64::consts::TAU * k as f64 / steps as f64;
+                *nalgebra::Rotation3::from_axis_angle(&axis, angle).matrix()
+            })
+        })
+        .collect()
 }
 
 /// The index of the best (lowest) verification score.
@@ -571,6 +599,34 @@ impl Verifier<'_> {
         Ok(())
     }
 
+    /// The chosen candidate turned about each of the model's axes of revolution by every
+    /// 360°/`cfg.axis_steps`, each scored, the best of them polished. A shape round about an
+    /// axis is taken for a solid of revolution when its print is nearly round too (a printed
+    /// disc), and then no other search tries the angle about that axis: the correspondences
+    /// alone would decide it. The turns keep the silhouette and the depth, so the texture
+    /// terms decide among them.
+    fn sweep_axes(
+        &self,
+        centre: &Vector3<f64>,
+        cands: &mut Vec<Candidate>,
+        scored: &mut Vec<(f64, f64)>,
+    ) -> Result<(), String> {
+        let steps = self.cfg.axis_steps;
+        if steps < 2 || self.object.symmetry.axes.is_empty() {
+            return Ok(());
+        }
+        let turns = axis_turns(&self.object.symmetry.axes, steps);
+        let first = cands.len();
+        for c in candidates::turned(centre, &cands[best_scored(scored)], &turns) {
+            scored.push(self.score(&c.pose));
+            cands.push(c);
+        }
+        if let Some(i) = (first..cands.len()).min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0)) {
+            self.polish_one(&mut cands[i], &mut scored[i])?;
+        }
+        Ok(())
+    }
+
     /// The shape's self-similar turns ([`shape_turns`]) that are not symmetries of the model
     /// (those would only propose a twin).
     fn asymmetric_turns(&self, centre: &Vector3<f64>) -> Vec<Matrix3<f64>> {
@@ -580,14 +636,21 @@ impl Verifier<'_> {
             .collect()
     }
 
-    /// Whether one of the shape's turns of `cand` (symmetries excepted), aligned, verifies
-    /// better than `score`.
+    /// Whether one of the shape's turns of `cand` (symmetries excepted), aligned, or one of
+    /// the axis sweep's turns ([`Self::sweep_axes`]) verifies better than `score`.
     fn turned_beats(&self, centre: &Vector3<f64>, cand: &Candidate, score: f64) -> bool {
         // Lazily: the fast path stops at the first turn that beats the candidate.
         let turns = self.asymmetric_turns(centre);
+        let sweep = match self.cfg.axis_steps {
+            steps if steps >= 2 => axis_turns(&self.object.symmetry.axes, steps),
+            _ => Vec::new(),
+        };
         candidates::turned(centre, cand, &turns)
             .into_iter()
             .any(|c| self.score(&self.align(&c.pose)).0 < score)
+            || candidates::turned(centre, cand, &sweep)
+                .into_iter()
+                .any(|c| self.score(&c.pose).0 < score)
     }
 
     /// A short refinement of the best distinct candidates, kept where it verifies better.
@@ -853,5 +916,94 @@ mod tests {
         let about_y = *nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), 0.7).matrix();
         assert!(rev.is_twin(&r, &(r * about_y), 0.1));
         assert!(!rev.is_twin(&r, &(r * quarter_x), 0.1));
+    }
+
+    /// A disc (radius 40 mm, 10 mm thick, axis z) printed on its top face with one bright
+    /// sector and a dark bar: round in shape, not in print.
+    fn printed_disc() -> Gaussians {
+        let mut means = Vec::new();
+        let mut colours = Vec::new();
+        let step = 2.5f32;
+        for i in -16..=16 {
+            for j in -16..=16 {
+                let (x, y) = (i as f32 * step, j as f32 * step);
+                if x.hypot(y) > 40.0 {
+                    continue;
+                }
+                let phi = y.atan2(x);
+                let top = if (0.0..1.0).contains(&phi) {
+                    0.95
+                } else if x.abs() < 4.0 && y < -10.0 {
+                    0.05
+                } else {
+                    0.5
+                };
+                for (z, c) in [(5.0, top), (-5.0, 0.5)] {
+                    means.push([x, y, z]);
+                    colours.push(c);
+                }
+            }
+        }
+        for k in 0..100 {
+            let phi = std::f32::consts::TAU * k as f32 / 100.0;
+            for z in [-2.5f32, 0.0, 2.5] {
+                means.push([40.0 * phi.cos(), 40.0 * phi.sin(), z]);
+                colours.push(0.5);
+            }
+        }
+        let n = means.len();
+        Gaussians {
+            means,
+            log_scales: vec![[1.6f32.ln(); 3]; n],
+            quats: vec![[1.0, 0.0, 0.0, 0.0]; n],
+            opacity_logits: vec![3.0; n],
+            sh: colours
+                .iter()
+                .flat_map(|&c| [(c - 0.5) / 0.282_094_8; 3])
+                .collect(),
+            sh_degree: 0,
+        }
+    }
+
+    #[test]
+    fn the_sweep_about_an_axis_of_revolution_finds_a_printed_discs_angle() {
+        let engine = Engine::cpu("test");
+        let g = printed_disc();
+        let r = nalgebra::Rotation3::from_euler_angles(0.6, 0.0, 0.4);
+        let gt = kpose(r.matrix(), &Vector3::new(4.0, -6.0, 400.0));
+        let (rgb, mask, depth) = crate::testutil::observe(&g, &gt);
+        // Another light: darker, with an offset.
+        let rgb: Vec<f32> = rgb.iter().map(|v| 0.6 * v + 0.05).collect();
+        let target = Target {
+            cam: crate::testutil::camera(),
+            rgb: &rgb,
+            mask: &mask,
+            depth: Some(TargetDepth {
+                mm: &depth,
+                scale_mm: 16.0,
+            }),
+        };
+        let centre = Vector3::zeros();
+        let start = Candidate {
+            pose: gt,
+            evidence: PnpEvidence::NONE,
+            source: Source::Pnp,
+        };
+        let off = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 100f64.to_radians());
+        let start = candidates::turned(&centre, &start, &[*off.matrix()]).remove(0);
+        let turns = axis_turns(&[Vector3::z()], 24);
+        assert_eq!(turns.len(), 23);
+        let mut cands = candidates::turned(&centre, &start, &turns);
+        cands.push(start);
+        let w = CoarseConfig::default().score_weights();
+        let scores: Vec<(f64, f64)> = cands
+            .iter()
+            .map(|c| render_score(&engine, &g, &target, &c.pose, &w))
+            .collect();
+        let best = &cands[best_scored(&scores)].pose;
+        let (rb, _) = to_na(best);
+        let err = x0_core::geom::rotation_angle_between(&rb, r.matrix()).to_degrees();
+        // 100° off, in 15° steps: the nearest turn is 5° from the truth.
+        assert!(err < 6.0, "{err}");
     }
 }

@@ -239,7 +239,7 @@ impl<'a> SceneRun<'a> {
             pose = fused;
             temporal_action = Some(action.to_string());
         }
-        let score = d.score * (0.25 + 0.75 * iou_final);
+        let score = estimate_score(d.score, iou_final, uncertainty);
         self.emit(frame, d, &c, pose, score, tracked);
         *self
             .stats
@@ -368,5 +368,31 @@ impl<'a> SceneRun<'a> {
             t: pose.t,
             time: 0.0,
         });
+    }
+}
+
+/// An estimate's score in the results file: the detection's score, lowered where the pose's
+/// silhouette does not fill the mask and where other hypotheses about as good as it are far
+/// from it (U, radians): `det · (0.25 + 0.75 IoU) / (1 + U)`. bop24's AP ranks every estimate
+/// of an object by it, so a pose in doubt (an unresolved half-turn) should rank below a sure
+/// one of a weaker detection. On the foreign development data's default detections the
+/// ranking's AUC for telling right poses from wrong ones (within 15° and a tenth of the
+/// diameter) rose from 0.61–0.76 to 0.76–0.79 with the U factor (`docs/results.md`).
+pub(crate) fn estimate_score(det_score: f64, iou: f64, uncertainty: f64) -> f64 {
+    det_score * (0.25 + 0.75 * iou.clamp(0.0, 1.0)) / (1.0 + uncertainty.max(0.0))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::estimate_score;
+
+    #[test]
+    fn a_pose_in_doubt_ranks_below_a_sure_one_of_a_weaker_detection() {
+        let sure = estimate_score(0.7, 0.9, 0.0);
+        let in_doubt = estimate_score(0.9, 0.9, std::f64::consts::PI);
+        assert!(in_doubt < sure, "{in_doubt} {sure}");
+        assert!((estimate_score(1.0, 1.0, 0.0) - 1.0).abs() < 1e-12);
+        assert!((estimate_score(0.8, 0.0, 0.0) - 0.2).abs() < 1e-12);
+        assert!((estimate_score(0.8, 1.0, 1.0) - 0.4).abs() < 1e-12);
     }
 }
