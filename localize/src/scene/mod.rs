@@ -281,12 +281,21 @@ pub fn eval_scene(
         full_path_c: BTreeMap::new(),
     };
     let t_scene = Instant::now();
-    for &im_id in targets.keys() {
+    let n_images = targets.len();
+    for (k, &im_id) in targets.keys().enumerate() {
         if cancel() {
             return Err(EvalError::Cancelled);
         }
         let list = dets.remove(&im_id).unwrap_or_default();
+        let n_dets = list.len();
         run.image(im_id, list, &sl, &camera)?;
+        progress(
+            p.scene_id,
+            k + 1,
+            n_images,
+            n_dets,
+            t_scene.elapsed().as_secs_f64(),
+        );
     }
     let run::SceneRun {
         mut estimates,
@@ -329,6 +338,19 @@ fn load_models(
         models.insert(o, m);
     }
     Ok(models)
+}
+
+/// One line per image done, with the time left at the scene's pace so far: a scene of a
+/// large dataset takes minutes to hours on a CPU.
+fn progress(scene_id: u32, done: usize, total: usize, detections: usize, elapsed_s: f64) {
+    let left_s = elapsed_s / done as f64 * (total - done) as f64;
+    tracing::info!(
+        scene = scene_id,
+        detections,
+        elapsed_s = format!("{elapsed_s:.0}"),
+        left_s = format!("{left_s:.0}"),
+        "image {done}/{total} done"
+    );
 }
 
 #[cfg(test)]
