@@ -55,7 +55,33 @@ fn demo_runs_and_reruns() {
     let merged = run.join("results/x0_synth-test.csv");
     assert!(merged.is_file());
     assert!(run.join("scores/x0_synth-test/scores_bop19.json").is_file());
-    assert!(run.join("report/index.html").is_file());
+    // The report shows what the run reached: the eval's scores (overall and per object) and
+    // each object's onboarding quality with its training curve.
+    let html = std::fs::read_to_string(run.join("report/index.html")).unwrap();
+    for part in [
+        "<h2>Accuracy",
+        "bop19_average_recall",
+        "<th class=\"l\">object</th><th>vsd</th><th>mssd</th><th>mspd</th><th>mean</th>",
+        "<h2>Onboarding</h2>",
+        "held-out PSNR dB",
+        "Onboarding: training PSNR",
+    ] {
+        assert!(html.contains(part), "report lacks {part:?}");
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("report/report.json")).unwrap())
+            .unwrap();
+    let ar = report["accuracy"][0]["scores"]["bop19_average_recall"]
+        .as_f64()
+        .expect("the report's AR");
+    assert!(ar >= DEMO_AR_FLOOR, "{ar}");
+    let objects = report["onboarding"].as_array().expect("onboarding rows");
+    assert!(!objects.is_empty());
+    for o in objects {
+        let psnr = o["heldout_psnr"].as_f64().unwrap();
+        assert!(psnr > 15.0 && psnr < 60.0, "{o}");
+        assert!(o["device"].as_str().unwrap() != "-", "{o}");
+    }
     let o = common::run(&[
         "validate",
         merged.to_str().unwrap(),

@@ -92,8 +92,10 @@ enum Command {
     /// (checksums verified, sorted, deduplicated, strictly validated, atomic) with a sidecar
     /// JSON. Exit 1 when refused: coverage below 95% (without --allow-partial) or invalid rows.
     Merge(outputs::MergeArgs),
-    /// Write the run's report: a self-contained index.html with SVG plots (time by stage,
-    /// images/s, worker timeline, routes, queue wait, scaling), report.json and per_scene.csv.
+    /// Write the run's report: a self-contained index.html with the BOP scores `x0 eval` wrote
+    /// (overall, per object, per scene), each object's onboarding quality (held-out PSNR/SSIM,
+    /// Gaussians, device, training curve) and SVG plots (time by stage, images/s, worker
+    /// timeline, routes, queue wait, scaling); report.json and per_scene.csv.
     Report(outputs::ReportArgs),
     /// Put one failed job back to pending.
     Retry(queue::RetryArgs),

@@ -1,7 +1,10 @@
 //! `x0 report`: a run's numbers as a self-contained `index.html` (inline SVG plots drawn with
 //! plotters, no network needed), `report.json` and `per_scene.csv`. Everything comes from the
-//! run's records (attempts, workers) and the recorded artifacts of its eval jobs
-//! (`stats.json`); the scaling plot from a `x0 bench scaling --out` file when there is one.
+//! run's records (attempts, workers), the recorded artifacts of its jobs (eval `stats.json`,
+//! onboard `train.json`) and `x0 eval`'s outputs under `RUN/scores/` ([`quality`]); the
+//! scaling plot from a `x0 bench scaling --out` file when there is one.
+
+pub mod quality;
 
 use crate::records::AttemptRecord;
 use crate::records::{RecordsError, RunRecords};
@@ -97,6 +100,10 @@ pub struct Report {
     pub merge: Option<serde_json::Value>,
     /// `x0 bench scaling --out` numbers, when given or found in the run folder.
     pub scaling: Option<serde_json::Value>,
+    /// BOP scores of the run's results, where `x0 eval` has scored them.
+    pub accuracy: Vec<quality::Accuracy>,
+    /// Each object's onboarding quality.
+    pub onboarding: Vec<quality::ObjectRow>,
 }
 
 /// Where the files went.
@@ -335,6 +342,8 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
         workers,
         merge,
         scaling,
+        accuracy: quality::accuracy(&records.run)?,
+        onboarding: quality::onboarding(records)?,
     })
 }
 
@@ -809,6 +818,12 @@ fn plots(records: &RunRecords, r: &Report) -> Result<Vec<(String, String)>, Repo
             .map_err(plot_err("queue wait"))?,
         ));
     }
+    if r.onboarding.iter().any(|o| !o.curve.is_empty()) {
+        out.push((
+            "Onboarding curves".to_string(),
+            quality::psnr_curves(&r.onboarding).map_err(plot_err("onboarding"))?,
+        ));
+    }
     if let Some(s) = &r.scaling {
         out.push((
             "Scaling".to_string(),
@@ -898,6 +913,14 @@ fn html(r: &Report, plots: &[(String, String)]) -> String {
         ));
     }
     h.push_str("</table>\n");
+    if !r.accuracy.is_empty() {
+        h.push_str("<h2>Accuracy (BOP metrics, from <code>x0 eval</code>)</h2>\n");
+        h.push_str(&quality::accuracy_html(&r.accuracy));
+    }
+    if !r.onboarding.is_empty() {
+        h.push_str("<h2>Onboarding</h2>\n");
+        h.push_str(&quality::onboarding_html(&r.onboarding));
+    }
     for (title, svg) in plots {
         h.push_str(&format!("<h2>{}</h2>\n", esc(title)));
         // plotters writes an XML declaration-free <svg> element; inline it as is.
