@@ -159,6 +159,11 @@ fn merge_and_report_a_real_run() {
             .iter()
             .all(|s| s["state"] == "done" && s["seconds_per_image"].as_f64().unwrap() > 0.0)
     );
+    // Each scene names the device its worker ran on, as the workers table does.
+    for s in scenes.iter().chain(rep["workers"].as_array().unwrap()) {
+        let device = s["device"].as_str().unwrap_or("-");
+        assert!(device != "-" && !device.is_empty(), "{s}");
+    }
     // Scene 2 needed a second attempt (the failed one, then the retried one).
     assert_eq!(scenes[1]["attempts"], 2, "{scenes:?}");
     let per_scene = common::read(&runp.join("report/per_scene.csv"));

@@ -38,6 +38,8 @@ pub struct SceneRow {
     /// Attempts recorded (retries, expiries and preemptions included).
     pub attempts: i64,
     pub worker: Option<String>,
+    /// The device of that worker, as it registered.
+    pub device: Option<String>,
     pub images: usize,
     pub detections: usize,
     pub estimates: usize,
@@ -189,9 +191,8 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
             .sum();
         let span = mine.iter().filter_map(|a| a.ended_at).max().unwrap_or(0)
             - mine.iter().map(|a| a.started_at).min().unwrap_or(0);
-        let device = w
-            .device
-            .get("name")
+        // The worker's `DeviceInfo` as it registered: `device` names it (`name` in older runs).
+        let device = (w.device.get("device").or_else(|| w.device.get("name")))
             .and_then(|v| v.as_str())
             .map(|n| {
                 let backend = w.device.get("backend").and_then(|v| v.as_str());
@@ -250,6 +251,10 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
                 .filter(|a| a.kind == "eval" && a.key == job.key)
                 .count() as i64,
             worker: done.map(|a| a.worker_id.clone()),
+            device: done.and_then(|a| {
+                let w = workers.iter().find(|w| w.worker_id == a.worker_id)?;
+                Some(w.device.clone())
+            }),
             images,
             detections: stats.detections,
             estimates: stats.estimates,
@@ -928,7 +933,7 @@ fn html(r: &Report, plots: &[(String, String)]) -> String {
         h.push('\n');
     }
     if !r.per_scene.is_empty() {
-        h.push_str("<h2>Scenes</h2>\n<table>\n<tr><th class=\"l\">scene</th><th class=\"l\">state</th><th>attempts</th><th>images</th><th>detections</th><th>estimates</th><th>s/image</th><th>images/s</th><th>queue wait s</th><th class=\"l\">routes</th><th class=\"l\">error</th></tr>\n");
+        h.push_str("<h2>Scenes</h2>\n<table>\n<tr><th class=\"l\">scene</th><th class=\"l\">state</th><th>attempts</th><th>images</th><th>detections</th><th>estimates</th><th>s/image</th><th>images/s</th><th>queue wait s</th><th class=\"l\">routes</th><th class=\"l\">device</th><th class=\"l\">error</th></tr>\n");
         for sc in &r.per_scene {
             let routes = sc
                 .routes
@@ -937,11 +942,11 @@ fn html(r: &Report, plots: &[(String, String)]) -> String {
                 .collect::<Vec<_>>()
                 .join(", ");
             h.push_str(&format!(
-                "<tr><td class=\"l\">{}</td><td class=\"l{}\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td><td>{:.2}</td><td class=\"l\">{}</td><td class=\"l\">{}</td></tr>\n",
+                "<tr><td class=\"l\">{}</td><td class=\"l{}\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.3}</td><td>{:.3}</td><td>{:.2}</td><td class=\"l\">{}</td><td class=\"l\">{}</td><td class=\"l\">{}</td></tr>\n",
                 esc(&sc.scene_id),
                 if sc.state == "done" { "" } else { " bad" },
                 esc(&sc.state), sc.attempts, sc.images, sc.detections, sc.estimates, sc.seconds_per_image, sc.images_per_s, sc.queue_wait_s,
-                esc(&routes), esc(sc.error.as_deref().unwrap_or(""))
+                esc(&routes), esc(sc.device.as_deref().unwrap_or("-")), esc(sc.error.as_deref().unwrap_or(""))
             ));
         }
         h.push_str("</table>\n");
@@ -975,7 +980,7 @@ fn csv(r: &Report) -> String {
     for k in routes {
         out.push_str(&format!(",route_{k}"));
     }
-    out.push_str(",error\n");
+    out.push_str(",device,error\n");
     let q = |s: &str| {
         if s.contains([',', '"', '\n']) {
             format!("\"{}\"", s.replace('"', "\"\""))
@@ -1007,7 +1012,11 @@ fn csv(r: &Report) -> String {
         for k in routes {
             out.push_str(&format!(",{}", sc.routes.get(k).copied().unwrap_or(0)));
         }
-        out.push_str(&format!(",{}\n", q(sc.error.as_deref().unwrap_or(""))));
+        out.push_str(&format!(
+            ",{},{}\n",
+            q(sc.device.as_deref().unwrap_or("")),
+            q(sc.error.as_deref().unwrap_or(""))
+        ));
     }
     out
 }
