@@ -65,6 +65,8 @@ fn demo_runs_and_reruns() {
         "<h2>Onboarding</h2>",
         "held-out PSNR dB",
         "Onboarding: training PSNR",
+        "<h2>Pose gallery</h2>",
+        "<img alt=\"scene 000001 image 0\" src=\"data:image/png;base64,iVBORw0KGgo",
     ] {
         assert!(html.contains(part), "report lacks {part:?}");
     }
@@ -75,6 +77,10 @@ fn demo_runs_and_reruns() {
         .as_f64()
         .expect("the report's AR");
     assert!(ar >= DEMO_AR_FLOOR, "{ar}");
+    // The gallery draws both images of the scene, with the GT (synth writes it).
+    let gallery = report["gallery"].as_array().expect("gallery");
+    assert_eq!(gallery.len(), 2, "{gallery:?}");
+    assert!(gallery.iter().all(|g| g["gt"] == true && g["estimates"].as_u64() > Some(0)));
     let objects = report["onboarding"].as_array().expect("onboarding rows");
     assert!(!objects.is_empty());
     for o in objects {

@@ -44,19 +44,28 @@ fn encode(
     depth: BitDepth,
     data: &[u8],
 ) -> Result<()> {
+    let buf = encode_bytes(width, height, color, depth, data)
+        .map_err(|e| BopError::invalid(path, format!("PNG encoding failed: {e}")))?;
+    x0_core::fsutil::atomic_write(path, &buf).map_err(|e| BopError::io(path, e))
+}
+
+fn encode_bytes(
+    width: u32,
+    height: u32,
+    color: ColorType,
+    depth: BitDepth,
+    data: &[u8],
+) -> std::result::Result<Vec<u8>, png::EncodingError> {
     let mut buf = Vec::new();
     {
         let mut enc = png::Encoder::new(&mut buf, width, height);
         enc.set_color(color);
         enc.set_depth(depth);
         enc.set_compression(png::Compression::Fast);
-        let mut w = enc
-            .write_header()
-            .map_err(|e| BopError::invalid(path, format!("PNG encoding failed: {e}")))?;
-        w.write_image_data(data)
-            .map_err(|e| BopError::invalid(path, format!("PNG encoding failed: {e}")))?;
+        let mut w = enc.write_header()?;
+        w.write_image_data(data)?;
     }
-    x0_core::fsutil::atomic_write(path, &buf).map_err(|e| BopError::io(path, e))
+    Ok(buf)
 }
 
 struct Decoded {
@@ -132,6 +141,19 @@ impl RgbImage {
             BitDepth::Eight,
             &self.data,
         )
+    }
+
+    /// The image as PNG bytes, for embedding (the report's gallery); `None` where the buffer
+    /// does not match the size.
+    pub fn png_bytes(&self) -> Option<Vec<u8>> {
+        encode_bytes(
+            self.width,
+            self.height,
+            ColorType::Rgb,
+            BitDepth::Eight,
+            &self.data,
+        )
+        .ok()
     }
 
     /// Read any 8-bit PNG (gray, gray+alpha, RGB, RGBA, palette) as RGB.

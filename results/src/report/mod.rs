@@ -4,6 +4,7 @@
 //! onboard `train.json`) and `x0 eval`'s outputs under `RUN/scores/` ([`quality`]); the
 //! scaling plot from a `x0 bench scaling --out` file when there is one.
 
+pub mod gallery;
 pub mod quality;
 
 use crate::records::AttemptRecord;
@@ -106,6 +107,8 @@ pub struct Report {
     pub accuracy: Vec<quality::Accuracy>,
     /// Each object's onboarding quality.
     pub onboarding: Vec<quality::ObjectRow>,
+    /// The pose gallery's images (their pixels only in the HTML).
+    pub gallery: Vec<gallery::GalleryImage>,
 }
 
 /// Where the files went.
@@ -349,6 +352,10 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
         scaling,
         accuracy: quality::accuracy(&records.run)?,
         onboarding: quality::onboarding(records)?,
+        gallery: gallery::gallery(records, |route| {
+            let c = route_colour(route);
+            [c.0, c.1, c.2]
+        })?,
     })
 }
 
@@ -926,6 +933,9 @@ fn html(r: &Report, plots: &[(String, String)]) -> String {
         h.push_str("<h2>Onboarding</h2>\n");
         h.push_str(&quality::onboarding_html(&r.onboarding));
     }
+    if !r.gallery.is_empty() {
+        h.push_str(&gallery_html(&r.gallery));
+    }
     for (title, svg) in plots {
         h.push_str(&format!("<h2>{}</h2>\n", esc(title)));
         // plotters writes an XML declaration-free <svg> element; inline it as is.
@@ -959,6 +969,32 @@ fn html(r: &Report, plots: &[(String, String)]) -> String {
         ));
     }
     h.push_str("</table>\n<p>The same numbers are in <code>report.json</code> and <code>per_scene.csv</code> next to this file.</p>\n</body></html>\n");
+    h
+}
+
+/// The gallery section: a legend of the outline colours, then each image with its caption.
+fn gallery_html(images: &[gallery::GalleryImage]) -> String {
+    let swatch = |c: RGBColor, name: &str| {
+        format!(
+            "<span style=\"display:inline-block;width:12px;height:12px;background:rgb({},{},{});border:1px solid #888\"></span> {name} ",
+            c.0, c.1, c.2
+        )
+    };
+    let mut h = String::from(
+        "<h2>Pose gallery</h2>\n<p>Estimated poses as their model's outline, by route: ",
+    );
+    for route in ["fast", "refine", "flag", "none"] {
+        h.push_str(&swatch(route_colour(route), route));
+    }
+    h.push_str(&swatch(RGBColor(255, 255, 255), "ground truth"));
+    h.push_str("</p>\n");
+    for g in images {
+        h.push_str(&format!(
+            "<figure style=\"display:inline-block;margin:4px\"><img alt=\"scene {} image {}\" src=\"data:image/png;base64,{}\"><figcaption>scene {}, image {}: {} estimates{}</figcaption></figure>\n",
+            esc(&g.scene), g.im_id, g.png_base64, esc(&g.scene), g.im_id, g.estimates,
+            if g.gt { ", GT in white" } else { "" }
+        ));
+    }
     h
 }
 
