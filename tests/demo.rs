@@ -80,7 +80,12 @@ fn demo_runs_and_reruns() {
     // The gallery draws both images of the scene, with the GT (synth writes it).
     let gallery = report["gallery"].as_array().expect("gallery");
     assert_eq!(gallery.len(), 2, "{gallery:?}");
-    assert!(gallery.iter().all(|g| g["gt"] == true && g["estimates"].as_u64() > Some(0)));
+    assert!(
+        gallery
+            .iter()
+            .all(|g| g["gt"] == true && g["estimates"].as_u64() > Some(0))
+    );
+    look_in_a_browser(&run.join("report/index.html"), tmp.path());
     let objects = report["onboarding"].as_array().expect("onboarding rows");
     assert!(!objects.is_empty());
     for o in objects {
@@ -105,4 +110,62 @@ fn demo_runs_and_reruns() {
         "{}",
         stderr(&o)
     );
+}
+
+/// Opens the report in a real headless browser (Debian's chromium): it must render without a
+/// console message (the report has no script, so any is an error such as an SVG attribute the
+/// browser refuses) to a screenshot that is not blank.
+fn look_in_a_browser(html: &std::path::Path, tmp: &std::path::Path) {
+    let browser = std::env::var("X0_CHROMIUM").unwrap_or_else(|_| "chromium".into());
+    let present = std::process::Command::new(&browser)
+        .arg("--version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !present {
+        common::missing_dependency(
+            "chromium (the report's browser check)",
+            "apt-get install chromium, or set X0_CHROMIUM",
+        );
+        return;
+    }
+    let shot = tmp.join("report.png");
+    let o = std::process::Command::new("timeout")
+        .arg("120")
+        .arg(&browser)
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--enable-logging=stderr",
+            "--v=0",
+            "--window-size=1000,2400",
+        ])
+        .arg(format!(
+            "--user-data-dir={}",
+            tmp.join("chromium").display()
+        ))
+        .arg(format!("--screenshot={}", shot.display()))
+        .arg(format!("file://{}", html.display()))
+        .output()
+        .expect("run chromium");
+    let err = stderr(&o);
+    assert!(o.status.success(), "chromium failed: {err}");
+    let console: Vec<&str> = err.lines().filter(|l| l.contains(":CONSOLE")).collect();
+    assert!(
+        console.is_empty(),
+        "the browser complained:\n{}",
+        console.join("\n")
+    );
+    let img = x0_bop::image::RgbImage::read_png(&shot).expect("the screenshot");
+    assert_eq!((img.width, img.height), (1000, 2400));
+    let px: Vec<&[u8]> = img.data.chunks(3).collect();
+    let inked = px.iter().filter(|p| p.iter().any(|&v| v < 200)).count();
+    let colourful = px
+        .iter()
+        .filter(|p| p.iter().max().unwrap() - p.iter().min().unwrap() > 60)
+        .count();
+    // Text and tables ink a few percent of the page; the gallery's images and the plots
+    // bring colour.
+    assert!(inked * 50 > px.len(), "a blank page: {inked} inked pixels");
+    assert!(colourful * 100 > px.len(), "no colour: {colourful} pixels");
 }

@@ -12,8 +12,9 @@ log() { printf '\n== %s\n' "$*"; }
 # on Mesa lavapipe (software Vulkan); slurm-wlm + munge: the real single-node Slurm tests;
 # colmap: dynamic onboarding's structure from motion (tests/sfm.rs).
 # libosmesa6: the foreign renderer (pyrender on OSMesa) of tests/foreign.rs. openssl: the
-# Kubernetes route's certificate, made as k8s/README.md says (tests/tls.rs).
-APT_PACKAGES=(mesa-vulkan-drivers libvulkan1 slurm-wlm munge colmap libosmesa6 openssl)
+# Kubernetes route's certificate, made as k8s/README.md says (tests/tls.rs). chromium: the
+# report is opened in a real headless browser (tests/demo.rs).
+APT_PACKAGES=(mesa-vulkan-drivers libvulkan1 slurm-wlm munge colmap libosmesa6 openssl chromium)
 
 need_apt=()
 for p in "${APT_PACKAGES[@]}"; do

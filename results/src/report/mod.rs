@@ -431,8 +431,10 @@ fn stacked_bars(
         root.fill(&WHITE)?;
         let (plot, side) = root.split_horizontally(740);
         side_legend(&side, series)?;
-        // Integer ranges are inclusive in plotters: 0..n-1 gives n segments.
-        let n = categories.len().max(1) as u32 - 1;
+        // Integer ranges are inclusive in plotters: 0..n gives n + 1 segments, so that the
+        // last category's bar ends on a segment boundary too (on 0..n-1 it ended outside the
+        // range and drew with a negative width).
+        let n = categories.len().max(1) as u32;
         let ymax = values
             .iter()
             .map(|v| v.iter().sum::<f64>())
@@ -1085,4 +1087,25 @@ pub async fn write(
         csv: csv_path,
         report,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_bar_has_a_width_however_many_categories() {
+        for n in [1usize, 3] {
+            let names: Vec<String> = (1..=n).map(|i| format!("{i:06}")).collect();
+            let values: Vec<Vec<f64>> = (0..n).map(|i| vec![1.0 + i as f64, 0.5]).collect();
+            let series = [("a".to_string(), colour(0)), ("b".to_string(), colour(1))];
+            let svg = stacked_bars("t", "s", &names, &series, &values).unwrap();
+            assert!(
+                !svg.contains("width=\"-"),
+                "a negative width with {n} categories"
+            );
+            let drawn = svg.matches(&format!("fill=\"{}\"", "#1F77B4")).count();
+            assert!(drawn >= n, "{n} bars of the first series, {drawn} drawn");
+        }
+    }
 }
