@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use x0_bop::layout::DatasetLayout;
 use x0_kernels::engine::Engine;
-use x0_localize::scene::{EvalConfig, EvalError, EvalParams, eval_scene};
+use x0_localize::scene::{EvalConfig, EvalError, EvalParams, Hooks, eval_scene};
 use x0_onboard::OnboardConfig;
 use x0_onboard::bank::BankConfig;
 use x0_onboard::fit::FitConfig;
@@ -206,7 +206,7 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
         if let Some(e) = eps_c {
             cfg.eps_c = e;
         }
-        let stats = eval_scene(&engine, &p, &onb, &out, &|| false, &|_| {}).unwrap();
+        let stats = eval_scene(&engine, &p, &onb, &out, &Hooks::none()).unwrap();
         assert_eq!(stats.images, 2);
         assert!(stats.detections >= 2, "{stats:?}");
         assert!(
@@ -299,7 +299,7 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
     p.task = x0_bop::Task::Bop24;
     let out = tmp.path().join("bare-out");
     std::fs::create_dir_all(&out).unwrap();
-    let stats = eval_scene(&engine, &p, &onb, &out, &|| false, &|_| {}).unwrap();
+    let stats = eval_scene(&engine, &p, &onb, &out, &Hooks::none()).unwrap();
     assert!(stats.estimates >= 1, "{stats:?}");
     validated_copy(&out, "x0bare", &bare, &bare.join("test_targets_bop24.json"));
     // Scored against the full dataset's annotations: the bop24 mAP of the default detections.
@@ -324,8 +324,7 @@ fn missing_onboarding_artifacts_and_bad_detections_are_named() {
         &params(&root, "never"),
         &tmp.path().join("onboarding"),
         tmp.path(),
-        &|| false,
-        &|_| {},
+        &Hooks::none(),
     )
     .unwrap_err();
     assert!(
@@ -342,7 +341,7 @@ fn missing_onboarding_artifacts_and_bad_detections_are_named() {
     let mut p = params(&root, "never");
     p.oracle_masks = false;
     p.detections = Some(det);
-    let e = eval_scene(&engine, &p, tmp.path(), tmp.path(), &|| false, &|_| {}).unwrap_err();
+    let e = eval_scene(&engine, &p, tmp.path(), tmp.path(), &Hooks::none()).unwrap_err();
     assert!(
         matches!(&e, EvalError::BadInput(m) if m.contains("dets.json") && m.contains("segmentation")),
         "{e}"

@@ -1052,7 +1052,8 @@ fn metrics_show_durations_failures_and_liveness_to_a_scrape_token() {
 fn status_watch_shows_the_running_jobs_until_the_queue_is_done() {
     let tmp = tempfile::tempdir().unwrap();
     let run = plan_compute(tmp.path(), 4, 400);
-    let coord = start_coordinator(&run, &[]);
+    // Heartbeats every 100 ms (a quarter of the lease), so each job reports its progress.
+    let coord = start_coordinator(&run, &["--lease-ttl-ms", "400"]);
     let mut worker = spawn(
         &["worker", "--run", run.to_str().unwrap()],
         &tmp.path().join("w.log"),
@@ -1062,6 +1063,9 @@ fn status_watch_shows_the_running_jobs_until_the_queue_is_done() {
     let out = stdout(&o);
     assert!(out.matches(" jobs\n").count() >= 2, "printed once:\n{out}");
     assert!(out.contains("  running c00000"), "{out}");
+    // With the progress its heartbeats carried: "…: compute ms 180/400, 0 s left".
+    assert!(out.contains(": compute ms "), "no progress shown:\n{out}");
+    assert!(out.contains("/400, "), "no progress shown:\n{out}");
     let last = out.rsplit(": 4 jobs").next().unwrap();
     assert!(last.contains("  done       4"), "{last}");
     assert_eq!(wait_exit(&mut worker, Duration::from_secs(30)), 0);

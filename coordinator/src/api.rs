@@ -269,10 +269,12 @@ async fn lease(
 
 async fn heartbeat(
     State(s): State<Shared>,
-    b: Result<Json<JobRef>, JsonRejection>,
+    b: Result<Json<HeartbeatRequest>, JsonRejection>,
 ) -> Result<StatusCode, ApiError> {
     let r = body(b)?;
-    s.db.heartbeat(&r).await.inspect_err(|e| stale(&s, e))?;
+    s.db.heartbeat(&r.lease, r.progress.as_ref())
+        .await
+        .inspect_err(|e| stale(&s, e))?;
     Ok(StatusCode::NO_CONTENT)
 }
 

@@ -10,7 +10,7 @@ use sqlx::{Row, Sqlite, Transaction};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Duration;
-use x0_protocol::job::ErrorClass;
+use x0_protocol::job::{ErrorClass, Progress};
 use x0_protocol::wire::*;
 
 #[derive(Debug, thiserror::Error)]
@@ -262,7 +262,7 @@ impl Db {
         let secret = x0_protocol::rundir::random_hex(16)
             .map_err(|e| DbError::Invalid(format!("/dev/urandom: {e}")))?;
         let row = sqlx::query(
-            "UPDATE jobs SET state = 'leased', attempt = attempt + 1, attempts_used = attempts_used + 1, lease_owner = ?1, lease_expires = ?2, updated_at = ?3, lease_secret = ?4
+            "UPDATE jobs SET state = 'leased', attempt = attempt + 1, attempts_used = attempts_used + 1, lease_owner = ?1, lease_expires = ?2, updated_at = ?3, lease_secret = ?4, progress = NULL
              WHERE EXISTS (SELECT 1 FROM workers WHERE id = ?1)
                AND id = (SELECT j.id FROM jobs j WHERE j.state = 'pending' AND j.not_before <= ?3
                          AND NOT EXISTS (SELECT 1 FROM job_deps d JOIN jobs dj ON dj.id = d.dep_id WHERE d.job_id = j.id AND dj.state != 'done')
@@ -378,15 +378,18 @@ impl Db {
         }
     }
 
-    /// Extend a lease. `Stale` if it is no longer this worker's.
-    pub async fn heartbeat(&self, r: &JobRef) -> Result<()> {
+    /// Extend a lease, recording the job's progress where the heartbeat carries one. `Stale`
+    /// if it is no longer this worker's.
+    pub async fn heartbeat(&self, r: &JobRef, progress: Option<&Progress>) -> Result<()> {
         // One statement, atomic on its own: the lease is extended only if it is still this one.
         // The worker's liveness is the lease itself; `workers.last_heartbeat` moves with leases
         // and completions.
+        let progress = progress.map(|p| serde_json::to_string(p).expect("serialisable"));
         let n = sqlx::query(
-            "UPDATE jobs SET lease_expires = ? WHERE id = ? AND attempt = ? AND state = 'leased' AND lease_owner = ? AND lease_secret = ?",
+            "UPDATE jobs SET lease_expires = ?, progress = COALESCE(?, progress) WHERE id = ? AND attempt = ? AND state = 'leased' AND lease_owner = ? AND lease_secret = ?",
         )
         .bind(now_ms() + self.cfg.lease_ttl_ms as i64)
+        .bind(progress)
         .bind(r.job_id)
         .bind(r.attempt)
         .bind(&r.worker_id)
@@ -755,10 +758,18 @@ impl Db {
             .map(|r| Failure { kind: r.get(0), key: r.get(1), error_class: r.get::<Option<String>, _>(2).as_deref().and_then(ErrorClass::parse), message: r.get(3), attempts_used: r.get(4) })
             .collect();
         let now = now_ms();
-        let workers = sqlx::query("SELECT w.id, w.host, j.key, w.last_heartbeat, (SELECT COUNT(*) FROM attempts a WHERE a.worker_id = w.id AND a.outcome = 'done') FROM workers w LEFT JOIN jobs j ON j.id = w.current_job ORDER BY w.registered_at")
+        let workers = sqlx::query("SELECT w.id, w.host, j.key, w.last_heartbeat, (SELECT COUNT(*) FROM attempts a WHERE a.worker_id = w.id AND a.outcome = 'done'), j.progress FROM workers w LEFT JOIN jobs j ON j.id = w.current_job ORDER BY w.registered_at")
             .fetch_all(&self.pool).await?
             .iter()
-            .map(|r| WorkerInfo { worker_id: r.get(0), host: r.get(1), current_job: r.get(2), last_heartbeat_ms_ago: now - r.get::<i64, _>(3), jobs_done: r.get(4) })
+            .map(|r| WorkerInfo {
+                worker_id: r.get(0),
+                host: r.get(1),
+                current_job: r.get(2),
+                // Written by this server from a typed value; unreadable text shows as none.
+                progress: r.get::<Option<String>, _>(5).and_then(|p| serde_json::from_str(&p).ok()),
+                last_heartbeat_ms_ago: now - r.get::<i64, _>(3),
+                jobs_done: r.get(4),
+            })
             .collect();
         let recent: i64 =
             sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'done' AND done_at > ?")
@@ -970,7 +981,7 @@ mod tests {
         // The expired worker comes back: heartbeat, complete, fail and release are all stale.
         let r1 = JobRef::of(&w1, &first);
         assert!(matches!(
-            db.heartbeat(&r1).await,
+            db.heartbeat(&r1, None).await,
             Err(DbError::Stale { .. })
         ));
         assert!(matches!(
@@ -1060,7 +1071,7 @@ mod tests {
         let fail = |w: &str| bad_input(w, &j, "forged");
         // Another registered worker with the right job id and attempt: refused every way.
         assert!(matches!(
-            db.heartbeat(&r(&other)).await,
+            db.heartbeat(&r(&other), None).await,
             Err(DbError::Stale { .. })
         ));
         assert!(matches!(
@@ -1088,7 +1099,10 @@ mod tests {
         let mut guessed = j.clone();
         guessed.lease_secret = "0".repeat(32);
         let g = JobRef::of(&holder, &guessed);
-        assert!(matches!(db.heartbeat(&g).await, Err(DbError::Stale { .. })));
+        assert!(matches!(
+            db.heartbeat(&g, None).await,
+            Err(DbError::Stale { .. })
+        ));
         assert!(matches!(
             db.fail(&bad_input(&holder, &guessed, "forged")).await,
             Err(DbError::NotHolder { .. })
@@ -1109,7 +1123,7 @@ mod tests {
         assert_eq!(j.lease_secret.len(), 32);
         // The lease is untouched: its holder heartbeats and completes it.
         assert_eq!(db.status().await.unwrap().counts["leased"], 1);
-        db.heartbeat(&r(&holder)).await.unwrap();
+        db.heartbeat(&r(&holder), None).await.unwrap();
         db.complete(&complete(&holder, &j), |_, _| Ok(vec![]))
             .await
             .unwrap();
@@ -1356,12 +1370,37 @@ mod tests {
         db.check_lease(a.job_id, a.attempt).await.unwrap();
         // A heartbeat extends the lease by the TTL from now.
         let r = JobRef::of(&w, &a);
-        db.heartbeat(&r).await.unwrap();
+        db.heartbeat(&r, None).await.unwrap();
+        // The job's progress rides on heartbeats; `x0 status` shows it on the worker, and a
+        // heartbeat without one keeps the last.
+        let p = Progress {
+            stage: "images".into(),
+            done: 3,
+            total: 8,
+            elapsed_s: 30.0,
+        };
+        db.heartbeat(&r, Some(&p)).await.unwrap();
+        db.heartbeat(&r, None).await.unwrap();
+        let shown = |st: Status| st.workers.into_iter().find_map(|x| x.progress);
+        assert_eq!(shown(db.status().await.unwrap()), Some(p.clone()));
+        assert_eq!(p.eta_s(), Some(50.0));
+        assert_eq!(p.to_string(), "images 3/8, 50 s left");
         assert_eq!(db.reap(now_ms() + 59_000).await.unwrap(), 0);
         assert_eq!(db.reap(now_ms() + 61_000).await.unwrap(), 1);
         // The reaped lease's heartbeat is refused.
-        assert!(matches!(db.heartbeat(&r).await, Err(DbError::Stale { .. })));
+        assert!(matches!(
+            db.heartbeat(&r, None).await,
+            Err(DbError::Stale { .. })
+        ));
         assert!(db.check_lease(a.job_id, a.attempt).await.is_err());
+        // Leased again (past the retry's backoff), the job starts with no progress.
+        sqlx::query("UPDATE jobs SET not_before = 0")
+            .execute(&db.pool)
+            .await
+            .unwrap();
+        let b = lease(&db, &w).await;
+        assert_eq!(b.job_id, a.job_id);
+        assert_eq!(shown(db.status().await.unwrap()), None);
     }
 
     /// Worker ids are unique, name their host and pid; the run's record is written once; the

@@ -61,9 +61,13 @@ fn run_onboard(
         cfg.fit.iterations
     ));
     let layout = x0_bop::layout::DatasetLayout::new(&p.dataset);
+    let total = cfg.fit.iterations as u64;
     let mut progress = |it: usize| {
         if it.is_multiple_of(500) {
             ctx.log(&format!("iteration {it}"));
+        }
+        if it.is_multiple_of(10) {
+            ctx.set_progress("fit", it as u64, total);
         }
         !ctx.cancelled()
     };
@@ -127,20 +131,20 @@ fn run_eval(
         .onboarding
         .clone()
         .unwrap_or_else(|| ctx.run_dir.join("onboarding"));
-    let stats = x0_localize::scene::eval_scene(
-        engine,
-        &p,
-        &onboarding,
-        &ctx.out_dir,
-        &|| ctx.cancelled(),
-        &|l| ctx.log(l),
-    )
-    .map_err(|e| match e {
-        EvalError::Cancelled => JobError::new(ErrorClass::Interrupted, "interrupted by a drain"),
-        EvalError::Bop(b) => bop_error(&b),
-        EvalError::BadInput(m) => JobError::new(ErrorClass::BadInput, m),
-        other => JobError::new(ErrorClass::Internal, other.to_string()),
-    })?;
+    let hooks = x0_localize::scene::Hooks {
+        cancel: &|| ctx.cancelled(),
+        log: &|l| ctx.log(l),
+        progress: &|done, total| ctx.set_progress("images", done as u64, total as u64),
+    };
+    let stats = x0_localize::scene::eval_scene(engine, &p, &onboarding, &ctx.out_dir, &hooks)
+        .map_err(|e| match e {
+            EvalError::Cancelled => {
+                JobError::new(ErrorClass::Interrupted, "interrupted by a drain")
+            }
+            EvalError::Bop(b) => bop_error(&b),
+            EvalError::BadInput(m) => JobError::new(ErrorClass::BadInput, m),
+            other => JobError::new(ErrorClass::Internal, other.to_string()),
+        })?;
     ctx.log(&format!(
         "done: {} images, {} detections, {} estimates, routes {:?}, {:.2} s/image",
         stats.images, stats.detections, stats.estimates, stats.routes, stats.seconds_per_image
@@ -172,6 +176,9 @@ fn run_compute(spec: &JobSpec, ctx: &JobContext) -> Result<JobOutcome, JobError>
             }
         }
         iterations += 1;
+        // Its progress in ms burnt, as the real kinds report theirs (heartbeats carry it).
+        let burnt = (start.elapsed().as_millis() as u64).min(p.ms);
+        ctx.set_progress("compute ms", burnt, p.ms);
         if ctx.cancelled() {
             ctx.log("interrupted");
             return Err(JobError::new(ErrorClass::Interrupted, "drain requested"));

@@ -182,7 +182,42 @@ pub struct JobContext {
     pub out_dir: PathBuf,
     pub cancel: std::sync::Arc<AtomicBool>,
     log: Mutex<Option<std::fs::File>>,
+    /// The job's latest progress, which the attempt's heartbeats carry to the coordinator.
+    progress: std::sync::Arc<Mutex<Option<Progress>>>,
+    started: std::time::Instant,
 }
+
+/// How far a running job is: `done` of `total` units of its current `stage` (`fit`:
+/// iterations, `images`), `elapsed_s` since the attempt started.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Progress {
+    pub stage: String,
+    pub done: u64,
+    pub total: u64,
+    pub elapsed_s: f64,
+}
+
+impl Progress {
+    /// Seconds left at the pace so far; `None` before the first unit is done.
+    pub fn eta_s(&self) -> Option<f64> {
+        (self.done > 0 && self.total >= self.done)
+            .then(|| self.elapsed_s / self.done as f64 * (self.total - self.done) as f64)
+    }
+}
+
+impl std::fmt::Display for Progress {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} {}/{}", self.stage, self.done, self.total)?;
+        match self.eta_s() {
+            Some(s) => write!(f, ", {:.0} s left", s),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Where a job's progress is read from while it runs (the attempt's heartbeat).
+pub type ProgressCell = std::sync::Arc<Mutex<Option<Progress>>>;
 
 impl JobContext {
     pub fn new(
@@ -204,7 +239,26 @@ impl JobContext {
             out_dir,
             cancel,
             log: Mutex::new(Some(f)),
+            progress: Default::default(),
+            started: std::time::Instant::now(),
         })
+    }
+
+    /// Record that `done` of `total` units of `stage` are done.
+    pub fn set_progress(&self, stage: &str, done: u64, total: u64) {
+        if let Ok(mut g) = self.progress.lock() {
+            *g = Some(Progress {
+                stage: stage.to_string(),
+                done,
+                total,
+                elapsed_s: self.started.elapsed().as_secs_f64(),
+            });
+        }
+    }
+
+    /// The cell the progress is kept in, for the heartbeat beside the job.
+    pub fn progress_cell(&self) -> ProgressCell {
+        self.progress.clone()
     }
 
     /// Append a line to the attempt's log.

@@ -86,6 +86,17 @@ pub struct ArtifactEntry {
     pub sha256: String,
 }
 
+/// `/heartbeat`: the lease held, and how far its job is.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct HeartbeatRequest {
+    /// The lease extended (its fields sit at the top level of the JSON).
+    #[serde(flatten)]
+    pub lease: JobRef,
+    /// The job's latest progress, where it reports any.
+    #[serde(default)]
+    pub progress: Option<crate::job::Progress>,
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct CompleteRequest {
     /// The lease completed (its fields sit at the top level of the JSON).
@@ -130,6 +141,9 @@ pub struct WorkerInfo {
     pub worker_id: String,
     pub host: String,
     pub current_job: Option<String>,
+    /// The current job's progress, as its last heartbeat reported it.
+    #[serde(default)]
+    pub progress: Option<crate::job::Progress>,
     pub last_heartbeat_ms_ago: i64,
     pub jobs_done: i64,
 }

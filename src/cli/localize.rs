@@ -117,9 +117,21 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         config: Some(cfg),
     };
     std::fs::create_dir_all(&a.out)?;
-    let stats = eval_scene(&engine, &p, &a.onboarding, &a.out, &|| false, &|l| {
-        tracing::info!("{l}")
-    })?;
+    // Drawn on stderr only when it is a terminal (indicatif hides it otherwise).
+    let pb = indicatif::ProgressBar::new(0).with_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} images eta {eta}")
+            .expect("valid template"),
+    );
+    let hooks = x0_localize::scene::Hooks {
+        cancel: &|| false,
+        log: &|l| pb.suspend(|| tracing::info!("{l}")),
+        progress: &|done, total| {
+            pb.set_length(total as u64);
+            pb.set_position(done as u64);
+        },
+    };
+    let stats = eval_scene(&engine, &p, &a.onboarding, &a.out, &hooks)?;
+    pb.finish_and_clear();
     println!(
         "scene {}: {} images, {} detections, {} estimates, routes {:?}, {:.2} s/image on {}; wrote {}",
         a.scene,

@@ -543,8 +543,12 @@ async fn local_run(
             st.counts["done"], st.counts["failed"], st.counts["leased"]
         ));
         for (i, w) in st.workers.iter().enumerate().take(bars.len()) {
+            let progress = w
+                .progress
+                .as_ref()
+                .map_or(String::new(), |p| format!(" [{p}]"));
             bars[i].set_message(format!(
-                "{} {} ({} done)",
+                "{} {}{progress} ({} done)",
                 w.worker_id,
                 w.current_job.as_deref().unwrap_or("idle"),
                 w.jobs_done
@@ -748,8 +752,12 @@ fn print_status(a: &StatusArgs, s: &Status) -> anyhow::Result<()> {
         );
     }
     for w in s.workers.iter().filter(|w| w.current_job.is_some()) {
+        let progress = w
+            .progress
+            .as_ref()
+            .map_or(String::new(), |p| format!(": {p}"));
         println!(
-            "  running {} on {} ({}) for {:.0} s",
+            "  running {} on {} ({}) for {:.0} s{progress}",
             w.current_job.as_deref().unwrap_or_default(),
             w.worker_id,
             w.host,

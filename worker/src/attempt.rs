@@ -9,7 +9,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
-use x0_protocol::job::{ErrorClass, JobContext, JobError, JobOutcome, JobRunner, JobSpec};
+use x0_protocol::job::{
+    ErrorClass, JobContext, JobError, JobOutcome, JobRunner, JobSpec, ProgressCell,
+};
 use x0_protocol::wire::*;
 
 /// How much of the attempt's log a failure carries.
@@ -68,7 +70,7 @@ impl JobAttempt<'_> {
             }
         };
         let lost = Arc::new(AtomicBool::new(false));
-        let hb = self.heartbeat(lost.clone(), cancel.clone());
+        let hb = self.heartbeat(lost.clone(), cancel.clone(), ctx.progress_cell());
         let result = self.execute(runner, ctx, &cancel, shutdown).await;
         hb.abort();
         if lost.load(Ordering::SeqCst) {
@@ -78,19 +80,25 @@ impl JobAttempt<'_> {
         self.report(result, &paths).await
     }
 
-    /// Heartbeats until aborted; a stale lease (409) marks the attempt lost and cancels it.
+    /// Heartbeats, with the job's latest progress, until aborted; a stale lease (409) marks
+    /// the attempt lost and cancels it.
     fn heartbeat(
         &self,
         lost: Arc<AtomicBool>,
         cancel: Arc<AtomicBool>,
+        progress: ProgressCell,
     ) -> tokio::task::JoinHandle<()> {
         let (client, r) = (self.client.clone(), self.r.clone());
         let every = Duration::from_millis(self.heartbeat_ms.min(self.job.lease_ttl_ms / 3).max(50));
         tokio::spawn(async move {
             loop {
                 tokio::time::sleep(every).await;
+                let body = HeartbeatRequest {
+                    lease: r.clone(),
+                    progress: progress.lock().ok().and_then(|p| p.clone()),
+                };
                 match client
-                    .call::<_, serde_json::Value>("/heartbeat", Some(&r))
+                    .call::<_, serde_json::Value>("/heartbeat", Some(&body))
                     .await
                 {
                     Ok(_) => {}

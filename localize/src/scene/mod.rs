@@ -229,15 +229,36 @@ fn load_object(dir: &Path, obj_id: u32) -> Result<ObjectModel, EvalError> {
     })
 }
 
+/// What the caller of [`eval_scene`] hears while a scene runs.
+pub struct Hooks<'a> {
+    /// Polled before every image: true stops the scene (`EvalError::Cancelled`).
+    pub cancel: &'a dyn Fn() -> bool,
+    /// One line for the job's log.
+    pub log: &'a dyn Fn(&str),
+    /// After every image: (images done, images in the scene).
+    pub progress: &'a dyn Fn(usize, usize),
+}
+
+impl Hooks<'static> {
+    /// Never cancelled, nothing logged, no progress.
+    pub fn none() -> Self {
+        Hooks {
+            cancel: &|| false,
+            log: &|_| {},
+            progress: &|_, _| {},
+        }
+    }
+}
+
 /// Runs one scene; writes `results.csv`, `routes.jsonl` and `stats.json` into `out_dir`.
 pub fn eval_scene(
     engine: &Engine,
     p: &EvalParams,
     onboarding_dir: &Path,
     out_dir: &Path,
-    cancel: &dyn Fn() -> bool,
-    log: &dyn Fn(&str),
+    hooks: &Hooks,
 ) -> Result<SceneStats, EvalError> {
+    let (cancel, log) = (hooks.cancel, hooks.log);
     let cfg = p.config.clone().unwrap_or_default();
     let layout = DatasetLayout::new(&p.dataset);
     let sl = SceneLayout::new(layout.scene_dir(&p.split, p.scene_id));
@@ -296,6 +317,7 @@ pub fn eval_scene(
             n_dets,
             t_scene.elapsed().as_secs_f64(),
         );
+        (hooks.progress)(k + 1, n_images);
     }
     let run::SceneRun {
         mut estimates,
