@@ -47,6 +47,23 @@ pub fn textured_box() -> Gaussians {
     }
 }
 
+/// Small round Gaussians (1.6 mm, nearly opaque) at `means` with RGB `colours` (0..1, degree-0
+/// SH): the test models' common make-up.
+pub fn dots(means: Vec<[f32; 3]>, colours: &[[f64; 3]]) -> Gaussians {
+    let n = means.len();
+    Gaussians {
+        means,
+        log_scales: vec![[1.6f32.ln(); 3]; n],
+        quats: vec![[1.0, 0.0, 0.0, 0.0]; n],
+        opacity_logits: vec![3.0; n],
+        sh: colours
+            .iter()
+            .flat_map(|c| c.map(|v| ((v - 0.5) / 0.282_094_8) as f32))
+            .collect(),
+        sh_degree: 0,
+    }
+}
+
 pub fn camera() -> Camera {
     Camera {
         fx: 300.0,

@@ -829,18 +829,7 @@ mod tests {
                 }
             }
         }
-        let count = means.len();
-        Gaussians {
-            means,
-            log_scales: vec![[1.6f32.ln(); 3]; count],
-            quats: vec![[1.0, 0.0, 0.0, 0.0]; count],
-            opacity_logits: vec![3.0; count],
-            sh: colours
-                .iter()
-                .flat_map(|c| c.map(|v| ((v - 0.5) / 0.282_094_8) as f32))
-                .collect(),
-            sh_degree: 0,
-        }
+        crate::testutil::dots(means, &colours)
     }
 
     #[test]
@@ -951,18 +940,8 @@ mod tests {
                 colours.push(0.5);
             }
         }
-        let n = means.len();
-        Gaussians {
-            means,
-            log_scales: vec![[1.6f32.ln(); 3]; n],
-            quats: vec![[1.0, 0.0, 0.0, 0.0]; n],
-            opacity_logits: vec![3.0; n],
-            sh: colours
-                .iter()
-                .flat_map(|&c| [(c - 0.5) / 0.282_094_8; 3])
-                .collect(),
-            sh_degree: 0,
-        }
+        let colours: Vec<[f64; 3]> = colours.iter().map(|&c| [c; 3]).collect();
+        crate::testutil::dots(means, &colours)
     }
 
     #[test]
