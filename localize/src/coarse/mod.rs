@@ -593,10 +593,7 @@ impl Verifier<'_> {
         }
         // The best turned one gets the polish too: ICP leaves a right rotation 10° off (a
         // face sliding along its own plane), and a wrong pose fitted exactly beats it there.
-        if let Some(i) = (first..cands.len()).min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0)) {
-            self.polish_one(&mut cands[i], &mut scored[i])?;
-        }
-        Ok(())
+        self.polish_best_since(first, cands, scored)
     }
 
     /// The chosen candidate turned about each of the model's axes of revolution by every
@@ -621,6 +618,16 @@ impl Verifier<'_> {
             scored.push(self.score(&c.pose));
             cands.push(c);
         }
+        self.polish_best_since(first, cands, scored)
+    }
+
+    /// Polishes the best of the candidates added since `first`, if any.
+    fn polish_best_since(
+        &self,
+        first: usize,
+        cands: &mut [Candidate],
+        scored: &mut [(f64, f64)],
+    ) -> Result<(), String> {
         if let Some(i) = (first..cands.len()).min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0)) {
             self.polish_one(&mut cands[i], &mut scored[i])?;
         }
