@@ -20,6 +20,13 @@ pub struct Estimate {
     pub time: f64,
 }
 
+impl Estimate {
+    /// The estimated object-to-camera pose.
+    pub fn pose(&self) -> x0_core::geom::Pose {
+        x0_core::geom::Pose::from_bop(&self.r, &self.t)
+    }
+}
+
 /// A row that could not be read, as the toolkit would refuse it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RowError {

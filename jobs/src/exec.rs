@@ -164,6 +164,7 @@ fn run_compute(spec: &JobSpec, ctx: &JobContext) -> Result<JobOutcome, JobError>
     let start = Instant::now();
     let mut acc = 0x9E37_79B9_7F4A_7C15u64;
     let mut iterations = 0u64;
+    let mut reported = 0u64;
     while start.elapsed() < Duration::from_millis(p.ms) {
         if p.sleep {
             std::thread::sleep(
@@ -176,9 +177,13 @@ fn run_compute(spec: &JobSpec, ctx: &JobContext) -> Result<JobOutcome, JobError>
             }
         }
         iterations += 1;
-        // Its progress in ms burnt, as the real kinds report theirs (heartbeats carry it).
+        // Its progress in ms burnt, as the real kinds report theirs (heartbeats carry it),
+        // recorded every 10 ms rather than every pass of this hot loop.
         let burnt = (start.elapsed().as_millis() as u64).min(p.ms);
-        ctx.set_progress("compute ms", burnt, p.ms);
+        if burnt / 10 != reported / 10 {
+            reported = burnt;
+            ctx.set_progress("compute ms", burnt, p.ms);
+        }
         if ctx.cancelled() {
             ctx.log("interrupted");
             return Err(JobError::new(ErrorClass::Interrupted, "drain requested"));

@@ -608,17 +608,25 @@ impl Verifier<'_> {
         cands: &mut Vec<Candidate>,
         scored: &mut Vec<(f64, f64)>,
     ) -> Result<(), String> {
-        let steps = self.cfg.axis_steps;
-        if steps < 2 || self.object.symmetry.axes.is_empty() {
+        let turns = self.sweep_turns();
+        if turns.is_empty() {
             return Ok(());
         }
-        let turns = axis_turns(&self.object.symmetry.axes, steps);
         let first = cands.len();
         for c in candidates::turned(centre, &cands[best_scored(scored)], &turns) {
             scored.push(self.score(&c.pose));
             cands.push(c);
         }
         self.polish_best_since(first, cands, scored)
+    }
+
+    /// The axis sweep's turns: about each of the model's axes of revolution by every
+    /// 360°/`cfg.axis_steps` (none without such an axis, or with fewer than 2 steps).
+    fn sweep_turns(&self) -> Vec<Matrix3<f64>> {
+        match self.cfg.axis_steps {
+            steps if steps >= 2 => axis_turns(&self.object.symmetry.axes, steps),
+            _ => Vec::new(),
+        }
     }
 
     /// Polishes the best of the candidates added since `first`, if any.
@@ -648,10 +656,7 @@ impl Verifier<'_> {
     fn turned_beats(&self, centre: &Vector3<f64>, cand: &Candidate, score: f64) -> bool {
         // Lazily: the fast path stops at the first turn that beats the candidate.
         let turns = self.asymmetric_turns(centre);
-        let sweep = match self.cfg.axis_steps {
-            steps if steps >= 2 => axis_turns(&self.object.symmetry.axes, steps),
-            _ => Vec::new(),
-        };
+        let sweep = self.sweep_turns();
         candidates::turned(centre, cand, &turns)
             .into_iter()
             .any(|c| self.score(&self.align(&c.pose)).0 < score)

@@ -362,16 +362,20 @@ fn load_models(
     Ok(models)
 }
 
-/// One line per image done, with the time left at the scene's pace so far: a scene of a
-/// large dataset takes minutes to hours on a CPU.
+/// One line per image done, with the time left at the scene's pace so far (a scene of a
+/// large dataset takes minutes to hours on a CPU), as a job's progress reads in `x0 status`.
 fn progress(scene_id: u32, done: usize, total: usize, detections: usize, elapsed_s: f64) {
-    let left_s = elapsed_s / done as f64 * (total - done) as f64;
+    let p = x0_protocol::job::Progress {
+        stage: "images".into(),
+        done: done as u64,
+        total: total as u64,
+        elapsed_s,
+    };
     tracing::info!(
         scene = scene_id,
         detections,
         elapsed_s = format!("{elapsed_s:.0}"),
-        left_s = format!("{left_s:.0}"),
-        "image {done}/{total} done"
+        "{p}"
     );
 }
 

@@ -6,11 +6,12 @@
 use super::ReportError;
 use crate::records::RunRecords;
 use std::collections::{BTreeMap, HashMap};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use x0_bop::image::RgbImage;
 use x0_bop::layout::{DatasetLayout, SceneLayout};
 use x0_bop::models::Mesh;
 use x0_bop::results::Estimate;
+use x0_bop::scene::{SceneCamera, SceneGt};
 use x0_core::geom::Pose;
 use x0_render::{Camera, DrawItem, RenderOptions};
 
@@ -38,10 +39,7 @@ pub struct GalleryImage {
 /// its results, in scene order. Empty where the run names no dataset. A scene whose images
 /// or models cannot be read is left out with a warning: the report is about the run, and an
 /// image it cannot draw must not keep the rest from being written.
-pub fn gallery(
-    records: &RunRecords,
-    route_colour: impl Fn(&str) -> [u8; 3],
-) -> Result<Vec<GalleryImage>, ReportError> {
+pub fn gallery(records: &RunRecords) -> Result<Vec<GalleryImage>, ReportError> {
     let (Some(dataset), split) = (&records.config.dataset, &records.config.split) else {
         return Ok(Vec::new());
     };
@@ -67,16 +65,18 @@ pub fn gallery(
             .artifact("eval", &job.key, "routes.jsonl")
             .map(|a| read_routes(&records.artifact_path(a)))
             .unwrap_or_default();
-        let scene = Scene {
-            key: &job.key,
-            dir: SceneLayout::new(layout.scene_dir(split, scene_id)),
-            routes: &routes,
+        let scene = match Scene::open(&job.key, layout.scene_dir(split, scene_id), &routes) {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::warn!("gallery: scene {}: {e}", job.key);
+                continue;
+            }
         };
         let mut ims: Vec<u32> = estimates.iter().map(|e| e.im_id).collect();
         ims.dedup();
         for im_id in ims.into_iter().take(IMAGES_PER_SCENE) {
             let mine: Vec<&Estimate> = estimates.iter().filter(|e| e.im_id == im_id).collect();
-            match scene.draw(im_id, &mine, &mut meshes, &route_colour) {
+            match scene.draw(im_id, &mine, &mut meshes) {
                 Ok(g) => out.push(g),
                 Err(e) => tracing::warn!("gallery: scene {} image {im_id}: {e}", job.key),
             }
@@ -126,45 +126,57 @@ impl<'a> Meshes<'a> {
     }
 }
 
+/// One scene's files, read once for all its drawn images.
 struct Scene<'a> {
     key: &'a str,
     dir: SceneLayout,
+    cameras: SceneCamera,
+    /// The split's GT, where it has any.
+    gt: Option<SceneGt>,
     routes: &'a Routes,
 }
 
-impl Scene<'_> {
+impl<'a> Scene<'a> {
+    fn open(key: &'a str, dir: PathBuf, routes: &'a Routes) -> Result<Self, String> {
+        let dir = SceneLayout::new(dir);
+        let cameras =
+            x0_bop::scene::read_scene_camera(&dir.scene_camera()).map_err(|e| e.to_string())?;
+        let gt_path = dir.scene_gt();
+        let gt = if gt_path.is_file() {
+            Some(x0_bop::scene::read_scene_gt(&gt_path).map_err(|e| e.to_string())?)
+        } else {
+            None
+        };
+        Ok(Scene {
+            key,
+            dir,
+            cameras,
+            gt,
+            routes,
+        })
+    }
+
     fn draw(
         &self,
         im_id: u32,
         estimates: &[&Estimate],
         meshes: &mut Meshes,
-        route_colour: &dyn Fn(&str) -> [u8; 3],
     ) -> Result<GalleryImage, String> {
         let path = (self.dir.find_image("rgb", im_id))
             .or_else(|_| self.dir.find_image("gray", im_id))
             .map_err(|e| e.to_string())?;
         let mut img = RgbImage::read(&path).map_err(|e| e.to_string())?;
-        let cams = x0_bop::scene::read_scene_camera(&self.dir.scene_camera())
-            .map_err(|e| e.to_string())?;
-        let k = x0_bop::scene::camera_k(&self.dir.scene_camera(), &cams, im_id)
+        let k = x0_bop::scene::camera_k(&self.dir.scene_camera(), &self.cameras, im_id)
             .map_err(|e| e.to_string())?;
         let cam = Camera::from_k(&k, img.width, img.height);
-        let gt_path = self.dir.scene_gt();
-        let gt: Vec<(u32, Pose)> = if gt_path.is_file() {
-            let gt = x0_bop::scene::read_scene_gt(&gt_path).map_err(|e| e.to_string())?;
-            gt.get(&im_id)
-                .into_iter()
-                .flatten()
-                .filter(|g| !g.is_placeholder())
-                .map(|g| (g.obj_id, g.pose()))
-                .collect()
-        } else {
-            Vec::new()
-        };
-        let est: Vec<(u32, Pose)> = estimates
-            .iter()
-            .map(|e| (e.obj_id, estimate_pose(e)))
+        let gt: Vec<(u32, Pose)> = (self.gt.as_ref())
+            .and_then(|gt| gt.get(&im_id))
+            .into_iter()
+            .flatten()
+            .filter(|g| !g.is_placeholder())
+            .map(|g| (g.obj_id, g.pose()))
             .collect();
+        let est: Vec<(u32, Pose)> = estimates.iter().map(|e| (e.obj_id, e.pose())).collect();
         for (obj, _) in gt.iter().chain(&est) {
             meshes.load(*obj)?;
         }
@@ -174,7 +186,8 @@ impl Scene<'_> {
             .iter()
             .map(|e| {
                 let route = self.routes.get(&(e.im_id, e.obj_id, e.score.to_bits()));
-                route_colour(route.map_or("none", String::as_str))
+                let c = super::route_colour(route.map_or("none", String::as_str));
+                [c.0, c.1, c.2]
             })
             .collect();
         outline(&mut img, &cam, meshes, &est, &colours);
@@ -188,13 +201,6 @@ impl Scene<'_> {
             png_base64: base64_encode(&png),
         })
     }
-}
-
-fn estimate_pose(e: &Estimate) -> Pose {
-    Pose::new(
-        nalgebra::Matrix3::from_row_slice(&e.r),
-        nalgebra::Vector3::new(e.t[0], e.t[1], e.t[2]),
-    )
 }
 
 /// Draws the outline of each posed model (2 px wide, inside its silhouette) in its colour.

@@ -173,6 +173,20 @@ fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, ReportErr
     })
 }
 
+/// A `DeviceInfo` as a worker registered it or a job recorded it: "name (backend)"; `device`
+/// names it (`name` in older runs); "-" where neither is there.
+fn device_label(info: &serde_json::Value) -> String {
+    let name = info.get("device").or_else(|| info.get("name"));
+    match (
+        name.and_then(|v| v.as_str()),
+        info.get("backend").and_then(|v| v.as_str()),
+    ) {
+        (Some(n), Some(b)) => format!("{n} ({b})"),
+        (Some(n), None) => n.to_string(),
+        (None, _) => "-".into(),
+    }
+}
+
 /// Build the report's numbers from a run's records.
 pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, ReportError> {
     let attempts = &records.attempts;
@@ -194,17 +208,7 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
             .sum();
         let span = mine.iter().filter_map(|a| a.ended_at).max().unwrap_or(0)
             - mine.iter().map(|a| a.started_at).min().unwrap_or(0);
-        // The worker's `DeviceInfo` as it registered: `device` names it (`name` in older runs).
-        let device = (w.device.get("device").or_else(|| w.device.get("name")))
-            .and_then(|v| v.as_str())
-            .map(|n| {
-                let backend = w.device.get("backend").and_then(|v| v.as_str());
-                match backend {
-                    Some(b) => format!("{n} ({b})"),
-                    None => n.to_string(),
-                }
-            })
-            .unwrap_or_else(|| "-".into());
+        let device = device_label(&w.device);
         workers.push(WorkerRow {
             worker_id: w.id.clone(),
             host: w.host.clone(),
@@ -352,10 +356,7 @@ pub fn build(records: &RunRecords, scaling: Option<&Path>) -> Result<Report, Rep
         scaling,
         accuracy: quality::accuracy(&records.run)?,
         onboarding: quality::onboarding(records)?,
-        gallery: gallery::gallery(records, |route| {
-            let c = route_colour(route);
-            [c.0, c.1, c.2]
-        })?,
+        gallery: gallery::gallery(records)?,
     })
 }
 

@@ -62,12 +62,6 @@ pub fn onboarding(records: &RunRecords) -> Result<Vec<ObjectRow>, ReportError> {
             continue;
         };
         let t: TrainJson = read_json(&records.artifact_path(a))?;
-        let device = t.device.get("device").and_then(|v| v.as_str()).map(|d| {
-            match t.device.get("backend").and_then(|v| v.as_str()) {
-                Some(b) => format!("{d} ({b})"),
-                None => d.to_string(),
-            }
-        });
         rows.push(ObjectRow {
             obj: job.key.clone(),
             heldout_psnr: t.heldout_psnr,
@@ -81,7 +75,7 @@ pub fn onboarding(records: &RunRecords) -> Result<Vec<ObjectRow>, ReportError> {
                 .and_then(|v| v.as_u64())
                 .unwrap_or(0) as usize,
             iterations_per_s: t.iterations_per_s,
-            device: device.unwrap_or_else(|| "-".into()),
+            device: super::device_label(&t.device),
             curve: t.curve.iter().map(|p| (p.iteration, p.psnr)).collect(),
         });
     }
