@@ -54,7 +54,7 @@ fn onboard_all(root: &Path, onb: &Path) {
     for obj in [1, 2] {
         let out = onb.join(format!("obj_{obj:06}"));
         std::fs::create_dir_all(&out).unwrap();
-        x0_onboard::onboard_static(&engine, &layout, obj, &cfg, &out, &mut |_| true).unwrap();
+        x0_onboard::onboard_static(&engine, &layout, obj, &cfg, &out, &mut |_| true, None).unwrap();
     }
 }
 

@@ -125,7 +125,8 @@ fn static_onboarding_fits_a_model_that_matches_unseen_views() {
         ..Default::default()
     };
     let full =
-        x0_onboard::onboard_static(&engine, &layout, obj, &all, out.path(), &mut |_| true).unwrap();
+        x0_onboard::onboard_static(&engine, &layout, obj, &all, out.path(), &mut |_| true, None)
+            .unwrap();
     let report = &full.fit;
     eprintln!(
         "held-out PSNR {:.2} dB SSIM {:.4}, {} -> {} Gaussians, curve {:?}",

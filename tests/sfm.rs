@@ -83,6 +83,7 @@ fn dynamic_onboarding_recovers_metric_poses_in_the_object_frame() {
             out.path(),
             &|| false,
             &mut |_| true,
+            None,
         )
         .unwrap();
         let (fit, sfm) = (r.fit, r.sfm.unwrap());
@@ -157,6 +158,7 @@ fn run_dynamic(layout: &DatasetLayout, cfg: &SfmConfig, out: &Path) -> Result<()
         out,
         &|| false,
         &mut |_| true,
+        None,
     )
     .map(|_| ())
 }

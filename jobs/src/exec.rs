@@ -71,6 +71,10 @@ fn run_onboard(
         }
         !ctx.cancelled()
     };
+    let log = |l: &str| ctx.log(l);
+    let resume = ctx
+        .checkpoints()
+        .map(|store| x0_onboard::fit::Resume { store, log: &log });
     let result = if p.source == x0_onboard::OnboardSource::Dynamic {
         ctx.log(&format!(
             "recovering poses with COLMAP ({}, {} matcher); its log is sfm/colmap.log",
@@ -85,6 +89,7 @@ fn run_onboard(
             &ctx.out_dir,
             &|| ctx.cancelled(),
             &mut progress,
+            resume.as_ref(),
         )
         .inspect(|r| {
             if let Some(s) = &r.sfm {
@@ -95,7 +100,15 @@ fn run_onboard(
             }
         })
     } else {
-        x0_onboard::onboard_static(engine, &layout, p.obj_id, &cfg, &ctx.out_dir, &mut progress)
+        x0_onboard::onboard_static(
+            engine,
+            &layout,
+            p.obj_id,
+            &cfg,
+            &ctx.out_dir,
+            &mut progress,
+            resume.as_ref(),
+        )
     };
     let report = result.map_err(|e| match e {
         x0_onboard::OnboardError::Cancelled => {

@@ -11,7 +11,11 @@
 use serde::{Deserialize, Serialize};
 use x0_kernels::engine::Engine;
 use x0_kernels::optim::DensifyStats;
-use x0_kernels::splat::{Camera, Gaussians, PixelGrads, SplitMix, sh_coeffs};
+use x0_kernels::splat::{Camera, GaussianGrads, Gaussians, PixelGrads, SplitMix, sh_coeffs};
+
+mod checkpoint;
+
+pub use checkpoint::Resume;
 
 use super::hull::View;
 use super::loss::{l1_dssim, psnr, ssim_and_grad};
@@ -39,6 +43,14 @@ pub struct FitConfig {
     pub densify_grad: f64,
     pub max_gaussians: usize,
     pub seed: u64,
+    /// Iterations between checkpoints of a job's fit (0: only when a drain stops it); not
+    /// part of a checkpoint's fingerprint, since it does not change the result.
+    #[serde(default = "default_checkpoint_every")]
+    pub checkpoint_every: usize,
+}
+
+fn default_checkpoint_every() -> usize {
+    500
 }
 
 impl Default for FitConfig {
@@ -58,6 +70,7 @@ impl Default for FitConfig {
             densify_grad: 2e-4,
             max_gaussians: 200_000,
             seed: 0,
+            checkpoint_every: default_checkpoint_every(),
         }
     }
 }
@@ -85,7 +98,11 @@ pub struct FitReport {
     pub curve: Vec<CurvePoint>,
     pub heldout_psnr: f64,
     pub heldout_ssim: f64,
+    /// Iterations per second of this attempt's fit (from `resumed_from` where it resumed).
     pub iterations_per_s: f64,
+    /// The iteration this attempt's fit resumed from (a checkpoint of an earlier attempt).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resumed_from: Option<usize>,
     pub stage_ms: std::collections::BTreeMap<String, f64>,
 }
 
@@ -150,8 +167,9 @@ fn composite(t: &TrainView, bg: [f32; 3]) -> Vec<f32> {
     out
 }
 
-/// Adam state of every parameter group, kept in step with the Gaussians.
-struct Optim {
+/// Adam state of every parameter group, kept in step with the Gaussians: (first, second)
+/// moments.
+pub(crate) struct Optim {
     means: (Vec<f32>, Vec<f32>),
     scales: (Vec<f32>, Vec<f32>),
     quats: (Vec<f32>, Vec<f32>),
@@ -193,6 +211,183 @@ fn adam(
     }
 }
 
+/// Everything the fit carries from one iteration to the next: a checkpoint saves it whole,
+/// so that a resumed fit continues exactly as the uninterrupted one would have.
+pub(crate) struct FitState {
+    /// The iteration about to run.
+    pub iteration: usize,
+    pub gaussians: Gaussians,
+    pub gaussians_initial: usize,
+    optim: Optim,
+    /// View-space gradient statistics since the last density control.
+    stats: DensifyStats,
+    /// Picks the view and the background of every iteration, and the split samples.
+    rng: SplitMix,
+    adam_t: u32,
+    pub curve: Vec<CurvePoint>,
+    /// Loss and PSNR summed since the last curve point, over `acc_n` iterations.
+    loss_acc: f64,
+    psnr_acc: f64,
+    acc_n: usize,
+}
+
+impl FitState {
+    fn new(init: Gaussians, seed: u64) -> Self {
+        FitState {
+            iteration: 0,
+            gaussians_initial: init.len(),
+            optim: Optim::new(init.len(), init.k()),
+            stats: DensifyStats::new(init.len()),
+            gaussians: init,
+            rng: SplitMix(seed ^ 0x5eed),
+            adam_t: 0,
+            curve: Vec::new(),
+            loss_acc: 0.0,
+            psnr_acc: 0.0,
+            acc_n: 0,
+        }
+    }
+}
+
+/// One iteration: a random training view on a random background, the loss's gradients,
+/// Adam, density control, the curve.
+fn step(
+    engine: &Engine,
+    train: &[TrainView],
+    cfg: &FitConfig,
+    extent: f64,
+    st: &mut FitState,
+) -> Result<(), FitError> {
+    let it = st.iteration;
+    let v = &train[(st.rng.next_u64() % train.len() as u64) as usize];
+    let bg = [
+        st.rng.range(0.0, 1.0) as f32,
+        st.rng.range(0.0, 1.0) as f32,
+        st.rng.range(0.0, 1.0) as f32,
+    ];
+    let (gr, loss, step_psnr) = gradients(engine, &st.gaussians, v, bg, cfg)?;
+    st.loss_acc += loss;
+    st.psnr_acc += step_psnr;
+    st.acc_n += 1;
+    st.adam_t += 1;
+    let frac = it as f64 / cfg.iterations.max(1) as f64;
+    let (lr_mean0, lr_mean1) = (1.6e-4 * extent, 1.6e-6 * extent);
+    let lr_mean = (lr_mean0.ln() * (1.0 - frac) + lr_mean1.ln() * frac).exp() as f32;
+    let band = (it / cfg.sh_interval.max(1)).min(cfg.sh_degree as usize) as u32;
+    update(
+        &mut st.gaussians,
+        &gr,
+        &mut st.optim,
+        st.adam_t,
+        lr_mean,
+        band,
+    );
+    // Density control.
+    let densify_until = (cfg.densify_until * cfg.iterations as f64) as usize;
+    if it < densify_until {
+        st.stats.accumulate(&gr.mean2d_norm, &gr.radii);
+        if it >= cfg.densify_from && it % cfg.densify_every == 0 {
+            // 3DGS measures the view-space gradient in NDC units: pixels × W/2.
+            let thr = cfg.densify_grad / (0.5 * v.cam.width as f64);
+            densify(
+                &mut st.gaussians,
+                &mut st.optim,
+                &st.stats,
+                thr as f32,
+                extent,
+                cfg.max_gaussians,
+                &mut st.rng,
+            );
+            st.stats = DensifyStats::new(st.gaussians.len());
+        }
+    }
+    if it % 50 == 0 || it + 1 == cfg.iterations {
+        st.curve.push(CurvePoint {
+            iteration: it,
+            loss: st.loss_acc / st.acc_n.max(1) as f64,
+            psnr: st.psnr_acc / st.acc_n.max(1) as f64,
+            gaussians: st.gaussians.len(),
+        });
+        st.loss_acc = 0.0;
+        st.psnr_acc = 0.0;
+        st.acc_n = 0;
+    }
+    Ok(())
+}
+
+/// The loss of one view's render against its composited image, and its gradients:
+/// (gradients, loss, PSNR).
+fn gradients(
+    engine: &Engine,
+    g: &Gaussians,
+    v: &TrainView,
+    bg: [f32; 3],
+    cfg: &FitConfig,
+) -> Result<(GaussianGrads, f64, f64), FitError> {
+    let target = composite(v, bg);
+    let (w, h) = (v.cam.width as usize, v.cam.height as usize);
+    let npx = (w * h) as f64;
+    let mut step_loss = 0.0;
+    let mut step_psnr = 0.0;
+    let (_, gr) = engine
+        .render_then_backward(g, &v.cam, &v.pose, bg, &mut |out| {
+            let (loss, dcol) = l1_dssim(&out.color, &target, w, h, 3, cfg.lambda_dssim);
+            let mut dl = PixelGrads {
+                color: dcol,
+                alpha: vec![0.0; w * h],
+                depth: vec![0.0; w * h],
+            };
+            let mut mask_loss = 0.0;
+            for i in 0..w * h {
+                let d = out.alpha[i] - v.mask[i] as u8 as f32;
+                mask_loss += d.abs() as f64;
+                dl.alpha[i] = (cfg.mask_weight * d.signum() as f64 / npx) as f32;
+            }
+            step_loss = loss + cfg.mask_weight * mask_loss / npx;
+            step_psnr = psnr(&out.color, &target, 3, None);
+            dl
+        })
+        .map_err(|e| e.to_string())?;
+    Ok((gr, step_loss, step_psnr))
+}
+
+/// Adam on every parameter group, with the position LR `lr_mean` and the SH bands above
+/// `band` frozen (DC at 2.5e-3, higher bands at a twentieth).
+fn update(g: &mut Gaussians, gr: &GaussianGrads, opt: &mut Optim, t: u32, lr_mean: f32, band: u32) {
+    let k = g.k();
+    let mut means = flat3(&g.means);
+    adam(&mut means, &flat3(&gr.means), &mut opt.means, t, |_| {
+        lr_mean
+    });
+    let mut scales = flat3(&g.log_scales);
+    adam(
+        &mut scales,
+        &flat3(&gr.log_scales),
+        &mut opt.scales,
+        t,
+        |_| 5e-3,
+    );
+    let mut quats: Vec<f32> = g.quats.iter().flatten().copied().collect();
+    let gq: Vec<f32> = gr.quats.iter().flatten().copied().collect();
+    adam(&mut quats, &gq, &mut opt.quats, t, |_| 1e-3);
+    adam(
+        &mut g.opacity_logits,
+        &gr.opacity_logits,
+        &mut opt.opacity,
+        t,
+        |_| 5e-2,
+    );
+    let active = sh_coeffs(band);
+    adam(&mut g.sh, &gr.sh, &mut opt.sh, t, |j| match (j / 3) % k {
+        0 => 2.5e-3,
+        c if c < active => 2.5e-3 / 20.0,
+        _ => 0.0,
+    });
+    g.means = means.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+    g.log_scales = scales.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
+    g.quats = quats.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
+}
+
 fn flat3(v: &[[f32; 3]]) -> Vec<f32> {
     v.iter().flatten().copied().collect()
 }
@@ -214,7 +409,9 @@ impl From<String> for FitError {
 }
 
 /// Fits a model to `views`, starting from `init`. `on_progress(iteration)` is called every
-/// iteration (progress bars, cancellation checks: return false to stop).
+/// iteration (progress bars, cancellation checks: return false to stop). With `resume`, the
+/// fit starts from the newest valid checkpoint of the same inputs, saves one every
+/// `checkpoint_every` iterations and one when it is stopped.
 pub fn fit(
     engine: &Engine,
     views: &[View],
@@ -222,6 +419,7 @@ pub fn fit(
     extent: f64,
     cfg: &FitConfig,
     on_progress: &mut dyn FnMut(usize) -> bool,
+    resume: Option<&Resume>,
 ) -> Result<(Gaussians, FitReport), FitError> {
     let t0 = std::time::Instant::now();
     let all: Vec<TrainView> = views
@@ -241,131 +439,39 @@ pub fn fit(
             "no training views left after holding out every k-th view".into(),
         ));
     }
-    let mut g = init;
-    g.check()?;
-    let k = g.k();
-    let mut opt = Optim::new(g.len(), k);
-    let mut stats = DensifyStats::new(g.len());
-    let mut rng = SplitMix(cfg.seed ^ 0x5eed);
-    let mut curve = Vec::new();
-    let gaussians_initial = g.len();
-    let densify_until = (cfg.densify_until * cfg.iterations as f64) as usize;
-    let lr_mean0 = 1.6e-4 * extent;
-    let lr_mean1 = 1.6e-6 * extent;
-    let mut adam_t = 0u32;
-    let mut loss_acc = 0.0;
-    let mut psnr_acc = 0.0;
-    let mut acc_n = 0;
-    for it in 0..cfg.iterations {
+    init.check()?;
+    let fingerprint = checkpoint::fingerprint(cfg, views);
+    let mut st = match resume {
+        Some(r) => checkpoint::newest(r, &fingerprint, cfg.iterations),
+        None => None,
+    }
+    .unwrap_or_else(|| FitState::new(init, cfg.seed));
+    let resumed_from = (st.iteration > 0).then_some(st.iteration);
+    let gaussians_initial = st.gaussians_initial;
+    let start = st.iteration;
+    for it in start..cfg.iterations {
+        st.iteration = it;
         if !on_progress(it) {
+            // A drain: leave the state behind for the next attempt, then stop.
+            if let Some(r) = resume {
+                checkpoint::save(r, &fingerprint, &st);
+            }
             return Err(FitError::Cancelled);
         }
-        let v = &train[(rng.next_u64() % train.len() as u64) as usize];
-        let bg = [
-            rng.range(0.0, 1.0) as f32,
-            rng.range(0.0, 1.0) as f32,
-            rng.range(0.0, 1.0) as f32,
-        ];
-        let target = composite(v, bg);
-        let (w, h) = (v.cam.width as usize, v.cam.height as usize);
-        let npx = (w * h) as f64;
-        let mut step_loss = 0.0;
-        let mut step_psnr = 0.0;
-        let (_, gr) = engine
-            .render_then_backward(&g, &v.cam, &v.pose, bg, &mut |out| {
-                let (loss, dcol) = l1_dssim(&out.color, &target, w, h, 3, cfg.lambda_dssim);
-                let mut dl = PixelGrads {
-                    color: dcol,
-                    alpha: vec![0.0; w * h],
-                    depth: vec![0.0; w * h],
-                };
-                let mut mask_loss = 0.0;
-                for i in 0..w * h {
-                    let d = out.alpha[i] - v.mask[i] as u8 as f32;
-                    mask_loss += d.abs() as f64;
-                    dl.alpha[i] = (cfg.mask_weight * d.signum() as f64 / npx) as f32;
-                }
-                step_loss = loss + cfg.mask_weight * mask_loss / npx;
-                step_psnr = psnr(&out.color, &target, 3, None);
-                dl
-            })
-            .map_err(|e| e.to_string())?;
-        loss_acc += step_loss;
-        psnr_acc += step_psnr;
-        acc_n += 1;
-        // Adam, with the position LR decayed exponentially and inactive SH bands frozen.
-        adam_t += 1;
-        let frac = it as f64 / cfg.iterations.max(1) as f64;
-        let lr_mean = (lr_mean0.ln() * (1.0 - frac) + lr_mean1.ln() * frac).exp() as f32;
-        let mut means = flat3(&g.means);
-        adam(
-            &mut means,
-            &flat3(&gr.means),
-            &mut opt.means,
-            adam_t,
-            |_| lr_mean,
-        );
-        let mut scales = flat3(&g.log_scales);
-        adam(
-            &mut scales,
-            &flat3(&gr.log_scales),
-            &mut opt.scales,
-            adam_t,
-            |_| 5e-3,
-        );
-        let mut quats: Vec<f32> = g.quats.iter().flatten().copied().collect();
-        let gq: Vec<f32> = gr.quats.iter().flatten().copied().collect();
-        adam(&mut quats, &gq, &mut opt.quats, adam_t, |_| 1e-3);
-        adam(
-            &mut g.opacity_logits,
-            &gr.opacity_logits,
-            &mut opt.opacity,
-            adam_t,
-            |_| 5e-2,
-        );
-        // SH: DC at 2.5e-3, higher bands at a twentieth; bands above the current degree frozen.
-        let band = (it / cfg.sh_interval.max(1)).min(cfg.sh_degree as usize) as u32;
-        let active = sh_coeffs(band);
-        adam(&mut g.sh, &gr.sh, &mut opt.sh, adam_t, |j| {
-            match (j / 3) % k {
-                0 => 2.5e-3,
-                c if c < active => 2.5e-3 / 20.0,
-                _ => 0.0,
-            }
-        });
-        g.means = means.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
-        g.log_scales = scales.chunks(3).map(|c| [c[0], c[1], c[2]]).collect();
-        g.quats = quats.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
-        // Density control.
-        if it < densify_until {
-            stats.accumulate(&gr.mean2d_norm, &gr.radii);
-            if it >= cfg.densify_from && it % cfg.densify_every == 0 {
-                // 3DGS measures the view-space gradient in NDC units: pixels × W/2.
-                let thr = cfg.densify_grad / (0.5 * w as f64);
-                densify(
-                    &mut g,
-                    &mut opt,
-                    &stats,
-                    thr as f32,
-                    extent,
-                    cfg.max_gaussians,
-                    &mut rng,
-                );
-                stats = DensifyStats::new(g.len());
-            }
+        if let Some(r) = resume
+            && it > start
+            && cfg.checkpoint_every > 0
+            && it % cfg.checkpoint_every == 0
+        {
+            checkpoint::save(r, &fingerprint, &st);
         }
-        if it % 50 == 0 || it + 1 == cfg.iterations {
-            curve.push(CurvePoint {
-                iteration: it,
-                loss: loss_acc / acc_n.max(1) as f64,
-                psnr: psnr_acc / acc_n.max(1) as f64,
-                gaussians: g.len(),
-            });
-            loss_acc = 0.0;
-            psnr_acc = 0.0;
-            acc_n = 0;
-        }
+        step(engine, &train, cfg, extent, &mut st)?;
     }
+    let FitState {
+        gaussians: g,
+        curve,
+        ..
+    } = st;
     let train_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = std::time::Instant::now();
     let (mut p_sum, mut s_sum) = (0.0, 0.0);
@@ -406,7 +512,8 @@ pub fn fit(
         } else {
             s_sum / nh
         },
-        iterations_per_s: cfg.iterations as f64 / (train_ms / 1e3),
+        iterations_per_s: (cfg.iterations - start) as f64 / (train_ms / 1e3),
+        resumed_from,
         stage_ms: [
             ("train".to_string(), train_ms),
             ("evaluate".to_string(), t1.elapsed().as_secs_f64() * 1e3),

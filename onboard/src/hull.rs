@@ -311,11 +311,11 @@ pub fn init_gaussians(hull: &Hull, sh_degree: u32) -> Gaussians {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// Views on a ring around a sphere of radius 30 mm, masks by exact projection.
-    fn sphere_views() -> Vec<View> {
+    pub(crate) fn sphere_views() -> Vec<View> {
         let (w, h) = (96u32, 80u32);
         let k = [120.0, 0.0, 48.0, 0.0, 120.0, 40.0, 0.0, 0.0, 1.0];
         let mut views = Vec::new();

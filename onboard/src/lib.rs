@@ -115,11 +115,20 @@ pub fn onboard_static(
     cfg: &OnboardConfig,
     out_dir: &Path,
     on_progress: &mut dyn FnMut(usize) -> bool,
+    resume: Option<&fit::Resume>,
 ) -> Result<OnboardReport, OnboardError> {
     let t = std::time::Instant::now();
     let views = hull::load_static_views(layout, obj_id)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
-    let (fit, bank) = fit_and_write(engine, &views, obj_id, cfg, out_dir, load_ms, on_progress)?;
+    let fit = FitRun {
+        views: &views,
+        obj_id,
+        cfg,
+        out_dir,
+        on_progress,
+        resume,
+    };
+    let (fit, bank) = fit_and_write(engine, fit, load_ms)?;
     Ok(OnboardReport {
         fit,
         bank,
@@ -140,6 +149,7 @@ pub fn onboard_dynamic(
     out_dir: &Path,
     cancel: &dyn Fn() -> bool,
     on_progress: &mut dyn FnMut(usize) -> bool,
+    resume: Option<&fit::Resume>,
 ) -> Result<OnboardReport, OnboardError> {
     let t = std::time::Instant::now();
     let work = out_dir.join("sfm");
@@ -147,7 +157,15 @@ pub fn onboard_dynamic(
     let sfm_ms = t.elapsed().as_secs_f64() * 1e3;
     write_json_atomic(&out_dir.join("sfm.json"), &sreport)?;
     x0_bop::scene::write_scene_gt(&out_dir.join("poses.json"), &poses)?;
-    let (mut report, bank) = fit_and_write(engine, &views, obj_id, cfg, out_dir, 0.0, on_progress)?;
+    let fit = FitRun {
+        views: &views,
+        obj_id,
+        cfg,
+        out_dir,
+        on_progress,
+        resume,
+    };
+    let (mut report, bank) = fit_and_write(engine, fit, 0.0)?;
     report.stage_ms.insert("sfm".into(), sfm_ms);
     write_json_atomic(&out_dir.join("train.json"), &report)?;
     Ok(OnboardReport {
@@ -163,16 +181,30 @@ fn write_json_atomic<T: Serialize>(path: &Path, v: &T) -> Result<(), OnboardErro
         .map_err(|e| OnboardError::Bop(x0_bop::BopError::io(path, e)))
 }
 
+/// One object's fit: its views, its configuration, where it writes and what it reports to.
+struct FitRun<'a, 'p> {
+    views: &'a [hull::View],
+    obj_id: u32,
+    cfg: &'a OnboardConfig,
+    out_dir: &'a Path,
+    on_progress: &'a mut dyn FnMut(usize) -> bool,
+    resume: Option<&'a fit::Resume<'p>>,
+}
+
 /// Hull → initial Gaussians → fit → `gaussians.ply` and `train.json` → feature bank.
 fn fit_and_write(
     engine: &Engine,
-    views: &[hull::View],
-    obj_id: u32,
-    all: &OnboardConfig,
-    out_dir: &Path,
+    run: FitRun,
     load_ms: f64,
-    on_progress: &mut dyn FnMut(usize) -> bool,
 ) -> Result<(fit::FitReport, bank::BankReport), OnboardError> {
+    let FitRun {
+        views,
+        obj_id,
+        cfg: all,
+        out_dir,
+        on_progress,
+        resume,
+    } = run;
     let cfg = &all.fit;
     let t = std::time::Instant::now();
     let h = hull::carve(views, cfg.hull_resolution);
@@ -185,7 +217,7 @@ fn fit_and_write(
     let hull_ms = t.elapsed().as_secs_f64() * 1e3;
     let extent = h.half;
     let (g, mut report) =
-        fit::fit(engine, views, init, extent, cfg, on_progress).map_err(|e| match e {
+        fit::fit(engine, views, init, extent, cfg, on_progress, resume).map_err(|e| match e {
             fit::FitError::Cancelled => OnboardError::Cancelled,
             fit::FitError::Failed(m) => OnboardError::Fit(m),
         })?;

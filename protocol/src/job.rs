@@ -87,6 +87,12 @@ pub fn attempt_dir(kind: &str, key: &str, attempt: i64) -> String {
     format!("{}.attempt-{attempt}.tmp", job_dir(kind, key))
 }
 
+/// A job's checkpoint folder, relative to the run folder (`checkpoints/onboarding/obj_000001`):
+/// each attempt writes into its own `attempt-N/` below it; removed once the job completes.
+pub fn checkpoint_dir(kind: &str, key: &str) -> String {
+    format!("checkpoints/{}", job_dir(kind, key))
+}
+
 /// An attempt's log file, relative to the run folder.
 pub fn attempt_log(kind: &str, key: &str, attempt: i64) -> String {
     format!("logs/{kind}/{key}/attempt-{attempt}.log")
@@ -185,6 +191,8 @@ pub struct JobContext {
     /// The job's latest progress, which the attempt's heartbeats carry to the coordinator.
     progress: std::sync::Arc<Mutex<Option<Progress>>>,
     started: std::time::Instant,
+    /// The job's checkpoints, where the worker keeps them (a job resumes from them).
+    checkpoints: Option<x0_core::checkpoint::Checkpoints>,
 }
 
 /// How far a running job is: `done` of `total` units of its current `stage` (`fit`:
@@ -241,7 +249,19 @@ impl JobContext {
             log: Mutex::new(Some(f)),
             progress: Default::default(),
             started: std::time::Instant::now(),
+            checkpoints: None,
         })
+    }
+
+    /// Keep checkpoints for the next attempt in `checkpoints` (a worker's jobs do).
+    pub fn with_checkpoints(mut self, checkpoints: x0_core::checkpoint::Checkpoints) -> Self {
+        self.checkpoints = Some(checkpoints);
+        self
+    }
+
+    /// Where this attempt saves its checkpoints and finds its predecessors'.
+    pub fn checkpoints(&self) -> Option<&x0_core::checkpoint::Checkpoints> {
+        self.checkpoints.as_ref()
     }
 
     /// Record that `done` of `total` units of `stage` are done.

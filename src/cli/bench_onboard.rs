@@ -75,10 +75,18 @@ fn one(engine: &Engine, layout: &DatasetLayout, a: &Args) -> anyhow::Result<Row>
     );
     pb.set_message(engine.info().backend.to_string());
     let t = Instant::now();
-    let r = x0_onboard::onboard_static(engine, layout, a.obj, &cfg, out.path(), &mut |i| {
-        pb.set_position(i as u64);
-        true
-    })?;
+    let r = x0_onboard::onboard_static(
+        engine,
+        layout,
+        a.obj,
+        &cfg,
+        out.path(),
+        &mut |i| {
+            pb.set_position(i as u64);
+            true
+        },
+        None,
+    )?;
     pb.finish_and_clear();
     Ok(Row {
         backend: engine.info().backend.to_string(),

@@ -90,6 +90,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
                 pb.set_position(it as u64);
                 true
             },
+            None,
         )?;
         let s = r.sfm.as_ref().expect("dynamic onboarding reports its SfM");
         pb.suspend(|| {
@@ -100,10 +101,18 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         });
         r
     } else {
-        x0_onboard::onboard_static(&engine, &layout, a.obj, &cfg, &a.out, &mut |it| {
-            pb.set_position(it as u64);
-            true
-        })?
+        x0_onboard::onboard_static(
+            &engine,
+            &layout,
+            a.obj,
+            &cfg,
+            &a.out,
+            &mut |it| {
+                pb.set_position(it as u64);
+                true
+            },
+            None,
+        )?
     };
     pb.finish_and_clear();
     let report = &r.fit;

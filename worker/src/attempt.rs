@@ -9,8 +9,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
+use x0_core::checkpoint::Checkpoints;
 use x0_protocol::job::{
-    ErrorClass, JobContext, JobError, JobOutcome, JobRunner, JobSpec, ProgressCell,
+    ErrorClass, JobContext, JobError, JobOutcome, JobRunner, JobSpec, ProgressCell, checkpoint_dir,
 };
 use x0_protocol::wire::*;
 
@@ -61,7 +62,7 @@ impl JobAttempt<'_> {
             paths.log.clone(),
             cancel.clone(),
         ) {
-            Ok(c) => c,
+            Ok(c) => c.with_checkpoints(self.checkpoints()),
             Err(e) => {
                 let message = format!("cannot prepare {}: {e}", paths.out_dir.display());
                 self.fail(ErrorClass::Internal, message, String::new())
@@ -217,7 +218,11 @@ impl JobAttempt<'_> {
             .call::<_, serde_json::Value>("/complete", Some(&c))
             .await
         {
-            Ok(_) => tracing::info!(key = %key, "done"),
+            Ok(_) => {
+                tracing::info!(key = %key, "done");
+                // The job is done: no attempt will resume from its checkpoints.
+                let _ = std::fs::remove_dir_all(&self.checkpoints().root);
+            }
             Err(CallError::Stale) => {
                 tracing::warn!(key = %key, "completion refused: the lease is stale (another attempt owns the job)");
                 let _ = std::fs::remove_dir_all(&paths.out_dir);
@@ -236,6 +241,15 @@ impl JobAttempt<'_> {
             }
         }
         Ok(())
+    }
+
+    /// The job's checkpoint folder, as this attempt writes and reads it.
+    fn checkpoints(&self) -> Checkpoints {
+        let job = self.job;
+        Checkpoints {
+            root: (self.cfg.run_dir).join(checkpoint_dir(&job.kind, &job.key)),
+            attempt: job.attempt,
+        }
     }
 
     /// Report a failure (its class decides the retry); a failed report is logged.
