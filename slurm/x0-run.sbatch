@@ -9,7 +9,7 @@
 #   X0_RUN="$SCRATCH/x0/hopev2" sbatch --ntasks=8 --gpus-per-task=1 slurm/x0-run.sbatch
 #
 # or let `x0 slurm submit RUN --gpus 8` fill in the header. Environment: X0_RUN (required),
-# X0_BIN (default: x0 on PATH), X0_DB (default: the run's queue under this node's $TMPDIR),
+# X0_BIN (default: x0 on PATH), X0_CONTAINER (an Apptainer image to run x0 in), X0_DB (default: the run's queue under this node's $TMPDIR),
 # X0_GRACE (seconds a worker's job may finish after USR1, default 90).
 #SBATCH --job-name=x0-run
 #SBATCH --ntasks=2
@@ -21,7 +21,14 @@
 #SBATCH --output=x0-run-%j.out
 #SBATCH --open-mode=append
 set -uo pipefail
-X0=${X0_BIN:-x0}
+# x0 itself, or x0 inside an Apptainer image (X0_CONTAINER, set by `x0 slurm submit
+# --container`): `apptainer exec` with the GPU flag (X0_CONTAINER_GPU: --nv, --rocm or empty)
+# and the run folder, the dataset and this node's $TMPDIR bound (X0_BINDS, comma-separated).
+if [ -n "${X0_CONTAINER:-}" ]; then
+  X0=(apptainer exec ${X0_CONTAINER_GPU:-} --bind "${X0_BINDS:+$X0_BINDS,}${TMPDIR:-/tmp}" "$X0_CONTAINER" x0)
+else
+  X0=("${X0_BIN:-x0}")
+fi
 RUN=${X0_RUN:?set X0_RUN to the run folder made by x0 plan}
 # The queue database: X0_DB, else the run's default on this node's $TMPDIR (restored from
 # RUN/snapshots/ when this node has none).
@@ -32,7 +39,7 @@ echo "x0-run: job ${SLURM_JOB_ID} restart ${SLURM_RESTART_COUNT:-0} on $(hostnam
 
 # The coordinator (restores RUN/snapshots/ if this node has no database yet).
 rm -f "$RUN/coordinator.json"
-"$X0" coordinator --run "$RUN" "${DB_ARGS[@]}" --bind 0.0.0.0 --port 0 &
+"${X0[@]}" coordinator --run "$RUN" "${DB_ARGS[@]}" --bind 0.0.0.0 --port 0 &
 COORD=$!
 for _ in $(seq 1 600); do
   [ -s "$RUN/coordinator.json" ] && break
@@ -52,12 +59,12 @@ drain() {
 trap drain USR1
 
 # Workers: one per task and GPU; run in the background so the trap fires at once.
-srun --ntasks="$SLURM_NTASKS" --gpus-per-task=1 --kill-on-bad-exit=0 "$X0" worker --run "$RUN" --grace "$GRACE" &
+srun --ntasks="$SLURM_NTASKS" --gpus-per-task=1 --kill-on-bad-exit=0 "${X0[@]}" worker --run "$RUN" --grace "$GRACE" &
 SRUN=$!
 wait "$SRUN"
 STATUS=$?
 # `wait` returns early when the trap runs; the trap exits the script itself.
 kill -TERM "$COORD" 2>/dev/null
 wait "$COORD"
-"$X0" status "$RUN"
+"${X0[@]}" status "$RUN"
 exit "$STATUS"

@@ -12,9 +12,16 @@
 #SBATCH --signal=B:USR1@120
 #SBATCH --output=x0-worker-%A_%a.out
 set -uo pipefail
-X0=${X0_BIN:-x0}
+# x0 itself, or x0 inside an Apptainer image (X0_CONTAINER, set by `x0 slurm submit
+# --container`): `apptainer exec` with the GPU flag (X0_CONTAINER_GPU: --nv, --rocm or empty)
+# and the run folder, the dataset and this node's $TMPDIR bound (X0_BINDS, comma-separated).
+if [ -n "${X0_CONTAINER:-}" ]; then
+  X0=(apptainer exec ${X0_CONTAINER_GPU:-} --bind "${X0_BINDS:+$X0_BINDS,}${TMPDIR:-/tmp}" "$X0_CONTAINER" x0)
+else
+  X0=("${X0_BIN:-x0}")
+fi
 RUN=${X0_RUN:?set X0_RUN to the run folder made by x0 plan}
-"$X0" worker --run "$RUN" --grace "${X0_GRACE:-90}" &
+"${X0[@]}" worker --run "$RUN" --grace "${X0_GRACE:-90}" &
 W=$!
 trap 'kill -USR1 "$W" 2>/dev/null' USR1 TERM
 wait "$W"

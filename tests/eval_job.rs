@@ -54,7 +54,15 @@ fn onboard_all(root: &Path, onb: &Path) {
     for obj in [1, 2] {
         let out = onb.join(format!("obj_{obj:06}"));
         std::fs::create_dir_all(&out).unwrap();
-        x0_onboard::onboard_static(&engine, &layout, obj, &cfg, &out, &mut |_| true, None).unwrap();
+        x0_onboard::onboard_static(
+            &engine,
+            &layout,
+            obj,
+            &cfg,
+            &out,
+            x0_onboard::Hooks::progress(&mut |_| true),
+        )
+        .unwrap();
     }
 }
 
@@ -312,6 +320,86 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
     eprintln!("bare bop24: {s:?}");
     // 0.158 when the floor was set (no depth, coarse poses only).
     assert!(s["bop24_mAP"] >= 0.10, "{s:?}");
+
+    resumed_after_a_drain_as_if_never_stopped(&engine, &root, &onb, tmp.path());
+}
+
+/// The adaptive route on the default detections (ε's calibration carries from image to
+/// image), stopped by a drain after the first image and resumed by a second attempt from its
+/// checkpoint: the same estimates as an uninterrupted run, the first image's time its own.
+fn resumed_after_a_drain_as_if_never_stopped(engine: &Engine, root: &Path, onb: &Path, tmp: &Path) {
+    use std::cell::{Cell, RefCell};
+    use x0_core::checkpoint::Checkpoints;
+    let mut p = params(root, "adaptive");
+    p.oracle_masks = false;
+    p.config.as_mut().unwrap().eps_c = 0.8;
+    let rows = |dir: &Path| -> Vec<String> {
+        std::fs::read_to_string(dir.join("results.csv"))
+            .unwrap()
+            .lines()
+            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .collect()
+    };
+    let lines = RefCell::new(Vec::<String>::new());
+    let log = |l: &str| lines.borrow_mut().push(l.to_string());
+    let store = |name: &str, attempt| Checkpoints {
+        root: tmp.join(name),
+        attempt,
+    };
+    let run = |p: &EvalParams, out: &str, ckpt: &Checkpoints, stop_before: Option<usize>| {
+        let polls = Cell::new(0);
+        let cancel = || {
+            polls.set(polls.get() + 1);
+            Some(polls.get()) == stop_before
+        };
+        let hooks = Hooks {
+            cancel: &cancel,
+            log: &log,
+            progress: &|_, _| {},
+            checkpoints: Some(ckpt),
+        };
+        let out = tmp.join(out);
+        std::fs::create_dir_all(&out).unwrap();
+        eval_scene(engine, p, onb, &out, &hooks).map(|_| out)
+    };
+    let whole = run(&p, "whole", &store("ck-whole", 1), None).unwrap();
+    // Stopped before its second image: one record left behind.
+    let first = store("ck", 1);
+    assert!(matches!(
+        run(&p, "first", &first, Some(2)),
+        Err(EvalError::Cancelled)
+    ));
+    assert_eq!(first.list("image-").len(), 1);
+    let resumed = run(&p, "second", &store("ck", 2), None).unwrap();
+    assert!(
+        lines
+            .borrow()
+            .iter()
+            .any(|l| l.contains("resuming the scene after 1 of 2 images")),
+        "{:?}",
+        lines.borrow()
+    );
+    assert_eq!(rows(&resumed), rows(&whole));
+    let routes = |d: &Path| {
+        std::fs::read_to_string(d.join("routes.jsonl"))
+            .unwrap()
+            .lines()
+            .count()
+    };
+    assert_eq!(routes(&resumed), routes(&whole));
+    // Parameters that differ (another ε): the records are refused and the scene starts over.
+    p.config.as_mut().unwrap().eps_c = 0.79;
+    lines.borrow_mut().clear();
+    run(&p, "third", &store("ck", 3), None).unwrap();
+    assert!(
+        lines
+            .borrow()
+            .iter()
+            .any(|l| l.contains("made from other inputs"))
+            && !lines.borrow().iter().any(|l| l.contains("resuming")),
+        "{:?}",
+        lines.borrow()
+    );
 }
 
 #[test]

@@ -256,3 +256,147 @@ fn rendered_overlays_keep_the_invariants() {
         );
     }
 }
+
+/// Each image's Dockerfile and Apptainer definition, as the tools that build them parse them
+/// (`dockerfile-parse`, `spython`): the same runtime base and cargo features in both, the
+/// binary copied from the build stage, x0 as the entry point, COLMAP in every worker image
+/// (dynamic onboarding runs it), and the ROCm image on the HIP backend.
+#[test]
+fn dockerfiles_and_apptainer_definitions_agree_image_by_image() {
+    let Some(python) = std::env::var_os("X0_PYTHON") else {
+        common::missing_dependency(
+            "X0_PYTHON (a Python with spython and dockerfile-parse)",
+            "set X0_PYTHON to a Python with spython and dockerfile-parse installed",
+        );
+        return;
+    };
+    let script = r#"
+import sys, json
+from dockerfile_parse import DockerfileParser
+from spython.main.parse.parsers import SingularityParser
+d = DockerfileParser(fileobj=open(sys.argv[1], 'rb'))
+stages, args = [], {}
+for i in d.structure:
+    ins, val = i['instruction'], i['value']
+    if ins == 'ARG' and '=' in val and not stages:
+        k, v = val.split('=', 1); args[k] = v
+    if ins == 'FROM':
+        base = val.split()[0]
+        for k, v in args.items():
+            base = base.replace('${' + k + '}', v)
+        stages.append({'from': base, 'run': [], 'copy': [], 'env': [], 'entrypoint': None, 'args': []})
+    elif stages:
+        s = stages[-1]
+        if ins == 'RUN': s['run'].append(val)
+        if ins == 'COPY': s['copy'].append(val)
+        if ins == 'ENV': s['env'].append(val)
+        if ins == 'ENTRYPOINT': s['entrypoint'] = json.loads(val)
+        if ins == 'ARG': s['args'].append(val)
+r = SingularityParser(sys.argv[2]).recipe
+a = {name: {'from': s.fromHeader, 'post': s.install, 'env': s.environ,
+            'runscript': s.cmd, 'files_from': s.layer_files} for name, s in r.items()}
+print(json.dumps({'docker': stages, 'apptainer': a}))
+"#;
+    let dir = root().parent().unwrap().join("containers");
+    for (image, feature, colmap) in [
+        ("coordinator", None, false),
+        ("worker-cuda", Some("cuda"), true),
+        ("worker-rocm", Some("hip"), true),
+        ("worker-wgpu", Some("wgpu"), true),
+    ] {
+        let o = Command::new(&python)
+            .arg("-c")
+            .arg(script)
+            .arg(dir.join(format!("docker/Dockerfile.{image}")))
+            .arg(dir.join(format!("apptainer/x0-{image}.def")))
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{image}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let (docker, app) = (&v["docker"], &v["apptainer"]);
+        let (d_build, d_final) = (&docker[0], &docker[docker.as_array().unwrap().len() - 1]);
+        let (a_build, a_final) = (&app["build"], &app["final"]);
+        assert_eq!(
+            a_final["from"], d_final["from"],
+            "{image}: runtime bases differ"
+        );
+        assert_eq!(
+            a_build["from"], d_build["from"],
+            "{image}: build bases differ"
+        );
+        // The build: the locked release binary, with the image's backend feature.
+        let cargo = |lines: &serde_json::Value| {
+            lines
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter_map(|l| l.as_str())
+                .find(|l| l.contains("cargo build"))
+                .map(String::from)
+        };
+        let a_cargo = cargo(&a_build["post"]).unwrap_or_else(|| panic!("{image}: no cargo build"));
+        let d_cargo = cargo(&d_build["run"]).unwrap_or_else(|| panic!("{image}: no cargo build"));
+        for c in [&a_cargo, &d_cargo] {
+            assert!(c.contains("--release --locked --bin x0"), "{image}: {c}");
+        }
+        match feature {
+            Some(f) => {
+                assert!(
+                    a_cargo.contains(&format!("--features {f}")),
+                    "{image}: {a_cargo}"
+                );
+                let arg = format!("X0_FEATURES={f}");
+                assert!(
+                    d_build["args"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .any(|a| a == &arg),
+                    "{image}: {d_build}"
+                );
+            }
+            None => assert!(!a_cargo.contains("--features"), "{image}: {a_cargo}"),
+        }
+        // The binary from the build stage, and x0 as what the image runs.
+        assert_eq!(
+            a_final["files_from"]["build"][0], "/src/target/release/x0 /usr/local/bin/x0",
+            "{image}"
+        );
+        assert!(
+            d_final["copy"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|c| c == "--from=build /src/target/release/x0 /usr/local/bin/x0"),
+            "{image}: {d_final}"
+        );
+        assert_eq!(d_final["entrypoint"], serde_json::json!(["x0"]), "{image}");
+        assert_eq!(
+            a_final["runscript"], "exec /usr/local/bin/x0 \"$@\"",
+            "{image}"
+        );
+        // COLMAP where dynamic onboarding may run.
+        let installs = |lines: &serde_json::Value| {
+            let lines = lines.as_array().unwrap().iter().filter_map(|l| l.as_str());
+            lines
+                .into_iter()
+                .any(|l| l.contains("apt-get install") && l.contains(" colmap"))
+        };
+        assert_eq!(installs(&a_final["post"]), colmap, "{image}: {a_final}");
+        assert_eq!(installs(&d_final["run"]), colmap, "{image}: {d_final}");
+        if feature == Some("hip") {
+            assert!(
+                a_final["env"].to_string().contains("X0_BACKEND=hip"),
+                "{a_final}"
+            );
+            assert!(
+                d_final["env"].to_string().contains("X0_BACKEND=hip"),
+                "{d_final}"
+            );
+        }
+    }
+}

@@ -124,9 +124,15 @@ fn static_onboarding_fits_a_model_that_matches_unseen_views() {
         fit: cfg,
         ..Default::default()
     };
-    let full =
-        x0_onboard::onboard_static(&engine, &layout, obj, &all, out.path(), &mut |_| true, None)
-            .unwrap();
+    let full = x0_onboard::onboard_static(
+        &engine,
+        &layout,
+        obj,
+        &all,
+        out.path(),
+        x0_onboard::Hooks::progress(&mut |_| true),
+    )
+    .unwrap();
     let report = &full.fit;
     eprintln!(
         "held-out PSNR {:.2} dB SSIM {:.4}, {} -> {} Gaussians, curve {:?}",

@@ -32,12 +32,13 @@ if ((${#need_apt[@]})); then
 fi
 
 # Python tools in a venv under target/ (PyPI): kubernetes-validate for the manifest tests,
-# plyfile for the gaussians.ply test, poselib and numpy for `x0 bench pnp --baseline-python`.
+# plyfile for the gaussians.ply test, poselib and numpy for `x0 bench pnp --baseline-python`,
+# spython and dockerfile-parse for the container definitions (tests/k8s.rs).
 TOOLS=target/tools
-if [[ ! -x $TOOLS/kv-venv/bin/kubernetes-validate ]] || ! "$TOOLS/kv-venv/bin/python" -c "import plyfile, poselib, numpy" 2>/dev/null; then
-  log "installing kubernetes-validate, plyfile, poselib and numpy into $TOOLS/kv-venv"
+if [[ ! -x $TOOLS/kv-venv/bin/kubernetes-validate ]] || ! "$TOOLS/kv-venv/bin/python" -c "import plyfile, poselib, numpy, spython, dockerfile_parse" 2>/dev/null; then
+  log "installing kubernetes-validate, plyfile, poselib, numpy, spython and dockerfile-parse into $TOOLS/kv-venv"
   python3 -m venv "$TOOLS/kv-venv"
-  "$TOOLS/kv-venv/bin/pip" install -q kubernetes-validate plyfile poselib numpy
+  "$TOOLS/kv-venv/bin/pip" install -q kubernetes-validate plyfile poselib numpy spython dockerfile-parse
 fi
 export X0_KUBERNETES_VALIDATE=$PWD/$TOOLS/kv-venv/bin/kubernetes-validate
 export X0_PYTHON=$PWD/$TOOLS/kv-venv/bin/python

@@ -81,9 +81,7 @@ fn dynamic_onboarding_recovers_metric_poses_in_the_object_frame() {
             obj,
             &config(SfmConfig::default()),
             out.path(),
-            &|| false,
-            &mut |_| true,
-            None,
+            x0_onboard::Hooks::progress(&mut |_| true),
         )
         .unwrap();
         let (fit, sfm) = (r.fit, r.sfm.unwrap());
@@ -156,9 +154,7 @@ fn run_dynamic(layout: &DatasetLayout, cfg: &SfmConfig, out: &Path) -> Result<()
         1,
         &config(cfg.clone()),
         out,
-        &|| false,
-        &mut |_| true,
-        None,
+        x0_onboard::Hooks::progress(&mut |_| true),
     )
     .map(|_| ())
 }

@@ -1,7 +1,8 @@
 //! The Slurm launcher on a real single-node Slurm (slurm-wlm + munge, fake GPUs): a run of a
 //! small synthetic dataset (onboarding + eval jobs) with two GPU workers does every job exactly
 //! once and merges into a results CSV that validates, and a run requeued mid-way through USR1 (the
-//! pre-time-limit signal) resumes and finishes with nothing lost or duplicated.
+//! pre-time-limit signal) resumes and finishes with nothing lost or duplicated; drained mid-fit,
+//! its onboard jobs resume from their checkpoints and end with the uninterrupted run's models.
 
 mod common;
 
@@ -185,6 +186,132 @@ fn run_status(run: &Path) -> serde_json::Value {
     serde_json::from_str(&stdout(&o)).unwrap_or(serde_json::Value::Null)
 }
 
+/// Iterations of each object's fit in the dataset runs: enough that a drain lands mid-fit.
+const FIT_ITERATIONS: &str = "240";
+
+/// Plan `ds`'s onboarding and evaluation into `run` with the tests' small fits.
+fn plan_dataset(run: &Path, ds: &Path, db: &Path) {
+    let o = common::run(&[
+        "plan",
+        "--run",
+        run.to_str().unwrap(),
+        "--dataset",
+        ds.to_str().unwrap(),
+        "--onboard-iterations",
+        FIT_ITERATIONS,
+        "--onboard-downscale",
+        "2",
+        "--db",
+        db.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+/// Requeued jobs wait ~120 s to be eligible; start `id` now, once the old instance's
+/// credential is gone (starting at once gets "Job credential revoked").
+fn start_requeued_now(slurm: &LocalSlurm, id: &str) {
+    slurm.wait_state(id, &["PENDING"], Duration::from_secs(60));
+    std::thread::sleep(Duration::from_secs(3));
+    assert!(
+        slurm
+            .cmd("scontrol")
+            .args(["update", &format!("JobId={id}"), "StartTime=now"])
+            .status()
+            .unwrap()
+            .success()
+    );
+}
+
+/// The run of `ds` again, drained by USR1 while a fit is a quarter done: the drained onboard
+/// jobs leave their fit's state behind, their next attempts resume past iteration 0, and the
+/// run ends with the models and poses of `reference` (the same plan, never drained), bit for
+/// bit (the CPU reference computes the same numbers in the same order).
+fn drained_fits_resume_from_their_checkpoints(
+    slurm: &LocalSlurm,
+    ds: &Path,
+    reference: &Path,
+    tmp: &Path,
+) {
+    let run = tmp.join("run4");
+    plan_dataset(&run, ds, &tmp.join("plan4.db"));
+    let id = submit(slurm, &run, "0.05");
+    let t = Instant::now();
+    let quarter_fit = |st: &serde_json::Value| {
+        st["workers"].as_array().into_iter().flatten().any(|w| {
+            let p = &w["progress"];
+            p["stage"] == "fit"
+                && p["done"].as_u64().unwrap_or(0) * 4 >= p["total"].as_u64().unwrap_or(u64::MAX)
+        })
+    };
+    while !quarter_fit(&run_status(&run)) {
+        assert!(
+            t.elapsed() < Duration::from_secs(240) && done_count(&run) == 0,
+            "no fit was seen a quarter done: {}",
+            slurm_out(&run)
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let signal = ["--signal=USR1", "--batch", id.as_str()];
+    assert!(
+        slurm
+            .cmd("scancel")
+            .args(signal)
+            .status()
+            .unwrap()
+            .success()
+    );
+    start_requeued_now(slurm, &id);
+    let st = slurm.wait_state(
+        &id,
+        &["COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"],
+        Duration::from_secs(300),
+    );
+    assert_eq!(st, "COMPLETED", "{}", slurm_out(&run));
+    let outcomes = check_exactly_once(&run, 4);
+    assert!(
+        outcomes.iter().any(|o| o.as_deref() == Some("released")),
+        "{outcomes:?}"
+    );
+    let mut resumed = Vec::new();
+    for obj in ["obj_000001", "obj_000002"] {
+        let dir = |r: &Path| r.join("onboarding").join(obj);
+        let train: serde_json::Value =
+            serde_json::from_str(&read(&dir(&run).join("train.json"))).unwrap();
+        resumed.extend(train["resumed_from"].as_u64());
+        assert!(
+            std::fs::read(dir(&run).join("gaussians.ply")).unwrap()
+                == std::fs::read(dir(reference).join("gaussians.ply")).unwrap(),
+            "{obj}: the resumed fit's model differs from the uninterrupted one's"
+        );
+    }
+    assert!(
+        resumed.iter().any(|&i| i > 0),
+        "no fit resumed past iteration 0: {}",
+        slurm_out(&run)
+    );
+    let logs = std::fs::read_dir(run.join("logs/onboard/obj_000001"))
+        .into_iter()
+        .chain(std::fs::read_dir(run.join("logs/onboard/obj_000002")))
+        .flatten()
+        .flatten()
+        .map(|e| read(&e.path()))
+        .collect::<String>();
+    assert!(logs.contains("resuming the fit at iteration"), "{logs}");
+    // Done jobs leave no checkpoints behind.
+    let left = std::fs::read_dir(run.join("checkpoints/onboarding")).map(|d| d.count());
+    assert!(!matches!(left, Ok(n) if n > 0), "{left:?}");
+    // The poses too: the merged results of both runs, times aside.
+    let rows = |r: &Path| -> Vec<String> {
+        let o = common::run(&["merge", r.to_str().unwrap()]);
+        assert!(o.status.success(), "x0 merge: {}", stderr(&o));
+        read(&r.join("results/x0_slurm2-test.csv"))
+            .lines()
+            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .collect()
+    };
+    assert_eq!(rows(&run), rows(reference));
+}
+
 #[test]
 fn slurm_run_and_requeue() {
     let Some(slurm) = LocalSlurm::start() else {
@@ -196,20 +323,7 @@ fn slurm_run_and_requeue() {
     // and the merged results validate.
     let ds = run_dataset("slurm2", "29");
     let run = tmp.path().join("run1");
-    let o = common::run(&[
-        "plan",
-        "--run",
-        run.to_str().unwrap(),
-        "--dataset",
-        ds.to_str().unwrap(),
-        "--onboard-iterations",
-        "60",
-        "--onboard-downscale",
-        "2",
-        "--db",
-        tmp.path().join("plan1.db").to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    plan_dataset(&run, &ds, &tmp.path().join("plan1.db"));
     let id = submit(&slurm, &run, "30");
     // A liveness deadline, not a speed check: the batch job onboards and evaluates for real,
     // and under the whole suite's load on 2 cores it can take over two minutes.
@@ -236,6 +350,9 @@ fn slurm_run_and_requeue() {
         ds.join("test_targets_bop19.json").to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stdout(&o));
+
+    // 1b. Run 1 again, drained by USR1 mid-fit: it resumes and ends as run 1 did.
+    drained_fits_resume_from_their_checkpoints(&slurm, &ds, &run, tmp.path());
 
     // 2. USR1 mid-run (as before the time limit): drain, snapshot, requeue, resume.
     let run = tmp.path().join("run2");
@@ -275,17 +392,7 @@ fn slurm_run_and_requeue() {
         mid < 20,
         "the requeue came too late to test anything ({mid} done)"
     );
-    // Requeued jobs wait ~120 s to be eligible; start it now, once the old instance's
-    // credential is gone (starting at once gets "Job credential revoked").
-    std::thread::sleep(Duration::from_secs(3));
-    assert!(
-        slurm
-            .cmd("scontrol")
-            .args(["update", &format!("JobId={id}"), "StartTime=now"])
-            .status()
-            .unwrap()
-            .success()
-    );
+    start_requeued_now(&slurm, &id);
     let st = slurm.wait_state(
         &id,
         &["COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"],
@@ -384,6 +491,88 @@ fn slurm_run_and_requeue() {
         "{}",
         slurm_out(&run)
     );
+
+    // 4. `--container`: the coordinator and both workers through `apptainer exec`.
+    through_a_container(&slurm, tmp.path());
+}
+
+/// A run submitted with `--container IMAGE.sif`, on a node whose `apptainer` is a stand-in
+/// that logs its arguments and runs the command as the image would (images cannot be built
+/// here): the coordinator and each worker start through `apptainer exec --nv` with the run
+/// folder and `$TMPDIR` bound, and the run completes.
+fn through_a_container(slurm: &LocalSlurm, tmp: &Path) {
+    let run = tmp.join("run5");
+    let o = common::run(&[
+        "plan",
+        "--run",
+        run.to_str().unwrap(),
+        "--compute",
+        "3",
+        "--compute-ms",
+        "100",
+        "--db",
+        tmp.join("plan5.db").to_str().unwrap(),
+    ]);
+    assert!(o.status.success());
+    let bin = tmp.join("standin");
+    std::fs::create_dir_all(&bin).unwrap();
+    let standin = r#"#!/bin/bash
+# A stand-in for apptainer: log the arguments, then run `x0 ...` as the image would.
+echo "$*" >> "$X0_STANDIN_LOG"
+[ "$1" = exec ] || exit 64
+shift
+while [ $# -gt 0 ]; do case "$1" in --nv|--rocm) shift ;; --bind) shift 2 ;; *) break ;; esac; done
+shift
+[ "$1" = x0 ] || exit 65
+shift
+exec "$X0_STANDIN_BIN" "$@"
+"#;
+    let apptainer = bin.join("apptainer");
+    std::fs::write(&apptainer, standin).unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&apptainer, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let image = tmp.join("x0-worker-cuda.sif");
+    std::fs::write(&image, b"").unwrap();
+    let log = tmp.join("apptainer.log");
+    let path = format!(
+        "{}:{}",
+        bin.display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
+    let o = x0()
+        .env("SLURM_CONF", &slurm.conf)
+        .env("PATH", path)
+        .env("X0_STANDIN_LOG", &log)
+        .env("X0_STANDIN_BIN", env!("CARGO_BIN_EXE_x0"))
+        .args(["slurm", "submit", run.to_str().unwrap(), "--backend", "cpu"])
+        .args(["--cpus-per-task", "1", "--gpus", "2", "--time", "00:05:00"])
+        .arg("--container")
+        .arg(&image)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "x0 slurm submit: {}", stderr(&o));
+    let id = stdout(&o).split_whitespace().last().unwrap().to_string();
+    let st = slurm.wait_state(
+        &id,
+        &["COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"],
+        Duration::from_secs(180),
+    );
+    assert_eq!(st, "COMPLETED", "{}", slurm_out(&run));
+    check_exactly_once(&run, 3);
+    let calls = read(&log);
+    let run_dir = run.canonicalize().unwrap();
+    let prefix = format!("exec --nv --bind {},", run_dir.display());
+    let image = image.canonicalize().unwrap();
+    let roles = |role: &str| {
+        calls
+            .lines()
+            .filter(|l| {
+                l.starts_with(&prefix) && l.contains(&format!(" {} x0 {role} ", image.display()))
+            })
+            .count()
+    };
+    assert_eq!(roles("coordinator"), 1, "{calls}");
+    assert_eq!(roles("worker"), 2, "{calls}");
 }
 
 /// `x0 slurm submit --dry-run`, one allocation and `--array`: the scripts it would submit,
@@ -559,6 +748,32 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
         coord.lines().any(|l| l == "#SBATCH --partition=gpu"),
         "{coord}"
     );
+    // --container: the image's absolute path, its GPU flag (AMD's for the HIP backend) and
+    // the run folder to bind; an image that does not exist is refused before anything.
+    let image = tmp.path().join("x0-worker-rocm.sif");
+    std::fs::write(&image, b"").unwrap();
+    let mut args = common.to_vec();
+    let image_arg = image.to_str().unwrap();
+    args.extend(["--backend", "hip", "--container", image_arg]);
+    let boxed = submit(&args);
+    let quoted = |p: &Path| format!("'{}'", p.canonicalize().unwrap().display());
+    for line in [
+        format!("export X0_CONTAINER={}", quoted(&image)),
+        "export X0_CONTAINER_GPU='--rocm'".to_string(),
+        format!("export X0_BINDS={}", quoted(&run)),
+    ] {
+        assert!(
+            boxed[0].1.lines().any(|l| l == line),
+            "no {line:?}:\n{}",
+            boxed[0].1
+        );
+    }
+    let missing = x0()
+        .args(["slurm", "submit", run.to_str().unwrap(), "--dry-run"])
+        .args(["--container", "/nonexistent/x0.sif"])
+        .output()
+        .unwrap();
+    assert!(!missing.status.success() && stderr(&missing).contains("no such image"));
     assert!(
         !run.join("slurm").exists(),
         "a dry run writes nothing into the run"

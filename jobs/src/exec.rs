@@ -72,9 +72,11 @@ fn run_onboard(
         !ctx.cancelled()
     };
     let log = |l: &str| ctx.log(l);
-    let resume = ctx
-        .checkpoints()
-        .map(|store| x0_onboard::fit::Resume { store, log: &log });
+    let hooks = x0_onboard::Hooks {
+        cancel: &|| ctx.cancelled(),
+        progress: &mut progress,
+        resume: (ctx.checkpoints()).map(|store| x0_onboard::fit::Resume { store, log: &log }),
+    };
     let result = if p.source == x0_onboard::OnboardSource::Dynamic {
         ctx.log(&format!(
             "recovering poses with COLMAP ({}, {} matcher); its log is sfm/colmap.log",
@@ -87,9 +89,7 @@ fn run_onboard(
             p.obj_id,
             &cfg,
             &ctx.out_dir,
-            &|| ctx.cancelled(),
-            &mut progress,
-            resume.as_ref(),
+            hooks,
         )
         .inspect(|r| {
             if let Some(s) = &r.sfm {
@@ -100,15 +100,7 @@ fn run_onboard(
             }
         })
     } else {
-        x0_onboard::onboard_static(
-            engine,
-            &layout,
-            p.obj_id,
-            &cfg,
-            &ctx.out_dir,
-            &mut progress,
-            resume.as_ref(),
-        )
+        x0_onboard::onboard_static(engine, &layout, p.obj_id, &cfg, &ctx.out_dir, hooks)
     };
     let report = result.map_err(|e| match e {
         x0_onboard::OnboardError::Cancelled => {
@@ -148,6 +140,7 @@ fn run_eval(
         cancel: &|| ctx.cancelled(),
         log: &|l| ctx.log(l),
         progress: &|done, total| ctx.set_progress("images", done as u64, total as u64),
+        checkpoints: ctx.checkpoints(),
     };
     let stats = x0_localize::scene::eval_scene(engine, &p, &onboarding, &ctx.out_dir, &hooks)
         .map_err(|e| match e {

@@ -286,7 +286,7 @@ fn step(
     let densify_until = (cfg.densify_until * cfg.iterations as f64) as usize;
     if it < densify_until {
         st.stats.accumulate(&gr.mean2d_norm, &gr.radii);
-        if it >= cfg.densify_from && it % cfg.densify_every == 0 {
+        if it >= cfg.densify_from && it.is_multiple_of(cfg.densify_every) {
             // 3DGS measures the view-space gradient in NDC units: pixels × W/2.
             let thr = cfg.densify_grad / (0.5 * v.cam.width as f64);
             densify(
@@ -301,7 +301,7 @@ fn step(
             st.stats = DensifyStats::new(st.gaussians.len());
         }
     }
-    if it % 50 == 0 || it + 1 == cfg.iterations {
+    if it.is_multiple_of(50) || it + 1 == cfg.iterations {
         st.curve.push(CurvePoint {
             iteration: it,
             loss: st.loss_acc / st.acc_n.max(1) as f64,

@@ -90,6 +90,27 @@ pub struct OnboardReport {
     pub sfm: Option<sfm::SfmReport>,
 }
 
+/// What the caller of an onboarding hears, and where its fit keeps its checkpoints.
+pub struct Hooks<'a> {
+    /// Polled while COLMAP runs (dynamic onboarding): true stops it.
+    pub cancel: &'a dyn Fn() -> bool,
+    /// Called every fit iteration with its number: false stops the fit (a drain).
+    pub progress: &'a mut dyn FnMut(usize) -> bool,
+    /// The job's checkpoints: the fit resumes from them and saves into them.
+    pub resume: Option<fit::Resume<'a>>,
+}
+
+impl<'a> Hooks<'a> {
+    /// Progress only: never cancelled, no checkpoints.
+    pub fn progress(progress: &'a mut dyn FnMut(usize) -> bool) -> Self {
+        Hooks {
+            cancel: &|| false,
+            progress,
+            resume: None,
+        }
+    }
+}
+
 /// `static` where the dataset has static onboarding for `obj_id`, else `dynamic`.
 pub fn default_source(layout: &DatasetLayout, obj_id: u32) -> Result<OnboardSource, OnboardError> {
     use x0_bop::layout::Side;
@@ -114,8 +135,7 @@ pub fn onboard_static(
     obj_id: u32,
     cfg: &OnboardConfig,
     out_dir: &Path,
-    on_progress: &mut dyn FnMut(usize) -> bool,
-    resume: Option<&fit::Resume>,
+    hooks: Hooks,
 ) -> Result<OnboardReport, OnboardError> {
     let t = std::time::Instant::now();
     let views = hull::load_static_views(layout, obj_id)?;
@@ -125,8 +145,8 @@ pub fn onboard_static(
         obj_id,
         cfg,
         out_dir,
-        on_progress,
-        resume,
+        on_progress: hooks.progress,
+        resume: hooks.resume.as_ref(),
     };
     let (fit, bank) = fit_and_write(engine, fit, load_ms)?;
     Ok(OnboardReport {
@@ -139,21 +159,20 @@ pub fn onboard_static(
 /// Dynamic onboarding of one object: COLMAP on the masked video → poses in the object frame
 /// and metric scale → the same hull and fit as static onboarding. Writes `sfm/` (COLMAP's log
 /// and text model), `sfm.json`, `poses.json` (the recovered poses in `scene_gt.json` form),
-/// `gaussians.ply`, `train.json`, `bank.x0fb` and `bank.json`. `cancel` is polled while COLMAP
-/// runs.
+/// `gaussians.ply`, `train.json`, `bank.x0fb` and `bank.json`. `hooks.cancel` is polled while
+/// COLMAP runs.
 pub fn onboard_dynamic(
     engine: &Engine,
     layout: &DatasetLayout,
     obj_id: u32,
     cfg: &OnboardConfig,
     out_dir: &Path,
-    cancel: &dyn Fn() -> bool,
-    on_progress: &mut dyn FnMut(usize) -> bool,
-    resume: Option<&fit::Resume>,
+    hooks: Hooks,
 ) -> Result<OnboardReport, OnboardError> {
     let t = std::time::Instant::now();
     let work = out_dir.join("sfm");
-    let (views, poses, sreport) = sfm::recover_views(layout, obj_id, &cfg.sfm, &work, cancel)?;
+    let (views, poses, sreport) =
+        sfm::recover_views(layout, obj_id, &cfg.sfm, &work, hooks.cancel)?;
     let sfm_ms = t.elapsed().as_secs_f64() * 1e3;
     write_json_atomic(&out_dir.join("sfm.json"), &sreport)?;
     x0_bop::scene::write_scene_gt(&out_dir.join("poses.json"), &poses)?;
@@ -162,8 +181,8 @@ pub fn onboard_dynamic(
         obj_id,
         cfg,
         out_dir,
-        on_progress,
-        resume,
+        on_progress: hooks.progress,
+        resume: hooks.resume.as_ref(),
     };
     let (mut report, bank) = fit_and_write(engine, fit, 0.0)?;
     report.stage_ms.insert("sfm".into(), sfm_ms);

@@ -81,11 +81,10 @@ fn one(engine: &Engine, layout: &DatasetLayout, a: &Args) -> anyhow::Result<Row>
         a.obj,
         &cfg,
         out.path(),
-        &mut |i| {
+        x0_onboard::Hooks::progress(&mut |i| {
             pb.set_position(i as u64);
             true
-        },
-        None,
+        }),
     )?;
     pb.finish_and_clear();
     Ok(Row {

@@ -129,6 +129,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
             pb.set_length(total as u64);
             pb.set_position(done as u64);
         },
+        checkpoints: None,
     };
     let stats = eval_scene(&engine, &p, &a.onboarding, &a.out, &hooks)?;
     pb.finish_and_clear();

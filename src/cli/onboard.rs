@@ -85,12 +85,10 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
             a.obj,
             &cfg,
             &a.out,
-            &|| false,
-            &mut |it| {
+            x0_onboard::Hooks::progress(&mut |it| {
                 pb.set_position(it as u64);
                 true
-            },
-            None,
+            }),
         )?;
         let s = r.sfm.as_ref().expect("dynamic onboarding reports its SfM");
         pb.suspend(|| {
@@ -107,11 +105,10 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
             a.obj,
             &cfg,
             &a.out,
-            &mut |it| {
+            x0_onboard::Hooks::progress(&mut |it| {
                 pb.set_position(it as u64);
                 true
-            },
-            None,
+            }),
         )?
     };
     pb.finish_and_clear();

@@ -63,12 +63,70 @@ pub struct SubmitArgs {
     /// --sbatch-arg=--mail-type=END.
     #[arg(long = "sbatch-arg", allow_hyphen_values = true)]
     sbatch_args: Vec<String>,
+    /// Run the coordinator and every worker in this Apptainer image (`apptainer exec`, see
+    /// containers/README.md), binding the run folder, the dataset and the node's $TMPDIR.
+    #[arg(long, value_name = "IMAGE.sif")]
+    container: Option<PathBuf>,
+    /// The GPU flag of `apptainer exec`: nv (NVIDIA: CUDA or Vulkan), rocm (AMD) or none;
+    /// default rocm with --backend hip, else nv.
+    #[arg(long, value_enum, requires = "container")]
+    container_gpu: Option<ContainerGpu>,
+    /// A further host path to bind into the container (repeatable), e.g. a detections file's
+    /// folder outside the dataset.
+    #[arg(long, value_name = "PATH", requires = "container")]
+    container_bind: Vec<PathBuf>,
     /// A coordinator CPU job plus a worker array (--array=0-(GPUS-1)) instead of one allocation.
     #[arg(long)]
     array: bool,
     /// Print the scripts instead of submitting them.
     #[arg(long)]
     dry_run: bool,
+}
+
+/// Which GPU devices `apptainer exec` brings into the container.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum ContainerGpu {
+    /// `--nv`: the NVIDIA driver's libraries and devices (CUDA, and Vulkan's ICD).
+    Nv,
+    /// `--rocm`: AMD's ROCm devices and libraries.
+    Rocm,
+    /// No GPU flag (CPU-only jobs).
+    None,
+}
+
+impl ContainerGpu {
+    fn flag(self) -> &'static str {
+        match self {
+            ContainerGpu::Nv => "--nv",
+            ContainerGpu::Rocm => "--rocm",
+            ContainerGpu::None => "",
+        }
+    }
+}
+
+/// How the scripts reach x0: the exports they get after their header.
+struct Launch {
+    run: PathBuf,
+    exe: PathBuf,
+    /// The image and its `apptainer exec` flag and binds, with --container.
+    container: Option<(PathBuf, ContainerGpu, Vec<PathBuf>)>,
+}
+
+impl Launch {
+    fn exports(&self, backend: &str) -> Vec<(&'static str, String)> {
+        let mut e = vec![
+            ("X0_RUN", self.run.display().to_string()),
+            ("X0_BIN", self.exe.display().to_string()),
+            ("X0_BACKEND", backend.to_string()),
+        ];
+        if let Some((image, gpu, binds)) = &self.container {
+            let binds: Vec<String> = binds.iter().map(|p| p.display().to_string()).collect();
+            e.push(("X0_CONTAINER", image.display().to_string()));
+            e.push(("X0_CONTAINER_GPU", gpu.flag().to_string()));
+            e.push(("X0_BINDS", binds.join(",")));
+        }
+        e
+    }
 }
 
 /// A backend name the workers' `X0_BACKEND` takes (as `x0 worker --backend` parses it).
@@ -133,15 +191,13 @@ fn after_header(script: &str, lines: impl IntoIterator<Item = String>) -> String
     out.join("\n") + "\n"
 }
 
-fn with_env(script: &str, run: &Path, exe: &Path, backend: &str) -> String {
-    let exports = [
-        ("X0_RUN", run.display().to_string()),
-        ("X0_BIN", exe.display().to_string()),
-        ("X0_BACKEND", backend.to_string()),
-    ];
+fn with_env(script: &str, launch: &Launch, backend: &str) -> String {
+    let exports = launch.exports(backend);
     after_header(
         script,
-        exports.map(|(k, v)| format!("export {k}={}", shell_quote(&v))),
+        exports
+            .into_iter()
+            .map(|(k, v)| format!("export {k}={}", shell_quote(&v))),
     )
 }
 
@@ -151,12 +207,12 @@ fn shell_quote(s: &str) -> String {
     format!("'{}'", s.replace('\'', "'\\''"))
 }
 
-fn render(a: &SubmitArgs, run: &Path, exe: &Path) -> Vec<(&'static str, String)> {
+fn render(a: &SubmitArgs, launch: &Launch) -> Vec<(&'static str, String)> {
     let gpu = |n: &str| match &a.gpu_type {
         Some(t) => format!("{t}:{n}"),
         None => n.to_string(),
     };
-    let env = |s: &str| with_env(s, run, exe, &a.backend);
+    let env = |s: &str| with_env(s, launch, &a.backend);
     if a.array {
         let coord = options(a, COORD_SBATCH, true, false);
         let coord = header_set(&coord, "cpus-per-task", &a.coordinator_cpus.to_string());
@@ -174,6 +230,36 @@ fn render(a: &SubmitArgs, run: &Path, exe: &Path) -> Vec<(&'static str, String)>
         s = header_set(&s, "cpus-per-task", &a.cpus_per_task.to_string());
         vec![("x0-run.sbatch", env(&s))]
     }
+}
+
+/// The image (an absolute path: the scripts run from RUN/slurm), its GPU flag and the host
+/// paths it needs: the run folder, the dataset and every `--container-bind`.
+fn container(
+    a: &SubmitArgs,
+    image: &Path,
+    run: &Path,
+    dataset: Option<&str>,
+) -> anyhow::Result<(PathBuf, ContainerGpu, Vec<PathBuf>)> {
+    let image = image.canonicalize().with_context(|| {
+        format!(
+            "--container {}: no such image (build it with `apptainer build`, see containers/README.md)",
+            image.display()
+        )
+    })?;
+    let gpu = a.container_gpu.unwrap_or(if a.backend == "hip" {
+        ContainerGpu::Rocm
+    } else {
+        ContainerGpu::Nv
+    });
+    let mut binds = vec![run.to_path_buf()];
+    binds.extend(dataset.map(PathBuf::from));
+    for b in &a.container_bind {
+        let p = b
+            .canonicalize()
+            .with_context(|| format!("--container-bind {}: no such path", b.display()))?;
+        binds.push(p);
+    }
+    Ok((image, gpu, binds))
 }
 
 fn sbatch(path: &Path, extra: &[String]) -> anyhow::Result<String> {
@@ -207,11 +293,19 @@ pub fn run(s: Slurm) -> anyhow::Result<u8> {
             a.run.display()
         )
     })?;
-    x0_protocol::rundir::RunDir::new(&run)
+    let config = x0_protocol::rundir::RunDir::new(&run)
         .read_config()
         .with_context(|| format!("{} is not a planned run", run.display()))?;
-    let exe = std::env::current_exe()?;
-    let scripts = render(&a, &run, &exe);
+    let container = match &a.container {
+        Some(image) => Some(container(&a, image, &run, config.dataset.as_deref())?),
+        None => None,
+    };
+    let launch = Launch {
+        exe: std::env::current_exe()?,
+        run: run.clone(),
+        container,
+    };
+    let scripts = render(&a, &launch);
     if a.dry_run {
         for (name, text) in &scripts {
             println!("# ---- {name}\n{text}");

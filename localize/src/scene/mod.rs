@@ -28,6 +28,7 @@ use x0_bop::layout::{DatasetLayout, SceneLayout};
 use x0_bop::scene::read_scene_camera;
 use x0_onboard::bank::FeatureBank;
 
+mod checkpoint;
 mod closing;
 mod detections;
 mod output;
@@ -237,6 +238,9 @@ pub struct Hooks<'a> {
     pub log: &'a dyn Fn(&str),
     /// After every image: (images done, images in the scene).
     pub progress: &'a dyn Fn(usize, usize),
+    /// Where a record of every image done is kept, and an earlier attempt's are resumed
+    /// from (a worker's `eval` job); `None`: the scene always starts at its first image.
+    pub checkpoints: Option<&'a x0_core::checkpoint::Checkpoints>,
 }
 
 impl Hooks<'static> {
@@ -246,6 +250,7 @@ impl Hooks<'static> {
             cancel: &|| false,
             log: &|_| {},
             progress: &|_, _| {},
+            checkpoints: None,
         }
     }
 }
@@ -302,22 +307,29 @@ pub fn eval_scene(
         full_path_c: BTreeMap::new(),
     };
     let t_scene = Instant::now();
-    let n_images = targets.len();
-    for (k, &im_id) in targets.keys().enumerate() {
+    let images: Vec<u32> = targets.keys().copied().collect();
+    let ckpt = scene_checkpoints(p, onboarding_dir, &needed_objs, &run, hooks)?;
+    let resumed = match &ckpt {
+        Some(c) => c.resume(&images, &mut run, log),
+        None => checkpoint::Resumed {
+            images: 0,
+            elapsed_s: 0.0,
+        },
+    };
+    let elapsed = || resumed.elapsed_s + t_scene.elapsed().as_secs_f64();
+    for (k, &im_id) in images.iter().enumerate().skip(resumed.images) {
         if cancel() {
             return Err(EvalError::Cancelled);
         }
         let list = dets.remove(&im_id).unwrap_or_default();
         let n_dets = list.len();
+        let mark = checkpoint::Mark::of(&run);
         run.image(im_id, list, &sl, &camera)?;
-        progress(
-            p.scene_id,
-            k + 1,
-            n_images,
-            n_dets,
-            t_scene.elapsed().as_secs_f64(),
-        );
-        (hooks.progress)(k + 1, n_images);
+        if let Some(c) = &ckpt {
+            c.save(im_id, &run, &mark, elapsed(), log);
+        }
+        progress(p.scene_id, k + 1, images.len(), n_dets, elapsed());
+        (hooks.progress)(k + 1, images.len());
     }
     let run::SceneRun {
         mut estimates,
@@ -330,7 +342,7 @@ pub fn eval_scene(
         closing::close(engine, &cfg, &models, &tracked, &mut estimates, &mut stats);
     }
     stats.estimates = estimates.len();
-    stats.seconds_per_image = t_scene.elapsed().as_secs_f64() / stats.images.max(1) as f64;
+    stats.seconds_per_image = elapsed() / stats.images.max(1) as f64;
     for r in &routes {
         for (k, v) in &r.ms {
             *stats.stage_ms.entry(k.clone()).or_default() += v;
@@ -338,6 +350,30 @@ pub fn eval_scene(
     }
     output::write(out_dir, &estimates, &routes, &stats)?;
     Ok(stats)
+}
+
+/// The scene's checkpoints where the caller keeps them, unless the temporal block is on
+/// (its state is not saved: such a scene starts at its first image, and says so).
+fn scene_checkpoints<'a>(
+    p: &EvalParams,
+    onboarding_dir: &Path,
+    objects: &std::collections::BTreeSet<u32>,
+    run: &run::SceneRun,
+    hooks: &Hooks<'a>,
+) -> Result<Option<checkpoint::SceneCheckpoints<'a>>, EvalError> {
+    let Some(store) = hooks.checkpoints else {
+        return Ok(None);
+    };
+    if run.temporal_on {
+        (hooks.log)(
+            "the temporal block is on: this video scene is not checkpointed and starts at its first image",
+        );
+        return Ok(None);
+    }
+    Ok(Some(checkpoint::SceneCheckpoints {
+        store,
+        fingerprint: checkpoint::fingerprint(p, onboarding_dir, objects)?,
+    }))
 }
 
 /// Each needed object's onboarding artifacts, with its symmetries found by rendering.
