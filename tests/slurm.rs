@@ -207,6 +207,21 @@ fn plan_dataset(run: &Path, ds: &Path, db: &Path) {
     assert!(o.status.success(), "{}", stderr(&o));
 }
 
+/// USR1 to `id`'s batch step (as Slurm sends it before the time limit), then start the
+/// requeued job again at once.
+fn usr1_and_restart(slurm: &LocalSlurm, id: &str) {
+    let signal = ["--signal=USR1", "--batch", id];
+    assert!(
+        slurm
+            .cmd("scancel")
+            .args(signal)
+            .status()
+            .unwrap()
+            .success()
+    );
+    start_requeued_now(slurm, id);
+}
+
 /// Requeued jobs wait ~120 s to be eligible; start `id` now, once the old instance's
 /// credential is gone (starting at once gets "Job credential revoked").
 fn start_requeued_now(slurm: &LocalSlurm, id: &str) {
@@ -251,16 +266,7 @@ fn drained_fits_resume_from_their_checkpoints(
         );
         std::thread::sleep(Duration::from_millis(200));
     }
-    let signal = ["--signal=USR1", "--batch", id.as_str()];
-    assert!(
-        slurm
-            .cmd("scancel")
-            .args(signal)
-            .status()
-            .unwrap()
-            .success()
-    );
-    start_requeued_now(slurm, &id);
+    usr1_and_restart(slurm, &id);
     let st = slurm.wait_state(
         &id,
         &["COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"],
@@ -440,16 +446,17 @@ fn slurm_run_and_requeue() {
 
     // 3. `--array`: the coordinator as a CPU job, the workers as an array that starts after
     // it. On this 2-CPU node one worker task runs beside the coordinator at a time; the
-    // coordinator job ends itself once the queue is drained and no job is leased.
+    // coordinator job ends itself once the queue is drained and no job is leased. The running
+    // task gets USR1 mid-way (as before its time limit): it drains and requeues itself.
     let run = tmp.path().join("run3");
     let o = common::run(&[
         "plan",
         "--run",
         run.to_str().unwrap(),
         "--compute",
-        "6",
+        "12",
         "--compute-ms",
-        "200",
+        "300",
         "--db",
         tmp.path().join("plan3.db").to_str().unwrap(),
     ]);
@@ -468,13 +475,29 @@ fn slurm_run_and_requeue() {
         .unwrap_or_else(|| panic!("no coordinator job in squeue:\n{listed}"))
         .trim()
         .to_string();
+    let drained = usr1_to_the_running_task(&slurm, &run);
     let st = slurm.wait_state(
         &coord,
         &["COMPLETED", "FAILED", "CANCELLED", "TIMEOUT"],
         Duration::from_secs(240),
     );
     assert_eq!(st, "COMPLETED", "{}", slurm_out(&run));
-    check_exactly_once(&run, 6);
+    check_exactly_once(&run, 12);
+    let o = slurm
+        .cmd("scontrol")
+        .args(["show", "job", &drained])
+        .output()
+        .unwrap();
+    assert!(
+        String::from_utf8_lossy(&o.stdout).contains("Restarts=1"),
+        "task {drained} was not requeued: {}",
+        slurm_out(&run)
+    );
+    assert!(
+        slurm_out(&run).contains("USR1: drained, requeueing task"),
+        "{}",
+        slurm_out(&run)
+    );
     for task in 0..2 {
         let id = format!("{workers}_{task}");
         let st = slurm.wait_state(
@@ -494,6 +517,39 @@ fn slurm_run_and_requeue() {
 
     // 4. `--container`: the coordinator and both workers through `apptainer exec`.
     through_a_container(&slurm, tmp.path());
+}
+
+/// Once two of `run`'s jobs are done, USR1 to the array task running then; it drains and
+/// requeues itself, and is started again at once. Returns its id (`JOB_TASK`).
+fn usr1_to_the_running_task(slurm: &LocalSlurm, run: &Path) -> String {
+    let t = Instant::now();
+    while done_count(run) < 2 {
+        assert!(
+            t.elapsed() < Duration::from_secs(120),
+            "the array did not start: {}",
+            slurm_out(run)
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let o = slurm
+        .cmd("squeue")
+        .args([
+            "--noheader",
+            "--states=RUNNING",
+            "--name=x0-workers",
+            "--format=%i",
+        ])
+        .output()
+        .unwrap();
+    let listed = String::from_utf8_lossy(&o.stdout).into_owned();
+    let task = listed
+        .lines()
+        .next()
+        .unwrap_or_else(|| panic!("no running task: {listed}"))
+        .trim()
+        .to_string();
+    usr1_and_restart(slurm, &task);
+    task
 }
 
 /// A run submitted with `--container IMAGE.sif`, on a node whose `apptainer` is a stand-in

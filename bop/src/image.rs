@@ -202,11 +202,78 @@ impl RgbImage {
         match ext.as_str() {
             "png" => Self::read_png(path),
             "jpg" | "jpeg" => Self::read_jpeg(path),
+            "tif" | "tiff" => Self::read_tiff(path),
             other => Err(BopError::invalid(
                 path,
-                format!("unsupported image type .{other}; expected .png or .jpg"),
+                format!("unsupported image type .{other}; expected .png, .jpg or .tif"),
             )),
         }
+    }
+
+    /// Read an 8- or 16-bit TIFF (gray, gray+alpha, RGB, RGBA; ITODD's `gray/*.tif`) as
+    /// 8-bit RGB, 16-bit samples scaled to their top byte. Its claimed size is checked before
+    /// anything is decoded.
+    pub fn read_tiff(path: &Path) -> Result<Self> {
+        use image::{ColorType as C, ImageDecoder};
+        let bytes = std::fs::read(path).map_err(|e| BopError::io(path, e))?;
+        let bad =
+            |e: image::ImageError| BopError::invalid(path, format!("not a readable TIFF: {e}"));
+        let mut dec = image::codecs::tiff::TiffDecoder::new(Cursor::new(bytes)).map_err(bad)?;
+        let (w, h) = dec.dimensions();
+        if w as u64 * h as u64 > super::MAX_PIXELS {
+            return Err(BopError::invalid(
+                path,
+                format!(
+                    "TIFF claims {w}x{h} pixels; at most {} are read",
+                    super::MAX_PIXELS
+                ),
+            ));
+        }
+        let mut limits = image::Limits::default();
+        limits.max_alloc = Some(super::MAX_PIXELS * 8);
+        dec.set_limits(limits).map_err(bad)?;
+        let color = dec.color_type();
+        let (ch, wide) = match color {
+            C::L8 => (1, false),
+            C::La8 => (2, false),
+            C::Rgb8 => (3, false),
+            C::Rgba8 => (4, false),
+            C::L16 => (1, true),
+            C::La16 => (2, true),
+            C::Rgb16 => (3, true),
+            C::Rgba16 => (4, true),
+            other => {
+                return Err(BopError::invalid(
+                    path,
+                    format!("TIFF of {other:?} samples; expected 8- or 16-bit gray or RGB"),
+                ));
+            }
+        };
+        let mut raw = vec![0u8; dec.total_bytes() as usize];
+        dec.read_image(&mut raw).map_err(bad)?;
+        // 16-bit samples in native byte order: keep the most significant byte.
+        let samples: Vec<u8> = if wide {
+            raw.chunks_exact(2)
+                .map(|b| (u16::from_ne_bytes([b[0], b[1]]) >> 8) as u8)
+                .collect()
+        } else {
+            raw
+        };
+        let data = samples
+            .chunks_exact(ch)
+            .flat_map(|px| {
+                if ch < 3 {
+                    [px[0]; 3]
+                } else {
+                    [px[0], px[1], px[2]]
+                }
+            })
+            .collect();
+        Ok(RgbImage {
+            width: w,
+            height: h,
+            data,
+        })
     }
 
     pub fn read_jpeg(path: &Path) -> Result<Self> {
@@ -368,6 +435,55 @@ mod tests {
                 .unwrap_err()
                 .to_string()
                 .contains("a.png")
+        );
+    }
+}
+
+#[cfg(test)]
+mod tiff_tests {
+    use super::*;
+    use image::ImageEncoder;
+
+    fn write_tiff(path: &Path, w: u32, h: u32, data: &[u8], color: image::ExtendedColorType) {
+        let f = std::fs::File::create(path).unwrap();
+        image::codecs::tiff::TiffEncoder::new(f)
+            .write_image(data, w, h, color)
+            .unwrap();
+    }
+
+    #[test]
+    fn gray_and_rgb_tiffs_read_as_rgb_and_a_gray_only_scene_is_found() {
+        let dir = tempfile::tempdir().unwrap();
+        let scene = dir.path().join("000001");
+        std::fs::create_dir_all(scene.join("gray")).unwrap();
+        // ITODD-style: an 8-bit gray TIFF in gray/, no rgb/.
+        let gray: Vec<u8> = (0..12).map(|i| i * 20).collect();
+        let p = scene.join("gray/000003.tif");
+        write_tiff(&p, 4, 3, &gray, image::ExtendedColorType::L8);
+        let sl = crate::layout::SceneLayout::new(scene.clone());
+        let found = sl.find_colour_image(3).unwrap();
+        assert_eq!(found, p);
+        let img = RgbImage::read(&found).unwrap();
+        assert_eq!((img.width, img.height), (4, 3));
+        assert_eq!(&img.data[..6], &[0, 0, 0, 20, 20, 20]);
+        // 16-bit RGB: the top byte of each sample.
+        let rgb16: Vec<u8> = [0x1234u16, 0xabcd, 0xff00]
+            .iter()
+            .flat_map(|v| v.to_ne_bytes())
+            .collect();
+        let p16 = dir.path().join("c.tiff");
+        write_tiff(&p16, 1, 1, &rgb16, image::ExtendedColorType::Rgb16);
+        assert_eq!(RgbImage::read(&p16).unwrap().data, [0x12, 0xab, 0xff]);
+        // Neither rgb/ nor gray/ has it: the error names rgb/ and says gray/ was tried.
+        let e = sl.find_colour_image(4).unwrap_err().to_string();
+        assert!(e.contains("rgb") && e.contains("nor in gray/"), "{e}");
+        // Not a TIFF: named, never a panic.
+        let junk = dir.path().join("junk.tif");
+        std::fs::write(&junk, b"II*\0garbage").unwrap();
+        let e = RgbImage::read(&junk).unwrap_err().to_string();
+        assert!(
+            e.contains("junk.tif") && e.contains("not a readable TIFF"),
+            "{e}"
         );
     }
 }

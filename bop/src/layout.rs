@@ -148,6 +148,20 @@ impl SceneLayout {
             .join("mask_visib")
             .join(format!("{im_id:06}_{gt_id:06}.png"))
     }
+    /// The colour image of `im_id`: `rgb/`, or `gray/` where the scene has no `rgb/` (ITODD,
+    /// other gray-only sensors); an error names both folders.
+    pub fn find_colour_image(&self, im_id: u32) -> Result<PathBuf> {
+        self.find_image("rgb", im_id)
+            .or_else(|rgb| self.find_image("gray", im_id).map_err(|_| rgb))
+            .map_err(|e| match e {
+                BopError::Invalid { path, message } => BopError::Invalid {
+                    path,
+                    message: format!("{message} (nor in gray/)"),
+                },
+                other => other,
+            })
+    }
+
     /// Find an existing image of `modality` (`rgb`, `gray`, `depth`) probing the extensions
     /// the toolkit's datasets use.
     pub fn find_image(&self, modality: &str, im_id: u32) -> Result<PathBuf> {

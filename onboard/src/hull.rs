@@ -104,7 +104,7 @@ pub fn load_static_views(layout: &DatasetLayout, obj_id: u32) -> Result<Vec<View
                 .find(|(_, g)| g.obj_id == obj_id && !g.is_placeholder())
                 .expect("checked by StaticOnboarding::load");
             let k = camera_k(&l.scene_camera(), &on.scene.camera, *im_id)?;
-            let rgb = RgbImage::read(&l.find_image("rgb", *im_id)?)?;
+            let rgb = RgbImage::read(&l.find_colour_image(*im_id)?)?;
             let mp = object_mask_path(&l, *im_id, gt_id);
             let mask = Mask::read_png(&mp)?;
             check_image_size(

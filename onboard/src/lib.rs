@@ -140,15 +140,7 @@ pub fn onboard_static(
     let t = std::time::Instant::now();
     let views = hull::load_static_views(layout, obj_id)?;
     let load_ms = t.elapsed().as_secs_f64() * 1e3;
-    let fit = FitRun {
-        views: &views,
-        obj_id,
-        cfg,
-        out_dir,
-        on_progress: hooks.progress,
-        resume: hooks.resume.as_ref(),
-    };
-    let (fit, bank) = fit_and_write(engine, fit, load_ms)?;
+    let (fit, bank) = fit_and_write(engine, &views, obj_id, cfg, out_dir, hooks, load_ms)?;
     Ok(OnboardReport {
         fit,
         bank,
@@ -176,15 +168,7 @@ pub fn onboard_dynamic(
     let sfm_ms = t.elapsed().as_secs_f64() * 1e3;
     write_json_atomic(&out_dir.join("sfm.json"), &sreport)?;
     x0_bop::scene::write_scene_gt(&out_dir.join("poses.json"), &poses)?;
-    let fit = FitRun {
-        views: &views,
-        obj_id,
-        cfg,
-        out_dir,
-        on_progress: hooks.progress,
-        resume: hooks.resume.as_ref(),
-    };
-    let (mut report, bank) = fit_and_write(engine, fit, 0.0)?;
+    let (mut report, bank) = fit_and_write(engine, &views, obj_id, cfg, out_dir, hooks, 0.0)?;
     report.stage_ms.insert("sfm".into(), sfm_ms);
     write_json_atomic(&out_dir.join("train.json"), &report)?;
     Ok(OnboardReport {
@@ -200,31 +184,18 @@ fn write_json_atomic<T: Serialize>(path: &Path, v: &T) -> Result<(), OnboardErro
         .map_err(|e| OnboardError::Bop(x0_bop::BopError::io(path, e)))
 }
 
-/// One object's fit: its views, its configuration, where it writes and what it reports to.
-struct FitRun<'a, 'p> {
-    views: &'a [hull::View],
-    obj_id: u32,
-    cfg: &'a OnboardConfig,
-    out_dir: &'a Path,
-    on_progress: &'a mut dyn FnMut(usize) -> bool,
-    resume: Option<&'a fit::Resume<'p>>,
-}
-
 /// Hull → initial Gaussians → fit → `gaussians.ply` and `train.json` → feature bank.
 fn fit_and_write(
     engine: &Engine,
-    run: FitRun,
+    views: &[hull::View],
+    obj_id: u32,
+    all: &OnboardConfig,
+    out_dir: &Path,
+    hooks: Hooks,
     load_ms: f64,
 ) -> Result<(fit::FitReport, bank::BankReport), OnboardError> {
-    let FitRun {
-        views,
-        obj_id,
-        cfg: all,
-        out_dir,
-        on_progress,
-        resume,
-    } = run;
     let cfg = &all.fit;
+    let (on_progress, resume) = (hooks.progress, hooks.resume.as_ref());
     let t = std::time::Instant::now();
     let h = hull::carve(views, cfg.hull_resolution);
     if h.centers.is_empty() {

@@ -315,7 +315,7 @@ fn load_frames(on: &DynamicOnboarding) -> Result<Vec<Frame>, OnboardError> {
     let mut out = Vec::new();
     for &im_id in &on.frames {
         let k = camera_k(&l.scene_camera(), &on.camera, im_id)?;
-        let rgb = RgbImage::read(&l.find_image("rgb", im_id)?)?;
+        let rgb = RgbImage::read(&l.find_colour_image(im_id)?)?;
         let mp = object_mask_path(&l, im_id, 0);
         let mask = Mask::read_png(&mp)?;
         let size = (rgb.width, rgb.height);

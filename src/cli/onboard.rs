@@ -77,19 +77,14 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
     );
     let layout = DatasetLayout::new(&a.dataset);
     let source = a.source.resolve(&layout, a.obj)?;
+    let mut on_iteration = |it: usize| {
+        pb.set_position(it as u64);
+        true
+    };
+    let hooks = x0_onboard::Hooks::progress(&mut on_iteration);
     let r = if source == x0_onboard::OnboardSource::Dynamic {
         pb.set_message("COLMAP");
-        let r = x0_onboard::onboard_dynamic(
-            &engine,
-            &layout,
-            a.obj,
-            &cfg,
-            &a.out,
-            x0_onboard::Hooks::progress(&mut |it| {
-                pb.set_position(it as u64);
-                true
-            }),
-        )?;
+        let r = x0_onboard::onboard_dynamic(&engine, &layout, a.obj, &cfg, &a.out, hooks)?;
         let s = r.sfm.as_ref().expect("dynamic onboarding reports its SfM");
         pb.suspend(|| {
             println!(
@@ -99,17 +94,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         });
         r
     } else {
-        x0_onboard::onboard_static(
-            &engine,
-            &layout,
-            a.obj,
-            &cfg,
-            &a.out,
-            x0_onboard::Hooks::progress(&mut |it| {
-                pb.set_position(it as u64);
-                true
-            }),
-        )?
+        x0_onboard::onboard_static(&engine, &layout, a.obj, &cfg, &a.out, hooks)?
     };
     pb.finish_and_clear();
     let report = &r.fit;

@@ -81,7 +81,7 @@ impl<'a> SceneRun<'a> {
         if list.is_empty() {
             return Ok(());
         }
-        let img = RgbImage::read(&sl.find_image("rgb", im_id)?)?;
+        let img = RgbImage::read(&sl.find_colour_image(im_id)?)?;
         let k = camera_k(&sl.scene_camera(), camera, im_id)?;
         let depth = if self.cfg.use_depth {
             read_depth(sl, camera, im_id, img.width, img.height)?

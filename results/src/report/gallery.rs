@@ -162,8 +162,9 @@ impl<'a> Scene<'a> {
         estimates: &[&Estimate],
         meshes: &mut Meshes,
     ) -> Result<GalleryImage, String> {
-        let path = (self.dir.find_image("rgb", im_id))
-            .or_else(|_| self.dir.find_image("gray", im_id))
+        let path = self
+            .dir
+            .find_colour_image(im_id)
             .map_err(|e| e.to_string())?;
         let mut img = RgbImage::read(&path).map_err(|e| e.to_string())?;
         let k = x0_bop::scene::camera_k(&self.dir.scene_camera(), &self.cameras, im_id)
