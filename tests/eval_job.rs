@@ -387,10 +387,14 @@ fn resumed_after_a_drain_as_if_never_stopped(engine: &Engine, root: &Path, onb: 
             .count()
     };
     assert_eq!(routes(&resumed), routes(&whole));
-    // Parameters that differ (another ε): the records are refused and the scene starts over.
+    // Parameters that differ (another ε): the records are refused and the scene would start
+    // over (stopped before its first image: the refusal is all this checks).
     p.config.as_mut().unwrap().eps_c = 0.79;
     lines.borrow_mut().clear();
-    run(&p, "third", &store("ck", 3), None).unwrap();
+    assert!(matches!(
+        run(&p, "third", &store("ck", 3), Some(1)),
+        Err(EvalError::Cancelled)
+    ));
     assert!(
         lines
             .borrow()
