@@ -631,6 +631,14 @@ exec "$X0_STANDIN_BIN" "$@"
     assert_eq!(roles("worker"), 2, "{calls}");
 }
 
+/// Every one of `lines` is a whole line of `script`.
+fn has_lines<S: AsRef<str>>(script: &str, lines: &[S]) {
+    for line in lines {
+        let line = line.as_ref();
+        assert!(script.lines().any(|l| l == line), "no {line:?}:\n{script}");
+    }
+}
+
 /// `x0 slurm submit --dry-run`, one allocation and `--array`: the scripts it would submit,
 /// with the options applied to their headers, valid bash, and nothing written or submitted
 /// (no Slurm is needed: sbatch is never called).
@@ -689,20 +697,17 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
     let one = submit(&common);
     assert_eq!(one.len(), 1);
     assert_eq!(one[0].0, "x0-run.sbatch");
-    for line in [
-        "#SBATCH --ntasks=3",
-        "#SBATCH --gpus-per-task=a100_80gb:1",
-        "#SBATCH --time=01:30:00",
-        "#SBATCH --partition=gpu",
-        "#SBATCH --cpus-per-task=4",
-        "export X0_BACKEND='gpu'",
-    ] {
-        assert!(
-            one[0].1.lines().any(|l| l == line),
-            "no {line:?}:\n{}",
-            one[0].1
-        );
-    }
+    has_lines(
+        &one[0].1,
+        &[
+            "#SBATCH --ntasks=3",
+            "#SBATCH --gpus-per-task=a100_80gb:1",
+            "#SBATCH --time=01:30:00",
+            "#SBATCH --partition=gpu",
+            "#SBATCH --cpus-per-task=4",
+            "export X0_BACKEND='gpu'",
+        ],
+    );
     // The scheduler's options: memory, account, QoS, node features, node-local disk, the
     // backend, and lines passed through verbatim.
     let mut args = common.to_vec();
@@ -724,22 +729,19 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
         "--exclusive",
     ]);
     let opt = submit(&args);
-    for line in [
-        "#SBATCH --mem=32G",
-        "#SBATCH --account=es_lab",
-        "#SBATCH --qos=normal",
-        "#SBATCH --constraint=gpu_mem:24g",
-        "#SBATCH --tmp=20G",
-        "#SBATCH --mail-type=END",
-        "#SBATCH --exclusive",
-        "export X0_BACKEND='cuda'",
-    ] {
-        assert!(
-            opt[0].1.lines().any(|l| l == line),
-            "no {line:?}:\n{}",
-            opt[0].1
-        );
-    }
+    has_lines(
+        &opt[0].1,
+        &[
+            "#SBATCH --mem=32G",
+            "#SBATCH --account=es_lab",
+            "#SBATCH --qos=normal",
+            "#SBATCH --constraint=gpu_mem:24g",
+            "#SBATCH --tmp=20G",
+            "#SBATCH --mail-type=END",
+            "#SBATCH --exclusive",
+            "export X0_BACKEND='cuda'",
+        ],
+    );
     let bad = x0()
         .args(["slurm", "submit", run.to_str().unwrap(), "--dry-run"])
         .args(["--mem", "1G", "--mem-per-cpu", "1G"])
@@ -754,13 +756,14 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
     let arr = submit(&args);
     let (coord, workers) = (&arr[0].1, &arr[1].1);
     // The coordinator job: account, QoS, its disk; no GPU memory or features.
-    for line in [
-        "#SBATCH --account=es_lab",
-        "#SBATCH --tmp=20G",
-        "#SBATCH --cpus-per-task=1",
-    ] {
-        assert!(coord.lines().any(|l| l == line), "no {line:?}:\n{coord}");
-    }
+    has_lines(
+        coord,
+        &[
+            "#SBATCH --account=es_lab",
+            "#SBATCH --tmp=20G",
+            "#SBATCH --cpus-per-task=1",
+        ],
+    );
     assert!(
         !coord.contains("--mem=") && !coord.contains("--constraint"),
         "{coord}"
@@ -778,18 +781,16 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
     let names: Vec<&str> = arr.iter().map(|(n, _)| n.as_str()).collect();
     assert_eq!(names, ["x0-coordinator.sbatch", "x0-workers-array.sbatch"]);
     let (coord, workers) = (&arr[0].1, &arr[1].1);
-    for line in [
-        "#SBATCH --array=0-2",
-        "#SBATCH --gpus=a100_80gb:1",
-        "#SBATCH --cpus-per-task=4",
-        "#SBATCH --time=01:30:00",
-        "#SBATCH --partition=gpu",
-    ] {
-        assert!(
-            workers.lines().any(|l| l == line),
-            "no {line:?}:\n{workers}"
-        );
-    }
+    has_lines(
+        workers,
+        &[
+            "#SBATCH --array=0-2",
+            "#SBATCH --gpus=a100_80gb:1",
+            "#SBATCH --cpus-per-task=4",
+            "#SBATCH --time=01:30:00",
+            "#SBATCH --partition=gpu",
+        ],
+    );
     // The coordinator is a CPU job: no GPU, no array; the same time and partition.
     assert!(
         !coord.contains("--gpus") && !coord.contains("--array"),
@@ -813,17 +814,14 @@ fn dry_run_prints_the_scripts_for_one_allocation_and_for_an_array() {
     args.extend(["--backend", "hip", "--container", image_arg]);
     let boxed = submit(&args);
     let quoted = |p: &Path| format!("'{}'", p.canonicalize().unwrap().display());
-    for line in [
-        format!("export X0_CONTAINER={}", quoted(&image)),
-        "export X0_CONTAINER_GPU='--rocm'".to_string(),
-        format!("export X0_BINDS={}", quoted(&run)),
-    ] {
-        assert!(
-            boxed[0].1.lines().any(|l| l == line),
-            "no {line:?}:\n{}",
-            boxed[0].1
-        );
-    }
+    has_lines(
+        &boxed[0].1,
+        &[
+            format!("export X0_CONTAINER={}", quoted(&image)),
+            "export X0_CONTAINER_GPU='--rocm'".to_string(),
+            format!("export X0_BINDS={}", quoted(&run)),
+        ],
+    );
     let missing = x0()
         .args(["slurm", "submit", run.to_str().unwrap(), "--dry-run"])
         .args(["--container", "/nonexistent/x0.sif"])

@@ -76,6 +76,20 @@ struct Decoded {
     data: Vec<u8>,
 }
 
+/// Refuse a header (`what`) that claims more pixels than are ever read, before decoding.
+fn check_pixels(path: &Path, what: &str, w: u32, h: u32) -> Result<()> {
+    if w as u64 * h as u64 > super::MAX_PIXELS {
+        return Err(BopError::invalid(
+            path,
+            format!(
+                "{what} claims {w}x{h} pixels; at most {} are read",
+                super::MAX_PIXELS
+            ),
+        ));
+    }
+    Ok(())
+}
+
 fn decode(path: &Path, expand: bool) -> Result<Decoded> {
     let bytes = std::fs::read(path).map_err(|e| BopError::io(path, e))?;
     let file_len = bytes.len() as u64;
@@ -88,15 +102,7 @@ fn decode(path: &Path, expand: bool) -> Result<Decoded> {
     let bad = |e: png::DecodingError| BopError::invalid(path, format!("not a readable PNG: {e}"));
     let mut reader = dec.read_info().map_err(bad)?;
     let (w, h) = (reader.info().width, reader.info().height);
-    if w as u64 * h as u64 > super::MAX_PIXELS {
-        return Err(BopError::invalid(
-            path,
-            format!(
-                "PNG header (IHDR) claims {w}x{h} pixels; at most {} are read",
-                super::MAX_PIXELS
-            ),
-        ));
-    }
+    check_pixels(path, "PNG header (IHDR)", w, h)?;
     let size = reader
         .output_buffer_size()
         .ok_or_else(|| BopError::invalid(path, "PNG too large"))?;
@@ -220,15 +226,7 @@ impl RgbImage {
             |e: image::ImageError| BopError::invalid(path, format!("not a readable TIFF: {e}"));
         let mut dec = image::codecs::tiff::TiffDecoder::new(Cursor::new(bytes)).map_err(bad)?;
         let (w, h) = dec.dimensions();
-        if w as u64 * h as u64 > super::MAX_PIXELS {
-            return Err(BopError::invalid(
-                path,
-                format!(
-                    "TIFF claims {w}x{h} pixels; at most {} are read",
-                    super::MAX_PIXELS
-                ),
-            ));
-        }
+        check_pixels(path, "TIFF", w, h)?;
         let mut limits = image::Limits::default();
         limits.max_alloc = Some(super::MAX_PIXELS * 8);
         dec.set_limits(limits).map_err(bad)?;

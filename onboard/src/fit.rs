@@ -440,12 +440,11 @@ pub fn fit(
         ));
     }
     init.check()?;
-    let fingerprint = checkpoint::fingerprint(cfg, views);
-    let mut st = match resume {
-        Some(r) => checkpoint::newest(r, &fingerprint, cfg.iterations),
-        None => None,
-    }
-    .unwrap_or_else(|| FitState::new(init, cfg.seed));
+    // The inputs' fingerprint (every view's pixels hashed) only where checkpoints are kept.
+    let ckpt = resume.map(|r| (r, checkpoint::fingerprint(cfg, views)));
+    let mut st = (ckpt.as_ref())
+        .and_then(|(r, fp)| checkpoint::newest(r, fp, cfg.iterations))
+        .unwrap_or_else(|| FitState::new(init, cfg.seed));
     let resumed_from = (st.iteration > 0).then_some(st.iteration);
     let gaussians_initial = st.gaussians_initial;
     let start = st.iteration;
@@ -453,17 +452,17 @@ pub fn fit(
         st.iteration = it;
         if !on_progress(it) {
             // A drain: leave the state behind for the next attempt, then stop.
-            if let Some(r) = resume {
-                checkpoint::save(r, &fingerprint, &st);
+            if let Some((r, fp)) = &ckpt {
+                checkpoint::save(r, fp, &st);
             }
             return Err(FitError::Cancelled);
         }
-        if let Some(r) = resume
+        if let Some((r, fp)) = &ckpt
             && it > start
             && cfg.checkpoint_every > 0
-            && it % cfg.checkpoint_every == 0
+            && it.is_multiple_of(cfg.checkpoint_every)
         {
-            checkpoint::save(r, &fingerprint, &st);
+            checkpoint::save(r, fp, &st);
         }
         step(engine, &train, cfg, extent, &mut st)?;
     }

@@ -108,8 +108,17 @@ impl ContainerGpu {
 struct Launch {
     run: PathBuf,
     exe: PathBuf,
-    /// The image and its `apptainer exec` flag and binds, with --container.
-    container: Option<(PathBuf, ContainerGpu, Vec<PathBuf>)>,
+    /// With --container: the image x0 runs in.
+    container: Option<Container>,
+}
+
+/// An Apptainer image and how `apptainer exec` runs it.
+struct Container {
+    /// Absolute: the scripts run from RUN/slurm.
+    image: PathBuf,
+    gpu: ContainerGpu,
+    /// Host paths bound into it: the run folder, the dataset, every `--container-bind`.
+    binds: Vec<PathBuf>,
 }
 
 impl Launch {
@@ -119,10 +128,10 @@ impl Launch {
             ("X0_BIN", self.exe.display().to_string()),
             ("X0_BACKEND", backend.to_string()),
         ];
-        if let Some((image, gpu, binds)) = &self.container {
-            let binds: Vec<String> = binds.iter().map(|p| p.display().to_string()).collect();
-            e.push(("X0_CONTAINER", image.display().to_string()));
-            e.push(("X0_CONTAINER_GPU", gpu.flag().to_string()));
+        if let Some(c) = &self.container {
+            let binds: Vec<String> = c.binds.iter().map(|p| p.display().to_string()).collect();
+            e.push(("X0_CONTAINER", c.image.display().to_string()));
+            e.push(("X0_CONTAINER_GPU", c.gpu.flag().to_string()));
             e.push(("X0_BINDS", binds.join(",")));
         }
         e
@@ -232,14 +241,13 @@ fn render(a: &SubmitArgs, launch: &Launch) -> Vec<(&'static str, String)> {
     }
 }
 
-/// The image (an absolute path: the scripts run from RUN/slurm), its GPU flag and the host
-/// paths it needs: the run folder, the dataset and every `--container-bind`.
+/// The container `--container IMAGE` asks for, its paths checked and made absolute.
 fn container(
     a: &SubmitArgs,
     image: &Path,
     run: &Path,
     dataset: Option<&str>,
-) -> anyhow::Result<(PathBuf, ContainerGpu, Vec<PathBuf>)> {
+) -> anyhow::Result<Container> {
     let image = image.canonicalize().with_context(|| {
         format!(
             "--container {}: no such image (build it with `apptainer build`, see containers/README.md)",
@@ -259,7 +267,7 @@ fn container(
             .with_context(|| format!("--container-bind {}: no such path", b.display()))?;
         binds.push(p);
     }
-    Ok((image, gpu, binds))
+    Ok(Container { image, gpu, binds })
 }
 
 fn sbatch(path: &Path, extra: &[String]) -> anyhow::Result<String> {

@@ -80,6 +80,7 @@ pub(super) struct Mark {
 }
 
 /// What a resumed attempt takes over: the images done and the time they took.
+#[derive(Default)]
 pub(super) struct Resumed {
     pub images: usize,
     pub elapsed_s: f64,
@@ -121,10 +122,7 @@ impl SceneCheckpoints<'_> {
     /// Take over the records of `images` (in the scene's order) up to the first missing or
     /// refused one: their estimates, routes, calibration and counts go into `run`.
     pub fn resume(&self, images: &[u32], run: &mut SceneRun, log: &dyn Fn(&str)) -> Resumed {
-        let mut done = Resumed {
-            images: 0,
-            elapsed_s: 0.0,
-        };
+        let mut done = Resumed::default();
         for &im_id in images {
             let Some(rec) = self.read(im_id, log) else {
                 break;

@@ -308,14 +308,10 @@ pub fn eval_scene(
     };
     let t_scene = Instant::now();
     let images: Vec<u32> = targets.keys().copied().collect();
-    let ckpt = scene_checkpoints(p, onboarding_dir, &needed_objs, &run, hooks)?;
-    let resumed = match &ckpt {
-        Some(c) => c.resume(&images, &mut run, log),
-        None => checkpoint::Resumed {
-            images: 0,
-            elapsed_s: 0.0,
-        },
-    };
+    let ckpt = scene_checkpoints(p, onboarding_dir, &needed_objs, run.temporal_on, hooks)?;
+    let resumed = (ckpt.as_ref())
+        .map(|c| c.resume(&images, &mut run, log))
+        .unwrap_or_default();
     let elapsed = || resumed.elapsed_s + t_scene.elapsed().as_secs_f64();
     for (k, &im_id) in images.iter().enumerate().skip(resumed.images) {
         if cancel() {
@@ -358,13 +354,13 @@ fn scene_checkpoints<'a>(
     p: &EvalParams,
     onboarding_dir: &Path,
     objects: &std::collections::BTreeSet<u32>,
-    run: &run::SceneRun,
+    temporal_on: bool,
     hooks: &Hooks<'a>,
 ) -> Result<Option<checkpoint::SceneCheckpoints<'a>>, EvalError> {
     let Some(store) = hooks.checkpoints else {
         return Ok(None);
     };
-    if run.temporal_on {
+    if temporal_on {
         (hooks.log)(
             "the temporal block is on: this video scene is not checkpointed and starts at its first image",
         );

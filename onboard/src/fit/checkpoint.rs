@@ -264,6 +264,14 @@ mod tests {
         }
     }
 
+    /// Another attempt of `first`'s job.
+    fn attempt(first: &Checkpoints, attempt: i64) -> Checkpoints {
+        Checkpoints {
+            attempt,
+            ..first.clone()
+        }
+    }
+
     /// A fit of the test sphere; `stop_at`: the iteration a drain stops it at.
     fn run(
         cfg: &FitConfig,
@@ -305,10 +313,7 @@ mod tests {
         let names: Vec<String> = first.list(PREFIX).into_iter().map(|(n, _)| n).collect();
         assert_eq!(names, ["fit-00000047.x0ck"]);
         // Attempt 2 resumes at 47 and ends with the same model and curve, bit for bit.
-        let second = Checkpoints {
-            attempt: 2,
-            ..first.clone()
-        };
+        let second = attempt(&first, 2);
         let (resumed, report) = run(&cfg, Some(&second), None, &log).unwrap();
         assert_eq!(report.resumed_from, Some(47));
         assert!(
@@ -345,10 +350,7 @@ mod tests {
             seed: 7,
             ..cfg.clone()
         };
-        let second = Checkpoints {
-            attempt: 2,
-            ..first.clone()
-        };
+        let second = attempt(&first, 2);
         let (_, report) = run(&other, Some(&second), None, &log).unwrap();
         assert_eq!(report.resumed_from, None);
         assert!(
@@ -359,10 +361,7 @@ mod tests {
             log.borrow()
         );
         // Another checkpoint interval is the same inputs: it resumes.
-        let third = Checkpoints {
-            attempt: 3,
-            ..first.clone()
-        };
+        let third = attempt(&first, 3);
         let every = FitConfig {
             checkpoint_every: 0,
             ..cfg.clone()
@@ -380,10 +379,7 @@ mod tests {
         let at = bytes.len() / 2;
         bytes[at] ^= 0x40;
         std::fs::write(&path, bytes).unwrap();
-        let fourth = Checkpoints {
-            attempt: 4,
-            ..first.clone()
-        };
+        let fourth = attempt(&first, 4);
         log.borrow_mut().clear();
         assert_eq!(
             run(&cfg, Some(&fourth), None, &log).unwrap().1.resumed_from,
