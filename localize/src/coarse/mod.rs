@@ -77,6 +77,9 @@ pub struct CoarseConfig {
     /// candidate is also tried turned by every 360°/`axis_steps`: the shape cannot tell that
     /// angle, a print can. 0 = no sweep.
     pub axis_steps: usize,
+    /// The fast path is left for a turn of the axis sweep only when it verifies better than
+    /// the candidate by more than this fraction of its score.
+    pub sweep_margin: f64,
     /// Candidates whose verification score is within this fraction of the best's count
     /// towards the spread U.
     pub spread_margin: f64,
@@ -116,6 +119,7 @@ impl Default for CoarseConfig {
             polish_seeds: 2,
             polish_iterations: 10,
             axis_steps: 24,
+            sweep_margin: 0.02,
             spread_margin: 0.15,
             twin_difference: 0.04,
             symmetry_difference: 0.09,
@@ -167,6 +171,10 @@ pub struct Coarse {
     pub spread_rad: f64,
     /// The chosen candidate's colour NCC against the crop.
     pub ncc: f64,
+    /// The best-verifying candidate among those counted in the spread that is at least 20°
+    /// from the chosen one and no symmetric twin of it: the refinement also refines it, and
+    /// keeps whichever of the two then verifies better.
+    pub rival: Option<Pose>,
     pub candidates: usize,
     /// Mean NLL of the crop's descriptors under the object's density model (novelty S).
     pub novelty: f64,
@@ -349,14 +357,14 @@ pub fn coarse_pose(
     // The proposed candidates' poses (the turns and the polish add to and change `cands`).
     let poses: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
     let initial_pose = poses[best0];
-    let (spread0, ncc0) = verifier.spread(&poses, &scored, best0);
-    let initial_confidence = scored[best0].1 * ncc0.clamp(0.0, 1.0).sqrt();
+    let spread0 = verifier.spread(&poses, &scored, best0);
+    let initial_confidence = scored[best0].1 * spread0.ncc.clamp(0.0, 1.0).sqrt();
     laps.lap("verify");
     // The fast path also needs the best candidate to beat its own turns: a wrong half-turn
     // of a box can verify well and have no rival among the proposals.
     let exit_now = cfg
         .early_exit
-        .is_some_and(|(eps, eta)| initial_confidence >= eps && spread0 <= eta)
+        .is_some_and(|(eps, eta)| initial_confidence >= eps && spread0.rad <= eta)
         && !verifier.turned_beats(&centre, &cands[best0], scored[best0].0);
     if cfg.turn_seeds > 0 && !exit_now {
         verifier.add_turns(&centre, &poses, &mut cands, &mut scored);
@@ -381,8 +389,8 @@ pub fn coarse_pose(
     }
     let best = best_scored(&scored);
     // The spread: how far the candidates that verify about as well as the best are from it.
-    let (spread, ncc) = if exit_now {
-        (spread0, ncc0)
+    let spread = if exit_now {
+        spread0
     } else {
         let poses: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
         verifier.spread(&poses, &scored, best)
@@ -395,8 +403,9 @@ pub fn coarse_pose(
         correspondences: c.evidence.correspondences,
         rms_px: c.evidence.rms_px,
         iou: scored[best].1,
-        spread_rad: spread,
-        ncc,
+        spread_rad: spread.rad,
+        ncc: spread.ncc,
+        rival: spread.rival.map(|i| cands[i].pose),
         candidates: cands.len(),
         novelty: retrieval.novelty,
         crop_rgb: crop,
@@ -490,8 +499,8 @@ impl Verifier<'_> {
         )
     }
 
-    /// U and the best's NCC ([`verify::spread_around`]).
-    fn spread(&self, poses: &[Pose], scored: &[(f64, f64)], best: usize) -> (f64, f64) {
+    /// U, the best's NCC and its rival ([`verify::spread_around`]).
+    fn spread(&self, poses: &[Pose], scored: &[(f64, f64)], best: usize) -> verify::Spread {
         verify::spread_around(
             self.engine,
             self.object,
@@ -651,18 +660,22 @@ impl Verifier<'_> {
             .collect()
     }
 
-    /// Whether one of the shape's turns of `cand` (symmetries excepted), aligned, or one of
-    /// the axis sweep's turns ([`Self::sweep_axes`]) verifies better than `score`.
+    /// Whether one of the shape's turns of `cand` (symmetries excepted), aligned, verifies
+    /// better than `score`, or one of the axis sweep's turns ([`Self::sweep_axes`]) better by
+    /// more than `cfg.sweep_margin`: about the axis of a solid of revolution whose print is
+    /// round too, every sweep turn renders the same and one of them verifies a hair better by
+    /// noise alone, which is no reason to leave the fast path.
     fn turned_beats(&self, centre: &Vector3<f64>, cand: &Candidate, score: f64) -> bool {
         // Lazily: the fast path stops at the first turn that beats the candidate.
         let turns = self.asymmetric_turns(centre);
         let sweep = self.sweep_turns();
+        let sweep_bar = score - self.cfg.sweep_margin * score.abs();
         candidates::turned(centre, cand, &turns)
             .into_iter()
             .any(|c| self.score(&self.align(&c.pose)).0 < score)
             || candidates::turned(centre, cand, &sweep)
                 .into_iter()
-                .any(|c| self.score(&c.pose).0 < score)
+                .any(|c| self.score(&c.pose).0 < sweep_bar)
     }
 
     /// A short refinement of the best distinct candidates, kept where it verifies better.
@@ -917,6 +930,186 @@ mod tests {
         let about_y = *nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), 0.7).matrix();
         assert!(rev.is_twin(&r, &(r * about_y), 0.1));
         assert!(!rev.is_twin(&r, &(r * quarter_x), 0.1));
+    }
+
+    /// A bank with no templates: what the verifier's tests need of a [`CoarseObject`].
+    fn empty_bank() -> FeatureBank {
+        FeatureBank {
+            obj_id: 1,
+            extractor: "none".into(),
+            dim: 1,
+            stride: 8,
+            template_size: 128,
+            template_k: [0.0; 4],
+            templates: Vec::new(),
+            desc: Vec::new(),
+            points: Vec::new(),
+            template_of: Vec::new(),
+            pixel: Vec::new(),
+            gmm: x0_onboard::bank::Gmm {
+                dim: 1,
+                weights: Vec::new(),
+                means: Vec::new(),
+                vars: Vec::new(),
+            },
+            nll_quantiles: [0.0; 3],
+        }
+    }
+
+    #[test]
+    fn the_fast_path_takes_no_sweep_turn_within_a_hair_for_a_rival() {
+        use std::f64::consts::PI;
+        let engine = Engine::cpu("test");
+        let centre = Vector3::zeros();
+        let r = nalgebra::Rotation3::from_euler_angles(0.6, 0.0, 0.4);
+        let gt = kpose(r.matrix(), &Vector3::new(4.0, -6.0, 400.0));
+        let cand = Candidate {
+            pose: gt,
+            evidence: PnpEvidence::NONE,
+            source: Source::Pnp,
+        };
+        let bank = empty_bank();
+        let cfg = CoarseConfig::default();
+        // The disc's flips declared, so that only the sweep about z can offer a rival.
+        let half = |a: Vector3<f64>| {
+            *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(a), PI).matrix()
+        };
+        let symmetry = Symmetry {
+            turns: vec![half(Vector3::x()), half(Vector3::y())],
+            axes: vec![Vector3::z()],
+            centre,
+        };
+        // (model, candidate's rotation about z): a disc printed with rings at its true pose,
+        // whose turns about z all render alike; the printed disc 100° off, whose right turn
+        // renders otherwise.
+        let rings = ringed_disc();
+        let off =
+            *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 100f64.to_radians()).matrix();
+        for (model, turn, rival) in [
+            (&rings, Matrix3::identity(), false),
+            (&printed_disc(), off, true),
+        ] {
+            let (rgb, mask, depth) = crate::testutil::observe(model, &gt);
+            let target = Target {
+                cam: crate::testutil::camera(),
+                rgb: &rgb,
+                mask: &mask,
+                depth: Some(TargetDepth {
+                    mm: &depth,
+                    scale_mm: 16.0,
+                }),
+            };
+            let object = CoarseObject {
+                model,
+                bank: &bank,
+                symmetry: &symmetry,
+            };
+            let verifier = Verifier {
+                engine: &engine,
+                object: &object,
+                target: &target,
+                cfg: &cfg,
+                diameter: 80.0,
+            };
+            let start = candidates::turned(&centre, &cand, &[turn]).remove(0);
+            // The plain disc's sweep turns verify within a hair of it (here: when its own score
+            // is taken 0.5% worse, as noise can make it; its flips verify 0.8% worse): no
+            // rival. The printed disc's right turn verifies 8% better.
+            let score = verifier.score(&start.pose).0;
+            assert_eq!(verifier.turned_beats(&centre, &start, score), rival);
+            let beats = verifier.turned_beats(&centre, &start, 1.005 * score);
+            assert_eq!(beats, rival, "printed: {rival}");
+        }
+    }
+
+    #[test]
+    fn the_rival_is_the_best_distinct_candidate_within_the_margin() {
+        use std::f64::consts::PI;
+        let engine = Engine::cpu("test");
+        let g = crate::testutil::textured_box();
+        let r = nalgebra::Rotation3::from_euler_angles(0.5, -0.6, 0.3);
+        let gt = kpose(r.matrix(), &Vector3::new(0.0, 0.0, 400.0));
+        let (rgb, mask, depth) = crate::testutil::observe(&g, &gt);
+        let target = Target {
+            cam: crate::testutil::camera(),
+            rgb: &rgb,
+            mask: &mask,
+            depth: Some(TargetDepth {
+                mm: &depth,
+                scale_mm: 16.0,
+            }),
+        };
+        let bank = empty_bank();
+        let symmetry = Symmetry::default();
+        let object = CoarseObject {
+            model: &g,
+            bank: &bank,
+            symmetry: &symmetry,
+        };
+        let start = Candidate {
+            pose: gt,
+            evidence: PnpEvidence::NONE,
+            source: Source::Pnp,
+        };
+        let about_z = |deg: f64| {
+            *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), deg.to_radians()).matrix()
+        };
+        // The best, a near copy, two distinct turns within the margin, one outside it.
+        let poses: Vec<Pose> = [0.0, 5.0, 90.0, 180.0, -90.0]
+            .iter()
+            .map(|&deg| candidates::turned(&Vector3::zeros(), &start, &[about_z(deg)])[0].pose)
+            .collect();
+        let scored = [
+            (1.0, 0.9),
+            (1.01, 0.9),
+            (1.08, 0.8),
+            (1.05, 0.8),
+            (1.5, 0.5),
+        ];
+        let cfg = CoarseConfig::default();
+        let spread = verify::spread_around(&engine, &object, &target, &poses, &scored, 0, &cfg);
+        assert_eq!(spread.rival, Some(3));
+        assert!((spread.rad - PI).abs() < 1e-6, "{}", spread.rad);
+        // The near copy alone is no rival.
+        let spread = verify::spread_around(
+            &engine,
+            &object,
+            &target,
+            &poses[..2],
+            &scored[..2],
+            0,
+            &cfg,
+        );
+        assert_eq!(spread.rival, None);
+        // A declared symmetry's twin is none either.
+        let half = Symmetry {
+            turns: vec![about_z(180.0)],
+            ..Symmetry::default()
+        };
+        let object = CoarseObject {
+            symmetry: &half,
+            ..object
+        };
+        let spread = verify::spread_around(&engine, &object, &target, &poses, &scored, 0, &cfg);
+        assert_eq!(spread.rival, Some(2));
+    }
+
+    /// [`printed_disc`]'s shape printed with rings (round in shape and print).
+    fn ringed_disc() -> Gaussians {
+        let means = printed_disc().means;
+        let colours: Vec<[f64; 3]> = means
+            .iter()
+            .map(|m| {
+                let r = (m[0] as f64).hypot(m[1] as f64);
+                let ring = if m[2] > 4.0 && ((r / 8.0) as usize).is_multiple_of(2) {
+                    0.9
+                } else {
+                    0.3
+                };
+                [ring; 3]
+            })
+            .collect();
+        crate::testutil::dots(means, &colours)
     }
 
     /// A disc (radius 40 mm, 10 mm thick, axis z) printed on its top face with one bright

@@ -38,10 +38,22 @@ pub(super) fn rot_angle(a: &Pose, b: &Pose) -> f64 {
     ((tr - 1.0) / 2.0).clamp(-1.0, 1.0).acos()
 }
 
+/// What the candidates that verify about as well as the best say about it.
+#[derive(Clone, Copy, Debug)]
+pub(super) struct Spread {
+    /// U: the largest rotation (rad) from the best to such a candidate.
+    pub rad: f64,
+    /// The best's colour NCC against the target.
+    pub ncc: f64,
+    /// The best-verifying such candidate at least 20° from the best: the rival that the
+    /// refinement is also run on.
+    pub rival: Option<usize>,
+}
+
 /// The spread of the candidates around `best`: the largest rotation (rad) to a candidate whose
 /// verification score is within `spread_margin` of the best's, a candidate that renders the
 /// same as the best (a symmetry of the object: no metric or refinement tells the two apart)
-/// excepted; with the best's colour NCC against the target.
+/// excepted; with the best's colour NCC against the target and the rival.
 pub(super) fn spread_around(
     engine: &Engine,
     object: &CoarseObject,
@@ -50,7 +62,7 @@ pub(super) fn spread_around(
     scored: &[(f64, f64)],
     best: usize,
     cfg: &CoarseConfig,
-) -> (f64, f64) {
+) -> Spread {
     let (model, symmetry) = (object.model, object.symmetry);
     let close = scored[best].0 + cfg.spread_margin * scored[best].0.abs();
     let best_render = engine
@@ -59,7 +71,7 @@ pub(super) fn spread_around(
     let ncc = best_render
         .as_ref()
         .map_or(-1.0, |out| crate::refine::colour_ncc(out, target));
-    let spread = (0..poses.len())
+    let counted: Vec<(usize, f64)> = (0..poses.len())
         .filter(|&i| i != best && scored[i].0 <= close)
         .map(|i| (i, rot_angle(&poses[i], &poses[best])))
         .filter(|&(i, angle)| {
@@ -78,7 +90,15 @@ pub(super) fn spread_around(
                 _ => true,
             }
         })
-        .map(|(_, angle)| angle)
-        .fold(0.0, f64::max);
-    (spread, ncc)
+        .collect();
+    let rival = counted
+        .iter()
+        .filter(|&&(_, angle)| angle >= 0.35)
+        .min_by(|a, b| scored[a.0].0.total_cmp(&scored[b.0].0))
+        .map(|&(i, _)| i);
+    Spread {
+        rad: counted.iter().map(|&(_, angle)| angle).fold(0.0, f64::max),
+        ncc,
+        rival,
+    }
 }

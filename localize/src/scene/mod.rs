@@ -101,6 +101,10 @@ pub struct EvalConfig {
     pub temporal: super::temporal::TemporalConfig,
     /// Use the scene's depth images where it has them (translation and verification).
     pub use_depth: bool,
+    /// The refinement route also refines the coarse stage's rival (the best-verifying
+    /// distinct candidate counted in U, [`crate::coarse::Coarse::rival`]) and keeps whichever
+    /// refined pose verifies better.
+    pub refine_rivals: bool,
 }
 
 impl Default for EvalConfig {
@@ -119,6 +123,7 @@ impl Default for EvalConfig {
             calibration_min: 3,
             temporal: Default::default(),
             use_depth: true,
+            refine_rivals: true,
         }
     }
 }

@@ -81,6 +81,10 @@ pub struct RouteRecord {
     pub iou_coarse: f64,
     pub iou_final: f64,
     pub refine_iterations: usize,
+    /// Whether the coarse stage's rival, refined too, verified better than the refined
+    /// chosen pose and was taken (`None`: no rival was refined).
+    #[serde(default)]
+    pub rival_won: Option<bool>,
     pub score: f64,
     /// The temporal block's action (`fused`, `replaced`, `kept` (an outlier the prediction
     /// explained worse), `restart`, `new`), when it is on.
@@ -137,6 +141,7 @@ impl RouteRecord {
             iou_coarse: 0.0,
             iou_final: 0.0,
             refine_iterations: 0,
+            rival_won: None,
             score: 0.0,
             temporal: None,
             prediction_disagreement: None,

@@ -61,6 +61,29 @@ struct Frame<'i> {
 }
 
 /// The coarse stage's answer for one detection.
+/// What the refinement route made of a coarse pose.
+struct Refined {
+    pose: Pose,
+    /// Silhouette IoU of `pose` against the detection.
+    iou: f64,
+    /// Refinement iterations run (the rival's included).
+    iterations: usize,
+    /// Whether the coarse stage's rival won the refinement (`None`: no rival refined).
+    rival_won: Option<bool>,
+}
+
+impl Refined {
+    /// The coarse pose as it is (the fast route).
+    fn unrefined(c: &Coarse) -> Refined {
+        Refined {
+            pose: c.pose,
+            iou: c.iou,
+            iterations: 0,
+            rival_won: None,
+        }
+    }
+}
+
 struct CoarseAnswer {
     coarse: Option<Coarse>,
     /// It stopped early, but the track's prediction contradicted it, so it ran again whole.
@@ -174,6 +197,46 @@ impl<'a> SceneRun<'a> {
         Ok(CoarseAnswer { coarse, retracted })
     }
 
+    /// The refined coarse pose, or, where the coarse stage left a rival and
+    /// `cfg.refine_rivals` is on, whichever of the two refined poses verifies better: a right
+    /// pose 10° off verifies worse than a wrong half-turn fitted exactly, and the refinement's
+    /// wider basin (its blurred levels) brings it in where the coarse stage's polish did not.
+    fn refine(&self, model: &ObjectModel, c: &Coarse) -> Result<Refined, EvalError> {
+        let (g, target) = (&model.gaussians, c.target());
+        let run = |start: &Pose| {
+            refine(self.engine, g, &target, start, &self.cfg.refine).map_err(EvalError::Compute)
+        };
+        let (pose, rep) = run(&c.pose)?;
+        let chosen = Refined {
+            pose,
+            iou: if rep.improved { rep.iou } else { c.iou },
+            iterations: rep.iterations,
+            rival_won: None,
+        };
+        let Some(rival) = c.rival.filter(|_| self.cfg.refine_rivals) else {
+            return Ok(chosen);
+        };
+        let (rival_pose, rival_rep) = run(&rival)?;
+        let w = self.cfg.coarse.score_weights();
+        let (s_chosen, _) = render_score(self.engine, g, &target, &chosen.pose, &w);
+        let (s_rival, iou_rival) = render_score(self.engine, g, &target, &rival_pose, &w);
+        let iterations = chosen.iterations + rival_rep.iterations;
+        Ok(if s_rival < s_chosen {
+            Refined {
+                pose: rival_pose,
+                iou: iou_rival,
+                iterations,
+                rival_won: Some(true),
+            }
+        } else {
+            Refined {
+                iterations,
+                rival_won: Some(false),
+                ..chosen
+            }
+        })
+    }
+
     /// The temporal prediction for a coarse pose's instance (nearest track of the object),
     /// and its rotation from the pose up to symmetry (a symmetric twin of the prediction
     /// agrees with it).
@@ -193,7 +256,7 @@ impl<'a> SceneRun<'a> {
 
     /// Localise one detection: coarse pose, route, refinement, temporal block, estimate.
     fn detection(&mut self, frame: &mut Frame, di: usize, d: &Det) -> Result<(), EvalError> {
-        let (cfg, engine, models) = (self.cfg, self.engine, self.models);
+        let (cfg, models) = (self.cfg, self.models);
         let model = &models[&d.obj_id];
         let ids = (self.p.scene_id, frame.im_id, d.obj_id);
         self.stats.detections += 1;
@@ -217,18 +280,13 @@ impl<'a> SceneRun<'a> {
         let uncertainty = c.spread_rad.max(disagreement.unwrap_or(0.0));
         let novelty = c.novelty - model.bank.nll_quantiles[1] as f64;
         let route = Route::choose(cfg, eps, confidence, uncertainty, novelty);
-        let (mut pose, mut iou_final, mut iters) = (c.pose, c.iou, 0);
+        let mut refined = Refined::unrefined(&c);
         if route == Route::Refine {
             let t = Instant::now();
-            let (p2, rep) = refine(engine, &model.gaussians, &c.target(), &c.pose, &cfg.refine)
-                .map_err(EvalError::Compute)?;
-            pose = p2;
-            iters = rep.iterations;
-            if rep.improved {
-                iou_final = rep.iou;
-            }
+            refined = self.refine(model, &c)?;
             ms.insert("refine".to_string(), t.elapsed().as_secs_f64() * 1e3);
         }
+        let (mut pose, iou_final) = (refined.pose, refined.iou);
         let mut temporal_action = None;
         let mut tracked = None;
         if self.temporal_on {
@@ -257,7 +315,8 @@ impl<'a> SceneRun<'a> {
             ncc_coarse: c.ncc,
             iou_coarse: c.iou,
             iou_final,
-            refine_iterations: iters,
+            refine_iterations: refined.iterations,
+            rival_won: refined.rival_won,
             score,
             temporal: temporal_action,
             prediction_disagreement: disagreement,
