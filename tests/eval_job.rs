@@ -238,6 +238,8 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
                 "{r}"
             );
             assert!(r["ms"]["coarse"].as_f64().unwrap() > 0.0);
+            // Only the refinement route refines a rival (where the coarse stage left one).
+            assert!(r["route"] == "refine" || r["rival_won"].is_null(), "{r}");
             if r["route"] != "none" && route != "adaptive" {
                 // The coarse stage's own steps; nothing stops it early outside adaptive routing.
                 for step in ["match", "verify", "turns", "polish", "turn_best"] {
