@@ -932,6 +932,33 @@ mod tests {
         assert!(!rev.is_twin(&r, &(r * quarter_x), 0.1));
     }
 
+    /// A model rendered at a pose by the test camera: colour, silhouette and depth.
+    struct Observed {
+        rgb: Vec<f32>,
+        mask: Vec<bool>,
+        depth: Vec<f32>,
+    }
+
+    impl Observed {
+        fn of(g: &Gaussians, pose: &Pose) -> Observed {
+            let (rgb, mask, depth) = crate::testutil::observe(g, pose);
+            Observed { rgb, mask, depth }
+        }
+
+        /// The observation as a target, its depth weighed at 16 mm.
+        fn target(&self) -> Target<'_> {
+            Target {
+                cam: crate::testutil::camera(),
+                rgb: &self.rgb,
+                mask: &self.mask,
+                depth: Some(TargetDepth {
+                    mm: &self.depth,
+                    scale_mm: 16.0,
+                }),
+            }
+        }
+    }
+
     /// A bank with no templates: what the verifier's tests need of a [`CoarseObject`].
     fn empty_bank() -> FeatureBank {
         FeatureBank {
@@ -989,16 +1016,8 @@ mod tests {
             (&rings, Matrix3::identity(), false),
             (&printed_disc(), off, true),
         ] {
-            let (rgb, mask, depth) = crate::testutil::observe(model, &gt);
-            let target = Target {
-                cam: crate::testutil::camera(),
-                rgb: &rgb,
-                mask: &mask,
-                depth: Some(TargetDepth {
-                    mm: &depth,
-                    scale_mm: 16.0,
-                }),
-            };
+            let seen = Observed::of(model, &gt);
+            let target = seen.target();
             let object = CoarseObject {
                 model,
                 bank: &bank,
@@ -1012,7 +1031,7 @@ mod tests {
                 diameter: 80.0,
             };
             let start = candidates::turned(&centre, &cand, &[turn]).remove(0);
-            // The plain disc's sweep turns verify within a hair of it (here: when its own score
+            // The ringed disc's sweep turns verify within a hair of it (here: when its own score
             // is taken 0.5% worse, as noise can make it; its flips verify 0.8% worse): no
             // rival. The printed disc's right turn verifies 8% better.
             let score = verifier.score(&start.pose).0;
@@ -1029,16 +1048,8 @@ mod tests {
         let g = crate::testutil::textured_box();
         let r = nalgebra::Rotation3::from_euler_angles(0.5, -0.6, 0.3);
         let gt = kpose(r.matrix(), &Vector3::new(0.0, 0.0, 400.0));
-        let (rgb, mask, depth) = crate::testutil::observe(&g, &gt);
-        let target = Target {
-            cam: crate::testutil::camera(),
-            rgb: &rgb,
-            mask: &mask,
-            depth: Some(TargetDepth {
-                mm: &depth,
-                scale_mm: 16.0,
-            }),
-        };
+        let seen = Observed::of(&g, &gt);
+        let target = seen.target();
         let bank = empty_bank();
         let symmetry = Symmetry::default();
         let object = CoarseObject {
@@ -1155,18 +1166,10 @@ mod tests {
         let g = printed_disc();
         let r = nalgebra::Rotation3::from_euler_angles(0.6, 0.0, 0.4);
         let gt = kpose(r.matrix(), &Vector3::new(4.0, -6.0, 400.0));
-        let (rgb, mask, depth) = crate::testutil::observe(&g, &gt);
+        let mut seen = Observed::of(&g, &gt);
         // Another light: darker, with an offset.
-        let rgb: Vec<f32> = rgb.iter().map(|v| 0.6 * v + 0.05).collect();
-        let target = Target {
-            cam: crate::testutil::camera(),
-            rgb: &rgb,
-            mask: &mask,
-            depth: Some(TargetDepth {
-                mm: &depth,
-                scale_mm: 16.0,
-            }),
-        };
+        seen.rgb.iter_mut().for_each(|v| *v = 0.6 * *v + 0.05);
+        let target = seen.target();
         let centre = Vector3::zeros();
         let start = Candidate {
             pose: gt,
