@@ -60,7 +60,6 @@ struct Frame<'i> {
     estimates: Vec<Estimate>,
 }
 
-/// The coarse stage's answer for one detection.
 /// What the refinement route made of a coarse pose.
 struct Refined {
     pose: Pose,
@@ -84,6 +83,7 @@ impl Refined {
     }
 }
 
+/// The coarse stage's answer for one detection.
 struct CoarseAnswer {
     coarse: Option<Coarse>,
     /// It stopped early, but the track's prediction contradicted it, so it ran again whole.
