@@ -1032,8 +1032,8 @@ mod tests {
             };
             let start = candidates::turned(&centre, &cand, &[turn]).remove(0);
             // The ringed disc's sweep turns verify within a hair of it (here: when its own score
-            // is taken 0.5% worse, as noise can make it; its flips verify 0.8% worse): no
-            // rival. The printed disc's right turn verifies 8% better.
+            // is taken 0.5% worse, as noise can make it): no rival. The printed disc's right
+            // turn verifies 8% better.
             let score = verifier.score(&start.pose).0;
             assert_eq!(verifier.turned_beats(&centre, &start, score), rival);
             let beats = verifier.turned_beats(&centre, &start, 1.005 * score);

@@ -9,6 +9,10 @@ use nalgebra::Matrix3;
 use x0_kernels::engine::Engine;
 use x0_kernels::splat::Pose;
 
+/// Two poses at least this far apart in rotation (rad, 20°) are distinct candidates: seeds
+/// of their own, rivals of each other; nearer ones are copies.
+const DISTINCT_RAD: f64 = 0.35;
+
 /// The indices of the `k` best-scoring poses (lowest score first) that are at least 20° of
 /// rotation apart from each other; unscored (infinite) ones are skipped.
 pub(super) fn distinct_best(poses: &[Pose], scored: &[(f64, f64)], k: usize) -> Vec<usize> {
@@ -20,7 +24,7 @@ pub(super) fn distinct_best(poses: &[Pose], scored: &[(f64, f64)], k: usize) -> 
             && scored[i].0.is_finite()
             && seeds
                 .iter()
-                .all(|&j| rot_angle(&poses[i], &poses[j]) > 0.35)
+                .all(|&j| rot_angle(&poses[i], &poses[j]) > DISTINCT_RAD)
         {
             seeds.push(i);
         }
@@ -75,7 +79,7 @@ pub(super) fn spread_around(
         .filter(|&i| i != best && scored[i].0 <= close)
         .map(|i| (i, rot_angle(&poses[i], &poses[best])))
         .filter(|&(i, angle)| {
-            if angle < 0.35 {
+            if angle < DISTINCT_RAD {
                 return true;
             }
             let rot = |p: &Pose| Matrix3::from_fn(|a, b| p.r[a][b]);
@@ -93,7 +97,7 @@ pub(super) fn spread_around(
         .collect();
     let rival = counted
         .iter()
-        .filter(|&&(_, angle)| angle >= 0.35)
+        .filter(|&&(_, angle)| angle >= DISTINCT_RAD)
         .min_by(|a, b| scored[a.0].0.total_cmp(&scored[b.0].0))
         .map(|&(i, _)| i);
     Spread {
