@@ -11,6 +11,7 @@ pub mod pnp;
 pub mod refine;
 pub mod relight;
 pub mod scene;
+pub mod shape;
 pub mod symmetry;
 pub mod temporal;
 

@@ -1,6 +1,7 @@
 //! An object's symmetries, found by rendering, never read from `models_info.json`: the shape's
-//! self-similar turns about its principal axes ([`shape_turns`]: half- and quarter-turns; and
-//! about an axis across which the model is round, its 3-, 5- and 6-fold turns), and of those
+//! self-similar turns about its box frame ([`shape_turns`]: half- and quarter-turns about its
+//! axes, the turns about its diagonals that keep the outline; and about an axis across which
+//! the model is round, its 3-, 5- and 6-fold turns), and of those
 //! the ones that render the model the same ([`Symmetry`]). The turn search, the spread U and
 //! the temporal block treat a pose and its symmetric twin as the same pose.
 
@@ -10,50 +11,107 @@ use x0_kernels::engine::Engine;
 use x0_kernels::splat::{Camera, Gaussians};
 use x0_onboard::bank::FeatureBank;
 
-/// The principal axes of the model's Gaussian centres about `centre`: the variances along
-/// them and the axes (columns).
-fn principal_axes(model: &Gaussians, centre: &Vector3<f64>) -> (Vector3<f64>, Matrix3<f64>) {
+/// The covariance of the model's Gaussian centres about `centre`.
+fn covariance(model: &Gaussians, centre: &Vector3<f64>) -> Matrix3<f64> {
     let n = model.len().max(1) as f64;
     let mut cov = Matrix3::zeros();
     for m in &model.means {
         let d = Vector3::new(m[0] as f64, m[1] as f64, m[2] as f64) - centre;
         cov += d * d.transpose() / n;
     }
+    cov
+}
+
+/// The turns a model is tried by, in the object frame about `centre`.
+struct TrialTurns {
+    /// The point the turns are about: the model centre, moved to where the shape's half-turns
+    /// are about where all three keep its outline ([`crate::shape::CubeTurns`]).
+    centre: Vector3<f64>,
+    /// The half-turn and the two quarter-turns about each axis of the shape's box frame
+    /// ([`crate::shape::box_frame`], searched from the principal axes of its centres), each
+    /// with the index of its axis.
+    frame: Vec<(usize, Matrix3<f64>)>,
+    /// The other turns of the cube group about that frame (about its diagonals) that keep the
+    /// shape's outline ([`crate::shape::CubeTurn`]): a near-cube's, a square prism's.
+    diagonal: Vec<Matrix3<f64>>,
+    /// About each frame axis across which the shape is round, the 3-, 5- and 6-fold turns.
+    nfold: Vec<(usize, Matrix3<f64>)>,
+}
+
+/// The axis index [`symmetry_turns`] gives a turn about none of the frame's axes.
+pub const NO_AXIS: usize = 3;
+
+fn trial_turns(model: &Gaussians, centre: &Vector3<f64>) -> TrialTurns {
+    use std::f64::consts::{FRAC_PI_2, PI};
+    let cov = covariance(model, centre);
     let eig = nalgebra::SymmetricEigen::new(cov);
-    (eig.eigenvalues, eig.eigenvectors)
+    let cloud = crate::shape::Cloud::of(model, centre);
+    let axes = cloud.as_ref().map_or(eig.eigenvectors, |c| {
+        crate::shape::box_frame(c, &eig.eigenvectors)
+    });
+    let axis = |i: usize| nalgebra::Unit::new_normalize(axes.column(i).into_owned());
+    let turn =
+        |i: usize, angle: f64| *nalgebra::Rotation3::from_axis_angle(&axis(i), angle).matrix();
+    let frame = (0..3)
+        .flat_map(|i| [PI, FRAC_PI_2, -FRAC_PI_2].map(|a| (i, turn(i, a))))
+        .collect();
+    let cube = cloud.map(|c| crate::shape::fit_cube_turns(&c, &axes));
+    let diagonal = cube.as_ref().map_or_else(Vec::new, |c| {
+        let about_diagonal = c.turns.iter().filter(|t| t.axis.is_none());
+        about_diagonal
+            .filter(|t| t.self_similar)
+            .map(|t| t.r)
+            .collect()
+    });
+    let offset = cube.and_then(|c| c.centre_offset).unwrap_or_default();
+    let var = Vector3::from_fn(|i, _| (axes.column(i).transpose() * cov * axes.column(i))[0]);
+    tracing::debug!(frame = ?axes.transpose(), ?offset, diagonal = diagonal.len(), "box frame");
+    TrialTurns {
+        centre: centre + offset,
+        frame,
+        diagonal,
+        nfold: nfold_turns(&var, &turn),
+    }
 }
 
 /// The turns (object frame, about `centre`) that map a box-like shape of the model's
 /// Gaussian centres onto itself or close to it: the half-turns and the two quarter-turns about
-/// each of its three principal axes (9 rotations). A silhouette and depth can hardly tell
-/// these apart; colour can, once the pose is close.
+/// each axis of its box frame (9 rotations), and the turns about the frame's diagonals that
+/// keep its outline. A silhouette and depth can hardly tell these apart; colour can, once the
+/// pose is close.
 pub fn shape_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<Matrix3<f64>> {
-    symmetry_turns(model, centre)
-        .into_iter()
-        .take(9)
-        .map(|(_, f)| f)
-        .collect()
+    trial_turns(model, centre).shape()
 }
 
-/// How close the two variances across a principal axis must be (relative) for the shape to
+impl TrialTurns {
+    /// The shape's turns: the frame's and the diagonals'.
+    fn shape(&self) -> Vec<Matrix3<f64>> {
+        let frame = self.frame.iter().map(|(_, f)| *f);
+        frame.chain(self.diagonal.iter().copied()).collect()
+    }
+
+    /// Every turn with its frame axis ([`symmetry_turns`]).
+    fn indexed(&self) -> Vec<(usize, Matrix3<f64>)> {
+        let diagonal = self.diagonal.iter().map(|f| (NO_AXIS, *f));
+        let all = self.frame.iter().copied().chain(diagonal);
+        all.chain(self.nfold.iter().copied()).collect()
+    }
+}
+
+/// How close the two variances across a frame axis must be (relative) for the shape to
 /// count as round about it.
 const ROUND_REL: f64 = 0.2;
 
-/// The turns tried as symmetries, each with the index of its principal axis: the 9
-/// [`shape_turns`] first (three per axis), then, about each axis across which the shape is
-/// round (its two other variances within [`ROUND_REL`]), the turns of 3-, 5- and 6-fold
-/// symmetry. An n-fold symmetry with n ≥ 3 makes the covariance across its axis isotropic,
-/// so no other axis can have one: a regular n-gon prism's twins, which half- and
-/// quarter-turns miss for n = 3, 5, 6.
-pub fn symmetry_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<(usize, Matrix3<f64>)> {
+/// About each axis across which the shape is round (its two other variances `var` within
+/// [`ROUND_REL`]), the turns of 3-, 5- and 6-fold symmetry (`turn(axis, angle)`). An n-fold
+/// symmetry with n ≥ 3 makes the covariance across its axis isotropic, so no other axis can
+/// have one: a regular n-gon prism's twins, which half- and quarter-turns miss for n = 3, 5, 6.
+fn nfold_turns(
+    var: &Vector3<f64>,
+    turn: &dyn Fn(usize, f64) -> Matrix3<f64>,
+) -> Vec<(usize, Matrix3<f64>)> {
     use std::f64::consts::{FRAC_PI_2, PI, TAU};
-    let (var, axes) = principal_axes(model, centre);
-    let axis = |i: usize| nalgebra::Unit::new_normalize(axes.column(i).into_owned());
-    let turn =
-        |i: usize, angle: f64| *nalgebra::Rotation3::from_axis_angle(&axis(i), angle).matrix();
-    let mut turns: Vec<(usize, Matrix3<f64>)> = (0..3)
-        .flat_map(|i| [PI, FRAC_PI_2, -FRAC_PI_2].map(|a| (i, turn(i, a))))
-        .collect();
+    let mut turns = Vec::new();
     for i in 0..3 {
         let (a, b) = (var[(i + 1) % 3], var[(i + 2) % 3]);
         if (a - b).abs() > ROUND_REL * a.max(b) {
@@ -75,6 +133,13 @@ pub fn symmetry_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<(usize, M
     turns
 }
 
+/// The turns tried as symmetries, each with the index of its frame axis: the 9 frame turns of
+/// [`shape_turns`] first (three per axis), then its turns about the diagonals (index
+/// [`NO_AXIS`]), then the n-fold turns about the axes across which the shape is round.
+pub fn symmetry_turns(model: &Gaussians, centre: &Vector3<f64>) -> Vec<(usize, Matrix3<f64>)> {
+    trial_turns(model, centre).indexed()
+}
+
 /// The model's own symmetries among its shape's turns ([`shape_turns`]), found by rendering
 /// ([`turn_differences`]): a turn whose renders differ by less than `symmetry_difference`.
 #[derive(Clone, Debug, Default)]
@@ -86,6 +151,10 @@ pub struct Symmetry {
     pub axes: Vec<Vector3<f64>>,
     /// The model centre the turns are about (object frame, mm).
     pub centre: Vector3<f64>,
+    /// The shape's self-similar turns ([`shape_turns`]), symmetries or not: what the coarse
+    /// stage turns a candidate by (those that are no symmetry). Found once per model: the
+    /// box frame's search costs a tenth of a second.
+    pub shape_turns: Vec<Matrix3<f64>>,
 }
 
 impl Symmetry {
@@ -95,8 +164,8 @@ impl Symmetry {
         bank: &FeatureBank,
         cfg: &CoarseConfig,
     ) -> Symmetry {
-        let centre = crate::refine::model_centre(model);
-        let turns = symmetry_turns(model, &centre);
+        let trial = trial_turns(model, &crate::refine::model_centre(model));
+        let (turns, centre) = (trial.indexed(), trial.centre);
         let size = bank.template_size;
         let cam = Camera {
             fx: bank.template_k[0],
@@ -124,7 +193,10 @@ impl Symmetry {
                 _ => c.colour,
             })
             .collect();
-        Symmetry::from_differences(&turns, &diffs, cfg.symmetry_difference, centre)
+        Symmetry {
+            shape_turns: trial.shape(),
+            ..Symmetry::from_differences(&turns, &diffs, cfg.symmetry_difference, centre)
+        }
     }
 
     /// The symmetries among `turns` (each with its axis index, as [`symmetry_turns`] gives
@@ -159,6 +231,7 @@ impl Symmetry {
                 .collect(),
             axes,
             centre,
+            shape_turns: Vec::new(),
         }
     }
 

@@ -765,6 +765,7 @@ mod tests {
             turns: vec![flip],
             axes: vec![],
             centre: Vector3::zeros(),
+            shape_turns: Vec::new(),
         };
         let frames: Vec<TrackFrame> = frames
             .into_iter()

@@ -365,9 +365,9 @@ pub fn coarse_pose(
     let exit_now = cfg
         .early_exit
         .is_some_and(|(eps, eta)| initial_confidence >= eps && spread0.rad <= eta)
-        && !verifier.turned_beats(&centre, &cands[best0], scored[best0].0);
+        && !verifier.turned_beats(&object.symmetry.centre, &cands[best0], scored[best0].0);
     if cfg.turn_seeds > 0 && !exit_now {
-        verifier.add_turns(&centre, &poses, &mut cands, &mut scored);
+        verifier.add_turns(&object.symmetry.centre, &poses, &mut cands, &mut scored);
         // A turned candidate is as far off as its seed was: depth ICP pulls the best in.
         verifier.icp_best(&mut cands, &mut scored);
     }
@@ -377,11 +377,11 @@ pub fn coarse_pose(
     }
     laps.lap("polish");
     if cfg.turn_seeds > 0 && cfg.polish_iterations > 0 && !exit_now {
-        verifier.turn_best(&centre, &mut cands, &mut scored)?;
+        verifier.turn_best(&object.symmetry.centre, &mut cands, &mut scored)?;
     }
     laps.lap("turn_best");
     if !exit_now {
-        verifier.sweep_axes(&centre, &mut cands, &mut scored)?;
+        verifier.sweep_axes(&object.symmetry.centre, &mut cands, &mut scored)?;
     }
     laps.lap("axis_sweep");
     for (c, sc) in cands.iter().zip(&scored) {
@@ -534,7 +534,7 @@ impl Verifier<'_> {
 
     /// `seed` turned by each of the shape's turns that are not symmetries, each aligned.
     fn aligned_turns(&self, centre: &Vector3<f64>, seed: &Candidate) -> Vec<Candidate> {
-        let turns = self.asymmetric_turns(centre);
+        let turns = self.asymmetric_turns();
         let mut out = candidates::turned(centre, seed, &turns);
         for c in &mut out {
             c.pose = self.align(&c.pose);
@@ -651,12 +651,16 @@ impl Verifier<'_> {
         Ok(())
     }
 
-    /// The shape's self-similar turns ([`shape_turns`]) that are not symmetries of the model
-    /// (those would only propose a twin).
-    fn asymmetric_turns(&self, centre: &Vector3<f64>) -> Vec<Matrix3<f64>> {
-        shape_turns(self.object.model, centre)
-            .into_iter()
-            .filter(|f| !self.object.symmetry.is_twin(&Matrix3::identity(), f, 0.1))
+    /// The shape's self-similar turns (`Symmetry::shape_turns`) that are not symmetries of
+    /// the model (those would only propose a twin).
+    fn asymmetric_turns(&self) -> Vec<Matrix3<f64>> {
+        let symmetry = self.object.symmetry;
+        let twin = |f: &Matrix3<f64>| symmetry.is_twin(&Matrix3::identity(), f, 0.1);
+        symmetry
+            .shape_turns
+            .iter()
+            .filter(|f| !twin(f))
+            .copied()
             .collect()
     }
 
@@ -667,7 +671,7 @@ impl Verifier<'_> {
     /// noise alone, which is no reason to leave the fast path.
     fn turned_beats(&self, centre: &Vector3<f64>, cand: &Candidate, score: f64) -> bool {
         // Lazily: the fast path stops at the first turn that beats the candidate.
-        let turns = self.asymmetric_turns(centre);
+        let turns = self.asymmetric_turns();
         let sweep = self.sweep_turns();
         let sweep_bar = score - self.cfg.sweep_margin * score.abs();
         candidates::turned(centre, cand, &turns)
@@ -912,6 +916,7 @@ mod tests {
             turns: vec![half_z],
             axes: vec![],
             centre: Vector3::new(0.0, 0.0, 10.0),
+            shape_turns: Vec::new(),
         };
         assert!(s.is_twin(&r, &(r * half_z), 0.1));
         assert!(!s.is_twin(&r, &(r * quarter_x), 0.1));
@@ -926,6 +931,7 @@ mod tests {
             turns: vec![],
             axes: vec![Vector3::y()],
             centre: Vector3::zeros(),
+            shape_turns: Vec::new(),
         };
         let about_y = *nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), 0.7).matrix();
         assert!(rev.is_twin(&r, &(r * about_y), 0.1));
@@ -1001,15 +1007,16 @@ mod tests {
         let half = |a: Vector3<f64>| {
             *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(a), PI).matrix()
         };
+        let rings = ringed_disc();
         let symmetry = Symmetry {
             turns: vec![half(Vector3::x()), half(Vector3::y())],
             axes: vec![Vector3::z()],
             centre,
+            shape_turns: shape_turns(&rings, &centre),
         };
         // (model, candidate's rotation about z): a disc printed with rings at its true pose,
         // whose turns about z all render alike; the printed disc 100° off, whose right turn
         // renders otherwise.
-        let rings = ringed_disc();
         let off =
             *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 100f64.to_radians()).matrix();
         for (model, turn, rival) in [

@@ -392,6 +392,7 @@ fn load_models(
             obj = o,
             turns = m.symmetry.turns.len(),
             axes = m.symmetry.axes.len(),
+            shape_turns = m.symmetry.shape_turns.len(),
             "symmetries of the model"
         );
         models.insert(o, m);
