@@ -87,19 +87,8 @@ impl Cloud {
 
     /// The distance from the centre at `p` to the nearest other one, capped at a cell.
     fn nearest_other(&self, p: &Vector3<f64>) -> f64 {
-        let Some(c) = self.cell_of(p) else {
-            return self.cell;
-        };
-        let mut best = self.cell * self.cell;
-        for n in self.neighbours(c, 1) {
-            for &j in &self.order[self.starts[n]..self.starts[n + 1]] {
-                let d = (self.points[j] - p).norm_squared();
-                if d > 0.0 && d < best {
-                    best = d;
-                }
-            }
-        }
-        best.sqrt()
+        self.closest(p, 1, |d| d > 0.0)
+            .map_or(self.cell, |(d, _)| d.sqrt().min(self.cell))
     }
 
     /// The cells up to `reach` cells around cell `c`.
@@ -161,31 +150,34 @@ impl Cloud {
     /// The nearest point to `q` among the cells up to `reach` cells around it (exact within
     /// `reach` cells).
     fn nearest(&self, q: &Vector3<f64>, reach: i64) -> Option<Vector3<f64>> {
+        self.closest(q, reach, |_| true).map(|(_, p)| p)
+    }
+
+    /// The point nearest to `q` within `reach` cells among those whose squared distance
+    /// `keep` accepts, with that squared distance.
+    fn closest(
+        &self,
+        q: &Vector3<f64>,
+        reach: i64,
+        keep: impl Fn(f64) -> bool,
+    ) -> Option<(f64, Vector3<f64>)> {
         let c = self.cell_of(q)?;
         let mut best: Option<(f64, Vector3<f64>)> = None;
         for i in self.neighbours(c, reach) {
             for &j in &self.order[self.starts[i]..self.starts[i + 1]] {
                 let d = (self.points[j] - q).norm_squared();
-                if best.is_none_or(|(b, _)| d < b) {
+                if keep(d) && best.is_none_or(|(b, _)| d < b) {
                     best = Some((d, self.points[j]));
                 }
             }
         }
-        best.map(|(_, p)| p)
-    }
-
-    /// How far `turn` (about the centre) is from mapping the centres onto themselves: the
-    /// probes' mean distance to the nearest centre, each capped at one cell, after the shift
-    /// that best lays the turned probes on the cloud (a shape's own turn need not be about
-    /// the mean of its centres).
-    pub fn misfit(&self, turn: &Matrix3<f64>) -> f64 {
-        self.fit(turn, &Vector3::zeros(), 1).misfit
+        best
     }
 
     /// The middle of the probes' extent (2nd to 98th percentile) along each axis of `frame`
     /// (orthonormal columns), from the cloud's centre: where a box's turns are about, found
     /// however unevenly its faces are sampled.
-    pub fn box_offset(&self, frame: &Matrix3<f64>) -> Vector3<f64> {
+    fn box_offset(&self, frame: &Matrix3<f64>) -> Vector3<f64> {
         (0..3)
             .map(|k| {
                 let a = frame.column(k).into_owned();
@@ -197,10 +189,12 @@ impl Cloud {
             .sum()
     }
 
-    /// [`Self::misfit`] with distances capped at `reach` cells, and the shift it found,
-    /// starting from `shift`: the turned probes are laid on the cloud by three passes of the
-    /// mean pull to their nearest centres, which reach about `reach` cells, so the start must
-    /// be within that.
+    /// How far `turn` (about the centre) is from mapping the centres onto themselves: the
+    /// probes' mean distance to the nearest centre, each capped at `reach` cells, after the
+    /// shift that best lays the turned probes on the cloud (a shape's own turn need not be
+    /// about the mean of its centres), with that shift. The probes are laid on the cloud by
+    /// three passes of the mean pull to their nearest centres from `shift`, which reach about
+    /// `reach` cells, so the start must be within that.
     fn fit(&self, turn: &Matrix3<f64>, shift: &Vector3<f64>, reach: i64) -> Fit {
         let turned: Vec<Vector3<f64>> = self.probes.iter().map(|p| turn * p).collect();
         let cap = reach as f64 * self.cell;

@@ -24,8 +24,8 @@ fn covariance(model: &Gaussians, centre: &Vector3<f64>) -> Matrix3<f64> {
 
 /// The turns a model is tried by, in the object frame about `centre`.
 struct TrialTurns {
-    /// The point the turns are about: the model centre, moved to where the shape's half-turns
-    /// are about where all three keep its outline ([`crate::shape::CubeTurns`]).
+    /// The point the turns are about: `centre`, or, where the frame's three half-turns all
+    /// keep the shape's outline, the point they turn it about ([`crate::shape::CubeTurns`]).
     centre: Vector3<f64>,
     /// The half-turn and the two quarter-turns about each axis of the shape's box frame
     /// ([`crate::shape::box_frame`], searched from the principal axes of its centres), each

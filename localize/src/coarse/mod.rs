@@ -365,9 +365,9 @@ pub fn coarse_pose(
     let exit_now = cfg
         .early_exit
         .is_some_and(|(eps, eta)| initial_confidence >= eps && spread0.rad <= eta)
-        && !verifier.turned_beats(&object.symmetry.centre, &cands[best0], scored[best0].0);
+        && !verifier.turned_beats(&cands[best0], scored[best0].0);
     if cfg.turn_seeds > 0 && !exit_now {
-        verifier.add_turns(&object.symmetry.centre, &poses, &mut cands, &mut scored);
+        verifier.add_turns(&poses, &mut cands, &mut scored);
         // A turned candidate is as far off as its seed was: depth ICP pulls the best in.
         verifier.icp_best(&mut cands, &mut scored);
     }
@@ -377,11 +377,11 @@ pub fn coarse_pose(
     }
     laps.lap("polish");
     if cfg.turn_seeds > 0 && cfg.polish_iterations > 0 && !exit_now {
-        verifier.turn_best(&object.symmetry.centre, &mut cands, &mut scored)?;
+        verifier.turn_best(&mut cands, &mut scored)?;
     }
     laps.lap("turn_best");
     if !exit_now {
-        verifier.sweep_axes(&object.symmetry.centre, &mut cands, &mut scored)?;
+        verifier.sweep_axes(&mut cands, &mut scored)?;
     }
     laps.lap("axis_sweep");
     for (c, sc) in cands.iter().zip(&scored) {
@@ -518,24 +518,28 @@ impl Verifier<'_> {
     /// scored.
     fn add_turns(
         &self,
-        centre: &Vector3<f64>,
         proposed: &[Pose],
         cands: &mut Vec<Candidate>,
         scored: &mut Vec<(f64, f64)>,
     ) {
         let seeds = verify::distinct_best(proposed, &scored[..proposed.len()], self.cfg.turn_seeds);
         for &i in &seeds {
-            for c in self.aligned_turns(centre, &cands[i]) {
+            for c in self.aligned_turns(&cands[i]) {
                 scored.push(self.score(&c.pose));
                 cands.push(c);
             }
         }
     }
 
+    /// `cand` turned by each of `turns` (object frame) about the point the shape's turns are
+    /// about (`Symmetry::centre`).
+    fn turned(&self, cand: &Candidate, turns: &[Matrix3<f64>]) -> Vec<Candidate> {
+        candidates::turned(&self.object.symmetry.centre, cand, turns)
+    }
+
     /// `seed` turned by each of the shape's turns that are not symmetries, each aligned.
-    fn aligned_turns(&self, centre: &Vector3<f64>, seed: &Candidate) -> Vec<Candidate> {
-        let turns = self.asymmetric_turns();
-        let mut out = candidates::turned(centre, seed, &turns);
+    fn aligned_turns(&self, seed: &Candidate) -> Vec<Candidate> {
+        let mut out = self.turned(seed, &self.asymmetric_turns());
         for c in &mut out {
             c.pose = self.align(&c.pose);
         }
@@ -589,12 +593,11 @@ impl Verifier<'_> {
     /// rotation that none of them had.
     fn turn_best(
         &self,
-        centre: &Vector3<f64>,
         cands: &mut Vec<Candidate>,
         scored: &mut Vec<(f64, f64)>,
     ) -> Result<(), String> {
         let first = cands.len();
-        for mut c in self.aligned_turns(centre, &cands[best_scored(scored)]) {
+        for mut c in self.aligned_turns(&cands[best_scored(scored)]) {
             let mut s = self.score(&c.pose);
             self.icp_one(&mut c, &mut s);
             cands.push(c);
@@ -613,7 +616,6 @@ impl Verifier<'_> {
     /// terms decide among them.
     fn sweep_axes(
         &self,
-        centre: &Vector3<f64>,
         cands: &mut Vec<Candidate>,
         scored: &mut Vec<(f64, f64)>,
     ) -> Result<(), String> {
@@ -622,7 +624,7 @@ impl Verifier<'_> {
             return Ok(());
         }
         let first = cands.len();
-        for c in candidates::turned(centre, &cands[best_scored(scored)], &turns) {
+        for c in self.turned(&cands[best_scored(scored)], &turns) {
             scored.push(self.score(&c.pose));
             cands.push(c);
         }
@@ -669,15 +671,16 @@ impl Verifier<'_> {
     /// more than `cfg.sweep_margin`: about the axis of a solid of revolution whose print is
     /// round too, every sweep turn renders the same and one of them verifies a hair better by
     /// noise alone, which is no reason to leave the fast path.
-    fn turned_beats(&self, centre: &Vector3<f64>, cand: &Candidate, score: f64) -> bool {
+    fn turned_beats(&self, cand: &Candidate, score: f64) -> bool {
         // Lazily: the fast path stops at the first turn that beats the candidate.
         let turns = self.asymmetric_turns();
         let sweep = self.sweep_turns();
         let sweep_bar = score - self.cfg.sweep_margin * score.abs();
-        candidates::turned(centre, cand, &turns)
+        self.turned(cand, &turns)
             .into_iter()
             .any(|c| self.score(&self.align(&c.pose)).0 < score)
-            || candidates::turned(centre, cand, &sweep)
+            || self
+                .turned(cand, &sweep)
                 .into_iter()
                 .any(|c| self.score(&c.pose).0 < sweep_bar)
     }
@@ -1042,8 +1045,8 @@ mod tests {
             // is taken 0.5% worse, as noise can make it): no rival. The printed disc's right
             // turn verifies 8% better.
             let score = verifier.score(&start.pose).0;
-            assert_eq!(verifier.turned_beats(&centre, &start, score), rival);
-            let beats = verifier.turned_beats(&centre, &start, 1.005 * score);
+            assert_eq!(verifier.turned_beats(&start, score), rival);
+            let beats = verifier.turned_beats(&start, 1.005 * score);
             assert_eq!(beats, rival, "printed: {rival}");
         }
     }
