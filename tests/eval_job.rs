@@ -324,6 +324,63 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
     assert!(s["bop24_mAP"] >= 0.10, "{s:?}");
 
     resumed_after_a_drain_as_if_never_stopped(&engine, &root, &onb, tmp.path());
+    read_through_the_evaluation_sensor(&engine, &root, &onb, tmp.path());
+}
+
+/// The pose columns of a results CSV (everything but the time).
+fn pose_columns(csv: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(csv).unwrap();
+    text.lines()
+        .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+        .collect()
+}
+
+/// The same scene laid out as IPD lays out its sensors (`rgb_photoneo/`,
+/// `scene_camera_photoneo.json`, ...; a second sensor `cam1` whose images are black and whose
+/// focal length is wrong) in a folder named `ipd`: the job reads the evaluation sensor's files
+/// and writes the poses it wrote for the classic layout, in a file that validates.
+/// (IPD's own objects are not these, so it is not scored here.)
+fn read_through_the_evaluation_sensor(engine: &Engine, root: &Path, onb: &Path, tmp: &Path) {
+    let ipd = tmp.join("sensors").join("ipd");
+    common::copy_tree(root, &ipd);
+    let scene = ipd.join("test/000001");
+    for name in ["scene_camera", "scene_gt", "scene_gt_info"] {
+        let from = scene.join(format!("{name}.json"));
+        std::fs::rename(&from, scene.join(format!("{name}_photoneo.json"))).unwrap();
+    }
+    for folder in ["rgb", "depth", "mask", "mask_visib"] {
+        std::fs::rename(scene.join(folder), scene.join(format!("{folder}_photoneo"))).unwrap();
+    }
+    let cams = std::fs::read_to_string(scene.join("scene_camera_photoneo.json")).unwrap();
+    let mut cams: serde_json::Value = serde_json::from_str(&cams).unwrap();
+    for c in cams.as_object_mut().unwrap().values_mut() {
+        c["cam_K"][0] = serde_json::json!(c["cam_K"][0].as_f64().unwrap() * 2.0);
+    }
+    std::fs::write(scene.join("scene_camera_cam1.json"), cams.to_string()).unwrap();
+    common::copy_tree(&scene.join("rgb_photoneo"), &scene.join("rgb_cam1"));
+    for e in std::fs::read_dir(scene.join("rgb_cam1")).unwrap() {
+        let path = e.unwrap().path();
+        let mut img = x0_bop::image::RgbImage::read(&path).unwrap();
+        img.data.fill(0);
+        img.write_png(&path).unwrap();
+    }
+    let out = tmp.join("sensors-out");
+    std::fs::create_dir_all(&out).unwrap();
+    let stats = eval_scene(engine, &params(&ipd, "never"), onb, &out, &Hooks::none()).unwrap();
+    assert_eq!(stats.images, 2);
+    let targets = DatasetLayout::new(&ipd).targets_bop19_path();
+    let csv = validated_copy(&out, "x0sensor", &ipd, &targets);
+    // The toolkit evaluates no VSD on the multi-sensor sets: bop19's default errors are refused.
+    let opts = x0_metrics::EvalOptions::new(&csv, &ipd, x0_bop::Task::Bop19);
+    let e = x0_metrics::evaluate(&opts).unwrap_err().to_string();
+    assert!(
+        e.contains("VSD on ipd") && e.contains("--errors mssd,mspd"),
+        "{e}"
+    );
+    assert_eq!(
+        pose_columns(&out.join("results.csv")),
+        pose_columns(&tmp.join("never-off/results.csv"))
+    );
 }
 
 /// The adaptive route on the default detections (ε's calibration carries from image to

@@ -55,9 +55,9 @@ pub fn results_from_gt(
     for ((scene_id, im_id), objs) in wanted {
         let scene = match scenes.entry(scene_id) {
             std::collections::btree_map::Entry::Occupied(e) => e.into_mut(),
-            std::collections::btree_map::Entry::Vacant(e) => {
-                e.insert(SceneAnnotations::load(&layout.scene_dir(split, scene_id))?)
-            }
+            std::collections::btree_map::Entry::Vacant(e) => e.insert(SceneAnnotations::load_from(
+                &layout.scene_layout(split, scene_id),
+            )?),
         };
         let gts = scene.gt.get(&im_id).ok_or_else(|| {
             BopError::invalid(

@@ -1,8 +1,14 @@
-//! PNG images of a BOP dataset: 8-bit RGB, 16-bit depth (raw units × `depth_scale` = mm) and
-//! binary masks (0 / 255). Writes are atomic.
+//! The images of a BOP dataset: 8-bit RGB (PNG, JPEG, TIFF), 16-bit depth PNGs (raw units ×
+//! `depth_scale` = mm) and binary masks (0 / 255), all read and written through the `image`
+//! crate. A file's header is checked before anything is decoded (never more than
+//! [`super::MAX_PIXELS`] pixels, nor for PNG more than its compressed bytes can hold), the
+//! decoder's allocations are limited, and writes are atomic.
 
 use super::{BopError, Result};
-use png::{BitDepth, ColorType, Transformations};
+use image::codecs::jpeg::JpegDecoder;
+use image::codecs::png::{CompressionType, FilterType, PngDecoder, PngEncoder};
+use image::codecs::tiff::TiffDecoder;
+use image::{DynamicImage, ExtendedColorType, ImageDecoder, ImageEncoder};
 use std::io::Cursor;
 use std::path::Path;
 
@@ -36,44 +42,66 @@ impl Mask {
     }
 }
 
+/// The image file formats of BOP datasets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    Png,
+    /// HANDAL, HOT3D and the PBR splits.
+    Jpeg,
+    /// ITODD's `gray/*.tif`.
+    Tiff,
+}
+
+impl Format {
+    /// The format a file's extension names.
+    pub fn of(path: &Path) -> Result<Self> {
+        let ext = path
+            .extension()
+            .map(|e| e.to_string_lossy().to_ascii_lowercase())
+            .unwrap_or_default();
+        match ext.as_str() {
+            "png" => Ok(Format::Png),
+            "jpg" | "jpeg" => Ok(Format::Jpeg),
+            "tif" | "tiff" => Ok(Format::Tiff),
+            other => Err(BopError::invalid(
+                path,
+                format!("unsupported image type .{other}; expected .png, .jpg or .tif"),
+            )),
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Format::Png => "PNG",
+            Format::Jpeg => "JPEG",
+            Format::Tiff => "TIFF",
+        }
+    }
+}
+
 fn encode(
     path: &Path,
     width: u32,
     height: u32,
-    color: ColorType,
-    depth: BitDepth,
+    color: ExtendedColorType,
     data: &[u8],
 ) -> Result<()> {
-    let buf = encode_bytes(width, height, color, depth, data)
+    let buf = encode_bytes(width, height, color, data)
         .map_err(|e| BopError::invalid(path, format!("PNG encoding failed: {e}")))?;
     x0_core::fsutil::atomic_write(path, &buf).map_err(|e| BopError::io(path, e))
 }
 
+/// PNG bytes of `data` (16-bit samples in native byte order), fast compression.
 fn encode_bytes(
     width: u32,
     height: u32,
-    color: ColorType,
-    depth: BitDepth,
+    color: ExtendedColorType,
     data: &[u8],
-) -> std::result::Result<Vec<u8>, png::EncodingError> {
+) -> std::result::Result<Vec<u8>, image::ImageError> {
     let mut buf = Vec::new();
-    {
-        let mut enc = png::Encoder::new(&mut buf, width, height);
-        enc.set_color(color);
-        enc.set_depth(depth);
-        enc.set_compression(png::Compression::Fast);
-        let mut w = enc.write_header()?;
-        w.write_image_data(data)?;
-    }
+    PngEncoder::new_with_quality(&mut buf, CompressionType::Fast, FilterType::Adaptive)
+        .write_image(data, width, height, color)?;
     Ok(buf)
-}
-
-struct Decoded {
-    width: u32,
-    height: u32,
-    color: ColorType,
-    depth: BitDepth,
-    data: Vec<u8>,
 }
 
 /// Refuse a header (`what`) that claims more pixels than are ever read, before decoding.
@@ -90,43 +118,97 @@ fn check_pixels(path: &Path, what: &str, w: u32, h: u32) -> Result<()> {
     Ok(())
 }
 
-fn decode(path: &Path, expand: bool) -> Result<Decoded> {
+/// Decode an image file of `format`, its claimed size checked first.
+fn decode(path: &Path, format: Format) -> Result<DynamicImage> {
     let bytes = std::fs::read(path).map_err(|e| BopError::io(path, e))?;
     let file_len = bytes.len() as u64;
-    let mut dec = png::Decoder::new(Cursor::new(bytes));
-    dec.set_transformations(if expand {
-        Transformations::EXPAND
-    } else {
-        Transformations::IDENTITY
-    });
-    let bad = |e: png::DecodingError| BopError::invalid(path, format!("not a readable PNG: {e}"));
-    let mut reader = dec.read_info().map_err(bad)?;
-    let (w, h) = (reader.info().width, reader.info().height);
-    check_pixels(path, "PNG header (IHDR)", w, h)?;
-    let size = reader
-        .output_buffer_size()
-        .ok_or_else(|| BopError::invalid(path, "PNG too large"))?;
+    let bad = unreadable(path, format);
+    let cursor = Cursor::new(bytes);
+    match format {
+        Format::Png => {
+            let dec = PngDecoder::new(cursor).map_err(bad)?;
+            checked_decode(path, dec, "PNG header (IHDR)", Some(file_len), format)
+        }
+        Format::Jpeg => checked_decode(
+            path,
+            JpegDecoder::new(cursor).map_err(bad)?,
+            "JPEG header",
+            None,
+            format,
+        ),
+        Format::Tiff => checked_decode(
+            path,
+            TiffDecoder::new(cursor).map_err(bad)?,
+            "TIFF",
+            None,
+            format,
+        ),
+    }
+}
+
+fn unreadable(path: &Path, format: Format) -> impl Fn(image::ImageError) -> BopError + '_ {
+    move |e| BopError::invalid(path, format!("not a readable {}: {e}", format.name()))
+}
+
+/// Decode after the header's checks: the pixel count, and where the file is deflate-compressed
+/// (`deflated_len`: PNG) the decoded size against the most its bytes can expand to.
+fn checked_decode(
+    path: &Path,
+    mut dec: impl ImageDecoder,
+    what: &str,
+    deflated_len: Option<u64>,
+    format: Format,
+) -> Result<DynamicImage> {
+    let (w, h) = dec.dimensions();
+    check_pixels(path, what, w, h)?;
+    let size = dec.total_bytes();
     // Deflate expands at most about 1032:1: a frame larger than that cannot be in the file.
-    let possible = file_len.saturating_mul(1100).saturating_add(1 << 20);
-    if size as u64 > possible {
+    if let Some(file_len) = deflated_len
+        && size > file_len.saturating_mul(1100).saturating_add(1 << 20)
+    {
         return Err(BopError::invalid(
             path,
             format!(
-                "PNG header (IHDR) claims {w}x{h} pixels ({size} bytes decoded), more than \
-                 the file's {file_len} bytes can hold; the file is truncated or corrupt"
+                "{what} claims {w}x{h} pixels ({size} bytes decoded), more than the file's \
+                 {file_len} bytes can hold; the file is truncated or corrupt"
             ),
         ));
     }
-    let mut data = vec![0; size];
-    let info = reader.next_frame(&mut data).map_err(bad)?;
-    data.truncate(info.line_size * info.height as usize);
-    Ok(Decoded {
-        width: info.width,
-        height: info.height,
-        color: info.color_type,
-        depth: info.bit_depth,
-        data,
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(super::MAX_PIXELS * 8);
+    dec.set_limits(limits).map_err(unreadable(path, format))?;
+    DynamicImage::from_decoder(dec).map_err(unreadable(path, format))
+}
+
+/// Samples of an 8- or 16-bit image (16-bit: the top byte) with their channel count, or the
+/// image's colour type where it is neither.
+fn samples8(img: DynamicImage) -> std::result::Result<(usize, Vec<u8>), image::ColorType> {
+    let top = |v: Vec<u16>| v.into_iter().map(|s| (s >> 8) as u8).collect();
+    Ok(match img {
+        DynamicImage::ImageLuma8(b) => (1, b.into_raw()),
+        DynamicImage::ImageLumaA8(b) => (2, b.into_raw()),
+        DynamicImage::ImageRgb8(b) => (3, b.into_raw()),
+        DynamicImage::ImageRgba8(b) => (4, b.into_raw()),
+        DynamicImage::ImageLuma16(b) => (1, top(b.into_raw())),
+        DynamicImage::ImageLumaA16(b) => (2, top(b.into_raw())),
+        DynamicImage::ImageRgb16(b) => (3, top(b.into_raw())),
+        DynamicImage::ImageRgba16(b) => (4, top(b.into_raw())),
+        other => return Err(other.color()),
     })
+}
+
+/// Interleaved samples of `ch` channels as RGB: gray repeated, alpha dropped.
+fn to_rgb(ch: usize, samples: &[u8]) -> Vec<u8> {
+    samples
+        .chunks_exact(ch)
+        .flat_map(|px| {
+            if ch < 3 {
+                [px[0]; 3]
+            } else {
+                [px[0], px[1], px[2]]
+            }
+        })
+        .collect()
 }
 
 impl RgbImage {
@@ -143,8 +225,7 @@ impl RgbImage {
             path,
             self.width,
             self.height,
-            ColorType::Rgb,
-            BitDepth::Eight,
+            ExtendedColorType::Rgb8,
             &self.data,
         )
     }
@@ -152,227 +233,112 @@ impl RgbImage {
     /// The image as PNG bytes, for embedding (the report's gallery); `None` where the buffer
     /// does not match the size.
     pub fn png_bytes(&self) -> Option<Vec<u8>> {
-        encode_bytes(
-            self.width,
-            self.height,
-            ColorType::Rgb,
-            BitDepth::Eight,
-            &self.data,
-        )
-        .ok()
+        encode_bytes(self.width, self.height, ExtendedColorType::Rgb8, &self.data).ok()
     }
 
     /// Read any 8-bit PNG (gray, gray+alpha, RGB, RGBA, palette) as RGB.
     pub fn read_png(path: &Path) -> Result<Self> {
-        let d = decode(path, true)?;
-        if d.depth != BitDepth::Eight {
+        let img = decode(path, Format::Png)?;
+        if img.color().bytes_per_pixel() != img.color().channel_count() {
             return Err(BopError::invalid(
                 path,
-                format!("expected an 8-bit image, got {:?}", d.depth),
+                format!("expected an 8-bit image, got {:?}", img.color()),
             ));
         }
-        let n = (d.width * d.height) as usize;
-        let mut data = Vec::with_capacity(n * 3);
-        let ch = match d.color {
-            ColorType::Grayscale => 1,
-            ColorType::GrayscaleAlpha => 2,
-            ColorType::Rgb => 3,
-            ColorType::Rgba => 4,
-            ColorType::Indexed => {
-                return Err(BopError::invalid(path, "palette PNG could not be expanded"));
-            }
-        };
-        for px in d.data.chunks_exact(ch) {
-            if ch < 3 {
-                data.extend_from_slice(&[px[0], px[0], px[0]]);
-            } else {
-                data.extend_from_slice(&px[..3]);
-            }
-        }
-        Ok(RgbImage {
-            width: d.width,
-            height: d.height,
-            data,
-        })
+        Self::from_decoded(path, Format::Png, img)
     }
-}
 
-impl RgbImage {
-    /// Read an RGB image by extension: PNG, or JPEG (HANDAL and the PBR splits use `.jpg`).
+    /// Read an RGB image by extension: PNG, JPEG (HANDAL and the PBR splits use `.jpg`), or
+    /// TIFF (8- or 16-bit, ITODD's `gray/*.tif`; 16-bit samples scaled to their top byte).
     /// Grayscale images are expanded to RGB.
     pub fn read(path: &Path) -> Result<Self> {
-        let ext = path
-            .extension()
-            .map(|e| e.to_string_lossy().to_ascii_lowercase())
-            .unwrap_or_default();
-        match ext.as_str() {
-            "png" => Self::read_png(path),
-            "jpg" | "jpeg" => Self::read_jpeg(path),
-            "tif" | "tiff" => Self::read_tiff(path),
-            other => Err(BopError::invalid(
-                path,
-                format!("unsupported image type .{other}; expected .png, .jpg or .tif"),
-            )),
+        match Format::of(path)? {
+            Format::Png => Self::read_png(path),
+            format => Self::from_decoded(path, format, decode(path, format)?),
         }
     }
 
-    /// Read an 8- or 16-bit TIFF (gray, gray+alpha, RGB, RGBA; ITODD's `gray/*.tif`) as
-    /// 8-bit RGB, 16-bit samples scaled to their top byte. Its claimed size is checked before
-    /// anything is decoded.
-    pub fn read_tiff(path: &Path) -> Result<Self> {
-        use image::{ColorType as C, ImageDecoder};
-        let bytes = std::fs::read(path).map_err(|e| BopError::io(path, e))?;
-        let bad =
-            |e: image::ImageError| BopError::invalid(path, format!("not a readable TIFF: {e}"));
-        let mut dec = image::codecs::tiff::TiffDecoder::new(Cursor::new(bytes)).map_err(bad)?;
-        let (w, h) = dec.dimensions();
-        check_pixels(path, "TIFF", w, h)?;
-        let mut limits = image::Limits::default();
-        limits.max_alloc = Some(super::MAX_PIXELS * 8);
-        dec.set_limits(limits).map_err(bad)?;
-        let color = dec.color_type();
-        let (ch, wide) = match color {
-            C::L8 => (1, false),
-            C::La8 => (2, false),
-            C::Rgb8 => (3, false),
-            C::Rgba8 => (4, false),
-            C::L16 => (1, true),
-            C::La16 => (2, true),
-            C::Rgb16 => (3, true),
-            C::Rgba16 => (4, true),
-            other => {
-                return Err(BopError::invalid(
-                    path,
-                    format!("TIFF of {other:?} samples; expected 8- or 16-bit gray or RGB"),
-                ));
-            }
-        };
-        let mut raw = vec![0u8; dec.total_bytes() as usize];
-        dec.read_image(&mut raw).map_err(bad)?;
-        // 16-bit samples in native byte order: keep the most significant byte.
-        let samples: Vec<u8> = if wide {
-            raw.chunks_exact(2)
-                .map(|b| (u16::from_ne_bytes([b[0], b[1]]) >> 8) as u8)
-                .collect()
-        } else {
-            raw
-        };
-        let data = samples
-            .chunks_exact(ch)
-            .flat_map(|px| {
-                if ch < 3 {
-                    [px[0]; 3]
-                } else {
-                    [px[0], px[1], px[2]]
-                }
-            })
-            .collect();
-        Ok(RgbImage {
-            width: w,
-            height: h,
-            data,
-        })
-    }
-
-    pub fn read_jpeg(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| BopError::io(path, e))?;
-        let mut dec = jpeg_decoder::Decoder::new(Cursor::new(bytes));
-        let pixels = dec
-            .decode()
-            .map_err(|e| BopError::invalid(path, format!("not a readable JPEG: {e}")))?;
-        let info = dec
-            .info()
-            .ok_or_else(|| BopError::invalid(path, "JPEG without image info"))?;
-        let (width, height) = (info.width as u32, info.height as u32);
-        let data = match info.pixel_format {
-            jpeg_decoder::PixelFormat::RGB24 => pixels,
-            jpeg_decoder::PixelFormat::L8 => pixels.iter().flat_map(|&g| [g, g, g]).collect(),
-            other => {
-                return Err(BopError::invalid(
-                    path,
-                    format!("JPEG pixel format {other:?}; expected RGB or grayscale"),
-                ));
-            }
-        };
+    fn from_decoded(path: &Path, format: Format, img: DynamicImage) -> Result<Self> {
+        let (width, height) = (img.width(), img.height());
+        let (ch, samples) = samples8(img).map_err(|c| {
+            BopError::invalid(
+                path,
+                format!(
+                    "{} of {c:?} samples; expected 8- or 16-bit gray or RGB",
+                    format.name()
+                ),
+            )
+        })?;
         Ok(RgbImage {
             width,
             height,
-            data,
+            data: to_rgb(ch, &samples),
         })
     }
 }
 
 impl Gray16Image {
     pub fn write_png(&self, path: &Path) -> Result<()> {
-        let bytes: Vec<u8> = self.data.iter().flat_map(|v| v.to_be_bytes()).collect();
+        let bytes: Vec<u8> = self.data.iter().flat_map(|v| v.to_ne_bytes()).collect();
         encode(
             path,
             self.width,
             self.height,
-            ColorType::Grayscale,
-            BitDepth::Sixteen,
+            ExtendedColorType::L16,
             &bytes,
         )
     }
 
     /// Read a 16-bit single-channel PNG (BOP depth).
     pub fn read_png(path: &Path) -> Result<Self> {
-        let d = decode(path, false)?;
-        if d.color != ColorType::Grayscale || d.depth != BitDepth::Sixteen {
-            return Err(BopError::invalid(
+        match decode(path, Format::Png)? {
+            DynamicImage::ImageLuma16(b) => Ok(Gray16Image {
+                width: b.width(),
+                height: b.height(),
+                data: b.into_raw(),
+            }),
+            other => Err(BopError::invalid(
                 path,
                 format!(
-                    "expected a 16-bit grayscale depth PNG, got {:?} {:?}",
-                    d.color, d.depth
+                    "expected a 16-bit grayscale depth PNG, got {:?}",
+                    other.color()
                 ),
-            ));
+            )),
         }
-        let data = d
-            .data
-            .chunks_exact(2)
-            .map(|b| u16::from_be_bytes([b[0], b[1]]))
-            .collect();
-        Ok(Gray16Image {
-            width: d.width,
-            height: d.height,
-            data,
-        })
     }
 }
 
 impl Mask {
     pub fn write_png(&self, path: &Path) -> Result<()> {
         let bytes: Vec<u8> = self.data.iter().map(|&b| if b { 255 } else { 0 }).collect();
-        encode(
-            path,
-            self.width,
-            self.height,
-            ColorType::Grayscale,
-            BitDepth::Eight,
-            &bytes,
-        )
+        encode(path, self.width, self.height, ExtendedColorType::L8, &bytes)
     }
 
-    /// Read a mask PNG; any non-zero pixel is set.
+    /// Read a mask PNG; a pixel is set where its first channel is not zero.
     pub fn read_png(path: &Path) -> Result<Self> {
-        let d = decode(path, true)?;
-        let ch = match d.color {
-            ColorType::Grayscale => 1,
-            ColorType::GrayscaleAlpha => 2,
-            ColorType::Rgb => 3,
-            ColorType::Rgba => 4,
-            ColorType::Indexed => 1,
+        let img = decode(path, Format::Png)?;
+        let (width, height) = (img.width(), img.height());
+        let first_channel: Vec<bool> = match img {
+            DynamicImage::ImageLuma16(b) => b.into_raw().iter().map(|&v| v != 0).collect(),
+            DynamicImage::ImageLumaA16(b) => {
+                b.into_raw().chunks_exact(2).map(|p| p[0] != 0).collect()
+            }
+            DynamicImage::ImageRgb16(b) => {
+                b.into_raw().chunks_exact(3).map(|p| p[0] != 0).collect()
+            }
+            DynamicImage::ImageRgba16(b) => {
+                b.into_raw().chunks_exact(4).map(|p| p[0] != 0).collect()
+            }
+            other => {
+                let (ch, samples) = samples8(other)
+                    .map_err(|c| BopError::invalid(path, format!("mask PNG of {c:?} samples")))?;
+                samples.chunks_exact(ch).map(|p| p[0] != 0).collect()
+            }
         };
-        let bps = if d.depth == BitDepth::Sixteen { 2 } else { 1 };
-        let data = d
-            .data
-            .chunks_exact(ch * bps)
-            .map(|px| px[..bps].iter().any(|&b| b != 0))
-            .collect();
         Ok(Mask {
-            width: d.width,
-            height: d.height,
-            data,
+            width,
+            height,
+            data: first_channel,
         })
     }
 }
@@ -413,9 +379,9 @@ mod tests {
             height: 8,
             data: (0..16 * 8 * 3).map(|i| (i % 200) as u8).collect(),
         };
-        jpeg_encoder::Encoder::new_file(&jpg, 100)
-            .unwrap()
-            .encode(&src.data, 16, 8, jpeg_encoder::ColorType::Rgb)
+        let f = std::fs::File::create(&jpg).unwrap();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(f, 100)
+            .write_image(&src.data, 16, 8, ExtendedColorType::Rgb8)
             .unwrap();
         let back = RgbImage::read(&jpg).unwrap();
         assert_eq!((back.width, back.height), (16, 8));

@@ -188,7 +188,13 @@ impl SceneAnnotations {
     /// that they agree: every GT image has a camera, and `scene_gt_info` has the same images and
     /// instance counts as `scene_gt`.
     pub fn load(dir: &Path) -> Result<Self> {
-        let l = SceneLayout::new(dir);
+        Self::load_from(&SceneLayout::new(dir))
+    }
+
+    /// As [`SceneAnnotations::load`], with the file names of `l` (a sensor's, where it has one).
+    pub fn load_from(l: &SceneLayout) -> Result<Self> {
+        let dir = l.dir.as_path();
+        refuse_unnamed_sensors(l)?;
         let camera = read_scene_camera(&l.scene_camera())?;
         let gt = read_scene_gt(&l.scene_gt())?;
         let info_path = l.scene_gt_info();
@@ -229,6 +235,42 @@ impl SceneAnnotations {
             gt_info,
         })
     }
+}
+
+/// A classic read of a scene that has only per-sensor files (`scene_camera_photoneo.json`)
+/// fails with the sensors it found and what to do, not with a bare "file not found".
+pub fn refuse_unnamed_sensors(l: &SceneLayout) -> Result<()> {
+    if l.sensor.is_some() || l.scene_camera().is_file() {
+        return Ok(());
+    }
+    let Ok(entries) = std::fs::read_dir(&l.dir) else {
+        return Ok(());
+    };
+    let mut sensors: Vec<String> = entries
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            Some(
+                name.strip_prefix("scene_camera_")?
+                    .strip_suffix(".json")?
+                    .to_string(),
+            )
+        })
+        .collect();
+    if sensors.is_empty() {
+        return Ok(());
+    }
+    sensors.sort();
+    Err(BopError::invalid(
+        &l.scene_camera(),
+        format!(
+            "missing; the scene has per-sensor files instead (scene_camera_{{{}}}.json). \
+             Multi-sensor datasets are read on the toolkit's evaluation sensor, chosen by the \
+             dataset's name: name the dataset folder as the toolkit does (ipd, xyzibd, \
+             itoddmv, hot3d)",
+            sensors.join(",")
+        ),
+    ))
 }
 
 /// An entry of `test_targets_bop19.json` (6D localization).
@@ -497,5 +539,63 @@ mod tests {
         write_json(&p, &t24).unwrap();
         assert_eq!(read_targets_bop24(&p).unwrap(), t24);
         assert!(read_target_images(&p).unwrap().contains(&(48, 3)));
+    }
+
+    /// An IPD-style scene: the evaluation sensor's files are read (`_photoneo`), never another
+    /// sensor's (`_cam1`) nor classic names; a folder not named as the toolkit names the
+    /// dataset is refused with the sensors it has.
+    #[test]
+    fn a_multi_sensor_scene_is_read_through_its_evaluation_sensor() {
+        let tmp = tempfile::tempdir().unwrap();
+        let cam = |f: f64| {
+            format!(r#"{{"0": {{"cam_K": [{f},0,320,0,{f},240,0,0,1], "depth_scale": 0.1}}}}"#)
+        };
+        let gt = |obj: u32| {
+            format!(
+                r#"{{"0": [{{"obj_id": {obj}, "cam_R_m2c": [1,0,0,0,1,0,0,0,1], "cam_t_m2c": [0,0,900]}}]}}"#
+            )
+        };
+        for root in ["ipd", "ipd_copy"] {
+            let scene = tmp.path().join(root).join("test/000003");
+            for (sensor, f, obj) in [("photoneo", 1800.0, 4), ("cam1", 3000.0, 8)] {
+                let d = scene.join(format!("rgb_{sensor}"));
+                std::fs::create_dir_all(&d).unwrap();
+                std::fs::write(d.join("000000.png"), b"png").unwrap();
+                let json = |name: &str, text: String| {
+                    std::fs::write(scene.join(format!("{name}_{sensor}.json")), text).unwrap()
+                };
+                json("scene_camera", cam(f));
+                json("scene_gt", gt(obj));
+            }
+            std::fs::create_dir_all(scene.join("depth_photoneo")).unwrap();
+            std::fs::write(scene.join("depth_photoneo/000000.png"), b"png").unwrap();
+        }
+        let l = DatasetLayout::new(tmp.path().join("ipd")).scene_layout("test", 3);
+        assert_eq!(l.sensor.map(|s| s.name), Some("photoneo"));
+        let a = SceneAnnotations::load_from(&l).unwrap();
+        assert_eq!(a.camera[&0].cam_k.unwrap()[0], 1800.0);
+        assert_eq!(a.gt[&0][0].obj_id, 4);
+        assert!(a.gt_info.is_none());
+        let colour = l.find_colour_image(0).unwrap();
+        assert!(colour.ends_with("rgb_photoneo/000000.png"), "{colour:?}");
+        assert!(
+            l.find_image("depth", 0)
+                .unwrap()
+                .ends_with("depth_photoneo/000000.png")
+        );
+        assert!(
+            l.mask_visib(0, 1)
+                .ends_with("mask_visib_photoneo/000000_000001.png")
+        );
+        // Not a registry name: the classic read says which sensors the scene has.
+        let other = DatasetLayout::new(tmp.path().join("ipd_copy")).scene_layout("test", 3);
+        assert!(other.sensor.is_none());
+        let e = SceneAnnotations::load_from(&other).unwrap_err().to_string();
+        assert!(
+            e.contains("scene_camera.json")
+                && e.contains("{cam1,photoneo}")
+                && e.contains("ipd, xyzibd"),
+            "{e}"
+        );
     }
 }

@@ -180,7 +180,9 @@ fn load_known_ids(root: &Path, split: &str) -> Result<KnownIds> {
     let objects = read_models_info(&info_path)?.keys().copied().collect();
     let mut scenes = BTreeMap::new();
     for scene_id in layout.scene_ids(split)? {
-        let cam_path = layout.scene_dir(split, scene_id).join("scene_camera.json");
+        let sl = layout.scene_layout(split, scene_id);
+        crate::scene::refuse_unnamed_sensors(&sl)?;
+        let cam_path = sl.scene_camera();
         let cams = read_scene_camera(&cam_path)?;
         scenes.insert(scene_id, cams.keys().copied().collect());
     }

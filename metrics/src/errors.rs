@@ -49,17 +49,13 @@ struct View {
 
 fn view(l: &Loaded, t: &TargetImage) -> Result<View, EvalError> {
     let a = &l.scenes[&t.scene_id];
-    let sc = l
-        .layout
-        .scene_dir(&l.split, t.scene_id)
-        .join("scene_camera.json");
-    let k = camera_k(&sc, &a.camera, t.im_id)?;
+    let sl = l.layout.scene_layout(&l.split, t.scene_id);
+    let k = camera_k(&sl.scene_camera(), &a.camera, t.im_id)?;
     let intr = Intrinsics {
         k: nalgebra::Matrix3::from_row_slice(&k),
     };
     let cam = Camera::from_k(&k, l.im_size.0, l.im_size.1);
     let dist_test = if l.wants(ErrorKind::Vsd) {
-        let sl = x0_bop::layout::SceneLayout::new(l.layout.scene_dir(&l.split, t.scene_id));
         let depth = x0_bop::image::Gray16Image::read_png(&sl.depth(t.im_id))?;
         if (depth.width, depth.height) != l.im_size {
             return Err(EvalError::Input(format!(

@@ -81,7 +81,7 @@ pub fn jitter(
         if !scenes.contains_key(scene_id) {
             scenes.insert(
                 *scene_id,
-                SceneAnnotations::load(&layout.scene_dir(split, *scene_id))?,
+                SceneAnnotations::load_from(&layout.scene_layout(split, *scene_id))?,
             );
         }
         let scene = &scenes[scene_id];

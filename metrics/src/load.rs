@@ -88,8 +88,8 @@ pub(crate) fn load(opts: &EvalOptions) -> Result<Loaded, EvalError> {
     let ImageSize {
         registry_obj_ids,
         size: im_size,
+        vsd,
     } = image_size(&name, &layout, &mut notes)?;
-    let (obj_ids, models) = load_models(&layout, registry_obj_ids)?;
     let kinds = opts.errors.clone().unwrap_or_else(|| match opts.task {
         Task::Bop19 => vec![ErrorKind::Vsd, ErrorKind::Mssd, ErrorKind::Mspd],
         Task::Bop24 => vec![ErrorKind::Mssd, ErrorKind::Mspd],
@@ -99,6 +99,13 @@ pub(crate) fn load(opts: &EvalOptions) -> Result<Loaded, EvalError> {
             "the detection task (bop24) has no VSD; use --errors mssd,mspd".into(),
         ));
     }
+    if !vsd && kinds.contains(&ErrorKind::Vsd) {
+        return Err(EvalError::Input(format!(
+            "the toolkit does not evaluate VSD on {} (it supports MSSD and MSPD there); use --task bop24, or --errors mssd,mspd",
+            name.dataset
+        )));
+    }
+    let (obj_ids, models) = load_models(&layout, registry_obj_ids)?;
     let vsd_delta = opts
         .vsd_delta
         .unwrap_or(if name.dataset == "itodd" { 5.0 } else { 15.0 });
@@ -195,6 +202,7 @@ fn image_size(
         return Ok(ImageSize {
             registry_obj_ids: Some(r.obj_ids.clone()),
             size: r.im_size,
+            vsd: r.vsd,
         });
     }
     let path = layout.root.join("camera.json");
@@ -213,6 +221,7 @@ fn image_size(
     Ok(ImageSize {
         registry_obj_ids: None,
         size: (w, h),
+        vsd: true,
     })
 }
 
@@ -220,6 +229,8 @@ fn image_size(
 struct ImageSize {
     registry_obj_ids: Option<Vec<u32>>,
     size: (u32, u32),
+    /// Whether the toolkit evaluates VSD on the dataset (not on the multi-sensor sets).
+    vsd: bool,
 }
 
 /// Every object's eval model and symmetry set (objects: the registry's, else
@@ -385,11 +396,12 @@ fn load_scenes(
     Ok(scene_order
         .par_iter()
         .map(|&s| {
-            let a = SceneAnnotations::load(&layout.scene_dir(split, s))?;
+            let sl = layout.scene_layout(split, s);
+            let a = SceneAnnotations::load_from(&sl)?;
             if a.gt_info.is_none() {
                 return Err(BopError::invalid(
-                    &layout.scene_dir(split, s),
-                    "scene_gt_info.json is missing; the metrics need the GT visibilities",
+                    &sl.scene_gt_info(),
+                    "missing; the metrics need the GT visibilities",
                 ));
             }
             Ok((s, a))

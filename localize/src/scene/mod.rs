@@ -24,7 +24,7 @@ use crate::coarse::{CoarseConfig, Symmetry};
 use crate::refine::RefineConfig;
 use crate::temporal::TemporalMode;
 use x0_bop::Task;
-use x0_bop::layout::{DatasetLayout, SceneLayout};
+use x0_bop::layout::DatasetLayout;
 use x0_bop::scene::read_scene_camera;
 use x0_onboard::bank::FeatureBank;
 
@@ -271,7 +271,8 @@ pub fn eval_scene(
     let (cancel, log) = (hooks.cancel, hooks.log);
     let cfg = p.config.clone().unwrap_or_default();
     let layout = DatasetLayout::new(&p.dataset);
-    let sl = SceneLayout::new(layout.scene_dir(&p.split, p.scene_id));
+    let sl = layout.scene_layout(&p.split, p.scene_id);
+    x0_bop::scene::refuse_unnamed_sensors(&sl)?;
     // Only the cameras: a challenge test split has no scene_gt.json. The GT is read for the
     // oracle masks alone.
     let camera = read_scene_camera(&sl.scene_camera())?;

@@ -6,7 +6,7 @@
 use super::ReportError;
 use crate::records::RunRecords;
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use x0_bop::image::RgbImage;
 use x0_bop::layout::{DatasetLayout, SceneLayout};
 use x0_bop::models::Mesh;
@@ -65,7 +65,7 @@ pub fn gallery(records: &RunRecords) -> Result<Vec<GalleryImage>, ReportError> {
             .artifact("eval", &job.key, "routes.jsonl")
             .map(|a| read_routes(&records.artifact_path(a)))
             .unwrap_or_default();
-        let scene = match Scene::open(&job.key, layout.scene_dir(split, scene_id), &routes) {
+        let scene = match Scene::open(&job.key, layout.scene_layout(split, scene_id), &routes) {
             Ok(s) => s,
             Err(e) => {
                 tracing::warn!("gallery: scene {}: {e}", job.key);
@@ -137,8 +137,7 @@ struct Scene<'a> {
 }
 
 impl<'a> Scene<'a> {
-    fn open(key: &'a str, dir: PathBuf, routes: &'a Routes) -> Result<Self, String> {
-        let dir = SceneLayout::new(dir);
+    fn open(key: &'a str, dir: SceneLayout, routes: &'a Routes) -> Result<Self, String> {
         let cameras =
             x0_bop::scene::read_scene_camera(&dir.scene_camera()).map_err(|e| e.to_string())?;
         let gt_path = dir.scene_gt();
