@@ -393,6 +393,23 @@ mod tests {
             .max()
             .unwrap();
         assert!(err < 40, "JPEG round trip error {err}");
+        // A gray JPEG (HOT3D's Quest3 `gray1/`): each pixel's gray in all three channels.
+        let gray: Vec<u8> = (0..16 * 8).map(|i| (i * 2) as u8).collect();
+        let f = std::fs::File::create(&jpg).unwrap();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(f, 100)
+            .write_image(&gray, 16, 8, ExtendedColorType::L8)
+            .unwrap();
+        let back = RgbImage::read(&jpg).unwrap();
+        assert!(
+            back.data
+                .chunks_exact(3)
+                .all(|p| p[0] == p[1] && p[1] == p[2])
+        );
+        let err = (back.data.iter().step_by(3).zip(&gray))
+            .map(|(a, b)| (*a as i32 - *b as i32).abs())
+            .max()
+            .unwrap();
+        assert!(err < 8, "gray JPEG round trip error {err}");
         std::fs::write(&p, b"not a png").unwrap();
         assert!(
             Mask::read_png(&p)
