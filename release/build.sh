@@ -10,10 +10,27 @@
 # zig (PyPI's `ziglang` wheel, in a venv under target/tools) is the C compiler and linker, through
 # cargo-zigbuild (crates.io); both are installed when missing. The script refuses its own
 # result if the binary asks for a newer glibc symbol than GLIBC, or does not run.
+#   bash release/build.sh --check BIN  # only the glibc gate, on a binary built elsewhere
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# The newest glibc symbol version BIN needs must not be newer than GLIBC; BIN must start.
+check() {
+  local bin=$1 needed
+  needed=$(objdump -T "$bin" | grep -o 'GLIBC_[0-9.]*' | sed 's/GLIBC_//' | sort -uV | tail -1)
+  if [[ $(printf '%s\n%s\n' "$needed" "$GLIBC" | sort -V | tail -1) != "$GLIBC" ]]; then
+    echo "$bin needs glibc $needed, newer than $GLIBC: some dependency links a newer symbol" >&2
+    return 1
+  fi
+  "$bin" --version >/dev/null
+  echo "$bin: needs glibc >= $needed"
+}
+
 GLIBC=${GLIBC:-2.17}
+if [[ ${1:-} == --check ]]; then
+  check "$2"
+  exit
+fi
 FEATURES=${FEATURES:-wgpu,cuda,hip}
 TARGET=x86_64-unknown-linux-gnu
 TOOLS=target/tools
@@ -37,13 +54,7 @@ cargo zigbuild --release --locked --bin x0 --no-default-features --features "$FE
   --target "$TARGET.$GLIBC" --target-dir target/release-glibc
 bin=target/release-glibc/$TARGET/release/x0
 
-# The newest glibc symbol version the binary needs must not be newer than GLIBC.
-needed=$(objdump -T "$bin" | grep -o 'GLIBC_[0-9.]*' | sed 's/GLIBC_//' | sort -uV | tail -1)
-if [[ $(printf '%s\n%s\n' "$needed" "$GLIBC" | sort -V | tail -1) != "$GLIBC" ]]; then
-  echo "x0 needs glibc $needed, newer than $GLIBC: some dependency links a newer symbol" >&2
-  exit 1
-fi
-"$bin" --version >/dev/null
+check "$bin"
 
 name=x0-$VERSION-x86_64-linux-glibc$GLIBC
 stage=target/dist/$name
@@ -52,4 +63,4 @@ cp "$bin" README.md "$stage/"
 cp -r slurm k8s containers "$stage/"
 tar -C target/dist -czf "target/dist/$name.tar.gz" "$name"
 (cd target/dist && sha256sum "$name.tar.gz" >"$name.tar.gz.sha256")
-echo "target/dist/$name.tar.gz: needs glibc >= $needed; $(du -h "$bin" | cut -f1) binary"
+echo "target/dist/$name.tar.gz: $(du -h "$bin" | cut -f1) binary"

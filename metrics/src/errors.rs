@@ -26,16 +26,29 @@ pub(crate) struct RawErrors {
 type EstimateGroups<'a> = HashMap<(u32, u32, u32), Vec<(usize, &'a Estimate)>>;
 
 /// The raw errors of every evaluated estimate, target image by target image.
-pub(crate) fn raw_errors(l: &Loaded, task: Task) -> Result<Vec<Vec<RawErrors>>, EvalError> {
+pub(crate) fn raw_errors(
+    l: &Loaded,
+    task: Task,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Vec<Vec<RawErrors>>, EvalError> {
     let mut groups: EstimateGroups = HashMap::new();
     for e in &l.ests {
         let g = groups.entry((e.scene_id, e.im_id, e.obj_id)).or_default();
         let id = g.len();
         g.push((id, e));
     }
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let total = l.ordered.len();
     l.ordered
         .par_iter()
-        .map(|t| image_errors(l, task, &groups, t))
+        .map(|t| {
+            let errors = image_errors(l, task, &groups, t);
+            progress(
+                done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1,
+                total,
+            );
+            errors
+        })
         .collect()
 }
 

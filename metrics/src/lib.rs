@@ -134,9 +134,18 @@ pub struct EvalReport {
 /// (raw errors per estimate and GT) → [`recall`] (valid GTs, matching, bop19 recall or bop24
 /// AP, the final keys).
 pub fn evaluate(opts: &EvalOptions) -> Result<EvalReport, EvalError> {
+    evaluate_with_progress(opts, &|_, _| {})
+}
+
+/// As [`evaluate`], calling `progress(done, total)` as the target images' errors are computed
+/// (from the worker threads, in any order of images; `done` counts up to `total`).
+pub fn evaluate_with_progress(
+    opts: &EvalOptions,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<EvalReport, EvalError> {
     let start = Instant::now();
     let l = load::load(opts)?;
-    let per_image = errors::raw_errors(&l, opts.task)?;
+    let per_image = errors::raw_errors(&l, opts.task, progress)?;
     let raw: Vec<&errors::RawErrors> = per_image.iter().flatten().collect();
     let gt = recall::gt_status(&l, opts.task)?;
     let error_scores = recall::error_scores(&l, opts.task, &raw, &gt);

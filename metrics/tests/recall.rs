@@ -10,7 +10,7 @@ use x0_bop::gt_results::{Perturbation, results_from_gt};
 use x0_bop::layout::DatasetLayout;
 use x0_bop::models::read_models_info;
 use x0_bop::results::{Estimate, write_results};
-use x0_metrics::{ErrorKind, EvalOptions, EvalReport, Task, evaluate};
+use x0_metrics::{ErrorKind, EvalOptions, EvalReport, Task, evaluate, evaluate_with_progress};
 
 /// One dataset for the whole binary: seed 11, 5 objects, 2 scenes of 4 images (some targets
 /// with two instances of one object).
@@ -95,6 +95,21 @@ fn the_ground_truth_scores_one_for_both_tasks() {
     ] {
         assert_eq!(key(&r, k), 1.0, "{k}");
     }
+    // Progress counts every target image once, up to their number.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("x0_rec11-test.csv");
+    write_results(&p, &gt(Task::Bop19)).unwrap();
+    let seen = std::sync::Mutex::new(Vec::new());
+    let opts = EvalOptions::new(&p, dataset(), Task::Bop19);
+    let report = evaluate_with_progress(&opts, &|done, total| {
+        seen.lock().unwrap().push((done, total))
+    })
+    .unwrap();
+    let mut seen = seen.into_inner().unwrap();
+    seen.sort();
+    let n = report.target_images;
+    assert!(n > 0);
+    assert_eq!(seen, (1..=n).map(|d| (d, n)).collect::<Vec<_>>());
     // bop24 scores MSSD in millimetres too.
     assert!(r.errors.iter().any(|e| e.error == "mssd_mm"));
 }

@@ -123,11 +123,37 @@ fn dataset_root(records: &RunRecords) -> Result<PathBuf, MergeError> {
 /// Merge a run. Nothing is written unless the result validates and the coverage is enough
 /// (or `allow_partial`).
 pub async fn merge(run: &Path, opts: &MergeOptions) -> Result<MergeReport, MergeError> {
+    merge_with_progress(run, opts, &|_| {}).await
+}
+
+/// As [`merge`], telling `progress` each step: every scene's results read, then the validation.
+pub async fn merge_with_progress(
+    run: &Path,
+    opts: &MergeOptions,
+    progress: &(dyn Fn(MergeStep) + Sync),
+) -> Result<MergeReport, MergeError> {
     let records = RunRecords::load(run).await?;
-    merge_records(&records, opts)
+    merge_records_with_progress(&records, opts, progress)
+}
+
+/// Where a merge is, for a progress bar.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MergeStep {
+    /// `done` of the run's `total` eval jobs read.
+    Scenes { done: usize, total: usize },
+    /// The merged rows are being validated against the dataset.
+    Validating,
 }
 
 pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeReport, MergeError> {
+    merge_records_with_progress(records, opts, &|_| {})
+}
+
+pub fn merge_records_with_progress(
+    records: &RunRecords,
+    opts: &MergeOptions,
+    progress: &(dyn Fn(MergeStep) + Sync),
+) -> Result<MergeReport, MergeError> {
     if opts.method.is_empty() || opts.method.contains(['_', '/', '.']) {
         return Err(MergeError::Invalid(format!(
             "--method {:?}: expected a name without `_`, `/` or `.` (BOP file names are METHOD_DATASET-SPLIT.csv)",
@@ -174,7 +200,12 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
             error: None,
         });
     }
-    for job in records.jobs.iter().filter(|j| j.kind == "eval") {
+    let eval_jobs: Vec<_> = records.jobs.iter().filter(|j| j.kind == "eval").collect();
+    for (i, job) in eval_jobs.iter().enumerate() {
+        progress(MergeStep::Scenes {
+            done: i,
+            total: eval_jobs.len(),
+        });
         let scene_id: u32 = job.key.parse().map_err(|_| {
             MergeError::Invalid(format!("eval job key {:?}: expected a scene id", job.key))
         })?;
@@ -240,6 +271,10 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
         }
         entry.sha256 = Some(sha);
     }
+    progress(MergeStep::Scenes {
+        done: eval_jobs.len(),
+        total: eval_jobs.len(),
+    });
 
     // Sorted by image, object, score (high first), then pose bits: a total order, so the
     // same rows always give the same bytes.
@@ -313,6 +348,7 @@ pub fn merge_records(records: &RunRecords, opts: &MergeOptions) -> Result<MergeR
     let dir = records.run.join("results");
     let csv_path = dir.join(&file);
     let text = format_results(&rows);
+    progress(MergeStep::Validating);
     let report = validate_text(
         &csv_path,
         &text,
@@ -540,7 +576,16 @@ mod tests {
     #[test]
     fn two_done_scenes_merge_sorted_without_duplicates() {
         let f = fixture(&[("done", &scene1()), ("done", &scene2())]);
-        let m = merge_records(&f.records, &MergeOptions::default()).unwrap();
+        let steps = std::sync::Mutex::new(Vec::new());
+        let m = merge_records_with_progress(&f.records, &MergeOptions::default(), &|s| {
+            steps.lock().unwrap().push(s)
+        })
+        .unwrap();
+        let scenes = |done| MergeStep::Scenes { done, total: 2 };
+        assert_eq!(
+            steps.into_inner().unwrap(),
+            [scenes(0), scenes(1), scenes(2), MergeStep::Validating]
+        );
         assert_eq!(m.file, "x0_tiny-test.csv");
         assert_eq!((m.rows, m.duplicates_dropped), (6, 2));
         assert_eq!((m.target_images, m.covered_images, m.coverage), (4, 4, 1.0));

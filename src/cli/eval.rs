@@ -1,6 +1,6 @@
 use anyhow::Context;
 use std::path::PathBuf;
-use x0_metrics::{ErrorKind, EvalOptions, Task, evaluate, write_report};
+use x0_metrics::{ErrorKind, EvalOptions, Task, evaluate_with_progress, write_report};
 
 /// `x0 eval`: BOP scores of a results file.
 #[derive(clap::Args)]
@@ -67,7 +67,14 @@ pub fn run(args: Args) -> anyhow::Result<u8> {
         }),
         vsd_delta: args.vsd_delta,
     };
-    let report = match evaluate(&opts) {
+    let bar = super::progress_bar("eval");
+    bar.set_message("images");
+    let report = evaluate_with_progress(&opts, &|done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    });
+    bar.finish_and_clear();
+    let report = match report {
         Ok(r) => r,
         Err(x0_metrics::EvalError::Invalid(m)) => {
             eprintln!("error: {m}");

@@ -1,7 +1,7 @@
 //! `x0 merge` and `x0 report`: a run's outputs, from its records.
 
 use std::path::PathBuf;
-use x0_results::merge::{MergeError, MergeOptions};
+use x0_results::merge::{MergeError, MergeOptions, MergeStep};
 
 #[derive(clap::Args)]
 pub struct MergeArgs {
@@ -34,7 +34,21 @@ pub fn run_merge(a: MergeArgs) -> anyhow::Result<u8> {
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    match rt.block_on(x0_results::merge::merge(&a.run, &opts)) {
+    let bar = super::progress_bar("merge");
+    bar.set_message("scenes");
+    let merged = rt.block_on(x0_results::merge::merge_with_progress(
+        &a.run,
+        &opts,
+        &|step| match step {
+            MergeStep::Scenes { done, total } => {
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+            }
+            MergeStep::Validating => bar.set_message("validate"),
+        },
+    ));
+    bar.finish_and_clear();
+    match merged {
         Ok(m) => {
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&m)?);
