@@ -937,6 +937,82 @@ mod tests {
         }
     }
 
+    /// A log tail is cut at a character boundary, never inside one.
+    #[test]
+    fn a_log_tail_keeps_whole_characters() {
+        assert_eq!(tail_chars("abc", 4), "abc");
+        assert_eq!(tail_chars("abcdef", 4), "cdef");
+        // "éééx" is 7 bytes: the last 4 would start inside an é.
+        assert_eq!(tail_chars("éééx", 4), "éx");
+    }
+
+    /// The retry backoff doubles from its base with each attempt used, up to its maximum.
+    #[tokio::test]
+    async fn the_backoff_doubles_per_attempt_up_to_its_maximum() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = QueueConfig {
+            lease_ttl_ms: 10_000,
+            backoff_base_ms: 1_000,
+            backoff_max_ms: 3_000,
+        };
+        let db = Db::open(&dir.path().join("q.db"), true, cfg).await.unwrap();
+        let waits: Vec<i64> = [0, 1, 2, 3, 4, 100].map(|a| db.backoff(a)).to_vec();
+        assert_eq!(waits, [1_000, 1_000, 2_000, 3_000, 3_000, 3_000]);
+    }
+
+    /// A retryable failure puts the job back after the backoff (not before, not much later),
+    /// with the last 64 KiB of its log.
+    #[tokio::test]
+    async fn a_retryable_failure_waits_out_its_backoff_and_keeps_the_log_tail() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = QueueConfig {
+            lease_ttl_ms: 10_000,
+            backoff_base_ms: 60_000,
+            backoff_max_ms: 60_000,
+        };
+        let db = Db::open(&dir.path().join("q.db"), true, cfg).await.unwrap();
+        db.add_jobs(&[job("a", 3)]).await.unwrap();
+        let w = worker(&db).await;
+        let j = lease(&db, &w).await;
+        let log: String = (0..70_000)
+            .map(|i| char::from(b'a' + (i % 26) as u8))
+            .collect();
+        let before = now_ms();
+        db.fail(&FailRequest {
+            lease: JobRef::of(&w, &j),
+            error_class: x0_protocol::job::ErrorClass::Storage,
+            message: "disk full".into(),
+            log_tail: log.clone(),
+        })
+        .await
+        .unwrap();
+        let after = now_ms();
+        match db.lease(&w).await.unwrap() {
+            LeaseOutcome::Wait(Some(not_before)) => {
+                assert!(
+                    (before + 60_000..=after + 60_000).contains(&not_before),
+                    "{before} {not_before} {after}"
+                );
+            }
+            _ => panic!("the job must wait out its backoff"),
+        }
+        let (_, attempt, tail) = db.attempt_log("a", None).await.unwrap();
+        assert_eq!(attempt, 1);
+        assert_eq!(tail.unwrap(), log[log.len() - 64 * 1024..]);
+        // An expired lease waits out the same backoff, counted from the reaper's clock.
+        db.add_jobs(&[job("b", 3)]).await.unwrap();
+        let b = lease(&db, &w).await;
+        assert_eq!(b.key, "b");
+        let reaped_at = now_ms() + 20_000;
+        assert_eq!(db.reap(reaped_at).await.unwrap(), 1);
+        let not_before: i64 = sqlx::query("SELECT not_before FROM jobs WHERE key = 'b'")
+            .fetch_one(db.pool())
+            .await
+            .unwrap()
+            .get(0);
+        assert_eq!(not_before, reaped_at + 60_000);
+    }
+
     #[tokio::test]
     async fn plan_is_idempotent_and_deps_gate_leases() {
         let dir = tempfile::tempdir().unwrap();
