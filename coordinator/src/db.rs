@@ -882,6 +882,16 @@ mod tests {
         .unwrap()
     }
 
+    /// A queue whose retries wait `base` ms, doubling per attempt up to `max` ms.
+    async fn db_with_backoff(dir: &tempfile::TempDir, base: u64, max: u64) -> Db {
+        let cfg = QueueConfig {
+            lease_ttl_ms: 10_000,
+            backoff_base_ms: base,
+            backoff_max_ms: max,
+        };
+        Db::open(&dir.path().join("q.db"), true, cfg).await.unwrap()
+    }
+
     fn job(key: &str, max: i64) -> NewJob {
         NewJob {
             kind: "compute".into(),
@@ -950,12 +960,7 @@ mod tests {
     #[tokio::test]
     async fn the_backoff_doubles_per_attempt_up_to_its_maximum() {
         let dir = tempfile::tempdir().unwrap();
-        let cfg = QueueConfig {
-            lease_ttl_ms: 10_000,
-            backoff_base_ms: 1_000,
-            backoff_max_ms: 3_000,
-        };
-        let db = Db::open(&dir.path().join("q.db"), true, cfg).await.unwrap();
+        let db = db_with_backoff(&dir, 1_000, 3_000).await;
         let waits: Vec<i64> = [0, 1, 2, 3, 4, 100].map(|a| db.backoff(a)).to_vec();
         assert_eq!(waits, [1_000, 1_000, 2_000, 3_000, 3_000, 3_000]);
     }
@@ -965,12 +970,7 @@ mod tests {
     #[tokio::test]
     async fn a_retryable_failure_waits_out_its_backoff_and_keeps_the_log_tail() {
         let dir = tempfile::tempdir().unwrap();
-        let cfg = QueueConfig {
-            lease_ttl_ms: 10_000,
-            backoff_base_ms: 60_000,
-            backoff_max_ms: 60_000,
-        };
-        let db = Db::open(&dir.path().join("q.db"), true, cfg).await.unwrap();
+        let db = db_with_backoff(&dir, 60_000, 60_000).await;
         db.add_jobs(&[job("a", 3)]).await.unwrap();
         let w = worker(&db).await;
         let j = lease(&db, &w).await;
