@@ -77,6 +77,15 @@ impl Format {
             Format::Tiff => "TIFF",
         }
     }
+
+    /// What an error about the claimed size names.
+    fn header(self) -> &'static str {
+        match self {
+            Format::Png => "PNG header (IHDR)",
+            Format::Jpeg => "JPEG header",
+            Format::Tiff => "TIFF",
+        }
+    }
 }
 
 fn encode(
@@ -125,23 +134,23 @@ fn decode(path: &Path, format: Format) -> Result<DynamicImage> {
     let bad = unreadable(path, format);
     let cursor = Cursor::new(bytes);
     match format {
-        Format::Png => {
-            let dec = PngDecoder::new(cursor).map_err(bad)?;
-            checked_decode(path, dec, "PNG header (IHDR)", Some(file_len), format)
-        }
+        Format::Png => checked_decode(
+            path,
+            PngDecoder::new(cursor).map_err(bad)?,
+            format,
+            file_len,
+        ),
         Format::Jpeg => checked_decode(
             path,
             JpegDecoder::new(cursor).map_err(bad)?,
-            "JPEG header",
-            None,
             format,
+            file_len,
         ),
         Format::Tiff => checked_decode(
             path,
             TiffDecoder::new(cursor).map_err(bad)?,
-            "TIFF",
-            None,
             format,
+            file_len,
         ),
     }
 }
@@ -150,22 +159,20 @@ fn unreadable(path: &Path, format: Format) -> impl Fn(image::ImageError) -> BopE
     move |e| BopError::invalid(path, format!("not a readable {}: {e}", format.name()))
 }
 
-/// Decode after the header's checks: the pixel count, and where the file is deflate-compressed
-/// (`deflated_len`: PNG) the decoded size against the most its bytes can expand to.
+/// Decode after the header's checks: the pixel count, and for a deflate-compressed PNG the
+/// decoded size against the most the file's `file_len` bytes can expand to.
 fn checked_decode(
     path: &Path,
     mut dec: impl ImageDecoder,
-    what: &str,
-    deflated_len: Option<u64>,
     format: Format,
+    file_len: u64,
 ) -> Result<DynamicImage> {
     let (w, h) = dec.dimensions();
+    let what = format.header();
     check_pixels(path, what, w, h)?;
     let size = dec.total_bytes();
     // Deflate expands at most about 1032:1: a frame larger than that cannot be in the file.
-    if let Some(file_len) = deflated_len
-        && size > file_len.saturating_mul(1100).saturating_add(1 << 20)
-    {
+    if format == Format::Png && size > file_len.saturating_mul(1100).saturating_add(1 << 20) {
         return Err(BopError::invalid(
             path,
             format!(
@@ -318,22 +325,16 @@ impl Mask {
     pub fn read_png(path: &Path) -> Result<Self> {
         let img = decode(path, Format::Png)?;
         let (width, height) = (img.width(), img.height());
-        let first_channel: Vec<bool> = match img {
-            DynamicImage::ImageLuma16(b) => b.into_raw().iter().map(|&v| v != 0).collect(),
-            DynamicImage::ImageLumaA16(b) => {
-                b.into_raw().chunks_exact(2).map(|p| p[0] != 0).collect()
-            }
-            DynamicImage::ImageRgb16(b) => {
-                b.into_raw().chunks_exact(3).map(|p| p[0] != 0).collect()
-            }
-            DynamicImage::ImageRgba16(b) => {
-                b.into_raw().chunks_exact(4).map(|p| p[0] != 0).collect()
-            }
-            other => {
-                let (ch, samples) = samples8(other)
-                    .map_err(|c| BopError::invalid(path, format!("mask PNG of {c:?} samples")))?;
-                samples.chunks_exact(ch).map(|p| p[0] != 0).collect()
-            }
+        let ch = img.color().channel_count() as usize;
+        let first_channel: Vec<bool> = if let Some(f) = img.as_flat_samples_u16() {
+            f.samples.chunks_exact(ch).map(|p| p[0] != 0).collect()
+        } else if let Some(f) = img.as_flat_samples_u8() {
+            f.samples.chunks_exact(ch).map(|p| p[0] != 0).collect()
+        } else {
+            return Err(BopError::invalid(
+                path,
+                format!("mask PNG of {:?} samples", img.color()),
+            ));
         };
         Ok(Mask {
             width,

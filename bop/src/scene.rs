@@ -178,6 +178,8 @@ pub fn write_scene_gt_info(path: &Path, v: &SceneGtInfo) -> Result<()> {
 #[derive(Clone, Debug)]
 pub struct SceneAnnotations {
     pub dir: PathBuf,
+    /// The files they were read from (a sensor's, where the scene has one).
+    pub files: SceneLayout,
     pub camera: SceneCamera,
     pub gt: SceneGt,
     pub gt_info: Option<SceneGtInfo>,
@@ -230,6 +232,7 @@ impl SceneAnnotations {
         }
         Ok(SceneAnnotations {
             dir: dir.to_path_buf(),
+            files: l.clone(),
             camera,
             gt,
             gt_info,

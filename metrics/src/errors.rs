@@ -62,7 +62,7 @@ struct View {
 
 fn view(l: &Loaded, t: &TargetImage) -> Result<View, EvalError> {
     let a = &l.scenes[&t.scene_id];
-    let sl = l.layout.scene_layout(&l.split, t.scene_id);
+    let sl = &a.files;
     let k = camera_k(&sl.scene_camera(), &a.camera, t.im_id)?;
     let intr = Intrinsics {
         k: nalgebra::Matrix3::from_row_slice(&k),

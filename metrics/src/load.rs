@@ -38,7 +38,6 @@ pub(crate) struct Loaded {
     pub split: String,
     /// The results file's name without its extension.
     pub result_name: String,
-    pub layout: DatasetLayout,
     /// Warnings for the report.
     pub notes: Vec<String>,
     /// The estimates to evaluate (bop24: the top 100 per image), in load order.
@@ -129,7 +128,6 @@ pub(crate) fn load(opts: &EvalOptions) -> Result<Loaded, EvalError> {
         name,
         split,
         result_name,
-        layout,
         notes,
         ests,
         estimates_loaded,

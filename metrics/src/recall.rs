@@ -31,7 +31,7 @@ pub(crate) fn gt_status(l: &Loaded, task: Task) -> Result<GtStatus, EvalError> {
             .get(&t.im_id)
             .ok_or_else(|| {
                 BopError::invalid(
-                    &l.layout.scene_layout(&l.split, t.scene_id).scene_gt_info(),
+                    &l.scenes[&t.scene_id].files.scene_gt_info(),
                     format!("image {} has no entry", t.im_id),
                 )
             })?;
