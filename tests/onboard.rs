@@ -191,7 +191,14 @@ fn static_onboarding_fits_a_model_that_matches_unseen_views() {
                 near: 1.0,
                 far: 1e5,
             };
-            let r = engine.render(&g, &cam, &pose, [0.0; 3]).unwrap();
+            let r = engine
+                .render(
+                    &x0_kernels::engine::Model::on_host(&g),
+                    &cam,
+                    &pose,
+                    [0.0; 3],
+                )
+                .unwrap();
             let pred: Vec<bool> = r.alpha.iter().map(|&a| a > 0.5).collect();
             let inter = pred
                 .iter()

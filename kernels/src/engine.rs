@@ -6,7 +6,11 @@
     allow(unused)
 )]
 
+use std::borrow::Cow;
+use std::sync::Arc;
+
 use serde::Serialize;
+use x0_core::counts::{Counters, DeviceCounts};
 
 use crate::backend::{self, BackendReport};
 use crate::device::{self, Backend, Selection};
@@ -79,7 +83,8 @@ pub struct EngineInfo {
 }
 
 pub enum Engine {
-    Cpu(EngineInfo),
+    /// The CPU reference, with the count of its renders.
+    Cpu(EngineInfo, Arc<Counters>),
     #[cfg(feature = "wgpu")]
     Wgpu(Gpu<cubecl::wgpu::WgpuRuntime>, EngineInfo),
     #[cfg(feature = "cuda")]
@@ -93,7 +98,7 @@ pub enum Engine {
 macro_rules! with_engine {
     ($engine:expr, $g:ident => $body:expr, cpu => $cpu:expr) => {
         match $engine {
-            Engine::Cpu(_) => $cpu,
+            Engine::Cpu(..) => $cpu,
             #[cfg(feature = "wgpu")]
             Engine::Wgpu($g, _) => $body,
             #[cfg(feature = "cuda")]
@@ -130,7 +135,7 @@ pub fn prepare_process_env() -> Vec<&'static str> {
 impl Engine {
     /// The CPU reference backend.
     pub fn cpu(reason: &str) -> Engine {
-        Engine::Cpu(EngineInfo {
+        let info = EngineInfo {
             backend: "cpu",
             runtime: "rayon",
             device: format!("CPU reference ({} threads)", rayon::current_num_threads()),
@@ -138,12 +143,13 @@ impl Engine {
             pci_bus_id: None,
             atomics: None,
             reason: reason.into(),
-        })
+        };
+        Engine::Cpu(info, Arc::default())
     }
 
     pub fn info(&self) -> &EngineInfo {
         match self {
-            Engine::Cpu(i) => i,
+            Engine::Cpu(i, _) => i,
             #[cfg(feature = "wgpu")]
             Engine::Wgpu(_, i) => i,
             #[cfg(feature = "cuda")]
@@ -154,7 +160,35 @@ impl Engine {
     }
 
     pub fn is_gpu(&self) -> bool {
-        !matches!(self, Engine::Cpu(_))
+        !matches!(self, Engine::Cpu(..))
+    }
+
+    fn counters(&self) -> &Counters {
+        match self {
+            Engine::Cpu(_, c) => c,
+            #[cfg(feature = "wgpu")]
+            Engine::Wgpu(g, _) => &g.counters,
+            #[cfg(feature = "cuda")]
+            Engine::Cuda(g, _) => &g.counters,
+            #[cfg(feature = "hip")]
+            Engine::Hip(g, _) => &g.counters,
+        }
+    }
+
+    /// What this engine has done so far: renders on every backend; launches, uploads and
+    /// reads on a GPU. Take two snapshots and [`DeviceCounts::since`] for what lies between.
+    pub fn counts(&self) -> DeviceCounts {
+        self.counters().snapshot()
+    }
+
+    /// `g` with its copy on this engine's device (uploaded now, once; none on the CPU), so
+    /// that renders of it upload only their camera.
+    pub fn load<'a>(&self, host: Cow<'a, Gaussians>) -> Result<Model<'a>, GpuError> {
+        let device = with_engine!(self, gpu => Some(Resident {
+            engine: gpu.id,
+            gaussians: crate::splat::pipeline::DeviceGaussians::upload(gpu, &host)?,
+        }), cpu => None);
+        Ok(Model { host, device })
     }
 
     /// Opens the engine by the selection rules of [`device::select`], reading the process
@@ -226,63 +260,58 @@ impl Engine {
         Ok(Engine::cpu(&reason))
     }
 
-    /// Renders one view.
+    /// Renders one view of `m` (its device copy where [`Engine::load`] made one here, else
+    /// uploaded for this render).
     pub fn render(
         &self,
-        g: &Gaussians,
+        m: &Model,
         cam: &Camera,
         pose: &Pose,
         background: [f32; 3],
     ) -> Result<RenderOutput, GpuError> {
+        self.counters().render();
         with_engine!(self, gpu => {
-            let d = crate::splat::pipeline::DeviceGaussians::upload(gpu, g)?;
+            let d = m.on_device(gpu)?;
             let f = crate::splat::pipeline::forward(gpu, &d, cam, pose, background)?;
-            crate::splat::pipeline::read_frame(gpu, g.len(), &f)
-        }, cpu => Ok(cpu::render(g, cam, pose, background)))
+            crate::splat::pipeline::read_frame(gpu, m.len(), &f)
+        }, cpu => Ok(cpu::render(m, cam, pose, background)))
     }
 
     /// Renders one view and back-propagates per-pixel loss gradients.
     pub fn render_backward(
         &self,
-        g: &Gaussians,
+        m: &Model,
         cam: &Camera,
         pose: &Pose,
         background: [f32; 3],
         dl: &PixelGrads,
     ) -> Result<(RenderOutput, GaussianGrads), GpuError> {
-        with_engine!(self, gpu => {
-            let d = crate::splat::pipeline::DeviceGaussians::upload(gpu, g)?;
-            let f = crate::splat::pipeline::forward(gpu, &d, cam, pose, background)?;
-            let out = crate::splat::pipeline::read_frame(gpu, g.len(), &f)?;
-            let grads = crate::splat::pipeline::backward(gpu, &d, &f, dl)?;
-            Ok((out, grads))
-        }, cpu => Ok((
-            cpu::render(g, cam, pose, background),
-            cpu::backward(g, cam, pose, background, dl),
-        )))
+        self.render_then_backward(m, cam, pose, background, &mut |_| dl.clone())
     }
 
     /// Renders one view, asks `loss` for the per-pixel gradients of that render, and
-    /// back-propagates them (one upload and one forward on a GPU).
+    /// back-propagates them (one forward on a GPU).
     pub fn render_then_backward(
         &self,
-        g: &Gaussians,
+        m: &Model,
         cam: &Camera,
         pose: &Pose,
         background: [f32; 3],
         loss: &mut dyn FnMut(&RenderOutput) -> PixelGrads,
     ) -> Result<(RenderOutput, GaussianGrads), GpuError> {
+        self.counters().render();
+        self.counters().backward();
         with_engine!(self, gpu => {
-            let d = crate::splat::pipeline::DeviceGaussians::upload(gpu, g)?;
+            let d = m.on_device(gpu)?;
             let f = crate::splat::pipeline::forward(gpu, &d, cam, pose, background)?;
-            let out = crate::splat::pipeline::read_frame(gpu, g.len(), &f)?;
+            let out = crate::splat::pipeline::read_frame(gpu, m.len(), &f)?;
             let dl = loss(&out);
             let grads = crate::splat::pipeline::backward(gpu, &d, &f, &dl)?;
             Ok((out, grads))
         }, cpu => {
-            let out = cpu::render(g, cam, pose, background);
+            let out = cpu::render(m, cam, pose, background);
             let dl = loss(&out);
-            Ok((out, cpu::backward(g, cam, pose, background, &dl)))
+            Ok((out, cpu::backward(m, cam, pose, background, &dl)))
         })
     }
 
@@ -344,7 +373,7 @@ impl Engine {
     /// Forces the compare-and-swap atomic path (tests).
     pub fn with_atomics(self, path: AtomicPath) -> Result<Engine, GpuError> {
         Ok(match self {
-            Engine::Cpu(i) => Engine::Cpu(i),
+            Engine::Cpu(i, c) => Engine::Cpu(i, c),
             #[cfg(feature = "wgpu")]
             Engine::Wgpu(g, mut i) => {
                 i.atomics = Some(path);
@@ -463,4 +492,66 @@ fn open_wgpu(ordinal: usize, name: &str) -> Result<Gpu<cubecl::wgpu::WgpuRuntime
         name.to_string(),
         limits.max_storage_buffer_binding_size,
     ))
+}
+
+/// A model's Gaussians (borrowed or owned) and, where [`Engine::load`] made one, their copy on
+/// one engine's device. It dereferences to the Gaussians for everything done on the host.
+pub struct Model<'a> {
+    host: Cow<'a, Gaussians>,
+    device: Option<Resident>,
+}
+
+/// Gaussians uploaded through the device context whose [`Gpu::id`] is `engine`.
+struct Resident {
+    engine: u64,
+    gaussians: crate::splat::pipeline::DeviceGaussians,
+}
+
+impl<'a> Model<'a> {
+    /// `g` with no device copy: every GPU render of it uploads it (a model that changes
+    /// between renders, as in training).
+    pub fn on_host(g: &'a Gaussians) -> Model<'a> {
+        Model {
+            host: Cow::Borrowed(g),
+            device: None,
+        }
+    }
+
+    /// Whether a device copy exists (on some engine).
+    pub fn is_resident(&self) -> bool {
+        self.device.is_some()
+    }
+
+    /// The Gaussians, given back.
+    pub fn into_host(self) -> Gaussians {
+        self.host.into_owned()
+    }
+
+    /// The device copy for `gpu`'s context: the resident one when it was uploaded there,
+    /// else uploaded now.
+    #[cfg(any(feature = "wgpu", feature = "cuda", feature = "hip"))]
+    fn on_device<R: cubecl::prelude::Runtime>(
+        &self,
+        gpu: &Gpu<R>,
+    ) -> Result<Cow<'_, crate::splat::pipeline::DeviceGaussians>, GpuError> {
+        match &self.device {
+            Some(r) if r.engine == gpu.id => Ok(Cow::Borrowed(&r.gaussians)),
+            _ => Ok(Cow::Owned(crate::splat::pipeline::DeviceGaussians::upload(
+                gpu, &self.host,
+            )?)),
+        }
+    }
+}
+
+impl std::ops::Deref for Model<'_> {
+    type Target = Gaussians;
+    fn deref(&self) -> &Gaussians {
+        &self.host
+    }
+}
+
+impl<'a> From<&'a Gaussians> for Model<'a> {
+    fn from(g: &'a Gaussians) -> Model<'a> {
+        Model::on_host(g)
+    }
 }

@@ -335,6 +335,7 @@ pub fn describe_gpu<R: Runtime>(
     let rgb_h = gpu.upload_f32(rgb);
     let mask_h = gpu.upload_u32(&mask.iter().map(|&m| m as u32).collect::<Vec<_>>());
     let grad_h = gpu.full_f32(npx * 2, 0.0);
+    gpu.launched();
     luma_gradients::launch::<R>(
         &gpu.client,
         grid(npx, 256),
@@ -347,6 +348,7 @@ pub fn describe_gpu<R: Runtime>(
     let desc_h = gpu.full_f32((n * DIM).max(1), 0.0);
     let valid_h = gpu.full_u32(n.max(1), 0);
     if n > 0 {
+        gpu.launched();
         dense_descriptors::launch::<R>(
             &gpu.client,
             grid(n, 64),

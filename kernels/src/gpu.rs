@@ -1,11 +1,18 @@
 //! A compute context on one device of one CubeCL runtime, and buffer helpers.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use cubecl::client::ComputeClient;
 use cubecl::ir::{StorageType, features::AtomicUsage};
 use cubecl::prelude::*;
 use cubecl::server::Handle;
 
 use crate::splat::gpu::{fill_f32, fill_u32, grid};
+use x0_core::counts::Counters;
+
+/// The next [`Gpu::id`].
+static NEXT_ID: AtomicU64 = AtomicU64::new(1);
 
 /// Errors from a GPU backend.
 #[derive(Debug, thiserror::Error)]
@@ -40,6 +47,11 @@ pub struct Gpu<R: Runtime> {
     /// Largest single storage binding, bytes.
     pub max_binding: u64,
     pub name: String,
+    /// Unique per opened context (clones share it): what a buffer uploaded through this
+    /// context belongs to.
+    pub id: u64,
+    /// Launches, uploads and reads through this context (clones share them).
+    pub counters: Arc<Counters>,
 }
 
 impl<R: Runtime> Clone for Gpu<R> {
@@ -49,6 +61,8 @@ impl<R: Runtime> Clone for Gpu<R> {
             atomics: self.atomics,
             max_binding: self.max_binding,
             name: self.name.clone(),
+            id: self.id,
+            counters: self.counters.clone(),
         }
     }
 }
@@ -69,7 +83,14 @@ impl<R: Runtime> Gpu<R> {
             },
             max_binding,
             name,
+            id: NEXT_ID.fetch_add(1, Ordering::Relaxed),
+            counters: Arc::default(),
         }
+    }
+
+    /// Counts one kernel launch; every launch site calls it.
+    pub fn launched(&self) {
+        self.counters.launch();
     }
 
     /// Forces an atomic path (tests use it to exercise compare-and-swap on devices that have
@@ -96,6 +117,7 @@ impl<R: Runtime> Gpu<R> {
     }
 
     pub fn upload_f32(&self, v: &[f32]) -> Handle {
+        self.counters.upload(v.len().max(1) * 4);
         if v.is_empty() {
             return self.client.create_from_slice(f32::as_bytes(&[0.0]));
         }
@@ -103,6 +125,7 @@ impl<R: Runtime> Gpu<R> {
     }
 
     pub fn upload_u32(&self, v: &[u32]) -> Handle {
+        self.counters.upload(v.len().max(1) * 4);
         if v.is_empty() {
             return self.client.create_from_slice(u32::as_bytes(&[0]));
         }
@@ -112,6 +135,7 @@ impl<R: Runtime> Gpu<R> {
     /// A buffer of `n` f32 set to `value` on the device.
     pub fn full_f32(&self, n: usize, value: f32) -> Handle {
         let h = self.client.empty(n.max(1) * 4);
+        self.launched();
         fill_f32::launch::<R>(
             &self.client,
             grid(n.max(1), 256),
@@ -126,6 +150,7 @@ impl<R: Runtime> Gpu<R> {
     /// A buffer of `n` u32 set to `value` on the device.
     pub fn full_u32(&self, n: usize, value: u32) -> Handle {
         let h = self.client.empty(n.max(1) * 4);
+        self.launched();
         fill_u32::launch::<R>(
             &self.client,
             grid(n.max(1), 256),
@@ -142,6 +167,7 @@ impl<R: Runtime> Gpu<R> {
             .client
             .read_one(h.clone())
             .map_err(|e| GpuError::Execution(format!("{e:?}")))?;
+        self.counters.read(bytes.len());
         Ok(f32::from_bytes(&bytes)[..n].to_vec())
     }
 
@@ -150,6 +176,7 @@ impl<R: Runtime> Gpu<R> {
             .client
             .read_one(h.clone())
             .map_err(|e| GpuError::Execution(format!("{e:?}")))?;
+        self.counters.read(bytes.len());
         Ok(u32::from_bytes(&bytes)[..n].to_vec())
     }
 

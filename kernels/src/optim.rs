@@ -114,6 +114,7 @@ impl DeviceAdam {
         self.t += 1;
         let (bc1, bc2) = cfg.corrections(self.t);
         let n = self.n;
+        gpu.launched();
         adam_step::launch::<R>(
             &gpu.client,
             grid(n, 256),
@@ -216,6 +217,7 @@ impl DeviceDensifyStats {
     /// Adds one view: `mean2d_norm` from the backward pass, `proj` from the forward frame.
     pub fn accumulate<R: Runtime>(&self, gpu: &Gpu<R>, mean2d_norm: &Handle, proj: &Handle) {
         let n = self.n;
+        gpu.launched();
         densify_accumulate::launch::<R>(
             &gpu.client,
             grid(n, 256),

@@ -347,6 +347,7 @@ impl DeviceBank {
         while b0 < rows {
             let r = per.min(rows - b0);
             let h = gpu.upload_f32(&bank[b0 * d..(b0 + r) * d]);
+            gpu.launched();
             normalize_rows_kernel::launch::<R>(
                 &gpu.client,
                 grid(r, 256),
@@ -380,6 +381,7 @@ impl DeviceBank {
         for q0 in (0..nq).step_by(q_per) {
             let qn = q_per.min(nq - q0);
             let qh = gpu.upload_f32(&queries[q0 * d..(q0 + qn) * d]);
+            gpu.launched();
             normalize_rows_kernel::launch::<R>(
                 &gpu.client,
                 grid(qn, 256),
@@ -391,6 +393,7 @@ impl DeviceBank {
             let mut pending = Vec::new();
             for (bh, b0, rows) in &self.chunks {
                 let sims = gpu.client.empty(qn * rows * 4);
+                gpu.launched();
                 similarity_tile::launch::<R>(
                     &gpu.client,
                     CubeCount::Static(rows.div_ceil(16) as u32, qn.div_ceil(16) as u32, 1),
@@ -405,6 +408,7 @@ impl DeviceBank {
                 let nseg = rows.div_ceil(SEGMENT);
                 let os = gpu.client.empty(qn * nseg * k * 4);
                 let oi = gpu.client.empty(qn * nseg * k * 4);
+                gpu.launched();
                 topk_segments::launch::<R>(
                     &gpu.client,
                     grid(qn * nseg, 64),

@@ -3,7 +3,7 @@
 
 mod common;
 
-use x0_kernels::engine::Engine;
+use x0_kernels::engine::{Engine, Model};
 use x0_kernels::gpu::AtomicPath;
 use x0_kernels::optim::{AdamConfig, DensifyStats, adam_cpu};
 use x0_kernels::retrieval::{DeviceBank, TopK, topk_cpu};
@@ -182,9 +182,11 @@ fn compare_and_swap_atomics_match_native() {
         .iter_mut()
         .for_each(|v| *v = r.range(-1.0, 1.0) as f32);
     let (_, a) = engine
-        .render_backward(&g, &cam, &pose, [0.1; 3], &dl)
+        .render_backward(&Model::on_host(&g), &cam, &pose, [0.1; 3], &dl)
         .unwrap();
-    let (_, b) = cas.render_backward(&g, &cam, &pose, [0.1; 3], &dl).unwrap();
+    let (_, b) = cas
+        .render_backward(&Model::on_host(&g), &cam, &pose, [0.1; 3], &dl)
+        .unwrap();
     let want = cpu::backward(&g, &cam, &pose, [0.1; 3], &dl);
     let fl = |v: &Vec<[f32; 3]>| v.iter().flatten().copied().collect::<Vec<f32>>();
     let scale = fl(&want.means)

@@ -1,5 +1,8 @@
 mod common;
 
+use std::borrow::Cow;
+
+use x0_kernels::engine::{Engine, Model};
 use x0_kernels::splat::{PixelGrads, cpu, random_scene, test_camera};
 
 #[test]
@@ -12,7 +15,7 @@ fn forward_matches_cpu_reference() {
         let (g, pose) = random_scene(seed, n, deg);
         let bg = [0.1, 0.2, 0.3];
         let want = cpu::render(&g, &cam, &pose, bg);
-        let got = engine.render(&g, &cam, &pose, bg).unwrap();
+        let got = engine.render(&Model::on_host(&g), &cam, &pose, bg).unwrap();
         assert_eq!(got.intersections, want.intersections, "seed {seed}");
         let (e, i) = common::max_err(&got.color, &want.color);
         assert!(e < 2e-3, "seed {seed} colour err {e} at {i}");
@@ -40,7 +43,9 @@ fn backward_matches_cpu_reference() {
         *v = r.range(-1e-3, 1e-3) as f32;
     }
     let want = cpu::backward(&g, &cam, &pose, bg, &dl);
-    let (_, got) = engine.render_backward(&g, &cam, &pose, bg, &dl).unwrap();
+    let (_, got) = engine
+        .render_backward(&Model::on_host(&g), &cam, &pose, bg, &dl)
+        .unwrap();
     let flat = |v: &Vec<[f32; 3]>| v.iter().flatten().copied().collect::<Vec<f32>>();
     let scale = |v: &[f32]| v.iter().fold(0f64, |m, x| m.max(x.abs() as f64)).max(1e-6);
     for (name, a, b) in [
@@ -80,4 +85,57 @@ fn backward_matches_cpu_reference() {
         println!("pose[{c}] got {} want {}", got.pose[c], want.pose[c]);
         assert!(e < 2e-3, "pose[{c}] relative err {e}");
     }
+}
+
+/// A model loaded once renders the same images as one uploaded per render, and each of its
+/// renders uploads only the camera block; the counters see every launch and read.
+#[test]
+fn a_loaded_model_renders_without_uploading_its_gaussians() {
+    let Some(engine) = common::vulkan() else {
+        return;
+    };
+    let cam = test_camera(80, 56);
+    let (g, pose) = random_scene(5, 300, 1);
+    let bg = [0.1, 0.2, 0.3];
+    let per_render = |m: &Model| {
+        let before = engine.counts();
+        let out = engine.render(m, &cam, &pose, bg).unwrap();
+        (out, engine.counts().since(&before))
+    };
+    let (fresh, uploaded) = per_render(&Model::on_host(&g));
+    let loaded = engine.load(Cow::Borrowed(&g)).unwrap();
+    assert!(loaded.is_resident());
+    let (kept, resident) = per_render(&loaded);
+    assert_eq!(kept.color, fresh.color);
+    assert_eq!(kept.depth, fresh.depth);
+    assert_eq!((uploaded.renders, resident.renders), (1, 1));
+    // means, scales, quaternions, opacities, three SH planes, and the camera
+    assert_eq!(uploaded.uploads, 8);
+    assert_eq!(resident.uploads, 1);
+    assert!(uploaded.upload_bytes >= 300 * (3 + 3 + 4 + 1 + 3 * 4) * 4);
+    assert!(resident.upload_bytes < 1024, "{resident:?}");
+    assert_eq!(resident.launches, uploaded.launches);
+    assert!(resident.launches > 10, "{resident:?}");
+    // the intersection count, then the frame's counts, colour, alpha and depth
+    assert_eq!(resident.reads, 5, "{resident:?}");
+    let (_, again) = per_render(&loaded);
+    assert_eq!(again, resident);
+}
+
+/// The CPU reference counts its renders and nothing else.
+#[test]
+fn the_cpu_reference_counts_renders_and_no_transfers() {
+    let engine = Engine::cpu("test");
+    let cam = test_camera(40, 30);
+    let (g, pose) = random_scene(6, 50, 0);
+    let m = engine.load(Cow::Borrowed(&g)).unwrap();
+    assert!(!m.is_resident());
+    engine.render(&m, &cam, &pose, [0.0; 3]).unwrap();
+    let dl = PixelGrads::zeros(&cam);
+    engine
+        .render_backward(&m, &cam, &pose, [0.0; 3], &dl)
+        .unwrap();
+    let c = engine.counts();
+    assert_eq!((c.renders, c.backwards), (2, 1));
+    assert_eq!((c.launches, c.uploads, c.reads), (0, 0, 0));
 }

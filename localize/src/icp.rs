@@ -12,7 +12,7 @@ use crate::coarse::{kpose, to_na};
 use crate::refine::Target;
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
-use x0_kernels::engine::Engine;
+use x0_kernels::engine::{Engine, Model};
 use x0_kernels::splat::{Gaussians, Pose};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -115,7 +115,7 @@ fn model_points(g: &Gaussians, max: usize) -> Vec<Vector3<f64>> {
 /// behind its rendered surface by more than `tol_mm`.
 fn visible(
     engine: &Engine,
-    g: &Gaussians,
+    g: &Model,
     t: &Target,
     pose: &Pose,
     pts: &[Vector3<f64>],
@@ -237,7 +237,7 @@ fn step(
 /// enough overlap. `diameter` (mm) scales the pair threshold and the visibility tolerance.
 pub fn icp(
     engine: &Engine,
-    g: &Gaussians,
+    g: &Model,
     t: &Target,
     pose: &Pose,
     diameter: f64,

@@ -5,7 +5,7 @@
 //! tens of iterations with early stop. The coarse pose is kept unless the loss improves.
 
 use serde::{Deserialize, Serialize};
-use x0_kernels::engine::Engine;
+use x0_kernels::engine::{Engine, Model};
 use x0_kernels::splat::{Camera, Gaussians, PixelGrads, Pose};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -249,7 +249,7 @@ pub struct ScoreWeights {
 /// (∞, 0).
 pub fn render_score(
     engine: &Engine,
-    g: &Gaussians,
+    g: &Model,
     t: &Target,
     pose: &Pose,
     w: &ScoreWeights,
@@ -328,7 +328,7 @@ pub fn colour_ncc(out: &x0_kernels::splat::RenderOutput, t: &Target) -> f64 {
 /// Moves `pose` along the viewing ray of its origin so that its rendered depth meets the
 /// observed depth of the crop (the median difference over the pixels both cover): the
 /// translation a silhouette alone leaves least certain. `None` without depth or overlap.
-pub fn align_depth(engine: &Engine, g: &Gaussians, t: &Target, pose: &Pose) -> Option<Pose> {
+pub fn align_depth(engine: &Engine, g: &Model, t: &Target, pose: &Pose) -> Option<Pose> {
     let td = t.depth.as_ref()?;
     let out = engine.render(g, &t.cam, pose, [0.0; 3]).ok()?;
     let mut diff: Vec<f32> = (0..t.mask.len())
@@ -369,7 +369,7 @@ pub fn model_centre(g: &Gaussians) -> nalgebra::Vector3<f64> {
 /// 0.1% gain. The result is kept only if its full-resolution loss is below the start's.
 pub fn refine(
     engine: &Engine,
-    g: &Gaussians,
+    g: &Model,
     target: &Target,
     start: &Pose,
     cfg: &RefineConfig,
@@ -602,8 +602,16 @@ mod tests {
             structure_radius: 4,
             relight: false,
         };
-        let score =
-            |m: &[bool], d: &[f32]| render_score(&engine, &g, &depth_target(&rgb, m, d), &gt, &w).0;
+        let score = |m: &[bool], d: &[f32]| {
+            render_score(
+                &engine,
+                &Model::on_host(&g),
+                &depth_target(&rgb, m, d),
+                &gt,
+                &w,
+            )
+            .0
+        };
         let (occluded, visible) = (score(&cut, &front), score(&cut, &behind));
         // Behind an occluder the true pose costs about what it does unoccluded; before a wall
         // the part outside the mask is the pose's own error.
@@ -622,14 +630,14 @@ mod tests {
         // 10% too close, as a silhouette's scale might put it.
         let mut near = gt;
         near.t = gt.t.map(|v| v * 0.9);
-        let p = align_depth(&engine, &g, &t, &near).expect("overlap");
+        let p = align_depth(&engine, &Model::on_host(&g), &t, &near).expect("overlap");
         let err = (0..3)
             .map(|i| (p.t[i] - gt.t[i]).powi(2))
             .sum::<f64>()
             .sqrt();
         assert!(err < 3.0, "{err} mm from {:?}", p.t);
         let none = Target { depth: None, ..t };
-        assert!(align_depth(&engine, &g, &none, &near).is_none());
+        assert!(align_depth(&engine, &Model::on_host(&g), &none, &near).is_none());
     }
 
     #[test]
@@ -640,7 +648,14 @@ mod tests {
         let (rgb, mask, depth) = observe(&g, &gt);
         let t = depth_target(&rgb, &mask, &depth);
         let start = turned(&gt, 15.0, [4.0, -3.0, 10.0]);
-        let (p, rep) = refine(&engine, &g, &t, &start, &RefineConfig::default()).unwrap();
+        let (p, rep) = refine(
+            &engine,
+            &Model::on_host(&g),
+            &t,
+            &start,
+            &RefineConfig::default(),
+        )
+        .unwrap();
         assert!(rep.improved && rep.loss_end < rep.loss_start, "{rep:?}");
         let (a0, a1) = (angle(&start, &gt), angle(&p, &gt));
         let te = (0..3)

@@ -7,7 +7,7 @@
 
 use crate::coarse::{CoarseConfig, kpose, template_pose};
 use nalgebra::{Matrix3, Vector3};
-use x0_kernels::engine::Engine;
+use x0_kernels::engine::{Engine, Model};
 use x0_kernels::splat::{Camera, Gaussians};
 use x0_onboard::bank::FeatureBank;
 
@@ -160,7 +160,7 @@ pub struct Symmetry {
 impl Symmetry {
     pub fn of_model(
         engine: &Engine,
-        model: &Gaussians,
+        model: &Model,
         bank: &FeatureBank,
         cfg: &CoarseConfig,
     ) -> Symmetry {
@@ -281,7 +281,7 @@ impl Symmetry {
 /// asymmetry, a few hundredths); any other turn shows the texture or the outline moved.
 pub fn turn_differences(
     engine: &Engine,
-    model: &Gaussians,
+    model: &Model,
     centre: &Vector3<f64>,
     cam: &Camera,
     views: &[(Matrix3<f64>, Vector3<f64>)],
@@ -308,7 +308,7 @@ pub struct TurnComparison {
 /// changes the mean colour little but does not correlate with itself unturned.
 pub fn turn_comparisons(
     engine: &Engine,
-    model: &Gaussians,
+    model: &Model,
     centre: &Vector3<f64>,
     cam: &Camera,
     views: &[(Matrix3<f64>, Vector3<f64>)],

@@ -459,6 +459,9 @@ pub fn build(
         },
         nll_quantiles: [0.0; 3],
     };
+    let model = engine
+        .load(std::borrow::Cow::Borrowed(g))
+        .map_err(|e| BankError::Render(e.to_string()))?;
     for dir in icosphere(cfg.icosphere_level) {
         let eye = c + dir * dist;
         let up = if dir.z.abs() > 0.95 {
@@ -469,7 +472,7 @@ pub fn build(
         let p = look_at(eye, c, up);
         let pose = super::hull::to_kernel_pose(&p);
         let out = engine
-            .render(g, &cam, &pose, [0.0; 3])
+            .render(&model, &cam, &pose, [0.0; 3])
             .map_err(|e| BankError::Render(e.to_string()))?;
         let (mask, depth) = out.silhouette_and_depth();
         let d = extractor.describe(

@@ -9,7 +9,7 @@
 //! with large view-space gradients, prune transparent ones) up to a cap.
 
 use serde::{Deserialize, Serialize};
-use x0_kernels::engine::Engine;
+use x0_kernels::engine::{Engine, Model};
 use x0_kernels::optim::DensifyStats;
 use x0_kernels::splat::{Camera, GaussianGrads, Gaussians, PixelGrads, SplitMix, sh_coeffs};
 
@@ -330,7 +330,7 @@ fn gradients(
     let mut step_loss = 0.0;
     let mut step_psnr = 0.0;
     let (_, gr) = engine
-        .render_then_backward(g, &v.cam, &v.pose, bg, &mut |out| {
+        .render_then_backward(&Model::on_host(g), &v.cam, &v.pose, bg, &mut |out| {
             let (loss, dcol) = l1_dssim(&out.color, &target, w, h, 3, cfg.lambda_dssim);
             let mut dl = PixelGrads {
                 color: dcol,
@@ -474,10 +474,13 @@ pub fn fit(
     let train_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = std::time::Instant::now();
     let (mut p_sum, mut s_sum) = (0.0, 0.0);
+    let model = engine
+        .load(std::borrow::Cow::Borrowed(&g))
+        .map_err(|e| e.to_string())?;
     for v in &held {
         let bg = [0.0; 3];
         let out = engine
-            .render(&g, &v.cam, &v.pose, bg)
+            .render(&model, &v.cam, &v.pose, bg)
             .map_err(|e| e.to_string())?;
         let target = composite(v, bg);
         p_sum += psnr(&out.color, &target, 3, None);

@@ -21,4 +21,8 @@ pub struct SceneStats {
     /// those proposed.
     #[serde(default)]
     pub overruled: Option<(usize, usize)>,
+    /// The engine's work summed over the scene's detections (each one's is in
+    /// `routes.jsonl`): renders; on a GPU, kernel launches, uploads and reads with bytes.
+    #[serde(default)]
+    pub device: x0_core::counts::DeviceCounts,
 }

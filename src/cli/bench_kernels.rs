@@ -264,7 +264,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
 macro_rules! on_gpu {
     ($engine:expr, $gpu:ident => $body:expr) => {
         match $engine {
-            Engine::Cpu(_) => None,
+            Engine::Cpu(..) => None,
             #[cfg(feature = "wgpu")]
             Engine::Wgpu($gpu, _) => Some($body),
             #[cfg(feature = "cuda")]

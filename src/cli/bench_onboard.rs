@@ -117,7 +117,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
     };
     let layout = DatasetLayout::new(&dataset);
     let mut rows = Vec::new();
-    if !matches!(engine, Engine::Cpu(_)) {
+    if !matches!(engine, Engine::Cpu(..)) {
         rows.push(one(&engine, &layout, &a)?);
     }
     if !a.no_cpu {

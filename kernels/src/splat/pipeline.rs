@@ -8,7 +8,8 @@ use super::{Camera, GaussianGrads, Gaussians, PixelGrads, Pose, RenderOutput, TI
 use crate::gpu::{AtomicPath, Gpu, GpuError, arg};
 
 /// Gaussians resident on a device (SH split into one plane per colour channel, so that a
-/// million degree-3 Gaussians stay under a 128 MiB binding limit).
+/// million degree-3 Gaussians stay under a 128 MiB binding limit). A clone shares the buffers.
+#[derive(Clone)]
 pub struct DeviceGaussians {
     pub n: usize,
     pub sh_degree: u32,
@@ -172,6 +173,7 @@ pub fn forward<R: Runtime>(
     let proj = c.empty(n.max(1) * PROJ * 4);
     let rect = c.empty(n.max(1) * 16);
     let counts = c.empty(n.max(1) * 4);
+    gpu.launched();
     project_forward::launch::<R>(
         c,
         grid(n, 256),
@@ -195,6 +197,7 @@ pub fn forward<R: Runtime>(
     // Inclusive scan of the tile counts (Hillis–Steele, ping-pong); the first step copies.
     let mut a = c.empty(n.max(1) * 4);
     let mut b = c.empty(n.max(1) * 4);
+    gpu.launched();
     scan_step::launch::<R>(
         c,
         grid(n, 256),
@@ -206,6 +209,7 @@ pub fn forward<R: Runtime>(
     );
     let mut offset = 1usize;
     while offset < n {
+        gpu.launched();
         scan_step::launch::<R>(
             c,
             grid(n, 256),
@@ -223,6 +227,7 @@ pub fn forward<R: Runtime>(
         0
     } else {
         let one = c.empty(4);
+        gpu.launched();
         read_at::launch::<R>(
             c,
             CubeCount::Static(1, 1, 1),
@@ -239,6 +244,7 @@ pub fn forward<R: Runtime>(
     let key_depth = gpu.full_u32(p, u32::MAX);
     let key_gid = gpu.full_u32(p, u32::MAX);
     if m > 0 {
+        gpu.launched();
         emit_intersections::launch::<R>(
             c,
             grid(n, 256),
@@ -256,6 +262,7 @@ pub fn forward<R: Runtime>(
         while kk <= p {
             let mut j = kk / 2;
             while j > 0 {
+                gpu.launched();
                 bitonic_step::launch::<R>(
                     c,
                     grid(p, 256),
@@ -274,6 +281,7 @@ pub fn forward<R: Runtime>(
     }
     let ranges = gpu.full_u32(ntiles * 2, 0);
     if m > 0 {
+        gpu.launched();
         tile_ranges::launch::<R>(
             c,
             grid(m, 256),
@@ -288,6 +296,7 @@ pub fn forward<R: Runtime>(
     let depth = c.empty(npx * 4);
     let final_t = c.empty(npx * 4);
     let last = c.empty(npx * 4);
+    gpu.launched();
     rasterize::launch::<R>(
         c,
         CubeCount::Static(tx, ty, 1),
@@ -387,6 +396,7 @@ pub fn backward_device<R: Runtime>(
             )
         };
     }
+    gpu.launched();
     match gpu.atomics {
         AtomicPath::Native => launch_bwd!(NativeAdd),
         AtomicPath::CompareAndSwap => launch_bwd!(CasAdd),
@@ -405,6 +415,7 @@ pub fn backward_device<R: Runtime>(
         mean2d_norm: c.empty(n.max(1) * 4),
     };
     let pose_rows = c.empty(n.max(1) * 24);
+    gpu.launched();
     project_backward::launch::<R>(
         c,
         grid(n, 256),
@@ -437,6 +448,7 @@ pub fn backward_device<R: Runtime>(
     while rows > 1 {
         let cubes = rows.div_ceil(256);
         let next = c.empty(cubes * 24);
+        gpu.launched();
         reduce_pose::launch::<R>(
             c,
             grid(rows, 256),

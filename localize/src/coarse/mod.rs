@@ -13,8 +13,8 @@
 
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
-use x0_kernels::engine::Engine;
-use x0_kernels::splat::{Camera, Gaussians, Pose};
+use x0_kernels::engine::{Engine, Model};
+use x0_kernels::splat::{Camera, Pose};
 
 use crate::refine::{Target, TargetDepth, align_depth, render_score};
 use x0_onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, crop_square};
@@ -263,7 +263,7 @@ pub fn bbox_of(mask: &[bool], w: u32) -> Option<[f64; 4]> {
 /// What the coarse stage needs of one object: its 3DGS model, its feature bank and its
 /// symmetries.
 pub struct CoarseObject<'a> {
-    pub model: &'a Gaussians,
+    pub model: &'a Model<'a>,
     pub bank: &'a FeatureBank,
     pub symmetry: &'a Symmetry,
 }
@@ -717,6 +717,7 @@ impl Verifier<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use x0_kernels::splat::Gaussians;
 
     #[test]
     fn the_half_turns_of_a_box_map_it_onto_itself() {
@@ -782,8 +783,22 @@ mod tests {
         let turns = shape_turns(&textured, &Vector3::zeros());
         let cfg = CoarseConfig::default();
         let centre = super::super::refine::model_centre(&textured);
-        let d_tex = turn_differences(&engine, &textured, &centre, &cam, &views, &turns);
-        let d_plain = turn_differences(&engine, &plain, &centre, &cam, &views, &turns);
+        let d_tex = turn_differences(
+            &engine,
+            &Model::on_host(&textured),
+            &centre,
+            &cam,
+            &views,
+            &turns,
+        );
+        let d_plain = turn_differences(
+            &engine,
+            &Model::on_host(&plain),
+            &centre,
+            &cam,
+            &views,
+            &turns,
+        );
         // The texture moves under every turn; a plain box looks the same after its three
         // half-turns, and no quarter-turn fits its outline.
         assert!(
@@ -809,7 +824,14 @@ mod tests {
         let turns = shape_turns(&faint, &Vector3::zeros());
         let cfg = CoarseConfig::default();
         let centre = super::super::refine::model_centre(&faint);
-        let cmp = crate::symmetry::turn_comparisons(&engine, &faint, &centre, &cam, &views, &turns);
+        let cmp = crate::symmetry::turn_comparisons(
+            &engine,
+            &Model::on_host(&faint),
+            &centre,
+            &cam,
+            &views,
+            &turns,
+        );
         // Two of the half-turns (the third maps the print's grey levels onto themselves and
         // only its hues differ) fit the outline and change the mean colour little: the colour
         // test alone would take them for symmetries; the structure refuses them.
@@ -875,7 +897,7 @@ mod tests {
         let cam = crate::testutil::camera();
         let views = views_at(500.0);
         let fs: Vec<Matrix3<f64>> = turns.iter().map(|(_, f)| *f).collect();
-        let diffs = turn_differences(&engine, &g, &centre, &cam, &views, &fs);
+        let diffs = turn_differences(&engine, &Model::on_host(&g), &centre, &cam, &views, &fs);
         let cfg = CoarseConfig::default();
         let s = Symmetry::from_differences(&turns, &diffs, cfg.symmetry_difference, centre);
         // Exactly the two thirds of a turn about z; no axis of revolution.
@@ -1029,7 +1051,7 @@ mod tests {
             let seen = Observed::of(model, &gt);
             let target = seen.target();
             let object = CoarseObject {
-                model,
+                model: &Model::on_host(model),
                 bank: &bank,
                 symmetry: &symmetry,
             };
@@ -1063,7 +1085,7 @@ mod tests {
         let bank = empty_bank();
         let symmetry = Symmetry::default();
         let object = CoarseObject {
-            model: &g,
+            model: &Model::on_host(&g),
             bank: &bank,
             symmetry: &symmetry,
         };
@@ -1195,7 +1217,7 @@ mod tests {
         let w = CoarseConfig::default().score_weights();
         let scores: Vec<(f64, f64)> = cands
             .iter()
-            .map(|c| render_score(&engine, &g, &target, &c.pose, &w))
+            .map(|c| render_score(&engine, &Model::on_host(&g), &target, &c.pose, &w))
             .collect();
         let best = &cands[best_scored(&scores)].pose;
         let (rb, _) = to_na(best);

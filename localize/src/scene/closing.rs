@@ -29,7 +29,7 @@ pub(super) fn close(
     for (tf, sm) in tracked.iter().zip(smoothed) {
         let (r, t) = (sm.r, sm.t);
         let t0 = Instant::now();
-        let g = &models[&tf.obj_id].gaussians;
+        let g = &models[&tf.obj_id].model;
         let e = &mut estimates[tf.index];
         let current = Pose {
             r: std::array::from_fn(|i| std::array::from_fn(|j| e.r[i * 3 + j])),

@@ -17,8 +17,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
-use x0_kernels::engine::Engine;
-use x0_kernels::splat::Gaussians;
+use x0_kernels::engine::{Engine, Model};
 
 use crate::coarse::{CoarseConfig, Symmetry};
 use crate::refine::RefineConfig;
@@ -203,13 +202,14 @@ pub enum EvalError {
 pub use x0_protocol::artifacts::SceneStats;
 
 pub(crate) struct ObjectModel {
-    pub gaussians: Gaussians,
+    /// The 3DGS model, loaded once onto the engine's device for the whole scene.
+    pub model: Model<'static>,
     pub bank: FeatureBank,
     /// Found by rendering when the scene loads the object.
     pub symmetry: Symmetry,
 }
 
-fn load_object(dir: &Path, obj_id: u32) -> Result<ObjectModel, EvalError> {
+fn load_object(engine: &Engine, dir: &Path, obj_id: u32) -> Result<ObjectModel, EvalError> {
     let d = dir.join(format!("obj_{obj_id:06}"));
     let ply = d.join("gaussians.ply");
     let bank = d.join("bank.x0fb");
@@ -228,8 +228,11 @@ fn load_object(dir: &Path, obj_id: u32) -> Result<ObjectModel, EvalError> {
             bank.obj_id
         )));
     }
+    let model = engine
+        .load(std::borrow::Cow::Owned(gaussians))
+        .map_err(|e| EvalError::Compute(format!("object {obj_id}: loading its model: {e}")))?;
     Ok(ObjectModel {
-        gaussians,
+        model,
         bank,
         symmetry: Symmetry::default(),
     })
@@ -350,8 +353,25 @@ pub fn eval_scene(
             *stats.stage_ms.entry(k.clone()).or_default() += v;
         }
     }
+    log(&device_summary(&stats));
     output::write(out_dir, &estimates, &routes, &stats)?;
     Ok(stats)
+}
+
+/// One log line: what the engine did per detection, on average over the scene.
+fn device_summary(stats: &SceneStats) -> String {
+    let (d, n) = (&stats.device, stats.detections.max(1) as f64);
+    let mb = |b: u64| b as f64 / n / 1e6;
+    format!(
+        "scene {}: per detection {:.1} renders, {:.0} kernel launches, {:.1} uploads ({:.2} MB), {:.1} reads ({:.2} MB)",
+        stats.scene_id,
+        d.renders as f64 / n,
+        d.launches as f64 / n,
+        d.uploads as f64 / n,
+        mb(d.upload_bytes),
+        d.reads as f64 / n,
+        mb(d.read_bytes),
+    )
 }
 
 /// The scene's checkpoints where the caller keeps them, unless the temporal block is on
@@ -387,8 +407,8 @@ fn load_models(
 ) -> Result<BTreeMap<u32, ObjectModel>, EvalError> {
     let mut models = BTreeMap::new();
     for &o in objects {
-        let mut m = load_object(onboarding_dir, o)?;
-        m.symmetry = Symmetry::of_model(engine, &m.gaussians, &m.bank, &cfg.coarse);
+        let mut m = load_object(engine, onboarding_dir, o)?;
+        m.symmetry = Symmetry::of_model(engine, &m.model, &m.bank, &cfg.coarse);
         tracing::info!(
             obj = o,
             turns = m.symmetry.turns.len(),

@@ -4,6 +4,7 @@
 use super::{EvalConfig, RoutePolicy};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use x0_core::counts::DeviceCounts;
 
 /// Where a detection went.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -114,6 +115,10 @@ pub struct RouteRecord {
     /// calibrated one: `EvalConfig.eps_relative`).
     #[serde(default)]
     pub eps: f64,
+    /// What the engine did for this detection: renders, and on a GPU kernel launches,
+    /// uploads and device-to-host reads with their bytes.
+    #[serde(default)]
+    pub device: DeviceCounts,
 }
 
 impl RouteRecord {
@@ -152,6 +157,7 @@ impl RouteRecord {
             early_exit: false,
             early_exit_retracted,
             eps,
+            device: DeviceCounts::default(),
         }
     }
 }

@@ -16,6 +16,7 @@ use x0_bop::image::RgbImage;
 use x0_bop::layout::SceneLayout;
 use x0_bop::results::Estimate;
 use x0_bop::scene::{SceneCamera, camera_k};
+use x0_core::counts::DeviceCounts;
 use x0_kernels::engine::Engine;
 use x0_kernels::splat::Pose;
 use x0_onboard::bank::GradientColour;
@@ -156,7 +157,7 @@ impl<'a> SceneRun<'a> {
             coarse_pose(
                 self.engine,
                 &CoarseObject {
-                    model: &model.gaussians,
+                    model: &model.model,
                     bank: &model.bank,
                     symmetry: &model.symmetry,
                 },
@@ -202,7 +203,7 @@ impl<'a> SceneRun<'a> {
     /// pose 10° off verifies worse than a wrong half-turn fitted exactly, and the refinement's
     /// wider basin (its blurred levels) brings it in where the coarse stage's polish did not.
     fn refine(&self, model: &ObjectModel, c: &Coarse) -> Result<Refined, EvalError> {
-        let (g, target) = (&model.gaussians, c.target());
+        let (g, target) = (&model.model, c.target());
         let run = |start: &Pose| {
             refine(self.engine, g, &target, start, &self.cfg.refine).map_err(EvalError::Compute)
         };
@@ -262,6 +263,7 @@ impl<'a> SceneRun<'a> {
         self.stats.detections += 1;
         let mut ms = BTreeMap::new();
         let t = Instant::now();
+        let before = self.engine.counts();
         let eps = calibrated_eps(
             cfg,
             self.full_path_c.get(&d.obj_id).map_or(&[], Vec::as_slice),
@@ -269,8 +271,8 @@ impl<'a> SceneRun<'a> {
         let CoarseAnswer { coarse, retracted } = self.coarse(frame, di, d, eps)?;
         ms.insert("coarse".to_string(), t.elapsed().as_secs_f64() * 1e3);
         let Some(c) = coarse else {
-            self.routes
-                .push(RouteRecord::unlocalised(ids, d.score, ms, eps, retracted));
+            let record = RouteRecord::unlocalised(ids, d.score, ms, eps, retracted);
+            self.record(record, &before);
             return Ok(());
         };
         let (cr, _) = to_na(&c.pose);
@@ -304,7 +306,7 @@ impl<'a> SceneRun<'a> {
             .routes
             .entry(route.as_str().to_string())
             .or_default() += 1;
-        self.routes.push(RouteRecord {
+        let record = RouteRecord {
             confidence,
             uncertainty,
             novelty,
@@ -333,8 +335,17 @@ impl<'a> SceneRun<'a> {
             .to_degrees(),
             early_exit: c.early_exit,
             ..RouteRecord::unlocalised(ids, d.score, ms, eps, retracted)
-        });
+        };
+        self.record(record, &before);
         Ok(())
+    }
+
+    /// Keeps a detection's route record with what the engine did for it since `before`,
+    /// and adds that to the scene's total.
+    fn record(&mut self, mut record: RouteRecord, before: &DeviceCounts) {
+        record.device = self.engine.counts().since(before);
+        self.stats.device.add(&record.device);
+        self.routes.push(record);
     }
 
     /// The temporal block's update with the detection's pose: its track, its action, and the
@@ -365,7 +376,7 @@ impl<'a> SceneRun<'a> {
         let predicted = Pose { r: f.r, t: f.t };
         if action == "replaced" {
             let target = c.target();
-            let g = &model.gaussians;
+            let g = &model.model;
             let w = self.cfg.coarse.score_weights();
             let l_meas = render_score(self.engine, g, &target, pose, &w).0;
             let l_pred = render_score(self.engine, g, &target, &predicted, &w).0;
