@@ -11,6 +11,9 @@
 # cargo-zigbuild (crates.io); both are installed when missing. The script refuses its own
 # result if the binary asks for a newer glibc symbol than GLIBC, or does not run.
 #   bash release/build.sh --check BIN  # only the glibc gate, on a binary built elsewhere
+#   bash release/build.sh --device-check  # also the kernel test executables, for a GPU machine
+#                                         # without Rust: -> target/device-check/ (see
+#                                         # bench/device-check.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -31,6 +34,8 @@ if [[ ${1:-} == --check ]]; then
   check "$2"
   exit
 fi
+DEVICE_CHECK=0
+[[ ${1:-} == --device-check ]] && DEVICE_CHECK=1
 FEATURES=${FEATURES:-wgpu,cuda,hip}
 TARGET=x86_64-unknown-linux-gnu
 TOOLS=target/tools
@@ -55,6 +60,35 @@ cargo zigbuild --release --locked --bin x0 --no-default-features --features "$FE
 bin=target/release-glibc/$TARGET/release/x0
 
 check "$bin"
+
+if ((DEVICE_CHECK)); then
+  # The kernel tests, built once for every runtime (X0_TEST_BACKEND picks one at run time),
+  # beside the binary; stripped so that the whole stays under the device tool's 64 MiB.
+  echo "== the kernel test executables"
+  dc=target/device-check
+  rm -rf "$dc" && mkdir -p "$dc/tests"
+  cargo zigbuild --release --locked -p x0-kernels --tests --no-default-features \
+    --features "$FEATURES" --target "$TARGET.$GLIBC" --target-dir target/release-glibc \
+    --message-format json-render-diagnostics |
+    python3 -c 'import json,sys
+for line in sys.stdin:
+    m = json.loads(line)
+    if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["kind"] == ["test"]:
+        print(m["executable"])' >"$dc/tests.list"
+  while read -r t; do
+    case $(basename "$t") in splat_gpu-* | kernels_gpu-*) ;; *) continue ;; esac
+    check "$t" >/dev/null
+    cp "$t" "$dc/tests/$(basename "$t" | sed 's/-[0-9a-f]*$//')"
+  done <"$dc/tests.list"
+  rm "$dc/tests.list"
+  cp "$bin" "$dc/x0"
+  strip "$dc/x0" "$dc"/tests/*
+  size=$(du -sb "$dc" | cut -f1)
+  ((size < 60 * 1024 * 1024)) || { echo "$dc is $size bytes: over the device tool's limit" >&2; exit 1; }
+  ls "$dc/tests" | grep -q . || { echo "no kernel test executable was built" >&2; exit 1; }
+  echo "$dc: $((size / 1024 / 1024)) MiB (x0 and $(ls "$dc/tests" | tr '\n' ' '))"
+  exit
+fi
 
 name=x0-$VERSION-x86_64-linux-glibc$GLIBC
 stage=target/dist/$name

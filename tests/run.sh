@@ -68,11 +68,14 @@ cargo fmt --all -- --check
 log "cargo clippy --all-targets -- -D warnings"
 cargo clippy --workspace --all-targets --locked -- -D warnings
 
-# The CUDA and HIP runtimes must keep compiling without their vendor libraries.
-for f in cuda hip; do
-  log "cargo check --features $f"
-  cargo check --workspace --all-targets --locked --features "$f"
-done
+# The CUDA and HIP runtimes must keep compiling without their vendor libraries, and a missing
+# vendor library must be an error, never a crash (kernels/tests/vendor_libraries.rs; this machine
+# has neither library). The kernel tests themselves run on CUDA or HIP only where such a GPU is
+# (X0_TEST_BACKEND=cuda|hip, bench/device-check.sh); here they run on lavapipe.
+log "cargo check --features cuda,hip"
+cargo check --workspace --all-targets --locked --features cuda,hip
+log "kernels: a missing CUDA or HIP library is an error"
+cargo test -p x0-kernels --locked --features cuda,hip --test vendor_libraries
 
 log "tests"
 if cargo nextest --version >/dev/null 2>&1; then

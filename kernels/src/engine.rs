@@ -342,6 +342,38 @@ impl Engine {
             cpu => crate::retrieval::topk_cpu(queries, bank, d, k))
     }
 
+    /// `bank` (rows of `d` floats) made ready for [`Engine::search`]: normalised once, and on
+    /// a GPU resident on this engine's device, so that a search uploads only its queries.
+    pub fn index(
+        &self,
+        bank: &[f32],
+        d: usize,
+    ) -> Result<SearchIndex, crate::retrieval::RetrievalError> {
+        let store = with_engine!(self, gpu => IndexStore::Device {
+            engine: gpu.id,
+            bank: crate::retrieval::DeviceBank::upload(gpu, bank, d, 1 << 16)?,
+        }, cpu => IndexStore::Cpu(crate::retrieval::CpuBank::new(bank, d)?));
+        Ok(SearchIndex { store })
+    }
+
+    /// Exact cosine top-k of `queries` against an index this engine made; the same answer
+    /// as [`Engine::topk`] over the bank it was made from.
+    pub fn search(
+        &self,
+        index: &SearchIndex,
+        queries: &[f32],
+        k: usize,
+    ) -> Result<crate::retrieval::TopK, crate::retrieval::RetrievalError> {
+        use crate::retrieval::RetrievalError::OtherEngine;
+        with_engine!(self, gpu => match &index.store {
+            IndexStore::Device { engine, bank } if *engine == gpu.id => bank.search(gpu, queries, k),
+            _ => Err(OtherEngine),
+        }, cpu => match &index.store {
+            IndexStore::Cpu(bank) => bank.search(queries, k),
+            IndexStore::Device { .. } => Err(OtherEngine),
+        })
+    }
+
     /// Runs `steps` Adam steps on `param` with a fixed `grad` (a test and benchmark hook for
     /// the kernel; training keeps everything on the device).
     pub fn adam(
@@ -554,4 +586,19 @@ impl<'a> From<&'a Gaussians> for Model<'a> {
     fn from(g: &'a Gaussians) -> Model<'a> {
         Model::on_host(g)
     }
+}
+
+/// A feature bank made ready for search by [`Engine::index`].
+pub struct SearchIndex {
+    store: IndexStore,
+}
+
+enum IndexStore {
+    /// Normalised on the host, for the CPU reference.
+    Cpu(crate::retrieval::CpuBank),
+    /// Normalised on the device of the context whose [`Gpu::id`] is `engine`.
+    Device {
+        engine: u64,
+        bank: crate::retrieval::DeviceBank,
+    },
 }

@@ -36,6 +36,8 @@ pub enum RetrievalError {
     K { k: usize, max: usize },
     #[error(transparent)]
     Gpu(#[from] GpuError),
+    #[error("the search index was made on another engine than the one searching it")]
+    OtherEngine,
 }
 
 fn check(

@@ -3,15 +3,18 @@
 
 mod common;
 
+use cubecl::prelude::Runtime;
 use x0_kernels::engine::{Engine, Model};
-use x0_kernels::gpu::AtomicPath;
+use x0_kernels::gpu::{AtomicPath, Gpu};
 use x0_kernels::optim::{AdamConfig, DensifyStats, adam_cpu};
 use x0_kernels::retrieval::{DeviceBank, TopK, topk_cpu};
-use x0_kernels::splat::{PixelGrads, SplitMix, cpu, random_scene, test_camera};
+use x0_kernels::splat::{
+    Camera, Gaussians, PixelGrads, Pose, SplitMix, cpu, random_scene, test_camera,
+};
 
 #[test]
 fn adam_matches_cpu_reference() {
-    let Some(engine) = common::vulkan() else {
+    let Some(engine) = common::gpu() else {
         return;
     };
     let mut r = SplitMix(5);
@@ -38,7 +41,7 @@ fn adam_matches_cpu_reference() {
 
 #[test]
 fn densification_stats_match_cpu_reference() {
-    let Some(engine) = common::vulkan() else {
+    let Some(engine) = common::gpu() else {
         return;
     };
     let cam = test_camera(64, 48);
@@ -48,21 +51,22 @@ fn densification_stats_match_cpu_reference() {
     dl.color
         .iter_mut()
         .for_each(|v| *v = r.range(-1.0, 1.0) as f32);
-    let x0_kernels::engine::Engine::Wgpu(gpu, _) = &engine else {
-        panic!("expected the wgpu engine")
-    };
-    let d = x0_kernels::splat::pipeline::DeviceGaussians::upload(gpu, &g).unwrap();
+    on_gpu!(&engine, gpu => densify_on(gpu, &cam, &g, &pose, &dl));
+}
+
+fn densify_on<R: Runtime>(gpu: &Gpu<R>, cam: &Camera, g: &Gaussians, pose: &Pose, dl: &PixelGrads) {
+    let d = x0_kernels::splat::pipeline::DeviceGaussians::upload(gpu, g).unwrap();
     let stats = x0_kernels::optim::DeviceDensifyStats::new(gpu, g.len());
     let mut want = DensifyStats::new(g.len());
     for view in 0..3 {
         let p = pose.left_perturb([view as f64 * 4.0, 0.0, 0.0, 0.0, 0.05 * view as f64, 0.0]);
-        let f = x0_kernels::splat::pipeline::forward(gpu, &d, &cam, &p, [0.0; 3]).unwrap();
+        let f = x0_kernels::splat::pipeline::forward(gpu, &d, cam, &p, [0.0; 3]).unwrap();
         let dc = gpu.upload_f32(&dl.color);
         let da = gpu.upload_f32(&dl.alpha);
         let dd = gpu.upload_f32(&dl.depth);
         let gr = x0_kernels::splat::pipeline::backward_device(gpu, &d, &f, &dc, &da, &dd).unwrap();
         stats.accumulate(gpu, &gr.mean2d_norm, &f.proj);
-        let c = cpu::backward(&g, &cam, &p, [0.0; 3], &dl);
+        let c = cpu::backward(g, cam, &p, [0.0; 3], dl);
         want.accumulate(&c.mean2d_norm, &c.radii);
     }
     let got = stats.read(gpu).unwrap();
@@ -92,7 +96,7 @@ fn assert_ranks_match(got: &TopK, want: &TopK, qi: usize, k: usize) {
 
 #[test]
 fn retrieval_matches_cpu_reference() {
-    let Some(engine) = common::vulkan() else {
+    let Some(engine) = common::gpu() else {
         return;
     };
     let mut r = SplitMix(8);
@@ -124,12 +128,13 @@ fn retrieval_matches_cpu_reference() {
 /// blocks, and the top-k merged across chunks, exactly as the CPU reference ranks them.
 #[test]
 fn retrieval_over_several_bank_chunks_and_query_blocks_matches_cpu_reference() {
-    let Some(engine) = common::vulkan() else {
+    let Some(engine) = common::gpu() else {
         return;
     };
-    let Engine::Wgpu(gpu, _) = &engine else {
-        panic!("common::vulkan() gave another backend");
-    };
+    on_gpu!(&engine, gpu => chunked_retrieval_on(gpu));
+}
+
+fn chunked_retrieval_on<R: Runtime>(gpu: &Gpu<R>) {
     let (nq, nb, d, k) = (150usize, 2300usize, 64usize, 8usize);
     // A binding of 500 rows: 5 bank chunks (4 × 500 + 300) and query blocks of 64.
     let mut small = gpu.clone();
@@ -163,10 +168,10 @@ fn retrieval_over_several_bank_chunks_and_query_blocks_matches_cpu_reference() {
 
 #[test]
 fn compare_and_swap_atomics_match_native() {
-    let Some(engine) = common::vulkan() else {
+    let Some(engine) = common::gpu() else {
         return;
     };
-    let cas = common::vulkan()
+    let cas = common::gpu()
         .unwrap()
         .with_atomics(AtomicPath::CompareAndSwap)
         .unwrap();
@@ -204,30 +209,26 @@ fn compare_and_swap_atomics_match_native() {
 
 #[test]
 fn launches_beyond_65535_cubes_cover_every_element() {
-    let Some(engine) = common::vulkan() else {
+    let Some(engine) = common::gpu() else {
         return;
-    };
-    let x0_kernels::engine::Engine::Wgpu(gpu, _) = &engine else {
-        panic!("expected the wgpu engine")
     };
     // 17M elements in cubes of 256 need a 2D grid (at most 65535 cubes per axis).
     let n = 17_000_000;
-    let h = gpu.full_u32(n, 7);
-    let v = gpu.read_u32(&h, n).unwrap();
+    let v = on_gpu!(&engine, gpu => gpu.read_u32(&gpu.full_u32(n, 7), n).unwrap());
     assert!(v.iter().all(|&x| x == 7), "an element was not written");
 }
 
 #[test]
 fn gaussians_round_trip_through_the_device() {
-    let Some(engine) = common::vulkan() else {
+    let Some(engine) = common::gpu() else {
         return;
     };
-    let x0_kernels::engine::Engine::Wgpu(gpu, _) = &engine else {
-        panic!("expected the wgpu engine")
-    };
     let (g, _) = random_scene(41, 77, 3);
-    let d = x0_kernels::splat::pipeline::DeviceGaussians::upload(gpu, &g).unwrap();
-    assert_eq!(d.download(gpu).unwrap(), g);
+    let back = on_gpu!(&engine, gpu => {
+        let d = x0_kernels::splat::pipeline::DeviceGaussians::upload(gpu, &g).unwrap();
+        d.download(gpu).unwrap()
+    });
+    assert_eq!(back, g);
 }
 
 /// A textured test image: smooth colour waves, a disc mask, a few sharp edges.
@@ -251,7 +252,7 @@ fn descriptor_image(w: u32, h: u32) -> (Vec<f32>, Vec<bool>) {
 #[test]
 fn dense_descriptors_match_cpu_reference() {
     use x0_kernels::features::{DIM, describe_cpu};
-    let Some(engine) = common::vulkan() else {
+    let Some(engine) = common::gpu() else {
         return;
     };
     let (w, h, stride) = (96, 80, 8);
@@ -308,4 +309,38 @@ fn dense_descriptors_follow_the_image_content() {
     );
     assert!(same > 0.999, "shifted copy: cosine {same}");
     assert!(other < 0.95, "different content: cosine {other}");
+}
+
+/// A bank indexed once searches as `topk` over it does, on the CPU reference and on the
+/// device, where a search uploads only its queries; an index is refused by another engine.
+#[test]
+fn an_index_made_once_searches_as_topk_does() {
+    let (nq, nb, d, k) = (40usize, 900usize, 32usize, 5usize);
+    let mut r = SplitMix(8);
+    let q: Vec<f32> = (0..nq * d).map(|_| r.range(-1.0, 1.0) as f32).collect();
+    let b: Vec<f32> = (0..nb * d).map(|_| r.range(-1.0, 1.0) as f32).collect();
+    let want = topk_cpu(&q, &b, d, k).unwrap();
+    let cpu = Engine::cpu("test");
+    let on_cpu = cpu.index(&b, d).unwrap();
+    assert_eq!(cpu.search(&on_cpu, &q, k).unwrap().indices, want.indices);
+    let Some(engine) = common::gpu() else {
+        return;
+    };
+    let index = engine.index(&b, d).unwrap();
+    let before = engine.counts();
+    let got = engine.search(&index, &q, k).unwrap();
+    let used = engine.counts().since(&before);
+    for qi in 0..nq {
+        assert_ranks_match(&got, &want, qi, k);
+    }
+    assert_eq!(used.uploads, 1, "{used:?}");
+    assert_eq!(used.upload_bytes, (nq * d * 4) as u64);
+    assert!(matches!(
+        engine.search(&on_cpu, &q, k),
+        Err(x0_kernels::retrieval::RetrievalError::OtherEngine)
+    ));
+    assert!(matches!(
+        cpu.search(&index, &q, k),
+        Err(x0_kernels::retrieval::RetrievalError::OtherEngine)
+    ));
 }

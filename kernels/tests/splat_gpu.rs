@@ -7,7 +7,7 @@ use x0_kernels::splat::{PixelGrads, cpu, random_scene, test_camera};
 
 #[test]
 fn forward_matches_cpu_reference() {
-    let Some(engine) = common::vulkan() else {
+    let Some(engine) = common::gpu() else {
         return;
     };
     let cam = test_camera(80, 56);
@@ -28,7 +28,7 @@ fn forward_matches_cpu_reference() {
 
 #[test]
 fn backward_matches_cpu_reference() {
-    let Some(engine) = common::vulkan() else {
+    let Some(engine) = common::gpu() else {
         return;
     };
     let cam = test_camera(64, 48);
@@ -91,7 +91,7 @@ fn backward_matches_cpu_reference() {
 /// renders uploads only the camera block; the counters see every launch and read.
 #[test]
 fn a_loaded_model_renders_without_uploading_its_gaussians() {
-    let Some(engine) = common::vulkan() else {
+    let Some(engine) = common::gpu() else {
         return;
     };
     let cam = test_camera(80, 56);

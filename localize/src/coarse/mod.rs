@@ -13,7 +13,7 @@
 
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
-use x0_kernels::engine::{Engine, Model};
+use x0_kernels::engine::{Engine, Model, SearchIndex};
 use x0_kernels::splat::{Camera, Pose};
 
 use crate::refine::{Target, TargetDepth, align_depth, render_score};
@@ -265,6 +265,8 @@ pub fn bbox_of(mask: &[bool], w: u32) -> Option<[f64; 4]> {
 pub struct CoarseObject<'a> {
     pub model: &'a Model<'a>,
     pub bank: &'a FeatureBank,
+    /// The bank's descriptors made ready for search on the engine (once per scene).
+    pub index: &'a SearchIndex,
     pub symmetry: &'a Symmetry,
 }
 
@@ -305,7 +307,14 @@ pub fn coarse_pose(
     if bank.is_empty() {
         return Ok(None);
     }
-    let Some(retrieval) = retrieve::retrieve(engine, bank, extractor, det, cfg, (&crop, &cmask))?
+    let Some(retrieval) = retrieve::retrieve(
+        engine,
+        (bank, object.index),
+        extractor,
+        det,
+        cfg,
+        (&crop, &cmask),
+    )?
     else {
         return Ok(None);
     };
@@ -1053,6 +1062,7 @@ mod tests {
             let object = CoarseObject {
                 model: &Model::on_host(model),
                 bank: &bank,
+                index: &engine.index(&bank.desc, bank.dim).unwrap(),
                 symmetry: &symmetry,
             };
             let verifier = Verifier {
@@ -1087,6 +1097,7 @@ mod tests {
         let object = CoarseObject {
             model: &Model::on_host(&g),
             bank: &bank,
+            index: &engine.index(&bank.desc, bank.dim).unwrap(),
             symmetry: &symmetry,
         };
         let start = Candidate {

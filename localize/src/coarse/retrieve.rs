@@ -3,7 +3,7 @@
 //! the templates whose patches it matches best.
 
 use super::{CoarseConfig, Detection};
-use x0_kernels::engine::Engine;
+use x0_kernels::engine::{Engine, SearchIndex};
 use x0_onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, Image};
 
 /// The crop at one in-plane angle: its valid patches' descriptors and the image pixel of each
@@ -42,7 +42,7 @@ pub(super) struct Retrieval {
 /// patches to say anything.
 pub(super) fn retrieve(
     engine: &Engine,
-    bank: &FeatureBank,
+    (bank, index): (&FeatureBank, &SearchIndex),
     extractor: &dyn FeatureExtractor,
     det: &Detection,
     cfg: &CoarseConfig,
@@ -98,7 +98,7 @@ pub(super) fn retrieve(
                 frame.to_image(u, v)
             })
             .collect();
-        let per_template = template_votes(engine, bank, &queries, q_idx.len(), cfg)?;
+        let per_template = template_votes(engine, (bank, index), &queries, q_idx.len(), cfg)?;
         votes.extend(
             per_template
                 .iter()
@@ -131,7 +131,7 @@ pub(super) fn retrieve(
 /// non-negative similarity among the query's top-k bank patches that belong to the template.
 fn template_votes(
     engine: &Engine,
-    bank: &FeatureBank,
+    (bank, index): (&FeatureBank, &SearchIndex),
     queries: &[f32],
     nq: usize,
     cfg: &CoarseConfig,
@@ -139,7 +139,7 @@ fn template_votes(
     let nt = bank.templates.len();
     let k = cfg.vote_k.clamp(1, 64).min(bank.len());
     let top = engine
-        .topk(queries, &bank.desc, bank.dim, k)
+        .search(index, queries, k)
         .map_err(|e| e.to_string())?;
     let mut v = vec![0f64; nt];
     for q in 0..nq {

@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
-use x0_kernels::engine::{Engine, Model};
+use x0_kernels::engine::{Engine, Model, SearchIndex};
 
 use crate::coarse::{CoarseConfig, Symmetry};
 use crate::refine::RefineConfig;
@@ -205,6 +205,8 @@ pub(crate) struct ObjectModel {
     /// The 3DGS model, loaded once onto the engine's device for the whole scene.
     pub model: Model<'static>,
     pub bank: FeatureBank,
+    /// The bank's descriptors made ready for search on the engine, once for the scene.
+    pub index: SearchIndex,
     /// Found by rendering when the scene loads the object.
     pub symmetry: Symmetry,
 }
@@ -231,9 +233,13 @@ fn load_object(engine: &Engine, dir: &Path, obj_id: u32) -> Result<ObjectModel, 
     let model = engine
         .load(std::borrow::Cow::Owned(gaussians))
         .map_err(|e| EvalError::Compute(format!("object {obj_id}: loading its model: {e}")))?;
+    let index = engine
+        .index(&bank.desc, bank.dim)
+        .map_err(|e| EvalError::Compute(format!("object {obj_id}: indexing its bank: {e}")))?;
     Ok(ObjectModel {
         model,
         bank,
+        index,
         symmetry: Symmetry::default(),
     })
 }

@@ -159,6 +159,7 @@ impl<'a> SceneRun<'a> {
                 &CoarseObject {
                     model: &model.model,
                     bank: &model.bank,
+                    index: &model.index,
                     symmetry: &model.symmetry,
                 },
                 &extractor,
