@@ -18,7 +18,8 @@
 #   6. x0 localize on a synthetic 640x480 scene        (3 objects, 3 detections per image, CUDA;
 #      stats.json: seconds per image, stage times, renders/launches/reads per detection)
 # BACKENDS (steps 3-4, default "cuda vulkan") and RUN_BACKEND (5-6, default cuda) change the
-# backends: BACKENDS=vulkan RUN_BACKEND=cpu is a dry run on a machine without a GPU.
+# backends, ITERATIONS (1000) the onboarding's length: BACKENDS=vulkan RUN_BACKEND=cpu
+# ITERATIONS=100 X0_ALLOW_SOFTWARE_DEVICE=true is a dry run on a machine without a GPU.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-target/device-check}
@@ -27,6 +28,8 @@ OUT=${OUT:?set OUT to the folder the results go to}
 # run without a GPU can name vulkan and cpu.
 BACKENDS=${BACKENDS:-cuda vulkan}
 RUN_BACKEND=${RUN_BACKEND:-cuda}
+# Onboarding iterations of steps 5-6 (a dry run on the CPU takes fewer).
+ITERATIONS=${ITERATIONS:-1000}
 mkdir -p "$OUT"
 X0=$BIN/x0
 # A software Vulkan device (lavapipe) is refused unless the caller allows it (a dry run).
@@ -59,7 +62,7 @@ for backend in $BACKENDS; do
   step "bench-kernels-$backend" 90 "$X0" bench kernels --backend "$backend" --json
 done
 step "bench-onboard-$RUN_BACKEND" 120 "$X0" bench onboard --backend "$RUN_BACKEND" \
-  --iterations 1000 --downscale 2 --json
+  --iterations "$ITERATIONS" --downscale 2 --json
 
 # A synthetic scene with 3 objects in each of 3 images, onboarded and localised on CUDA.
 work=$(mktemp -d)
@@ -67,7 +70,8 @@ step synth 60 "$X0" synth --out "$work/data" --objects 3 --scenes 1 --images 3 -
   --onboarding-images 24 --seed 11
 for o in 1 2 3; do
   step "onboard-$o" 60 "$X0" onboard --dataset "$work/data" --obj "$o" \
-    --out "$work/onb/obj_$(printf %06d "$o")" --iterations 1000 --downscale 2 --backend "$RUN_BACKEND"
+    --out "$work/onb/obj_$(printf %06d "$o")" --iterations "$ITERATIONS" --downscale 2 \
+    --backend "$RUN_BACKEND"
 done
 step "localize-$RUN_BACKEND" 150 "$X0" localize --dataset "$work/data" --scene 1 \
   --onboarding "$work/onb" --out "$work/loc" --backend "$RUN_BACKEND"

@@ -17,15 +17,16 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# The newest glibc symbol version BIN needs must not be newer than GLIBC; BIN must start.
+# The newest glibc symbol version BIN needs must not be newer than GLIBC; BIN must start
+# (run with PROBE, `--version` unless given: a test executable takes `--list`).
 check() {
-  local bin=$1 needed
+  local bin=$1 probe=${2:---version} needed
   needed=$(objdump -T "$bin" | grep -o 'GLIBC_[0-9.]*' | sed 's/GLIBC_//' | sort -uV | tail -1)
   if [[ $(printf '%s\n%s\n' "$needed" "$GLIBC" | sort -V | tail -1) != "$GLIBC" ]]; then
     echo "$bin needs glibc $needed, newer than $GLIBC: some dependency links a newer symbol" >&2
     return 1
   fi
-  "$bin" --version >/dev/null
+  "$bin" "$probe" >/dev/null
   echo "$bin: needs glibc >= $needed"
 }
 
@@ -77,7 +78,7 @@ for line in sys.stdin:
         print(m["executable"])' >"$dc/tests.list"
   while read -r t; do
     case $(basename "$t") in splat_gpu-* | kernels_gpu-*) ;; *) continue ;; esac
-    check "$t" >/dev/null
+    check "$t" --list >/dev/null
     cp "$t" "$dc/tests/$(basename "$t" | sed 's/-[0-9a-f]*$//')"
   done <"$dc/tests.list"
   rm "$dc/tests.list"

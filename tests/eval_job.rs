@@ -126,6 +126,25 @@ struct Case {
     ar_floor: f64,
 }
 
+/// What the engine did for one detection, as its route record says: on the CPU reference only
+/// renders (no launches, uploads or reads); a pose needs at least one render, each refinement
+/// iteration a backward pass, and the fast path none.
+fn check_device_counts(r: &serde_json::Value) {
+    let d = &r["device"];
+    let n = |k: &str| d[k].as_u64().unwrap_or_else(|| panic!("device.{k} in {r}"));
+    assert_eq!((n("launches"), n("uploads"), n("reads")), (0, 0, 0), "{r}");
+    if r["route"] != "none" {
+        assert!(n("renders") >= 1, "{r}");
+    }
+    assert!(
+        n("backwards") >= r["refine_iterations"].as_u64().unwrap(),
+        "{r}"
+    );
+    if r["early_exit"] == true {
+        assert_eq!(n("backwards"), 0, "{r}");
+    }
+}
+
 /// Adaptive routing replayed from its record: each detection's ε is its object's calibrated
 /// bar over the confidences of the detections that went the whole coarse path before it, and
 /// its route is what the rule gives for its C, U, S and that ε. Returns (fast, refine) counts.
@@ -227,6 +246,14 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
             .map(|l| serde_json::from_str(l).unwrap())
             .collect();
         assert_eq!(routes.len(), stats.detections);
+        let renders: u64 = routes
+            .iter()
+            .map(|r| r["device"]["renders"].as_u64().unwrap())
+            .sum();
+        assert_eq!(
+            stats.device.renders, renders,
+            "the scene's total is its detections' sum"
+        );
         for r in &routes {
             let want = match route {
                 "never" => "flag",
@@ -238,6 +265,7 @@ fn an_eval_job_localises_a_scene_into_a_valid_results_file() {
                 "{r}"
             );
             assert!(r["ms"]["coarse"].as_f64().unwrap() > 0.0);
+            check_device_counts(r);
             // Only the refinement route refines a rival (where the coarse stage left one).
             assert!(r["route"] == "refine" || r["rival_won"].is_null(), "{r}");
             if r["route"] != "none" && route != "adaptive" {

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DeviceCounts {
-    /// Views rendered (forward passes), each of any number of poses' worth of work.
+    /// Views rendered (a batch of views counts each of them).
     pub renders: u64,
     /// Backward passes.
     pub backwards: u64,

@@ -17,6 +17,9 @@ use crate::device::{self, Backend, Selection};
 use crate::gpu::{AtomicPath, Gpu, GpuError};
 use crate::splat::{Camera, GaussianGrads, Gaussians, PixelGrads, Pose, RenderOutput, cpu};
 
+/// The most views [`Engine::render_views`] renders in one chain of launches.
+pub const MAX_VIEWS: usize = 32;
+
 /// Which backend to use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub enum BackendChoice {
@@ -275,6 +278,30 @@ impl Engine {
             let f = crate::splat::pipeline::forward(gpu, &d, cam, pose, background)?;
             crate::splat::pipeline::read_frame(gpu, m.len(), &f)
         }, cpu => Ok(cpu::render(m, cam, pose, background)))
+    }
+
+    /// Renders `m` at each of `poses` through one camera: on a GPU up to [`MAX_VIEWS`] views
+    /// per chain of launches and one read per buffer for them all (on the CPU one after the
+    /// other). Each view is what [`Engine::render`] gives for its pose.
+    pub fn render_views(
+        &self,
+        m: &Model,
+        cam: &Camera,
+        poses: &[Pose],
+        background: [f32; 3],
+    ) -> Result<Vec<RenderOutput>, GpuError> {
+        let mut out = Vec::with_capacity(poses.len());
+        for chunk in poses.chunks(MAX_VIEWS) {
+            for _ in chunk {
+                self.counters().render();
+            }
+            with_engine!(self, gpu => {
+                let d = m.on_device(gpu)?;
+                let f = crate::splat::pipeline::forward_views(gpu, &d, cam, chunk, background)?;
+                out.extend(crate::splat::pipeline::read_views(gpu, m.len(), &f)?);
+            }, cpu => out.extend(chunk.iter().map(|p| cpu::render(m, cam, p, background))))
+        }
+        Ok(out)
     }
 
     /// Renders one view and back-propagates per-pixel loss gradients.

@@ -139,3 +139,59 @@ fn the_cpu_reference_counts_renders_and_no_transfers() {
     assert_eq!((c.renders, c.backwards), (2, 1));
     assert_eq!((c.launches, c.uploads, c.reads), (0, 0, 0));
 }
+
+/// A batch of views renders each view exactly as a render of its pose alone, with one chain
+/// of launches and one read per buffer for the batch; the CPU reference renders the same.
+#[test]
+fn a_batch_of_views_renders_each_as_alone_with_fewer_launches_and_reads() {
+    let Some(engine) = common::gpu() else {
+        return;
+    };
+    let cam = test_camera(80, 56);
+    let (g, pose) = random_scene(9, 400, 2);
+    let bg = [0.3, 0.1, 0.2];
+    let poses: Vec<_> = (0..8)
+        .map(|v| pose.left_perturb([v as f64 * 3.0, -2.0, 5.0, 0.04 * v as f64, 0.02, -0.03]))
+        .collect();
+    let m = engine.load(Cow::Borrowed(&g)).unwrap();
+    let before = engine.counts();
+    let alone: Vec<_> = poses
+        .iter()
+        .map(|p| engine.render(&m, &cam, p, bg).unwrap())
+        .collect();
+    let singles = engine.counts().since(&before);
+    let before = engine.counts();
+    let batch = engine.render_views(&m, &cam, &poses, bg).unwrap();
+    let batched = engine.counts().since(&before);
+    assert_eq!(batch.len(), poses.len());
+    eprintln!("8 views alone: {singles:?}; as one batch: {batched:?}");
+    for (v, (a, b)) in alone.iter().zip(&batch).enumerate() {
+        assert_eq!(a.color, b.color, "view {v}");
+        assert_eq!(a.alpha, b.alpha, "view {v}");
+        assert_eq!(a.depth, b.depth, "view {v}");
+        assert_eq!(
+            (a.visible, a.intersections),
+            (b.visible, b.intersections),
+            "view {v}"
+        );
+    }
+    assert_eq!((singles.renders, batched.renders), (8, 8));
+    assert_eq!(
+        (singles.reads, batched.reads),
+        (40, 5),
+        "{singles:?} {batched:?}"
+    );
+    assert_eq!(batched.uploads, 1, "one upload of the 8 camera blocks");
+    assert!(
+        batched.launches * 4 < singles.launches,
+        "{batched:?} against {singles:?}"
+    );
+    let cpu = Engine::cpu("test");
+    let on_cpu = cpu
+        .render_views(&Model::on_host(&g), &cam, &poses, bg)
+        .unwrap();
+    for (v, (a, b)) in on_cpu.iter().zip(&batch).enumerate() {
+        let (e, i) = common::max_err(&b.color, &a.color);
+        assert!(e < 2e-3, "view {v} colour err {e} at {i}");
+    }
+}

@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 use x0_kernels::engine::{Engine, Model};
-use x0_kernels::splat::{Camera, Gaussians, PixelGrads, Pose};
+use x0_kernels::splat::{Camera, Gaussians, PixelGrads, Pose, RenderOutput};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -254,9 +254,32 @@ pub fn render_score(
     pose: &Pose,
     w: &ScoreWeights,
 ) -> (f64, f64) {
-    let Ok(out) = engine.render(g, &t.cam, pose, [0.0; 3]) else {
-        return (f64::INFINITY, 0.0);
-    };
+    match engine.render(g, &t.cam, pose, [0.0; 3]) {
+        Ok(out) => score_render(out, t, w),
+        Err(_) => (f64::INFINITY, 0.0),
+    }
+}
+
+/// [`render_score`] of each of `poses`, rendered as one batch of views
+/// ([`Engine::render_views`]: the same renders, fewer launches and reads).
+pub fn render_scores(
+    engine: &Engine,
+    g: &Model,
+    t: &Target,
+    poses: &[Pose],
+    w: &ScoreWeights,
+) -> Vec<(f64, f64)> {
+    match engine.render_views(g, &t.cam, poses, [0.0; 3]) {
+        Ok(outs) => outs
+            .into_iter()
+            .map(|out| score_render(out, t, w))
+            .collect(),
+        Err(_) => vec![(f64::INFINITY, 0.0); poses.len()],
+    }
+}
+
+/// The verification score ([`render_score`]) of a render against the target.
+fn score_render(out: RenderOutput, t: &Target, w: &ScoreWeights) -> (f64, f64) {
     let out = if w.relight {
         crate::relight::relight(&out, &t.cam, t.rgb, t.mask).unwrap_or(out)
     } else {
@@ -329,8 +352,31 @@ pub fn colour_ncc(out: &x0_kernels::splat::RenderOutput, t: &Target) -> f64 {
 /// observed depth of the crop (the median difference over the pixels both cover): the
 /// translation a silhouette alone leaves least certain. `None` without depth or overlap.
 pub fn align_depth(engine: &Engine, g: &Model, t: &Target, pose: &Pose) -> Option<Pose> {
-    let td = t.depth.as_ref()?;
+    t.depth.as_ref()?;
     let out = engine.render(g, &t.cam, pose, [0.0; 3]).ok()?;
+    depth_aligned(&out, t, pose)
+}
+
+/// [`align_depth`] of each of `poses`, rendered as one batch of views (none rendered without
+/// depth).
+pub fn align_depths(engine: &Engine, g: &Model, t: &Target, poses: &[Pose]) -> Vec<Option<Pose>> {
+    if t.depth.is_none() {
+        return vec![None; poses.len()];
+    }
+    match engine.render_views(g, &t.cam, poses, [0.0; 3]) {
+        Ok(outs) => outs
+            .iter()
+            .zip(poses)
+            .map(|(out, p)| depth_aligned(out, t, p))
+            .collect(),
+        Err(_) => vec![None; poses.len()],
+    }
+}
+
+/// `pose` moved along its ray by the median difference of the observed and `out`'s rendered
+/// depth ([`align_depth`]).
+fn depth_aligned(out: &RenderOutput, t: &Target, pose: &Pose) -> Option<Pose> {
+    let td = t.depth.as_ref()?;
     let mut diff: Vec<f32> = (0..t.mask.len())
         .filter(|&i| t.mask[i] && td.mm[i] > 0.0 && out.alpha[i] >= DEPTH_MIN_ALPHA)
         .map(|i| td.mm[i] - out.depth[i] / out.alpha[i])

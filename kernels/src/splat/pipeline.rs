@@ -134,9 +134,12 @@ pub fn camera_block(cam: &Camera, pose: &Pose, background: [f32; 3]) -> [f32; CA
     b
 }
 
-/// One rendered view kept on the device for its backward pass.
+/// One rendered view (or a batch of views of one camera) kept on the device for its backward
+/// pass (a batch of one only).
 pub struct Frame {
     pub camera: Camera,
+    /// Views in the batch: each buffer below holds all of them, view after view.
+    pub views: usize,
     pub cam: Handle,
     pub proj: Handle,
     pub counts: Handle,
@@ -162,14 +165,38 @@ pub fn forward<R: Runtime>(
     pose: &Pose,
     background: [f32; 3],
 ) -> Result<Frame, GpuError> {
+    forward_views(gpu, g, camera, std::slice::from_ref(pose), background)
+}
+
+/// The forward pass of several poses of one model through one camera, in one chain of
+/// launches: every (pose, Gaussian) projected at once, one scan, one sort of every view's
+/// keys (their tiles numbered across the batch), one rasterisation over every view's tiles.
+/// Each view renders exactly as [`forward`] renders it alone.
+pub fn forward_views<R: Runtime>(
+    gpu: &Gpu<R>,
+    g: &DeviceGaussians,
+    camera: &Camera,
+    poses: &[Pose],
+    background: [f32; 3],
+) -> Result<Frame, GpuError> {
+    if poses.is_empty() {
+        return Err(GpuError::Execution("a batch of no views".into()));
+    }
     let c = &gpu.client;
-    let n = g.n;
+    let views = poses.len();
+    let per_pose = g.n;
+    let n = per_pose * poses.len();
     let k = g.k();
     let (tx, ty) = (camera.tiles_x(), camera.tiles_y());
     let ntiles = (tx * ty) as usize;
     let npx = camera.pixels();
-    gpu.check_size("colour image", npx * 12)?;
-    let cam = gpu.upload_f32(&camera_block(camera, pose, background));
+    gpu.check_size("colour images", views * npx * 12)?;
+    gpu.check_size("projected splats", n * PROJ * 4)?;
+    let blocks: Vec<f32> = poses
+        .iter()
+        .flat_map(|p| camera_block(camera, p, background))
+        .collect();
+    let cam = gpu.upload_f32(&blocks);
     let proj = c.empty(n.max(1) * PROJ * 4);
     let rect = c.empty(n.max(1) * 16);
     let counts = c.empty(n.max(1) * 4);
@@ -178,18 +205,19 @@ pub fn forward<R: Runtime>(
         c,
         grid(n, 256),
         block1d(),
-        arg(&g.means, n * 3),
-        arg(&g.log_scales, n * 3),
-        arg(&g.quats, n * 4),
-        arg(&g.opacity_logits, n),
-        arg(&g.sh[0], n * k),
-        arg(&g.sh[1], n * k),
-        arg(&g.sh[2], n * k),
-        arg(&cam, CAM),
+        arg(&g.means, per_pose * 3),
+        arg(&g.log_scales, per_pose * 3),
+        arg(&g.quats, per_pose * 4),
+        arg(&g.opacity_logits, per_pose),
+        arg(&g.sh[0], per_pose * k),
+        arg(&g.sh[1], per_pose * k),
+        arg(&g.sh[2], per_pose * k),
+        arg(&cam, views * CAM),
         arg(&proj, n * PROJ),
         arg(&rect, n * 4),
         arg(&counts, n),
         n as u32,
+        per_pose.max(1) as u32,
         k as u32,
         tx,
         ty,
@@ -256,6 +284,8 @@ pub fn forward<R: Runtime>(
             arg(&key_depth, p),
             arg(&key_gid, p),
             n as u32,
+            per_pose.max(1) as u32,
+            ntiles as u32,
             tx,
         );
         let mut kk = 2usize;
@@ -279,7 +309,8 @@ pub fn forward<R: Runtime>(
             kk *= 2;
         }
     }
-    let ranges = gpu.full_u32(ntiles * 2, 0);
+    let all_tiles = views * ntiles;
+    let ranges = gpu.full_u32(all_tiles * 2, 0);
     if m > 0 {
         gpu.launched();
         tile_ranges::launch::<R>(
@@ -287,35 +318,38 @@ pub fn forward<R: Runtime>(
             grid(m, 256),
             block1d(),
             arg(&key_tile, p),
-            arg(&ranges, ntiles * 2),
+            arg(&ranges, all_tiles * 2),
             m as u32,
         );
     }
-    let color = c.empty(npx * 12);
-    let alpha = c.empty(npx * 4);
-    let depth = c.empty(npx * 4);
-    let final_t = c.empty(npx * 4);
-    let last = c.empty(npx * 4);
+    let all_px = views * npx;
+    let color = c.empty(all_px * 12);
+    let alpha = c.empty(all_px * 4);
+    let depth = c.empty(all_px * 4);
+    let final_t = c.empty(all_px * 4);
+    let last = c.empty(all_px * 4);
     gpu.launched();
     rasterize::launch::<R>(
         c,
-        CubeCount::Static(tx, ty, 1),
+        CubeCount::Static(tx, ty, views as u32),
         CubeDim::new_2d(TILE, TILE),
-        arg(&ranges, ntiles * 2),
+        arg(&ranges, all_tiles * 2),
         arg(&key_gid, p),
         arg(&proj, n * PROJ),
-        arg(&cam, CAM),
-        arg(&color, npx * 3),
-        arg(&alpha, npx),
-        arg(&depth, npx),
-        arg(&final_t, npx),
-        arg(&last, npx),
+        arg(&cam, views * CAM),
+        arg(&color, all_px * 3),
+        arg(&alpha, all_px),
+        arg(&depth, all_px),
+        arg(&final_t, all_px),
+        arg(&last, all_px),
         camera.width,
         camera.height,
         tx,
+        ntiles as u32,
     );
     Ok(Frame {
         camera: *camera,
+        views,
         cam,
         proj,
         counts,
@@ -330,19 +364,38 @@ pub fn forward<R: Runtime>(
     })
 }
 
-/// Reads a frame's images.
+/// Reads a frame's images (of a batch of one; the first view of a larger one).
 pub fn read_frame<R: Runtime>(gpu: &Gpu<R>, n: usize, f: &Frame) -> Result<RenderOutput, GpuError> {
+    let mut views = read_views(gpu, n, f)?;
+    Ok(views.swap_remove(0))
+}
+
+/// Reads every view of a frame, with one read per buffer for the whole batch. A view's
+/// `intersections` is its own count of (tile, splat) pairs.
+pub fn read_views<R: Runtime>(
+    gpu: &Gpu<R>,
+    n: usize,
+    f: &Frame,
+) -> Result<Vec<RenderOutput>, GpuError> {
     let npx = f.camera.pixels();
-    let counts = gpu.read_u32(&f.counts, n)?;
-    Ok(RenderOutput {
-        width: f.camera.width,
-        height: f.camera.height,
-        color: gpu.read_f32(&f.color, npx * 3)?,
-        alpha: gpu.read_f32(&f.alpha, npx)?,
-        depth: gpu.read_f32(&f.depth, npx)?,
-        visible: counts.iter().filter(|&&c| c > 0).count(),
-        intersections: f.intersections,
-    })
+    let counts = gpu.read_u32(&f.counts, n * f.views)?;
+    let color = gpu.read_f32(&f.color, npx * 3 * f.views)?;
+    let alpha = gpu.read_f32(&f.alpha, npx * f.views)?;
+    let depth = gpu.read_f32(&f.depth, npx * f.views)?;
+    Ok((0..f.views)
+        .map(|v| {
+            let mine = &counts[v * n..(v + 1) * n];
+            RenderOutput {
+                width: f.camera.width,
+                height: f.camera.height,
+                color: color[v * npx * 3..(v + 1) * npx * 3].to_vec(),
+                alpha: alpha[v * npx..(v + 1) * npx].to_vec(),
+                depth: depth[v * npx..(v + 1) * npx].to_vec(),
+                visible: mine.iter().filter(|&&c| c > 0).count(),
+                intersections: mine.iter().map(|&c| c as usize).sum(),
+            }
+        })
+        .collect())
 }
 
 /// Gradients resident on the device.

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use x0_kernels::engine::{Engine, Model, SearchIndex};
 use x0_kernels::splat::{Camera, Pose};
 
-use crate::refine::{Target, TargetDepth, align_depth, render_score};
+use crate::refine::{Target, TargetDepth, align_depth, align_depths, render_score, render_scores};
 use x0_onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, crop_square};
 
 mod candidates;
@@ -357,10 +357,8 @@ pub fn coarse_pose(
         cfg,
         diameter,
     };
-    for c in &mut cands {
-        c.pose = verifier.align(&c.pose);
-    }
-    let mut scored: Vec<(f64, f64)> = cands.iter().map(|c| verifier.score(&c.pose)).collect();
+    verifier.align_all(&mut cands);
+    let mut scored = verifier.score_all(&cands);
     verifier.icp_best(&mut cands, &mut scored);
     let best0 = best_scored(&scored);
     // The proposed candidates' poses (the turns and the polish add to and change `cands`).
@@ -496,6 +494,30 @@ impl Verifier<'_> {
         align_depth(self.engine, self.object.model, self.target, pose).unwrap_or(*pose)
     }
 
+    /// Each candidate moved along its ray to meet the observed depth ([`Self::align`]),
+    /// rendered as one batch.
+    fn align_all(&self, cands: &mut [Candidate]) {
+        let poses: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
+        let aligned = align_depths(self.engine, self.object.model, self.target, &poses);
+        for (c, a) in cands.iter_mut().zip(aligned) {
+            if let Some(p) = a {
+                c.pose = p;
+            }
+        }
+    }
+
+    /// [`Self::score`] of each candidate, rendered as one batch.
+    fn score_all(&self, cands: &[Candidate]) -> Vec<(f64, f64)> {
+        let poses: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
+        render_scores(
+            self.engine,
+            self.object.model,
+            self.target,
+            &poses,
+            &self.cfg.score_weights(),
+        )
+    }
+
     /// The render-and-compare loss and the silhouette IoU: colour tells apart what the
     /// silhouette cannot, e.g. the flips of a box.
     fn score(&self, pose: &Pose) -> (f64, f64) {
@@ -532,12 +554,13 @@ impl Verifier<'_> {
         scored: &mut Vec<(f64, f64)>,
     ) {
         let seeds = verify::distinct_best(proposed, &scored[..proposed.len()], self.cfg.turn_seeds);
+        let mut turned = Vec::new();
         for &i in &seeds {
-            for c in self.aligned_turns(&cands[i]) {
-                scored.push(self.score(&c.pose));
-                cands.push(c);
-            }
+            turned.extend(self.turned(&cands[i], &self.asymmetric_turns()));
         }
+        self.align_all(&mut turned);
+        scored.extend(self.score_all(&turned));
+        cands.extend(turned);
     }
 
     /// `cand` turned by each of `turns` (object frame) about the point the shape's turns are
@@ -549,9 +572,7 @@ impl Verifier<'_> {
     /// `seed` turned by each of the shape's turns that are not symmetries, each aligned.
     fn aligned_turns(&self, seed: &Candidate) -> Vec<Candidate> {
         let mut out = self.turned(seed, &self.asymmetric_turns());
-        for c in &mut out {
-            c.pose = self.align(&c.pose);
-        }
+        self.align_all(&mut out);
         out
     }
 
@@ -606,8 +627,9 @@ impl Verifier<'_> {
         scored: &mut Vec<(f64, f64)>,
     ) -> Result<(), String> {
         let first = cands.len();
-        for mut c in self.aligned_turns(&cands[best_scored(scored)]) {
-            let mut s = self.score(&c.pose);
+        let turned = self.aligned_turns(&cands[best_scored(scored)]);
+        let turned_scores = self.score_all(&turned);
+        for (mut c, mut s) in turned.into_iter().zip(turned_scores) {
             self.icp_one(&mut c, &mut s);
             cands.push(c);
             scored.push(s);
@@ -633,10 +655,9 @@ impl Verifier<'_> {
             return Ok(());
         }
         let first = cands.len();
-        for c in self.turned(&cands[best_scored(scored)], &turns) {
-            scored.push(self.score(&c.pose));
-            cands.push(c);
-        }
+        let turned = self.turned(&cands[best_scored(scored)], &turns);
+        scored.extend(self.score_all(&turned));
+        cands.extend(turned);
         self.polish_best_since(first, cands, scored)
     }
 

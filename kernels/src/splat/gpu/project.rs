@@ -214,7 +214,9 @@ pub(crate) fn project_state(
     s
 }
 
-/// One thread per Gaussian: projection, culling, SH colour, tile rectangle and tile count.
+/// One thread per (pose, Gaussian) item `i = pose · per_pose + gaussian` of a batch of
+/// views (one camera block per pose in `cams`, `n` items in all): projection, culling, SH
+/// colour, tile rectangle and tile count, written at `i`. A single view is a batch of one.
 #[cube(launch)]
 #[allow(clippy::too_many_arguments)]
 pub fn project_forward(
@@ -225,25 +227,33 @@ pub fn project_forward(
     sh_r: &Array<f32>,
     sh_g: &Array<f32>,
     sh_b: &Array<f32>,
-    cam: &Array<f32>,
+    cams: &Array<f32>,
     proj: &mut Array<f32>,
     rect: &mut Array<u32>,
     counts: &mut Array<u32>,
     n: u32,
+    per_pose: u32,
     k: u32,
     tiles_x: u32,
     tiles_y: u32,
 ) {
-    let i = linear_id();
-    if i < n as usize {
-        let s = project_state(means, log_scales, quats, opac, cam, i);
+    let at = linear_id();
+    if at < n as usize {
+        let pose = at / per_pose as usize;
+        let i = at % per_pose as usize;
+        // This item's camera block, copied out of the batch's.
+        let mut cam = Array::<f32>::new(CAM);
+        for c in 0..CAM {
+            cam[c] = cams[pose * CAM + c];
+        }
+        let s = project_state(means, log_scales, quats, opac, &cam, i);
         let det = s.s00 * s.s11 - s.s01 * s.s01;
         let mut count = 0u32;
         for c in 0..PROJ {
-            proj[i * PROJ + c] = 0.0;
+            proj[at * PROJ + c] = 0.0;
         }
         for c in 0..4usize {
-            rect[i * 4 + c] = 0;
+            rect[at * 4 + c] = 0;
         }
         if s.ok && det > 0.0 {
             let mid = 0.5 * (s.s00 + s.s11);
@@ -268,24 +278,24 @@ pub fn project_forward(
             y1 = clamp_i(y1, tym);
             if radius > 0.0 && x0 < x1 && y0 < y1 {
                 count = ((x1 - x0) * (y1 - y0)) as u32;
-                rect[i * 4] = x0 as u32;
-                rect[i * 4 + 1] = y0 as u32;
-                rect[i * 4 + 2] = x1 as u32;
-                rect[i * 4 + 3] = y1 as u32;
-                let col = sh_color(means, sh_r, sh_g, sh_b, cam, i, k);
-                proj[i * PROJ] = u;
-                proj[i * PROJ + 1] = v;
-                proj[i * PROJ + 2] = s.s11 / det;
-                proj[i * PROJ + 3] = -s.s01 / det;
-                proj[i * PROJ + 4] = s.s00 / det;
-                proj[i * PROJ + 5] = col.r.max(0.0);
-                proj[i * PROJ + 6] = col.g.max(0.0);
-                proj[i * PROJ + 7] = col.b.max(0.0);
-                proj[i * PROJ + 8] = 1.0 / (1.0 + (-opac[i]).exp());
-                proj[i * PROJ + 9] = s.mcz;
-                proj[i * PROJ + 10] = radius;
+                rect[at * 4] = x0 as u32;
+                rect[at * 4 + 1] = y0 as u32;
+                rect[at * 4 + 2] = x1 as u32;
+                rect[at * 4 + 3] = y1 as u32;
+                let col = sh_color(means, sh_r, sh_g, sh_b, &cam, i, k);
+                proj[at * PROJ] = u;
+                proj[at * PROJ + 1] = v;
+                proj[at * PROJ + 2] = s.s11 / det;
+                proj[at * PROJ + 3] = -s.s01 / det;
+                proj[at * PROJ + 4] = s.s00 / det;
+                proj[at * PROJ + 5] = col.r.max(0.0);
+                proj[at * PROJ + 6] = col.g.max(0.0);
+                proj[at * PROJ + 7] = col.b.max(0.0);
+                proj[at * PROJ + 8] = 1.0 / (1.0 + (-opac[i]).exp());
+                proj[at * PROJ + 9] = s.mcz;
+                proj[at * PROJ + 10] = radius;
             }
         }
-        counts[i] = count;
+        counts[at] = count;
     }
 }

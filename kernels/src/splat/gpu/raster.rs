@@ -4,15 +4,16 @@ use cubecl::prelude::*;
 
 use super::*;
 
-/// One 16×16 cube per tile, one unit per pixel; splats are staged through shared memory in
-/// batches of 256.
+/// One 16×16 cube per tile and view (the grid's z is the view of the batch), one unit per
+/// pixel; splats are staged through shared memory in batches of 256. View `v`'s images start
+/// at pixel `v · width · height`.
 #[cube(launch)]
 #[allow(clippy::too_many_arguments, clippy::manual_div_ceil)]
 pub fn rasterize(
     ranges: &Array<u32>,
     key_gid: &Array<u32>,
     proj: &Array<f32>,
-    cam: &Array<f32>,
+    cams: &Array<f32>,
     out_color: &mut Array<f32>,
     out_alpha: &mut Array<f32>,
     out_depth: &mut Array<f32>,
@@ -21,11 +22,14 @@ pub fn rasterize(
     width: u32,
     height: u32,
     tiles_x: u32,
+    ntiles: u32,
 ) {
+    let view = CUBE_POS_Z;
     let px = CUBE_POS_X * TILE + UNIT_POS_X;
     let py = CUBE_POS_Y * TILE + UNIT_POS_Y;
     let inside = px < width && py < height;
-    let tile = CUBE_POS_Y * tiles_x + CUBE_POS_X;
+    let tile = view * ntiles + CUBE_POS_Y * tiles_x + CUBE_POS_X;
+    let bg = view as usize * CAM + CAM_BACKGROUND;
     let start = ranges[(tile * 2) as usize];
     let end = ranges[(tile * 2 + 1) as usize];
     let mut stage = SharedMemory::<f32>::new(256usize * 10usize);
@@ -85,10 +89,10 @@ pub fn rasterize(
         }
     }
     if inside {
-        let pix = (py * width + px) as usize;
-        out_color[pix * 3] = r + tr * cam[CAM_BACKGROUND];
-        out_color[pix * 3 + 1] = g + tr * cam[CAM_BACKGROUND + 1];
-        out_color[pix * 3 + 2] = b + tr * cam[CAM_BACKGROUND + 2];
+        let pix = (view * width * height + py * width + px) as usize;
+        out_color[pix * 3] = r + tr * cams[bg];
+        out_color[pix * 3 + 1] = g + tr * cams[bg + 1];
+        out_color[pix * 3 + 2] = b + tr * cams[bg + 2];
         out_alpha[pix] = 1.0 - tr;
         out_depth[pix] = d;
         out_final_t[pix] = tr;

@@ -17,8 +17,11 @@ pub(crate) fn clamp_i(v: i32, hi: i32) -> i32 {
     r
 }
 
-/// One thread per Gaussian: writes its (tile, depth bits, id) keys at its scan offset.
+/// One thread per (pose, Gaussian) item: writes its (tile, depth bits, id) keys at its scan
+/// offset, the tile numbered across the batch (`pose · ntiles + tile`), so that one sort
+/// orders every view's splats and each view keeps its own tiles.
 #[cube(launch)]
+#[allow(clippy::too_many_arguments)]
 pub fn emit_intersections(
     proj: &Array<f32>,
     rect: &Array<u32>,
@@ -27,10 +30,13 @@ pub fn emit_intersections(
     key_depth: &mut Array<u32>,
     key_gid: &mut Array<u32>,
     n: u32,
+    per_pose: u32,
+    ntiles: u32,
     tiles_x: u32,
 ) {
     let i = linear_id();
     if i < n as usize {
+        let first = (i as u32 / per_pose) * ntiles;
         let x0 = rect[i * 4];
         let y0 = rect[i * 4 + 1];
         let x1 = rect[i * 4 + 2];
@@ -40,7 +46,7 @@ pub fn emit_intersections(
         let depth_bits = u32::reinterpret(proj[i * PROJ + 9]);
         for ty in y0..y1 {
             for tx in x0..x1 {
-                key_tile[at as usize] = ty * tiles_x + tx;
+                key_tile[at as usize] = first + ty * tiles_x + tx;
                 key_depth[at as usize] = depth_bits;
                 key_gid[at as usize] = i as u32;
                 at += 1;
