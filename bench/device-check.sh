@@ -4,7 +4,7 @@
 # Such a machine (one NVIDIA H100 or H200, a CUDA driver, nvcc, a Vulkan loader, PyTorch) has no
 # Rust toolchain and no registry: everything it runs is built here first and carried to it:
 #
-#   bash release/build.sh --device-check      # -> target/device-check/ (x0, kernel tests)
+#   bash release/build.sh --device-check      # -> target/device-check/bundle.tar.xz
 #   # then, on the device machine, from the repository root (the device tool sets OUT):
 #   OUT=/some/folder bash bench/device-check.sh
 #
@@ -31,16 +31,35 @@ RUN_BACKEND=${RUN_BACKEND:-cuda}
 # Onboarding iterations of steps 5-6 (a dry run on the CPU takes fewer).
 ITERATIONS=${ITERATIONS:-1000}
 mkdir -p "$OUT"
+# The build step packs the executables (bundle.tar.xz); they are unpacked here first.
+if [[ -f $BIN/bundle.tar.xz ]]; then
+  unpacked=$(mktemp -d)
+  tar -C "$unpacked" -xJf "$BIN/bundle.tar.xz"
+  BIN=$unpacked
+fi
 X0=$BIN/x0
 # A software Vulkan device (lavapipe) is refused unless the caller allows it (a dry run).
 export X0_ALLOW_SOFTWARE_DEVICE=${X0_ALLOW_SOFTWARE_DEVICE:-false}
 steps=()
 
+# The whole check's budget (seconds): a step gets at most what is left of it, and a step with
+# under 5 s left is skipped (recorded with rc -1), so the check ends within BUDGET_S plus one
+# step's kill grace, under the device tool's 10 minutes and its 8-minute plan.
+BUDGET_S=${BUDGET_S:-450}
+deadline=$((SECONDS + BUDGET_S))
+
 # step NAME SECONDS CMD...: runs CMD with a time limit, stdout to $OUT/NAME.out, stderr to
 # $OUT/NAME.err; records its exit status and wall time.
 step() {
-  local name=$1 limit=$2 t0 rc ms
+  local name=$1 limit=$2 t0 rc ms left
   shift 2
+  left=$((deadline - SECONDS))
+  if ((left < 5)); then
+    steps+=("$(printf '{"step": "%s", "rc": -1, "ms": 0, "skipped": "the budget of %d s is spent"}' "$name" "$BUDGET_S")")
+    echo "== $name: skipped, the budget is spent" >&2
+    return 0
+  fi
+  ((limit > left)) && limit=$left
   echo "== $name (limit ${limit}s): $*" >&2
   t0=$(date +%s%N)
   timeout --kill-after=10 "$limit" "$@" >"$OUT/$name.out" 2>"$OUT/$name.err"

@@ -11,8 +11,9 @@
 # cargo-zigbuild (crates.io); both are installed when missing. The script refuses its own
 # result if the binary asks for a newer glibc symbol than GLIBC, or does not run.
 #   bash release/build.sh --check BIN  # only the glibc gate, on a binary built elsewhere
-#   bash release/build.sh --device-check  # also the kernel test executables, for a GPU machine
-#                                         # without Rust: -> target/device-check/ (see
+#   bash release/build.sh --device-check  # the binary and the kernel test executables for a GPU
+#                                         # machine without Rust, packed:
+#                                         # -> target/device-check/bundle.tar.xz (see
 #                                         # bench/device-check.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -84,10 +85,12 @@ for line in sys.stdin:
   rm "$dc/tests.list"
   cp "$bin" "$dc/x0"
   strip "$dc/x0" "$dc"/tests/*
+  ls "$dc/tests" | grep -q . || { echo "no kernel test executable was built" >&2; exit 1; }
+  # Packed: about 70 MB of executables are about 16 MB of xz, well under what travels.
+  tar -C "$dc" -cJf "$dc.tar.xz" x0 tests && rm -rf "$dc" && mkdir -p "$dc" && mv "$dc.tar.xz" "$dc/bundle.tar.xz"
   size=$(du -sb "$dc" | cut -f1)
   ((size < 60 * 1024 * 1024)) || { echo "$dc is $size bytes: over the device tool's limit" >&2; exit 1; }
-  ls "$dc/tests" | grep -q . || { echo "no kernel test executable was built" >&2; exit 1; }
-  echo "$dc: $((size / 1024 / 1024)) MiB (x0 and $(ls "$dc/tests" | tr '\n' ' '))"
+  echo "$dc/bundle.tar.xz: $((size / 1024 / 1024)) MiB (x0 and the kernel tests)"
   exit
 fi
 

@@ -69,31 +69,36 @@ pub(super) fn spread_around(
 ) -> Spread {
     let (model, symmetry) = (object.model, object.symmetry);
     let close = scored[best].0 + cfg.spread_margin * scored[best].0.abs();
-    let best_render = engine
-        .render(model, &target.cam, &poses[best], [0.0; 3])
-        .ok();
-    let ncc = best_render
-        .as_ref()
-        .map_or(-1.0, |out| crate::refine::colour_ncc(out, target));
-    let counted: Vec<(usize, f64)> = (0..poses.len())
+    let rot = |p: &Pose| Matrix3::from_fn(|a, b| p.r[a][b]);
+    let twin = |i: usize| symmetry.is_twin(&rot(&poses[best]), &rot(&poses[i]), 0.35);
+    let near: Vec<(usize, f64)> = (0..poses.len())
         .filter(|&i| i != best && scored[i].0 <= close)
         .map(|i| (i, rot_angle(&poses[i], &poses[best])))
-        .filter(|&(i, angle)| {
-            if angle < DISTINCT_RAD {
-                return true;
-            }
-            let rot = |p: &Pose| Matrix3::from_fn(|a, b| p.r[a][b]);
-            if symmetry.is_twin(&rot(&poses[best]), &rot(&poses[i]), 0.35) {
-                return false;
-            }
-            match (
-                &best_render,
-                engine.render(model, &target.cam, &poses[i], [0.0; 3]),
-            ) {
-                (Some(a), Ok(b)) => render_difference(a, &b) > cfg.twin_difference,
-                _ => true,
-            }
-        })
+        .collect();
+    // The distinct ones that are not declared twins are rendered, with the best, as one batch.
+    let compared: Vec<usize> = near
+        .iter()
+        .filter(|&&(i, angle)| angle >= DISTINCT_RAD && !twin(i))
+        .map(|&(i, _)| i)
+        .collect();
+    let views: Vec<Pose> = std::iter::once(best)
+        .chain(compared.iter().copied())
+        .map(|i| poses[i])
+        .collect();
+    let renders = engine
+        .render_views(model, &target.cam, &views, [0.0; 3])
+        .ok();
+    let ncc = renders
+        .as_ref()
+        .map_or(-1.0, |r| crate::refine::colour_ncc(&r[0], target));
+    // Whether candidate `i` renders differently from the best (a failed render counts).
+    let differs = |i: usize| match (&renders, compared.iter().position(|&c| c == i)) {
+        (Some(r), Some(k)) => render_difference(&r[0], &r[k + 1]) > cfg.twin_difference,
+        _ => true,
+    };
+    let counted: Vec<(usize, f64)> = near
+        .into_iter()
+        .filter(|&(i, angle)| angle < DISTINCT_RAD || (!twin(i) && differs(i)))
         .collect();
     let rival = counted
         .iter()
