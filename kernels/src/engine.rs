@@ -264,7 +264,7 @@ impl Engine {
     }
 
     /// Renders one view of `m` (its device copy where [`Engine::load`] made one here, else
-    /// uploaded for this render).
+    /// uploaded for this render): a batch of one view ([`Engine::render_views`]).
     pub fn render(
         &self,
         m: &Model,
@@ -272,12 +272,8 @@ impl Engine {
         pose: &Pose,
         background: [f32; 3],
     ) -> Result<RenderOutput, GpuError> {
-        self.counters().render();
-        with_engine!(self, gpu => {
-            let d = m.on_device(gpu)?;
-            let f = crate::splat::pipeline::forward(gpu, &d, cam, pose, background)?;
-            crate::splat::pipeline::read_frame(gpu, m.len(), &f)
-        }, cpu => Ok(cpu::render(m, cam, pose, background)))
+        let mut views = self.render_views(m, cam, std::slice::from_ref(pose), background)?;
+        Ok(views.swap_remove(0))
     }
 
     /// Renders `m` at each of `poses` through one camera: on a GPU up to [`MAX_VIEWS`] views
@@ -581,11 +577,6 @@ impl<'a> Model<'a> {
         self.device.is_some()
     }
 
-    /// The Gaussians, given back.
-    pub fn into_host(self) -> Gaussians {
-        self.host.into_owned()
-    }
-
     /// The device copy for `gpu`'s context: the resident one when it was uploaded there,
     /// else uploaded now.
     #[cfg(any(feature = "wgpu", feature = "cuda", feature = "hip"))]
@@ -606,12 +597,6 @@ impl std::ops::Deref for Model<'_> {
     type Target = Gaussians;
     fn deref(&self) -> &Gaussians {
         &self.host
-    }
-}
-
-impl<'a> From<&'a Gaussians> for Model<'a> {
-    fn from(g: &'a Gaussians) -> Model<'a> {
-        Model::on_host(g)
     }
 }
 

@@ -254,10 +254,7 @@ pub fn render_score(
     pose: &Pose,
     w: &ScoreWeights,
 ) -> (f64, f64) {
-    match engine.render(g, &t.cam, pose, [0.0; 3]) {
-        Ok(out) => score_render(out, t, w),
-        Err(_) => (f64::INFINITY, 0.0),
-    }
+    render_scores(engine, g, t, std::slice::from_ref(pose), w)[0]
 }
 
 /// [`render_score`] of each of `poses`, rendered as one batch of views
@@ -352,9 +349,7 @@ pub fn colour_ncc(out: &x0_kernels::splat::RenderOutput, t: &Target) -> f64 {
 /// observed depth of the crop (the median difference over the pixels both cover): the
 /// translation a silhouette alone leaves least certain. `None` without depth or overlap.
 pub fn align_depth(engine: &Engine, g: &Model, t: &Target, pose: &Pose) -> Option<Pose> {
-    t.depth.as_ref()?;
-    let out = engine.render(g, &t.cam, pose, [0.0; 3]).ok()?;
-    depth_aligned(&out, t, pose)
+    align_depths(engine, g, t, std::slice::from_ref(pose))[0]
 }
 
 /// [`align_depth`] of each of `poses`, rendered as one batch of views (none rendered without
