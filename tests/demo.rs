@@ -64,6 +64,7 @@ fn demo_runs_and_reruns() {
         "<th class=\"l\">object</th><th>vsd</th><th>mssd</th><th>mspd</th><th>mean</th>",
         "<h2>Onboarding</h2>",
         "held-out PSNR dB",
+        "<img alt=\"obj_000001 held-out views\" src=\"data:image/png;base64,iVBORw0KGgo",
         "Onboarding: training PSNR",
         "<h2>Pose gallery</h2>",
         "<img alt=\"scene 000001 image 0\" src=\"data:image/png;base64,iVBORw0KGgo",
@@ -91,6 +92,9 @@ fn demo_runs_and_reruns() {
     for o in objects {
         let psnr = o["heldout_psnr"].as_f64().unwrap();
         assert!(psnr > 15.0 && psnr < 60.0, "{o}");
+        // The least-squares gain can only bring a render closer to its image.
+        let aligned = o["heldout_psnr_gain_aligned"].as_f64().unwrap();
+        assert!(aligned >= psnr - 1e-9, "{o}");
         assert!(o["device"].as_str().unwrap() != "-", "{o}");
     }
     let o = common::run(&[

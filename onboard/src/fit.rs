@@ -14,8 +14,13 @@ use x0_kernels::optim::DensifyStats;
 use x0_kernels::splat::{Camera, GaussianGrads, Gaussians, PixelGrads, SplitMix, sh_coeffs};
 
 mod checkpoint;
+pub mod exposure;
 
 pub use checkpoint::Resume;
+pub use exposure::ExposureMode;
+use exposure::Exposures;
+
+use x0_bop::image::RgbImage;
 
 use super::hull::View;
 use super::loss::{l1_dssim, psnr, ssim_and_grad};
@@ -43,6 +48,9 @@ pub struct FitConfig {
     pub densify_grad: f64,
     pub max_gaussians: usize,
     pub seed: u64,
+    /// Whether each training view's exposure (a gain per channel) is learnt with the model.
+    #[serde(default)]
+    pub exposure: ExposureMode,
     /// Iterations between checkpoints of a job's fit (0: only when a drain stops it); not
     /// part of a checkpoint's fingerprint, since it does not change the result.
     #[serde(default = "default_checkpoint_every")]
@@ -70,6 +78,7 @@ impl Default for FitConfig {
             densify_grad: 2e-4,
             max_gaussians: 200_000,
             seed: 0,
+            exposure: ExposureMode::default(),
             checkpoint_every: default_checkpoint_every(),
         }
     }
@@ -98,6 +107,18 @@ pub struct FitReport {
     pub curve: Vec<CurvePoint>,
     pub heldout_psnr: f64,
     pub heldout_ssim: f64,
+    /// The mean over the held-out views of their PSNR once the render is brought to the
+    /// view's own exposure (the least-squares gain per channel): the model's error without
+    /// the part no model can know, an unseen frame's exposure and white balance.
+    #[serde(default)]
+    pub heldout_psnr_gain_aligned: f64,
+    /// Each held-out view's scores (their means are `heldout_psnr` and `heldout_ssim`).
+    #[serde(default)]
+    pub heldout: Vec<HeldoutScore>,
+    /// The exposure learnt per training view, a gain per channel (empty with
+    /// `exposure = off`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub train_gains: Vec<[f32; 3]>,
     /// Iterations per second of this attempt's fit (from `resumed_from` where it resumed).
     pub iterations_per_s: f64,
     /// The iteration this attempt's fit resumed from (a checkpoint of an earlier attempt).
@@ -221,6 +242,8 @@ pub(crate) struct FitState {
     optim: Optim,
     /// View-space gradient statistics since the last density control.
     stats: DensifyStats,
+    /// The training views' exposures (unit gains, untouched, with `exposure = off`).
+    exposures: Exposures,
     /// Picks the view and the background of every iteration, and the split samples.
     rng: SplitMix,
     adam_t: u32,
@@ -232,8 +255,9 @@ pub(crate) struct FitState {
 }
 
 impl FitState {
-    fn new(init: Gaussians, seed: u64) -> Self {
+    fn new(init: Gaussians, seed: u64, views: usize) -> Self {
         FitState {
+            exposures: Exposures::new(views),
             iteration: 0,
             gaussians_initial: init.len(),
             optim: Optim::new(init.len(), init.k()),
@@ -259,13 +283,18 @@ fn step(
     st: &mut FitState,
 ) -> Result<(), FitError> {
     let it = st.iteration;
-    let v = &train[(st.rng.next_u64() % train.len() as u64) as usize];
+    let vi = (st.rng.next_u64() % train.len() as u64) as usize;
+    let v = &train[vi];
     let bg = [
         st.rng.range(0.0, 1.0) as f32,
         st.rng.range(0.0, 1.0) as f32,
         st.rng.range(0.0, 1.0) as f32,
     ];
-    let (gr, loss, step_psnr) = gradients(engine, &st.gaussians, v, bg, cfg)?;
+    let gain = st.exposures.gain(vi);
+    let (gr, loss, step_psnr, d_log_gain) = gradients(engine, &st.gaussians, v, bg, cfg, gain)?;
+    if cfg.exposure == ExposureMode::PerView {
+        st.exposures.update(vi, d_log_gain);
+    }
     st.loss_acc += loss;
     st.psnr_acc += step_psnr;
     st.acc_n += 1;
@@ -315,40 +344,46 @@ fn step(
     Ok(())
 }
 
-/// The loss of one view's render against its composited image, and its gradients:
-/// (gradients, loss, PSNR).
+/// The loss of one view's render, seen at the view's exposure `gain`, against its
+/// composited image, and its gradients: (gradients, loss, PSNR, gradient of the log gain).
 fn gradients(
     engine: &Engine,
     g: &Gaussians,
     v: &TrainView,
     bg: [f32; 3],
     cfg: &FitConfig,
-) -> Result<(GaussianGrads, f64, f64), FitError> {
+    gain: [f32; 3],
+) -> Result<(GaussianGrads, f64, f64, [f32; 3]), FitError> {
     let target = composite(v, bg);
     let (w, h) = (v.cam.width as usize, v.cam.height as usize);
     let npx = (w * h) as f64;
     let mut step_loss = 0.0;
     let mut step_psnr = 0.0;
+    let mut d_log_gain = [0.0; 3];
     let (_, gr) = engine
         .render_then_backward(&Model::on_host(g), &v.cam, &v.pose, bg, &mut |out| {
-            let (loss, dcol) = l1_dssim(&out.color, &target, w, h, 3, cfg.lambda_dssim);
-            let mut dl = PixelGrads {
-                color: dcol,
-                alpha: vec![0.0; w * h],
-                depth: vec![0.0; w * h],
-            };
+            let seen = exposure::apply(&out.color, &out.alpha, bg, gain);
+            let (loss, d_seen) = l1_dssim(&seen, &target, w, h, 3, cfg.lambda_dssim);
+            let mut alpha = vec![0.0; w * h];
+            let (color, dg) =
+                exposure::backward(&out.color, &out.alpha, bg, gain, &d_seen, &mut alpha);
+            d_log_gain = dg;
             let mut mask_loss = 0.0;
             for i in 0..w * h {
                 let d = out.alpha[i] - v.mask[i] as u8 as f32;
                 mask_loss += d.abs() as f64;
-                dl.alpha[i] = (cfg.mask_weight * d.signum() as f64 / npx) as f32;
+                alpha[i] += (cfg.mask_weight * d.signum() as f64 / npx) as f32;
             }
             step_loss = loss + cfg.mask_weight * mask_loss / npx;
-            step_psnr = psnr(&out.color, &target, 3, None);
-            dl
+            step_psnr = psnr(&seen, &target, 3, None);
+            PixelGrads {
+                color,
+                alpha,
+                depth: vec![0.0; w * h],
+            }
         })
         .map_err(|e| e.to_string())?;
-    Ok((gr, step_loss, step_psnr))
+    Ok((gr, step_loss, step_psnr, d_log_gain))
 }
 
 /// Adam on every parameter group, with the position LR `lr_mean` and the SH bands above
@@ -408,6 +443,15 @@ impl From<String> for FitError {
     }
 }
 
+/// What a fit made.
+pub struct Fitted {
+    pub gaussians: Gaussians,
+    pub report: FitReport,
+    /// The held-out views side by side with their renders, a row per view: the masked
+    /// image, the render, their absolute difference ×4 (none without held-out views).
+    pub heldout_sheet: Option<RgbImage>,
+}
+
 /// Fits a model to `views`, starting from `init`. `on_progress(iteration)` is called every
 /// iteration (progress bars, cancellation checks: return false to stop). With `resume`, the
 /// fit starts from the newest valid checkpoint of the same inputs, saves one every
@@ -420,16 +464,17 @@ pub fn fit(
     cfg: &FitConfig,
     on_progress: &mut dyn FnMut(usize) -> bool,
     resume: Option<&Resume>,
-) -> Result<(Gaussians, FitReport), FitError> {
+) -> Result<Fitted, FitError> {
     let t0 = std::time::Instant::now();
     let all: Vec<TrainView> = views
         .iter()
         .map(|v| prepare(v, cfg.downscale.max(1)))
         .collect();
-    let (mut train, mut held) = (Vec::new(), Vec::new());
+    let (mut train, mut held, mut held_index) = (Vec::new(), Vec::new(), Vec::new());
     for (i, v) in all.into_iter().enumerate() {
-        if cfg.holdout_every > 0 && i % cfg.holdout_every == cfg.holdout_every / 2 {
+        if is_heldout(cfg, i) {
             held.push(v);
+            held_index.push(i);
         } else {
             train.push(v);
         }
@@ -444,7 +489,8 @@ pub fn fit(
     let ckpt = resume.map(|r| (r, checkpoint::fingerprint(cfg, views)));
     let mut st = (ckpt.as_ref())
         .and_then(|(r, fp)| checkpoint::newest(r, fp, cfg.iterations))
-        .unwrap_or_else(|| FitState::new(init, cfg.seed));
+        .filter(|st| st.exposures.fits(train.len()))
+        .unwrap_or_else(|| FitState::new(init, cfg.seed, train.len()));
     let resumed_from = (st.iteration > 0).then_some(st.iteration);
     let gaussians_initial = st.gaussians_initial;
     let start = st.iteration;
@@ -469,31 +515,12 @@ pub fn fit(
     let FitState {
         gaussians: g,
         curve,
+        exposures,
         ..
     } = st;
     let train_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = std::time::Instant::now();
-    let (mut p_sum, mut s_sum) = (0.0, 0.0);
-    let model = engine
-        .load(std::borrow::Cow::Borrowed(&g))
-        .map_err(|e| e.to_string())?;
-    for v in &held {
-        let bg = [0.0; 3];
-        let out = engine
-            .render(&model, &v.cam, &v.pose, bg)
-            .map_err(|e| e.to_string())?;
-        let target = composite(v, bg);
-        p_sum += psnr(&out.color, &target, 3, None);
-        s_sum += ssim_and_grad(
-            &out.color,
-            &target,
-            v.cam.width as usize,
-            v.cam.height as usize,
-            3,
-        )
-        .0;
-    }
-    let nh = held.len().max(1) as f64;
+    let heldout = score_views(engine, &g, &held, &held_index)?;
     let report = FitReport {
         config: cfg.clone(),
         device: serde_json::to_value(engine.info()).unwrap_or_default(),
@@ -504,15 +531,13 @@ pub fn fit(
         gaussians_initial,
         gaussians_final: g.len(),
         curve,
-        heldout_psnr: if held.is_empty() {
-            f64::NAN
-        } else {
-            p_sum / nh
-        },
-        heldout_ssim: if held.is_empty() {
-            f64::NAN
-        } else {
-            s_sum / nh
+        heldout_psnr: heldout.mean(|s| s.psnr),
+        heldout_ssim: heldout.mean(|s| s.ssim),
+        heldout_psnr_gain_aligned: heldout.mean(|s| s.psnr_gain_aligned),
+        heldout: heldout.scores.clone(),
+        train_gains: match cfg.exposure {
+            ExposureMode::Off => Vec::new(),
+            ExposureMode::PerView => (0..train.len()).map(|i| exposures.gain(i)).collect(),
         },
         iterations_per_s: (cfg.iterations - start) as f64 / (train_ms / 1e3),
         resumed_from,
@@ -523,7 +548,131 @@ pub fn fit(
         .into_iter()
         .collect(),
     };
-    Ok((g, report))
+    Ok(Fitted {
+        gaussians: g,
+        report,
+        heldout_sheet: heldout.sheet,
+    })
+}
+
+/// Whether the `i`-th view (in the order the views were loaded) is held out.
+fn is_heldout(cfg: &FitConfig, i: usize) -> bool {
+    cfg.holdout_every > 0 && i % cfg.holdout_every == cfg.holdout_every / 2
+}
+
+/// How a model renders the held-out views of `views` at `cfg`'s resolution, on a black
+/// background against each view's masked image: what `fit` reports, for a model from
+/// anywhere (`gaussians.ply` of an earlier run).
+pub fn evaluate_heldout(
+    engine: &Engine,
+    g: &Gaussians,
+    views: &[View],
+    cfg: &FitConfig,
+) -> Result<Heldout, FitError> {
+    let (mut held, mut index) = (Vec::new(), Vec::new());
+    for (i, v) in views.iter().enumerate() {
+        if is_heldout(cfg, i) {
+            held.push(prepare(v, cfg.downscale.max(1)));
+            index.push(i);
+        }
+    }
+    score_views(engine, g, &held, &index)
+}
+
+/// One held-out view's scores.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct HeldoutScore {
+    /// The view's place among the loaded views (`up` then `down`, each in image-id order).
+    pub view: usize,
+    pub psnr: f64,
+    pub ssim: f64,
+    /// The PSNR with the render at the view's own exposure ([`exposure::best_gain`]).
+    pub psnr_gain_aligned: f64,
+}
+
+/// A model's held-out views: their scores and the sheet of their images.
+pub struct Heldout {
+    pub scores: Vec<HeldoutScore>,
+    pub sheet: Option<RgbImage>,
+}
+
+impl Heldout {
+    fn mean(&self, f: impl Fn(&HeldoutScore) -> f64) -> f64 {
+        if self.scores.is_empty() {
+            f64::NAN
+        } else {
+            self.scores.iter().map(f).sum::<f64>() / self.scores.len() as f64
+        }
+    }
+}
+
+/// Renders `g` from every view in `held` (on black) and scores it against the composited
+/// image; `index` is each view's place among the loaded views.
+fn score_views(
+    engine: &Engine,
+    g: &Gaussians,
+    held: &[TrainView],
+    index: &[usize],
+) -> Result<Heldout, FitError> {
+    let model = engine
+        .load(std::borrow::Cow::Borrowed(g))
+        .map_err(|e| e.to_string())?;
+    let bg = [0.0; 3];
+    let (mut scores, mut rows) = (Vec::new(), Vec::new());
+    for (v, &view) in held.iter().zip(index) {
+        let out = engine
+            .render(&model, &v.cam, &v.pose, bg)
+            .map_err(|e| e.to_string())?;
+        let target = composite(v, bg);
+        let (w, h) = (v.cam.width as usize, v.cam.height as usize);
+        let aligned = exposure::apply(
+            &out.color,
+            &out.alpha,
+            bg,
+            exposure::best_gain(&out.color, &target),
+        );
+        scores.push(HeldoutScore {
+            view,
+            psnr: psnr(&out.color, &target, 3, None),
+            ssim: ssim_and_grad(&out.color, &target, w, h, 3).0,
+            psnr_gain_aligned: psnr(&aligned, &target, 3, None),
+        });
+        rows.push((w, h, target, out.color));
+    }
+    Ok(Heldout {
+        scores,
+        sheet: sheet(&rows),
+    })
+}
+
+/// Rows of (image, render, |difference| × 4), each row as tall as its view; every row as
+/// wide as the widest.
+fn sheet(rows: &[(usize, usize, Vec<f32>, Vec<f32>)]) -> Option<RgbImage> {
+    let width = 3 * rows.iter().map(|r| r.0).max()?;
+    let height: usize = rows.iter().map(|r| r.1).sum();
+    let mut rgb = vec![0u8; width * height * 3];
+    let byte = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+    let mut y0 = 0;
+    for (w, h, target, render) in rows {
+        for y in 0..*h {
+            for x in 0..*w {
+                let i = (y * w + x) * 3;
+                for c in 0..3 {
+                    let (a, b) = (target[i + c], render[i + c]);
+                    let row = (y0 + y) * width;
+                    rgb[(row + x) * 3 + c] = byte(a);
+                    rgb[(row + w + x) * 3 + c] = byte(b);
+                    rgb[(row + 2 * w + x) * 3 + c] = byte(4.0 * (a - b).abs());
+                }
+            }
+        }
+        y0 += h;
+    }
+    Some(RgbImage {
+        width: width as u32,
+        height: height as u32,
+        data: rgb,
+    })
 }
 
 /// Clone (small) or split (large) Gaussians with a large mean view-space gradient; prune the

@@ -206,11 +206,17 @@ fn fit_and_write(
     let init = hull::init_gaussians(&h, cfg.sh_degree);
     let hull_ms = t.elapsed().as_secs_f64() * 1e3;
     let extent = h.half;
-    let (g, mut report) =
-        fit::fit(engine, views, init, extent, cfg, on_progress, resume).map_err(|e| match e {
-            fit::FitError::Cancelled => OnboardError::Cancelled,
-            fit::FitError::Failed(m) => OnboardError::Fit(m),
-        })?;
+    let fit::Fitted {
+        gaussians: g,
+        mut report,
+        heldout_sheet,
+    } = fit::fit(engine, views, init, extent, cfg, on_progress, resume).map_err(|e| match e {
+        fit::FitError::Cancelled => OnboardError::Cancelled,
+        fit::FitError::Failed(m) => OnboardError::Fit(m),
+    })?;
+    if let Some(sheet) = heldout_sheet {
+        sheet.write_png(&out_dir.join("heldout.png"))?;
+    }
     report.hull_voxel_mm = h.voxel;
     report.stage_ms.insert("load".into(), load_ms);
     report.stage_ms.insert("hull".into(), hull_ms);

@@ -47,6 +47,10 @@ pub struct Args {
     pub holdout_every: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// `per-view`: learn each training view's exposure and white balance (a gain per colour
+    /// channel) with the model; `off`: compare every render as it is.
+    #[arg(long, value_enum, default_value_t = x0_onboard::fit::ExposureMode::default())]
+    pub exposure: x0_onboard::fit::ExposureMode,
     #[command(flatten)]
     pub select: DeviceArgs,
 }
@@ -61,6 +65,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
             sh_degree: a.sh_degree,
             holdout_every: a.holdout_every,
             seed: a.seed,
+            exposure: a.exposure,
             ..Default::default()
         },
         sfm: x0_onboard::sfm::SfmConfig {
@@ -99,11 +104,12 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
     pb.finish_and_clear();
     let report = &r.fit;
     println!(
-        "object {}: {} -> {} Gaussians, held-out PSNR {:.2} dB, SSIM {:.4} ({} train / {} held-out views), {:.1} it/s on {} {}; wrote {}",
+        "object {}: {} -> {} Gaussians, held-out PSNR {:.2} dB ({:.2} dB at each view's exposure), SSIM {:.4} ({} train / {} held-out views), {:.1} it/s on {} {}; wrote {}",
         a.obj,
         report.gaussians_initial,
         report.gaussians_final,
         report.heldout_psnr,
+        report.heldout_psnr_gain_aligned,
         report.heldout_ssim,
         report.views_train,
         report.views_heldout,

@@ -11,7 +11,7 @@ use x0_core::checkpoint::{Checkpoints, Fingerprint};
 use x0_kernels::optim::DensifyStats;
 use x0_kernels::splat::{Gaussians, SplitMix, sh_coeffs};
 
-use super::{CurvePoint, FitConfig, FitState, Optim};
+use super::{CurvePoint, Exposures, FitConfig, FitState, Optim};
 use crate::hull::View;
 
 /// Where a fit keeps its checkpoints, and where it says what it resumed from.
@@ -30,7 +30,7 @@ pub(super) fn fingerprint(cfg: &FitConfig, views: &[View]) -> Fingerprint {
         ..cfg.clone()
     };
     let json = serde_json::to_vec(&cfg).expect("a config serialises");
-    let mut parts: Vec<Vec<u8>> = vec![b"x0 fit state v1".to_vec(), json];
+    let mut parts: Vec<Vec<u8>> = vec![b"x0 fit state v2".to_vec(), json];
     for v in views {
         let mut head = Vec::new();
         for x in v.k.iter().chain(v.pose.r.iter().flatten()).chain(&v.pose.t) {
@@ -60,6 +60,7 @@ struct Meta {
     loss_acc: f64,
     psnr_acc: f64,
     acc_n: usize,
+    exposures: Exposures,
 }
 
 /// Save `st` (best effort: a failed write is logged, the fit goes on).
@@ -113,6 +114,7 @@ fn encode(st: &FitState) -> Vec<u8> {
         loss_acc: st.loss_acc,
         psnr_acc: st.psnr_acc,
         acc_n: st.acc_n,
+        exposures: st.exposures.clone(),
     };
     let json = serde_json::to_vec(&meta).expect("the header serialises");
     let mut out = (json.len() as u64).to_le_bytes().to_vec();
@@ -239,6 +241,7 @@ fn decode(bytes: &[u8]) -> Result<FitState, String> {
         loss_acc: meta.loss_acc,
         psnr_acc: meta.psnr_acc,
         acc_n: meta.acc_n,
+        exposures: meta.exposures,
     })
 }
 
@@ -295,6 +298,7 @@ mod tests {
             &mut progress,
             resume.as_ref(),
         )
+        .map(|f| (f.gaussians, f.report))
     }
 
     #[test]
@@ -325,6 +329,9 @@ mod tests {
         assert_eq!(resumed.sh, whole.sh);
         assert_eq!(resumed.opacity_logits, whole.opacity_logits);
         assert_eq!(report.gaussians_initial, whole_report.gaussians_initial);
+        // The views' exposures are part of the state: learnt, and resumed bit for bit.
+        assert_eq!(report.train_gains, whole_report.train_gains);
+        assert!(whole_report.train_gains.iter().flatten().any(|&g| g != 1.0));
         let curve = |r: &super::super::FitReport| {
             r.curve
                 .iter()

@@ -15,6 +15,8 @@ pub struct ObjectRow {
     /// The onboard job's key (the object id).
     pub obj: String,
     pub heldout_psnr: f64,
+    /// The held-out PSNR with each render at its view's own exposure (newer `train.json`).
+    pub heldout_psnr_gain_aligned: Option<f64>,
     pub heldout_ssim: f64,
     pub views_train: usize,
     pub views_heldout: usize,
@@ -25,12 +27,21 @@ pub struct ObjectRow {
     pub device: String,
     /// (iteration, training PSNR) along the fit.
     pub curve: Vec<(usize, f64)>,
+    /// The job's `heldout.png` (image | render | difference per held-out view), reduced to
+    /// at most [`SHEET_WIDTH`] pixels across, as base64 PNG (left out of `report.json`).
+    #[serde(skip)]
+    pub heldout_sheet: Option<String>,
 }
+
+/// The widest a held-out sheet is shown.
+const SHEET_WIDTH: u32 = 720;
 
 /// The part of `train.json` the report shows; the rest is ignored.
 #[derive(Deserialize)]
 struct TrainJson {
     heldout_psnr: f64,
+    #[serde(default)]
+    heldout_psnr_gain_aligned: Option<f64>,
     heldout_ssim: f64,
     #[serde(default)]
     views_train: usize,
@@ -62,9 +73,11 @@ pub fn onboarding(records: &RunRecords) -> Result<Vec<ObjectRow>, ReportError> {
             continue;
         };
         let t: TrainJson = read_json(&records.artifact_path(a))?;
+        let sheet = records.artifact("onboard", &job.key, "heldout.png");
         rows.push(ObjectRow {
             obj: job.key.clone(),
             heldout_psnr: t.heldout_psnr,
+            heldout_psnr_gain_aligned: t.heldout_psnr_gain_aligned,
             heldout_ssim: t.heldout_ssim,
             views_train: t.views_train,
             views_heldout: t.views_heldout,
@@ -77,10 +90,35 @@ pub fn onboarding(records: &RunRecords) -> Result<Vec<ObjectRow>, ReportError> {
             iterations_per_s: t.iterations_per_s,
             device: super::device_label(&t.device),
             curve: t.curve.iter().map(|p| (p.iteration, p.psnr)).collect(),
+            heldout_sheet: sheet.and_then(|a| reduced_sheet(&records.artifact_path(a))),
         });
     }
     rows.sort_by_key(|r| r.obj.parse::<u64>().unwrap_or(u64::MAX));
     Ok(rows)
+}
+
+/// A held-out sheet shrunk by a whole factor (box average) to at most [`SHEET_WIDTH`]
+/// across, as base64 PNG; `None` (the report goes on without it) where it does not read.
+fn reduced_sheet(path: &Path) -> Option<String> {
+    let img = x0_bop::image::RgbImage::read_png(path).ok()?;
+    let f = img.width.div_ceil(SHEET_WIDTH).max(1);
+    let (w, h) = (img.width / f, img.height / f);
+    let mut out = x0_bop::image::RgbImage::new(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            for c in 0..3 {
+                let mut sum = 0u32;
+                for dy in 0..f {
+                    for dx in 0..f {
+                        let p = ((y * f + dy) * img.width + x * f + dx) as usize;
+                        sum += img.data[p * 3 + c] as u32;
+                    }
+                }
+                out.data[((y * w + x) * 3) as usize + c] = (sum / (f * f)) as u8;
+            }
+        }
+    }
+    Some(super::gallery::base64_encode(&out.png_bytes()?))
 }
 
 /// The scores of one results file, as `x0 eval` wrote them (`x0_eval.json`).
@@ -248,15 +286,25 @@ fn breakdown(
 /// The onboarding table.
 pub(super) fn onboarding_html(rows: &[ObjectRow]) -> String {
     let mut h = String::from(
-        "<table>\n<tr><th class=\"l\">object</th><th>held-out PSNR dB</th><th>SSIM</th><th>views train / held out</th><th>Gaussians</th><th>iterations</th><th>it/s</th><th class=\"l\">device</th></tr>\n",
+        "<table>\n<tr><th class=\"l\">object</th><th>held-out PSNR dB</th><th>at the view's exposure</th><th>SSIM</th><th>views train / held out</th><th>Gaussians</th><th>iterations</th><th>it/s</th><th class=\"l\">device</th></tr>\n",
     );
     for r in rows {
         h.push_str(&format!(
-            "<tr><td class=\"l\">{}</td><td>{:.2}</td><td>{:.4}</td><td>{} / {}</td><td>{}</td><td>{}</td><td>{:.2}</td><td class=\"l\">{}</td></tr>\n",
-            esc(&r.obj), r.heldout_psnr, r.heldout_ssim, r.views_train, r.views_heldout,
+            "<tr><td class=\"l\">{}</td><td>{:.2}</td><td>{}</td><td>{:.4}</td><td>{} / {}</td><td>{}</td><td>{}</td><td>{:.2}</td><td class=\"l\">{}</td></tr>\n",
+            esc(&r.obj), r.heldout_psnr,
+            r.heldout_psnr_gain_aligned.map_or("-".to_string(), |p| format!("{p:.2}")),
+            r.heldout_ssim, r.views_train, r.views_heldout,
             r.gaussians, r.iterations, r.iterations_per_s, esc(&r.device)
         ));
     }
     h.push_str("</table>\n");
+    for r in rows {
+        if let Some(png) = &r.heldout_sheet {
+            h.push_str(&format!(
+                "<figure><img alt=\"{0} held-out views\" src=\"data:image/png;base64,{png}\"><figcaption>{0}: each held-out view, its render and their difference ×4</figcaption></figure>\n",
+                esc(&r.obj)
+            ));
+        }
+    }
     h
 }
