@@ -227,6 +227,67 @@ mod tests {
         assert!(e.fits(3) && !e.fits(4));
     }
 
+    /// A plain grey sphere seen at a known exposure per view: the fit's learnt gains follow
+    /// them (relative to their mean, which is the model's), channel by channel.
+    #[test]
+    fn a_fit_learns_each_views_exposure() {
+        use crate::fit::{FitConfig, fit};
+        let applied = |a: usize| -> [f64; 3] {
+            let a = a as f64;
+            [
+                0.18 * a.sin(),
+                0.15 * (1.3 * a).cos(),
+                -0.12 * (0.7 * a).sin(),
+            ]
+        };
+        let mut views = crate::hull::tests::sphere_views();
+        for (a, v) in views.iter_mut().enumerate() {
+            let lg = applied(a);
+            for (i, px) in v.rgb.iter_mut().enumerate() {
+                *px = (150.0 * lg[i % 3].exp()).round() as u8;
+            }
+        }
+        let cfg = FitConfig {
+            iterations: 400,
+            sh_degree: 0,
+            hull_resolution: 20,
+            densify_from: 1000,
+            ..FitConfig::default()
+        };
+        let h = crate::hull::carve(&views, cfg.hull_resolution);
+        let init = crate::hull::init_gaussians(&h, cfg.sh_degree);
+        let engine = x0_kernels::engine::Engine::cpu("test");
+        let fitted = fit(
+            &engine,
+            &views,
+            init.clone(),
+            h.half,
+            &cfg,
+            &mut |_| true,
+            None,
+        )
+        .unwrap();
+        let train: Vec<usize> = (0..views.len()).filter(|&i| i % 8 != 4).collect();
+        let gains = &fitted.report.train_gains;
+        assert_eq!(gains.len(), train.len());
+        for c in 0..3 {
+            let mean: f64 = train.iter().map(|&a| applied(a)[c]).sum::<f64>() / train.len() as f64;
+            for (g, &a) in gains.iter().zip(&train) {
+                let (learnt, want) = ((g[c] as f64).ln(), applied(a)[c] - mean);
+                assert!(
+                    (learnt - want).abs() < 0.05,
+                    "view {a} channel {c}: log gain {learnt:.3}, applied {want:.3}"
+                );
+            }
+        }
+        let off = FitConfig {
+            exposure: ExposureMode::Off,
+            ..cfg
+        };
+        let plain = fit(&engine, &views, init, h.half, &off, &mut |_| true, None).unwrap();
+        assert!(plain.report.train_gains.is_empty());
+    }
+
     #[test]
     fn the_best_gain_undoes_a_scaled_exposure() {
         let render = vec![0.1, 0.2, 0.3, 0.5, 0.4, 0.0];
