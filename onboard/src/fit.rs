@@ -560,25 +560,6 @@ fn is_heldout(cfg: &FitConfig, i: usize) -> bool {
     cfg.holdout_every > 0 && i % cfg.holdout_every == cfg.holdout_every / 2
 }
 
-/// How a model renders the held-out views of `views` at `cfg`'s resolution, on a black
-/// background against each view's masked image: what `fit` reports, for a model from
-/// anywhere (`gaussians.ply` of an earlier run).
-pub fn evaluate_heldout(
-    engine: &Engine,
-    g: &Gaussians,
-    views: &[View],
-    cfg: &FitConfig,
-) -> Result<Heldout, FitError> {
-    let (mut held, mut index) = (Vec::new(), Vec::new());
-    for (i, v) in views.iter().enumerate() {
-        if is_heldout(cfg, i) {
-            held.push(prepare(v, cfg.downscale.max(1)));
-            index.push(i);
-        }
-    }
-    score_views(engine, g, &held, &index)
-}
-
 /// One held-out view's scores.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct HeldoutScore {
