@@ -174,39 +174,29 @@ mod tests {
         let mut d_alpha = vec![0.0; 2];
         let (d_color, d_lg) =
             backward(&color, &alpha, bg, log_gain.map(f32::exp), &w, &mut d_alpha);
-        let h = 1e-3f32;
-        for j in 0..color.len() {
-            let (mut a, mut b) = (color.clone(), color.clone());
-            a[j] += h;
-            b[j] -= h;
-            let fd = (loss(&a, &alpha, log_gain) - loss(&b, &alpha, log_gain)) / (2.0 * h as f64);
-            assert!(
-                (fd - d_color[j] as f64).abs() < 1e-3,
-                "colour {j}: {fd} vs {}",
-                d_color[j]
-            );
-        }
-        for i in 0..alpha.len() {
-            let (mut a, mut b) = (alpha.clone(), alpha.clone());
+        check("colour", &d_color, |j, h| {
+            let mut c = color.clone();
+            c[j] += h;
+            loss(&c, &alpha, log_gain)
+        });
+        check("alpha", &d_alpha, |i, h| {
+            let mut a = alpha.clone();
             a[i] += h;
-            b[i] -= h;
-            let fd = (loss(&color, &a, log_gain) - loss(&color, &b, log_gain)) / (2.0 * h as f64);
-            assert!(
-                (fd - d_alpha[i] as f64).abs() < 1e-3,
-                "alpha {i}: {fd} vs {}",
-                d_alpha[i]
-            );
-        }
-        for c in 0..3 {
-            let (mut a, mut b) = (log_gain, log_gain);
-            a[c] += h;
-            b[c] -= h;
-            let fd = (loss(&color, &alpha, a) - loss(&color, &alpha, b)) / (2.0 * h as f64);
-            assert!(
-                (fd - d_lg[c] as f64).abs() < 1e-3,
-                "gain {c}: {fd} vs {}",
-                d_lg[c]
-            );
+            loss(&color, &a, log_gain)
+        });
+        check("log gain", &d_lg, |c, h| {
+            let mut g = log_gain;
+            g[c] += h;
+            loss(&color, &alpha, g)
+        });
+    }
+
+    /// Each of `analytic` against the central difference of `loss(element, step)`.
+    fn check(name: &str, analytic: &[f32], loss: impl Fn(usize, f32) -> f64) {
+        let h = 1e-3f32;
+        for (j, &d) in analytic.iter().enumerate() {
+            let fd = (loss(j, h) - loss(j, -h)) / (2.0 * h as f64);
+            assert!((fd - d as f64).abs() < 1e-3, "{name} {j}: {fd} vs {d}");
         }
     }
 

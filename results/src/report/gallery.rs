@@ -258,7 +258,7 @@ fn outline(
 }
 
 /// `img` shrunk by `f` (box filter; 1 = unchanged).
-fn shrink(img: &RgbImage, f: u32) -> RgbImage {
+pub(super) fn shrink(img: &RgbImage, f: u32) -> RgbImage {
     if f <= 1 {
         return img.clone();
     }

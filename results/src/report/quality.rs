@@ -101,24 +101,8 @@ pub fn onboarding(records: &RunRecords) -> Result<Vec<ObjectRow>, ReportError> {
 /// across, as base64 PNG; `None` (the report goes on without it) where it does not read.
 fn reduced_sheet(path: &Path) -> Option<String> {
     let img = x0_bop::image::RgbImage::read_png(path).ok()?;
-    let f = img.width.div_ceil(SHEET_WIDTH).max(1);
-    let (w, h) = (img.width / f, img.height / f);
-    let mut out = x0_bop::image::RgbImage::new(w, h);
-    for y in 0..h {
-        for x in 0..w {
-            for c in 0..3 {
-                let mut sum = 0u32;
-                for dy in 0..f {
-                    for dx in 0..f {
-                        let p = ((y * f + dy) * img.width + x * f + dx) as usize;
-                        sum += img.data[p * 3 + c] as u32;
-                    }
-                }
-                out.data[((y * w + x) * 3) as usize + c] = (sum / (f * f)) as u8;
-            }
-        }
-    }
-    Some(super::gallery::base64_encode(&out.png_bytes()?))
+    let small = super::gallery::shrink(&img, img.width.div_ceil(SHEET_WIDTH));
+    Some(super::gallery::base64_encode(&small.png_bytes()?))
 }
 
 /// The scores of one results file, as `x0 eval` wrote them (`x0_eval.json`).
