@@ -290,9 +290,9 @@ fn step(
         st.rng.range(0.0, 1.0) as f32,
         st.rng.range(0.0, 1.0) as f32,
     ];
-    let gain = st.exposures.gain(vi);
+    let gain = (cfg.exposure == ExposureMode::PerView).then(|| st.exposures.gain(vi));
     let (gr, loss, step_psnr, d_log_gain) = gradients(engine, &st.gaussians, v, bg, cfg, gain)?;
-    if cfg.exposure == ExposureMode::PerView {
+    if gain.is_some() {
         st.exposures.update(vi, d_log_gain);
     }
     st.loss_acc += loss;
@@ -344,15 +344,16 @@ fn step(
     Ok(())
 }
 
-/// The loss of one view's render, seen at the view's exposure `gain`, against its
-/// composited image, and its gradients: (gradients, loss, PSNR, gradient of the log gain).
+/// The loss of one view's render, seen at the view's exposure `gain` (as it is without one),
+/// against its composited image, and its gradients: (gradients, loss, PSNR, gradient of the
+/// log gain).
 fn gradients(
     engine: &Engine,
     g: &Gaussians,
     v: &TrainView,
     bg: [f32; 3],
     cfg: &FitConfig,
-    gain: [f32; 3],
+    gain: Option<[f32; 3]>,
 ) -> Result<(GaussianGrads, f64, f64, [f32; 3]), FitError> {
     let target = composite(v, bg);
     let (w, h) = (v.cam.width as usize, v.cam.height as usize);
@@ -362,12 +363,21 @@ fn gradients(
     let mut d_log_gain = [0.0; 3];
     let (_, gr) = engine
         .render_then_backward(&Model::on_host(g), &v.cam, &v.pose, bg, &mut |out| {
-            let seen = exposure::apply(&out.color, &out.alpha, bg, gain);
+            let seen = match gain {
+                Some(gain) => exposure::apply(&out.color, &out.alpha, bg, gain),
+                None => out.color.clone(),
+            };
             let (loss, d_seen) = l1_dssim(&seen, &target, w, h, 3, cfg.lambda_dssim);
             let mut alpha = vec![0.0; w * h];
-            let (color, dg) =
-                exposure::backward(&out.color, &out.alpha, bg, gain, &d_seen, &mut alpha);
-            d_log_gain = dg;
+            let color = match gain {
+                Some(gain) => {
+                    let (color, dg) =
+                        exposure::backward(&out.color, &out.alpha, bg, gain, &d_seen, &mut alpha);
+                    d_log_gain = dg;
+                    color
+                }
+                None => d_seen,
+            };
             let mut mask_loss = 0.0;
             for i in 0..w * h {
                 let d = out.alpha[i] - v.mask[i] as u8 as f32;

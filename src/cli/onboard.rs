@@ -48,7 +48,9 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// `per-view`: learn each training view's exposure and white balance (a gain per colour
-    /// channel) with the model; `off`: compare every render as it is.
+    /// channel) with the model, for cameras with automatic exposure; `off` (the default):
+    /// compare every render as it is (with a light that moves with the camera, per-view
+    /// gains also take up its shading).
     #[arg(long, value_enum, default_value_t = x0_onboard::fit::ExposureMode::default())]
     pub exposure: x0_onboard::fit::ExposureMode,
     #[command(flatten)]

@@ -263,6 +263,8 @@ mod tests {
             densify_until: 0.8,
             densify_grad: 1e-6,
             checkpoint_every: 25,
+            // The views' exposures are part of what is saved and resumed.
+            exposure: super::super::ExposureMode::PerView,
             ..Default::default()
         }
     }

@@ -6,7 +6,7 @@
 //! reproduce that, so without a correction the fit spends its view-dependent colour (the SH
 //! bands) and its splats on imitating each frame's exposure, and renders the blotches of
 //! that compromise in every other view (a plain white face then looks mottled). With
-//! [`ExposureMode::PerView`], each training view's render is scaled by its own gain before
+//! [`ExposureMode::PerView`] (opt-in: see there), each training view's render is scaled by its own gain before
 //! the loss — the object's light only, the background it is composited on stays as it is —
 //! and the gains are learnt by Adam alongside the Gaussians. Their log mean over the
 //! training views is held at zero, so the model itself renders the views' average exposure;
@@ -20,10 +20,12 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "kebab-case")]
 pub enum ExposureMode {
     /// Every view is taken at the same exposure (a render is compared as it is).
+    #[default]
     Off,
     /// A gain per colour channel for each training view (automatic exposure and white
-    /// balance).
-    #[default]
+    /// balance). Not the default: where the light moves with the camera (a ring light, or
+    /// `x0 synth`'s), the gains also take up the shading that changes with the view, and
+    /// the model fits held-out views worse.
     PerView,
 }
 
@@ -238,6 +240,7 @@ mod tests {
             }
         }
         let cfg = FitConfig {
+            exposure: ExposureMode::PerView,
             iterations: 400,
             sh_degree: 0,
             hull_resolution: 20,
