@@ -219,6 +219,18 @@ fn adam(
     t: u32,
     lr: impl Fn(usize) -> f32,
 ) {
+    adam_step(p, g, &mut st.0, &mut st.1, t, lr);
+}
+
+/// [`adam`] on moments `m` and `v` held apart (each view's exposure keeps its own).
+fn adam_step(
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    t: u32,
+    lr: impl Fn(usize) -> f32,
+) {
     let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-15f32);
     let (bc1, bc2) = (1.0 - b1.powi(t as i32), 1.0 - b2.powi(t as i32));
     for i in 0..p.len() {
@@ -226,9 +238,9 @@ fn adam(
         if l == 0.0 {
             continue;
         }
-        st.0[i] = b1 * st.0[i] + (1.0 - b1) * g[i];
-        st.1[i] = b2 * st.1[i] + (1.0 - b2) * g[i] * g[i];
-        p[i] -= l * (st.0[i] / bc1) / ((st.1[i] / bc2).sqrt() + eps);
+        m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+        v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+        p[i] -= l * (m[i] / bc1) / ((v[i] / bc2).sqrt() + eps);
     }
 }
 
@@ -628,7 +640,12 @@ fn score_views(
             ssim: ssim_and_grad(&out.color, &target, w, h, 3).0,
             psnr_gain_aligned: psnr(&aligned, &target, 3, None),
         });
-        rows.push((w, h, target, out.color));
+        rows.push(SheetRow {
+            width: w,
+            height: h,
+            image: target,
+            render: out.color,
+        });
     }
     Ok(Heldout {
         scores,
@@ -636,15 +653,29 @@ fn score_views(
     })
 }
 
+/// One held-out view on the sheet: its composited image and the render, RGB floats.
+struct SheetRow {
+    width: usize,
+    height: usize,
+    image: Vec<f32>,
+    render: Vec<f32>,
+}
+
 /// Rows of (image, render, |difference| × 4), each row as tall as its view; every row as
 /// wide as the widest.
-fn sheet(rows: &[(usize, usize, Vec<f32>, Vec<f32>)]) -> Option<RgbImage> {
-    let width = 3 * rows.iter().map(|r| r.0).max()?;
-    let height: usize = rows.iter().map(|r| r.1).sum();
+fn sheet(rows: &[SheetRow]) -> Option<RgbImage> {
+    let width = 3 * rows.iter().map(|r| r.width).max()?;
+    let height: usize = rows.iter().map(|r| r.height).sum();
     let mut rgb = vec![0u8; width * height * 3];
     let byte = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
     let mut y0 = 0;
-    for (w, h, target, render) in rows {
+    for SheetRow {
+        width: w,
+        height: h,
+        image: target,
+        render,
+    } in rows
+    {
         for y in 0..*h {
             for x in 0..*w {
                 let i = (y * w + x) * 3;

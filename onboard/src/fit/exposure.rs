@@ -76,16 +76,15 @@ impl Exposures {
     /// One Adam step on view `i`'s log gain from the loss's gradient with respect to it,
     /// then the log mean over all views moved back to zero.
     pub fn update(&mut self, i: usize, grad: [f32; 3]) {
-        let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-15f32);
         self.steps[i] += 1;
-        let t = self.steps[i] as i32;
-        let (bc1, bc2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
-        for c in 0..3 {
-            let g = grad[c];
-            self.m[i][c] = b1 * self.m[i][c] + (1.0 - b1) * g;
-            self.v[i][c] = b2 * self.v[i][c] + (1.0 - b2) * g * g;
-            self.log_gain[i][c] -= LR * (self.m[i][c] / bc1) / ((self.v[i][c] / bc2).sqrt() + eps);
-        }
+        super::adam_step(
+            &mut self.log_gain[i],
+            &grad,
+            &mut self.m[i],
+            &mut self.v[i],
+            self.steps[i],
+            |_| LR,
+        );
         let n = self.log_gain.len() as f32;
         for c in 0..3 {
             let mean = self.log_gain.iter().map(|l| l[c]).sum::<f32>() / n;
