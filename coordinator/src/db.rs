@@ -1518,4 +1518,129 @@ mod tests {
             "{first} {last}"
         );
     }
+
+    /// `status` counts every state, in all and per kind, names the failures, shows each
+    /// worker's current job and jobs done, and rates the completions of the last minute (none
+    /// from a single one); `attempts`, `attempt_log` and `artifacts` read back what was recorded.
+    #[tokio::test]
+    async fn status_and_the_read_only_queries_report_what_happened() {
+        let dir = tempfile::tempdir().unwrap();
+        let db = db(&dir, 10_000).await;
+        let (w1, w2) = (worker(&db).await, worker(&db).await);
+        let pause = || tokio::time::sleep(std::time::Duration::from_millis(40));
+        let t0 = now_ms();
+        db.add_jobs(&[job("a", 3)]).await.unwrap();
+        let a = lease(&db, &w1).await;
+        let art = |_: &str, key: &str| Ok(vec![(format!("{key}/out.txt"), 3, "abc".into())]);
+        db.complete(&complete(&w1, &a), art).await.unwrap();
+        let t_first = now_ms();
+        pause().await;
+        let one = db.status().await.unwrap();
+        assert_eq!(
+            (one.jobs_per_s, one.eta_s),
+            (None, None),
+            "one completion gives no rate"
+        );
+        db.add_jobs(&[job("b", 3)]).await.unwrap();
+        let b = lease(&db, &w1).await;
+        db.complete(&complete(&w1, &b), |_, _| Ok(vec![]))
+            .await
+            .unwrap();
+        db.add_jobs(&[job("c", 3)]).await.unwrap();
+        let c = lease(&db, &w1).await;
+        db.fail(&bad_input(&w1, &c, "broken")).await.unwrap();
+        let mut d = job("d", 3);
+        d.kind = "onboard".into();
+        db.add_jobs(&[job("e", 3)]).await.unwrap();
+        assert_eq!(lease(&db, &w2).await.key, "e");
+        db.add_jobs(&[d]).await.unwrap();
+        pause().await;
+        let t_before = now_ms();
+        let s = db.status().await.unwrap();
+        let t_after = now_ms();
+
+        let counts: Vec<i64> = STATES.iter().map(|k| s.counts[*k]).collect();
+        assert_eq!(
+            counts,
+            [1, 1, 2, 1, 0],
+            "pending, leased, done, failed, cancelled"
+        );
+        assert_eq!(s.total, 5);
+        let compute = &s.by_kind["compute"];
+        assert_eq!(
+            (compute["done"], compute["failed"], compute["leased"]),
+            (2, 1, 1)
+        );
+        assert_eq!(s.by_kind["onboard"].values().collect::<Vec<_>>(), [&1]);
+        assert_eq!(s.failures.len(), 1);
+        let f = &s.failures[0];
+        assert_eq!((f.kind.as_str(), f.key.as_str()), ("compute", "c"));
+        assert_eq!(f.error_class, Some(x0_protocol::job::ErrorClass::BadInput));
+        assert_eq!((f.message.as_deref(), f.attempts_used), (Some("broken"), 1));
+        let ws: Vec<_> = s
+            .workers
+            .iter()
+            .map(|w| (w.worker_id.as_str(), w.current_job.as_deref(), w.jobs_done))
+            .collect();
+        assert_eq!(ws, [(w1.as_str(), None, 2), (w2.as_str(), Some("e"), 0)]);
+        for w in &s.workers {
+            assert!(
+                (0..=t_after - t0).contains(&w.last_heartbeat_ms_ago),
+                "{w:?}"
+            );
+        }
+        // Two completions, the first of them between t0 and t_first, rated at `now`.
+        let rate = s.jobs_per_s.expect("a rate from two completions");
+        let (slowest, fastest) = (
+            2000.0 / (t_after - t0) as f64,
+            2000.0 / (t_before - t_first) as f64,
+        );
+        assert!(
+            (slowest..=fastest).contains(&rate),
+            "{slowest} <= {rate} <= {fastest}"
+        );
+        let eta = s.eta_s.unwrap();
+        assert!(
+            (eta * rate - 2.0).abs() < 1e-9,
+            "two to go: {eta} s at {rate}/s"
+        );
+
+        let attempts = db.attempts().await.unwrap();
+        let outcomes: Vec<_> = attempts
+            .iter()
+            .map(|(k, n, o)| (k.as_str(), *n, o.as_deref()))
+            .collect();
+        assert_eq!(
+            outcomes,
+            [
+                ("a", 1, Some("done")),
+                ("b", 1, Some("done")),
+                ("c", 1, Some("failed")),
+                ("e", 1, None)
+            ]
+        );
+        assert_eq!(db.attempt_log("c", Some(1)).await.unwrap().0, "compute");
+        assert_eq!(db.attempt_log("e", None).await.unwrap().1, 1);
+        match db.attempt_log("a", Some(2)).await {
+            Err(DbError::NotFound(m)) => assert_eq!(m, "no attempt of job a numbered 2"),
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(
+            db.attempt_log("zz", None).await,
+            Err(DbError::NotFound(_))
+        ));
+        let arts = db.artifacts().await.unwrap();
+        assert_eq!(
+            arts,
+            [(
+                "a".to_string(),
+                "a/out.txt".to_string(),
+                3,
+                "abc".to_string()
+            )]
+        );
+        // A job no longer done lists none of its artifacts.
+        db.invalidate("a").await.unwrap();
+        assert_eq!(db.artifacts().await.unwrap(), []);
+    }
 }
