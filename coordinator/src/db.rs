@@ -1520,57 +1520,57 @@ mod tests {
     }
 
     /// `status` counts every state, in all and per kind, names the failures, shows each
-    /// worker's current job and jobs done, and rates the completions of the last minute (none
-    /// from a single one); `attempts`, `attempt_log` and `artifacts` read back what was recorded.
+    /// worker's current job, jobs done and heartbeat age, and rates the completions of the
+    /// last minute only (none from a single one); `attempts`, `attempt_log` and `artifacts`
+    /// read back what was recorded.
     #[tokio::test]
     async fn status_and_the_read_only_queries_report_what_happened() {
         let dir = tempfile::tempdir().unwrap();
         let db = db(&dir, 10_000).await;
         let (w1, w2) = (worker(&db).await, worker(&db).await);
-        let pause = || tokio::time::sleep(std::time::Duration::from_millis(40));
-        let t0 = now_ms();
         db.add_jobs(&[job("a", 3)]).await.unwrap();
         let a = lease(&db, &w1).await;
         let art = |_: &str, key: &str| Ok(vec![(format!("{key}/out.txt"), 3, "abc".into())]);
         db.complete(&complete(&w1, &a), art).await.unwrap();
-        let t_first = now_ms();
-        pause().await;
         let one = db.status().await.unwrap();
-        assert_eq!(
-            (one.jobs_per_s, one.eta_s),
-            (None, None),
-            "one completion gives no rate"
-        );
-        db.add_jobs(&[job("b", 3)]).await.unwrap();
-        let b = lease(&db, &w1).await;
-        db.complete(&complete(&w1, &b), |_, _| Ok(vec![]))
-            .await
-            .unwrap();
+        let no_rate = (one.jobs_per_s, one.eta_s);
+        assert_eq!(no_rate, (None, None), "one completion gives no rate");
+        for key in ["b", "old"] {
+            db.add_jobs(&[job(key, 3)]).await.unwrap();
+            let j = lease(&db, &w1).await;
+            let req = complete(&w1, &j);
+            db.complete(&req, |_, _| Ok(vec![])).await.unwrap();
+        }
         db.add_jobs(&[job("c", 3)]).await.unwrap();
         let c = lease(&db, &w1).await;
         db.fail(&bad_input(&w1, &c, "broken")).await.unwrap();
-        let mut d = job("d", 3);
-        d.kind = "onboard".into();
         db.add_jobs(&[job("e", 3)]).await.unwrap();
         assert_eq!(lease(&db, &w2).await.key, "e");
+        let mut d = job("d", 3);
+        d.kind = "onboard".into();
         db.add_jobs(&[d]).await.unwrap();
-        pause().await;
-        let t_before = now_ms();
+        // The clock moved on: `a` done 30 s ago, `b` 10 s ago, `old` two minutes ago (out of
+        // the rate's minute); both workers last heard from 5 s ago.
+        let t = now_ms();
+        for (key, ago) in [("a", 30_000), ("b", 10_000), ("old", 120_000)] {
+            let q = sqlx::query("UPDATE jobs SET done_at = ? WHERE key = ?");
+            q.bind(t - ago).bind(key).execute(db.pool()).await.unwrap();
+        }
+        let q = sqlx::query("UPDATE workers SET last_heartbeat = ?").bind(t - 5_000);
+        q.execute(db.pool()).await.unwrap();
         let s = db.status().await.unwrap();
-        let t_after = now_ms();
+        let late = now_ms() - t;
 
         let counts: Vec<i64> = STATES.iter().map(|k| s.counts[*k]).collect();
         assert_eq!(
             counts,
-            [1, 1, 2, 1, 0],
+            [1, 1, 3, 1, 0],
             "pending, leased, done, failed, cancelled"
         );
-        assert_eq!(s.total, 5);
+        assert_eq!(s.total, 6);
         let compute = &s.by_kind["compute"];
-        assert_eq!(
-            (compute["done"], compute["failed"], compute["leased"]),
-            (2, 1, 1)
-        );
+        let by_state = (compute["done"], compute["failed"], compute["leased"]);
+        assert_eq!(by_state, (3, 1, 1));
         assert_eq!(s.by_kind["onboard"].values().collect::<Vec<_>>(), [&1]);
         assert_eq!(s.failures.len(), 1);
         let f = &s.failures[0];
@@ -1582,19 +1582,17 @@ mod tests {
             .iter()
             .map(|w| (w.worker_id.as_str(), w.current_job.as_deref(), w.jobs_done))
             .collect();
-        assert_eq!(ws, [(w1.as_str(), None, 2), (w2.as_str(), Some("e"), 0)]);
+        assert_eq!(ws, [(w1.as_str(), None, 3), (w2.as_str(), Some("e"), 0)]);
         for w in &s.workers {
             assert!(
-                (0..=t_after - t0).contains(&w.last_heartbeat_ms_ago),
+                (5_000..=5_000 + late).contains(&w.last_heartbeat_ms_ago),
                 "{w:?}"
             );
         }
-        // Two completions, the first of them between t0 and t_first, rated at `now`.
+        // Two completions in the last minute, the first 30 s (and the time `status` took)
+        // before its clock: 2 / 30 per second, two jobs to go.
         let rate = s.jobs_per_s.expect("a rate from two completions");
-        let (slowest, fastest) = (
-            2000.0 / (t_after - t0) as f64,
-            2000.0 / (t_before - t_first) as f64,
-        );
+        let (slowest, fastest) = (2000.0 / (30_000 + late) as f64, 2.0 / 30.0);
         assert!(
             (slowest..=fastest).contains(&rate),
             "{slowest} <= {rate} <= {fastest}"
@@ -1610,35 +1608,31 @@ mod tests {
             .iter()
             .map(|(k, n, o)| (k.as_str(), *n, o.as_deref()))
             .collect();
-        assert_eq!(
-            outcomes,
-            [
-                ("a", 1, Some("done")),
-                ("b", 1, Some("done")),
-                ("c", 1, Some("failed")),
-                ("e", 1, None)
-            ]
-        );
+        let done = Some("done");
+        let expected = [
+            ("a", 1, done),
+            ("b", 1, done),
+            ("old", 1, done),
+            ("c", 1, Some("failed")),
+            ("e", 1, None),
+        ];
+        assert_eq!(outcomes, expected);
         assert_eq!(db.attempt_log("c", Some(1)).await.unwrap().0, "compute");
         assert_eq!(db.attempt_log("e", None).await.unwrap().1, 1);
         match db.attempt_log("a", Some(2)).await {
             Err(DbError::NotFound(m)) => assert_eq!(m, "no attempt of job a numbered 2"),
             other => panic!("{other:?}"),
         }
-        assert!(matches!(
-            db.attempt_log("zz", None).await,
-            Err(DbError::NotFound(_))
-        ));
+        let none = db.attempt_log("zz", None).await;
+        assert!(matches!(none, Err(DbError::NotFound(_))), "{none:?}");
         let arts = db.artifacts().await.unwrap();
-        assert_eq!(
-            arts,
-            [(
-                "a".to_string(),
-                "a/out.txt".to_string(),
-                3,
-                "abc".to_string()
-            )]
+        let a_out = (
+            "a".to_string(),
+            "a/out.txt".to_string(),
+            3,
+            "abc".to_string(),
         );
+        assert_eq!(arts, [a_out]);
         // A job no longer done lists none of its artifacts.
         db.invalidate("a").await.unwrap();
         assert_eq!(db.artifacts().await.unwrap(), []);
