@@ -1,0 +1,123 @@
+//! The shape of a DINOv2 ViT: what the released variants are, and what a weight file's tensor
+//! shapes (and, for the Hugging Face layout, its `config.json`) say a model is.
+
+use serde::{Deserialize, Serialize};
+
+/// The patch size of every DINOv2 release (`…/14`).
+pub const PATCH: usize = 14;
+/// The width of one attention head in every DINOv2 release; a file without a `config.json`
+/// beside it has `dim / HEAD_DIM` heads.
+pub const HEAD_DIM: usize = 64;
+
+/// The released model sizes, named by their token width.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Variant {
+    /// ViT-S/14: 384 wide, 12 blocks, 6 heads (21 M parameters).
+    Small,
+    /// ViT-B/14: 768 wide, 12 blocks, 12 heads (86 M).
+    Base,
+    /// ViT-L/14: 1024 wide, 24 blocks, 16 heads (300 M).
+    Large,
+    /// ViT-g/14: 1536 wide, 40 blocks, 24 heads, SwiGLU feed-forward (1.1 B).
+    Giant,
+    /// Any other width (test fixtures, fine-tuned models): the shapes say what it is.
+    Custom,
+}
+
+impl Variant {
+    /// The release whose width is `dim`, and the block count it has.
+    pub fn from_dim(dim: usize) -> (Variant, Option<usize>) {
+        match dim {
+            384 => (Variant::Small, Some(12)),
+            768 => (Variant::Base, Some(12)),
+            1024 => (Variant::Large, Some(24)),
+            1536 => (Variant::Giant, Some(40)),
+            _ => (Variant::Custom, None),
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Variant::Small => "vits14",
+            Variant::Base => "vitb14",
+            Variant::Large => "vitl14",
+            Variant::Giant => "vitg14",
+            Variant::Custom => "custom",
+        }
+    }
+}
+
+/// The feed-forward part of a block.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Ffn {
+    /// `fc2(gelu(fc1(x)))` (S, B, L).
+    Mlp,
+    /// `w3(silu(a) * b)` with `[a, b] = w12(x)` (g).
+    SwiGlu,
+}
+
+/// How the positional embedding (trained on a `grid × grid` patch grid) is resized to another
+/// grid: PyTorch's bicubic interpolation (corners not aligned) as each source calls it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PosInterp {
+    /// The official release without registers: the scale factor `(n + 0.1) / grid` is given,
+    /// so an output coordinate maps back by `grid / (n + 0.1)`.
+    OffsetScale,
+    /// Hugging Face `transformers` (`Dinov2Model`): the output size is given, so the map is
+    /// `grid / n`.
+    Size,
+    /// The register models (official `…_reg4` and `Dinov2WithRegistersModel`): the size is
+    /// given and the interpolation is antialiased.
+    SizeAntialias,
+}
+
+/// Everything the forward pass needs to know about a model's shape.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VitConfig {
+    pub variant: Variant,
+    /// Token width.
+    pub dim: usize,
+    /// Transformer blocks.
+    pub depth: usize,
+    pub heads: usize,
+    /// Hidden width of the feed-forward part.
+    pub ffn_hidden: usize,
+    pub ffn: Ffn,
+    /// Register tokens (0, or 4 in the `_reg` releases).
+    pub registers: usize,
+    /// Side of the patch grid the positional embedding was trained on (37 for 518 px).
+    pub pos_grid: usize,
+    /// LayerNorm epsilon.
+    pub eps: f64,
+    pub interp: PosInterp,
+}
+
+impl VitConfig {
+    /// Tokens before the patches: the class token and the registers.
+    pub fn prefix(&self) -> usize {
+        1 + self.registers
+    }
+
+    /// Width of one attention head.
+    pub fn head_dim(&self) -> usize {
+        self.dim / self.heads
+    }
+
+    /// A short, stable name for banks and logs, e.g. `dinov2-vits14-reg`.
+    pub fn name(&self) -> String {
+        let reg = if self.registers > 0 { "-reg" } else { "" };
+        format!("dinov2-{}{reg}", self.variant.as_str())
+    }
+}
+
+/// The fields of a Hugging Face `config.json` that shape a model; every other field is ignored
+/// (that file carries training and library settings that do not concern the forward pass).
+#[derive(Debug, Clone, Deserialize)]
+pub struct HfConfig {
+    pub num_attention_heads: Option<usize>,
+    pub layer_norm_eps: Option<f64>,
+    pub hidden_act: Option<String>,
+}

@@ -1,0 +1,29 @@
+//! DINOv2 (Oquab et al., 2023) in Rust on burn: the ViT-S/14, B/14, L/14 and g/14 backbones,
+//! with and without registers, loaded from the weight files a user downloaded once (the
+//! official release's `.pth` or a Hugging Face `model.safetensors`), run on burn's CPU backend
+//! (`burn-ndarray`) or, with the `wgpu` feature, on Vulkan through the same CubeCL version as
+//! x0's own kernels.
+//!
+//! - [`weights`]: the files, their two key layouts, the model's shape inferred from them.
+//! - [`model`]: the forward pass ([`Vit::forward`]: class and patch tokens of a chosen layer).
+//! - [`interp`]: the positional embedding resized to a crop's patch grid.
+//! - [`image`]: crops to the network's input (ImageNet normalisation, channels first).
+
+pub mod config;
+mod error;
+pub mod image;
+pub mod interp;
+pub mod model;
+pub mod weights;
+
+pub use config::{Ffn, PosInterp, Variant, VitConfig};
+pub use error::DinoError;
+pub use model::{Tokens, Vit};
+pub use weights::{Layout, Weights};
+
+/// burn's CPU backend.
+pub type Cpu = burn_ndarray::NdArray<f32>;
+
+/// burn's Vulkan backend (wgpu, SPIR-V).
+#[cfg(feature = "wgpu")]
+pub type Vulkan = burn_wgpu::Vulkan<f32, i32>;
