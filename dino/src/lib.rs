@@ -8,9 +8,12 @@
 //! - [`model`]: the forward pass ([`Vit::forward`]: class and patch tokens of a chosen layer).
 //! - [`interp`]: the positional embedding resized to a crop's patch grid.
 //! - [`image`]: crops to the network's input (ImageNet normalisation, channels first).
+//! - [`extractor`]: [`Describer`], the model on an x0 engine's device as a dense patch
+//!   describer (unit descriptors on the stride-14 grid, valid on the mask).
 
 pub mod config;
 mod error;
+pub mod extractor;
 pub mod image;
 pub mod interp;
 pub mod model;
@@ -18,12 +21,13 @@ pub mod weights;
 
 pub use config::{Ffn, PosInterp, Variant, VitConfig};
 pub use error::DinoError;
+pub use extractor::Describer;
 pub use model::{Tokens, Vit};
 pub use weights::{Layout, Weights};
 
 /// burn's CPU backend.
 pub type Cpu = burn_ndarray::NdArray<f32>;
 
-/// burn's Vulkan backend (wgpu, SPIR-V).
+/// burn on wgpu (Vulkan here), with the WGSL compiler x0's own kernels use.
 #[cfg(feature = "wgpu")]
-pub type Vulkan = burn_wgpu::Vulkan<f32, i32>;
+pub type Vulkan = burn_wgpu::Wgpu<f32, i32>;

@@ -9,6 +9,8 @@ use std::path::PathBuf;
 use x0_bop::layout::DatasetLayout;
 use x0_bop::{BopError, Task};
 use x0_localize::scene::EvalParams;
+use x0_onboard::bank::BankConfig;
+use x0_onboard::features::FeatureSpec;
 use x0_onboard::fit::FitConfig;
 use x0_onboard::{OnboardError, OnboardParams, OnboardSource};
 use x0_protocol::job::JobKind;
@@ -66,6 +68,9 @@ pub struct PlanRequest {
     pub detections: Option<PathBuf>,
     /// The eval jobs' settings (default: `EvalConfig::default()` when the job runs).
     pub eval_config: Option<x0_localize::scene::EvalConfig>,
+    /// The descriptor the onboarding jobs build banks with (the eval jobs' is in
+    /// `eval_config`: the same, as `x0 plan` sets both from one set of flags).
+    pub features: FeatureSpec,
 }
 
 /// One job of the plan, ready for the queue.
@@ -184,7 +189,12 @@ fn onboard_job(
             ..Default::default()
         }),
         sfm: None,
-        bank: None,
+        // Planned as before (no `bank` key) for the built-in descriptor, so that a re-plan of
+        // an older run changes nothing.
+        bank: (req.features != FeatureSpec::default()).then(|| BankConfig {
+            features: req.features.clone(),
+            ..Default::default()
+        }),
     };
     let key = JobKind::onboard_key(obj_id);
     Ok(PlannedJob {

@@ -479,9 +479,9 @@ fn open_device(
         #[cfg(feature = "cuda")]
         Backend::Cuda => {
             use cubecl::prelude::Runtime;
-            let client =
-                cubecl::cuda::CudaRuntime::client(&cubecl::cuda::CudaDevice { index: ordinal });
-            let gpu = Gpu::new(client, d.name.clone(), u32::MAX as u64);
+            let device = cubecl::cuda::CudaDevice { index: ordinal };
+            let client = cubecl::cuda::CudaRuntime::client(&device);
+            let gpu = Gpu::new(client, device, d.name.clone(), u32::MAX as u64);
             info.runtime = "cubecl-cuda (NVRTC)";
             info.atomics = Some(gpu.atomics);
             Ok(Engine::Cuda(gpu, info))
@@ -489,9 +489,9 @@ fn open_device(
         #[cfg(feature = "hip")]
         Backend::Hip => {
             use cubecl::prelude::Runtime;
-            let client =
-                cubecl::hip::HipRuntime::client(&cubecl::hip::AmdDevice { index: ordinal });
-            let gpu = Gpu::new(client, d.name.clone(), u32::MAX as u64);
+            let device = cubecl::hip::AmdDevice { index: ordinal };
+            let client = cubecl::hip::HipRuntime::client(&device);
+            let gpu = Gpu::new(client, device, d.name.clone(), u32::MAX as u64);
             info.runtime = "cubecl-hip (hiprtc)";
             info.atomics = Some(gpu.atomics);
             Ok(Engine::Hip(gpu, info))
@@ -544,6 +544,7 @@ fn open_wgpu(ordinal: usize, name: &str) -> Result<Gpu<cubecl::wgpu::WgpuRuntime
     let client = cubecl::wgpu::WgpuRuntime::client(&dev);
     Ok(Gpu::new(
         client,
+        dev,
         name.to_string(),
         limits.max_storage_buffer_binding_size,
     ))

@@ -43,6 +43,9 @@ pub enum AtomicPath {
 /// A device of runtime `R`, ready to launch kernels.
 pub struct Gpu<R: Runtime> {
     pub client: ComputeClient<R>,
+    /// The runtime's device the client serves: other CubeCL users (burn, for the learned
+    /// backbone) reach the same device, and the same client, through it.
+    pub device: R::Device,
     pub atomics: AtomicPath,
     /// Largest single storage binding, bytes.
     pub max_binding: u64,
@@ -58,6 +61,7 @@ impl<R: Runtime> Clone for Gpu<R> {
     fn clone(&self) -> Self {
         Gpu {
             client: self.client.clone(),
+            device: self.device.clone(),
             atomics: self.atomics,
             max_binding: self.max_binding,
             name: self.name.clone(),
@@ -68,7 +72,12 @@ impl<R: Runtime> Clone for Gpu<R> {
 }
 
 impl<R: Runtime> Gpu<R> {
-    pub fn new(client: ComputeClient<R>, name: String, max_binding: u64) -> Self {
+    pub fn new(
+        client: ComputeClient<R>,
+        device: R::Device,
+        name: String,
+        max_binding: u64,
+    ) -> Self {
         let ty = StorageType::Atomic(f32::as_type_native_unchecked().elem_type());
         let native = client
             .properties()
@@ -76,6 +85,7 @@ impl<R: Runtime> Gpu<R> {
             .contains(AtomicUsage::Add);
         Gpu {
             client,
+            device,
             atomics: if native {
                 AtomicPath::Native
             } else {

@@ -34,6 +34,16 @@ pub enum BankError {
     Render(String),
     #[error("{0}")]
     Empty(String),
+    #[error(
+        "object {obj_id}: its bank was made with `{bank}`, and this run describes crops with \
+         `{ours}`; evaluate with the --features, --weights and --layer the bank was made with, \
+         or rebuild the bank with these (`x0 bank`, or onboard the object again)"
+    )]
+    OtherExtractor {
+        obj_id: u32,
+        bank: String,
+        ours: String,
+    },
 }
 
 fn file_err(path: &Path, message: impl Into<String>) -> BankError {
@@ -51,10 +61,10 @@ pub struct Image<'a> {
 }
 
 /// Dense patch descriptors of an image. Implementations: [`GradientColour`] (built in,
-/// weight-free, runs on the engine's kernels). A learned backbone (DINOv2/v3 exported to ONNX
-/// with user-supplied weights) implements the same four methods: its patch size is the
-/// stride, its token width the dimension; banks record the name, and evaluation refuses to
-/// search a bank with another extractor than the one that built it.
+/// weight-free, runs on the engine's kernels) and [`crate::features::DinoV2`] (DINOv2 on
+/// burn, from the user's weights: its patch size is the stride, its token width the
+/// dimension). Banks record the name, and evaluation refuses to search a bank with another
+/// extractor than its own ([`crate::features::Extractor::check`]).
 pub trait FeatureExtractor: Send + Sync {
     /// Stable identifier written into banks, e.g. `gradient-colour-v1/s8`.
     fn name(&self) -> String;
@@ -329,6 +339,8 @@ pub struct BankConfig {
     /// At most this many descriptors fit the mixture (a seeded subsample).
     pub gmm_max_samples: usize,
     pub seed: u64,
+    /// The descriptor the templates are described with.
+    pub features: crate::features::FeatureSpec,
 }
 
 impl Default for BankConfig {
@@ -343,6 +355,7 @@ impl Default for BankConfig {
             gmm_iterations: 25,
             gmm_max_samples: 20_000,
             seed: 0,
+            features: Default::default(),
         }
     }
 }

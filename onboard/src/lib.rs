@@ -10,6 +10,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod bank;
+pub mod features;
 pub mod fit;
 pub mod gsply;
 pub mod hull;
@@ -222,11 +223,14 @@ fn fit_and_write(
     report.stage_ms.insert("hull".into(), hull_ms);
     gsply::write(&out_dir.join("gaussians.ply"), &g)?;
     let t = std::time::Instant::now();
-    let extractor = bank::GradientColour {
+    let extractor = features::Extractor::open(&all.bank.features, engine)?;
+    let b = bank::build(
         engine,
-        stride: all.bank.stride,
-    };
-    let b = bank::build(engine, &g, obj_id, &all.bank, &extractor)?;
+        &g,
+        obj_id,
+        &all.bank,
+        &extractor.at_stride(all.bank.stride),
+    )?;
     let bytes = b.to_bytes();
     x0_core::fsutil::atomic_write(&out_dir.join("bank.x0fb"), &bytes)
         .map_err(|e| OnboardError::Bop(x0_bop::BopError::io(&out_dir.join("bank.x0fb"), e)))?;

@@ -35,6 +35,15 @@ pub struct RunConfig {
     /// The queue database on the coordinator's local disk.
     pub db_path: PathBuf,
     pub created_at_ms: i64,
+    /// The descriptor of templates and crops (`gradient`, `dinov2`), as planned.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub features: Option<String>,
+    /// The DINOv2 weight file, absolute.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights: Option<PathBuf>,
+    /// The DINOv2 block used (default: the last).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layer: Option<usize>,
 }
 
 /// `coordinator.json`: how workers find the coordinator.

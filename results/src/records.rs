@@ -299,6 +299,9 @@ mod tests {
             task: None,
             db_path: db.clone(),
             created_at_ms: 0,
+            features: None,
+            weights: None,
+            layer: None,
         })
         .unwrap();
         let e = database_path(dir.path()).await.unwrap_err().to_string();

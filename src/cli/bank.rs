@@ -4,7 +4,8 @@
 use std::path::PathBuf;
 
 use x0_kernels::engine::Engine;
-use x0_onboard::bank::{BankConfig, GradientColour, build};
+use x0_onboard::bank::{BankConfig, build};
+use x0_onboard::features::Extractor;
 
 use super::devices::DeviceArgs;
 
@@ -24,9 +25,11 @@ pub struct Args {
     /// Template edge, pixels.
     #[arg(long, default_value_t = BankConfig::default().template_size)]
     pub size: u32,
-    /// Descriptor stride, pixels.
+    /// Descriptor stride, pixels (the built-in descriptor; DINOv2's is its patch, 14).
     #[arg(long, default_value_t = BankConfig::default().stride)]
     pub stride: u32,
+    #[command(flatten)]
+    pub features: super::features::FeatureArgs,
     #[command(flatten)]
     pub select: DeviceArgs,
 }
@@ -39,13 +42,11 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         icosphere_level: a.level,
         template_size: a.size,
         stride: a.stride,
+        features: a.features.spec()?,
         ..Default::default()
     };
-    let ex = GradientColour {
-        engine: &engine,
-        stride: a.stride,
-    };
-    let b = build(&engine, &g, a.obj, &cfg, &ex)?;
+    let ex = Extractor::open(&cfg.features, &engine)?;
+    let b = build(&engine, &g, a.obj, &cfg, &ex.at_stride(a.stride))?;
     b.write(&a.out)?;
     println!(
         "object {}: {} templates, {} patches ({}), NLL median {:.1}; wrote {}",

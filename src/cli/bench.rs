@@ -204,6 +204,9 @@ async fn bench_coordinator(
         task: None,
         db_path: db_path.clone(),
         created_at_ms: 0,
+        features: None,
+        weights: None,
+        layer: None,
     })?;
     let db = Db::open(&db_path, true, QueueConfig::default()).await?;
     let jobs: Vec<NewJob> = (0..n)

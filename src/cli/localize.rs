@@ -59,16 +59,20 @@ pub struct EvalConfigArgs {
     /// Refinement iterations (default 30).
     #[arg(long)]
     pub refine_iterations: Option<usize>,
+    #[command(flatten)]
+    pub features: super::features::FeatureArgs,
 }
 
 impl EvalConfigArgs {
     /// The settings these flags give, or `None` when none was given (the defaults).
     pub fn config(&self) -> anyhow::Result<Option<EvalConfig>> {
+        let features = self.features.spec()?;
         let given = self.route.is_some()
             || self.temporal.is_some()
             || self.config.is_some()
             || self.no_depth
-            || self.refine_iterations.is_some();
+            || self.refine_iterations.is_some()
+            || features != Default::default();
         if !given {
             return Ok(None);
         }
@@ -97,6 +101,9 @@ impl EvalConfigArgs {
         }
         if self.no_depth {
             cfg.use_depth = false;
+        }
+        if features != Default::default() {
+            cfg.features = features;
         }
         Ok(Some(cfg))
     }

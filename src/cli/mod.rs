@@ -8,6 +8,7 @@ mod bench_pnp;
 mod demo;
 mod devices;
 mod eval;
+mod features;
 mod gt_results;
 mod localize;
 mod meta;

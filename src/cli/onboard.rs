@@ -54,6 +54,8 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = x0_onboard::fit::ExposureMode::default())]
     pub exposure: x0_onboard::fit::ExposureMode,
     #[command(flatten)]
+    pub features: super::features::FeatureArgs,
+    #[command(flatten)]
     pub select: DeviceArgs,
 }
 
@@ -75,7 +77,10 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
             stage_timeout_s: a.colmap_timeout,
             ..Default::default()
         },
-        bank: Default::default(),
+        bank: x0_onboard::bank::BankConfig {
+            features: a.features.spec()?,
+            ..Default::default()
+        },
     };
     std::fs::create_dir_all(&a.out)?;
     let pb = ProgressBar::new(cfg.fit.iterations as u64).with_style(

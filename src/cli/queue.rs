@@ -83,6 +83,7 @@ fn plan_request(a: &PlanArgs) -> anyhow::Result<x0_jobs::plan::PlanRequest> {
     Ok(x0_jobs::plan::PlanRequest {
         detections,
         eval_config: a.eval.config()?,
+        features: a.eval.features.spec()?,
         dataset: a.dataset.clone(),
         split: a.split.clone(),
         task: a.task,
@@ -175,6 +176,9 @@ pub async fn plan(a: &PlanArgs) -> anyhow::Result<RunConfig> {
                 task: Some(a.task.to_string()),
                 db_path: a.db.clone().unwrap_or_else(|| run.default_db_path()),
                 created_at_ms: x0_coordinator::db::now_ms(),
+                features: Some(a.eval.features.features.as_str().to_string()),
+                weights: a.eval.features.spec()?.weights,
+                layer: a.eval.features.layer,
             };
             // A new run whose queue path already holds a database: the leftover of an earlier
             // run at the same path (its folder deleted). Keep it aside, never extend it.

@@ -58,6 +58,9 @@ async fn plan(run: &RunDir, db_path: &std::path::Path) {
         task: None,
         db_path: db_path.to_path_buf(),
         created_at_ms: 0,
+        features: None,
+        weights: None,
+        layer: None,
     })
     .unwrap();
 }

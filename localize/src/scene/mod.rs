@@ -26,6 +26,7 @@ use x0_bop::Task;
 use x0_bop::layout::DatasetLayout;
 use x0_bop::scene::read_scene_camera;
 use x0_onboard::bank::FeatureBank;
+use x0_onboard::features::Extractor;
 
 mod checkpoint;
 mod closing;
@@ -104,6 +105,8 @@ pub struct EvalConfig {
     /// distinct candidate counted in U, [`crate::coarse::Coarse::rival`]) and keeps whichever
     /// refined pose verifies better.
     pub refine_rivals: bool,
+    /// The descriptor crops are described with; it must be the one the banks were made with.
+    pub features: x0_onboard::features::FeatureSpec,
 }
 
 impl Default for EvalConfig {
@@ -123,6 +126,7 @@ impl Default for EvalConfig {
             temporal: Default::default(),
             use_depth: true,
             refine_rivals: true,
+            features: Default::default(),
         }
     }
 }
@@ -288,7 +292,9 @@ pub fn eval_scene(
     let targets = detections::scene_targets(p, &layout)?;
     let mut dets = detections::read_detections(p, &layout, &sl, &targets)?;
     let needed_objs = detections::keep_best(&mut dets, &targets, p.task, cfg.extra_detections);
-    let models = load_models(engine, onboarding_dir, &needed_objs, &cfg)?;
+    let extractor =
+        Extractor::open(&cfg.features, engine).map_err(|e| EvalError::BadInput(e.to_string()))?;
+    let models = load_models(engine, onboarding_dir, &needed_objs, &cfg, &extractor)?;
     log(&format!(
         "scene {}: {} images, {} detections of {} objects ({})",
         p.scene_id,
@@ -306,6 +312,7 @@ pub fn eval_scene(
         p,
         cfg: &cfg,
         models: &models,
+        extractor: &extractor,
         temporal_on: match cfg.temporal.mode {
             TemporalMode::On => true,
             TemporalMode::Off => false,
@@ -410,10 +417,14 @@ fn load_models(
     onboarding_dir: &Path,
     objects: &std::collections::BTreeSet<u32>,
     cfg: &EvalConfig,
+    extractor: &Extractor,
 ) -> Result<BTreeMap<u32, ObjectModel>, EvalError> {
     let mut models = BTreeMap::new();
     for &o in objects {
         let mut m = load_object(engine, onboarding_dir, o)?;
+        extractor
+            .check(&m.bank)
+            .map_err(|e| EvalError::BadInput(e.to_string()))?;
         m.symmetry = Symmetry::of_model(engine, &m.model, &m.bank, &cfg.coarse);
         tracing::info!(
             obj = o,

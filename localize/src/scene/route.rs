@@ -119,6 +119,11 @@ pub struct RouteRecord {
     /// uploads and device-to-host reads with their bytes.
     #[serde(default)]
     pub device: DeviceCounts,
+    /// The descriptor the crop was described with (its bank's, which the scene checked
+    /// against its own): e.g. `gradient-colour-v1/s4`, or the DINOv2 model, layer and
+    /// weights' SHA-256.
+    #[serde(default)]
+    pub features: String,
 }
 
 impl RouteRecord {
@@ -158,6 +163,7 @@ impl RouteRecord {
             early_exit_retracted,
             eps,
             device: DeviceCounts::default(),
+            features: String::new(),
         }
     }
 }

@@ -19,7 +19,7 @@ use x0_bop::scene::{SceneCamera, camera_k};
 use x0_core::counts::DeviceCounts;
 use x0_kernels::engine::Engine;
 use x0_kernels::splat::Pose;
-use x0_onboard::bank::GradientColour;
+use x0_onboard::features::Extractor;
 use x0_protocol::artifacts::SceneStats;
 
 /// A tracked estimate, for the closing pass: its frame, its index in the scene's estimates,
@@ -37,6 +37,8 @@ pub(super) struct SceneRun<'a> {
     pub p: &'a EvalParams,
     pub cfg: &'a EvalConfig,
     pub models: &'a BTreeMap<u32, ObjectModel>,
+    /// The descriptor of crops, opened once for the scene (the banks were checked against it).
+    pub extractor: &'a Extractor<'a>,
     /// The temporal block runs (video scenes, or forced on).
     pub temporal_on: bool,
     pub temporal: Temporal,
@@ -149,10 +151,7 @@ impl<'a> SceneRun<'a> {
         eps: f64,
     ) -> Result<CoarseAnswer, EvalError> {
         let (cfg, model) = (self.cfg, &self.models[&d.obj_id]);
-        let extractor = GradientColour {
-            engine: self.engine,
-            stride: model.bank.stride,
-        };
+        let extractor = self.extractor.at_stride(model.bank.stride);
         let run_coarse = |exit: Option<(f64, f64)>| {
             coarse_pose(
                 self.engine,
@@ -345,6 +344,9 @@ impl<'a> SceneRun<'a> {
     /// and adds that to the scene's total.
     fn record(&mut self, mut record: RouteRecord, before: &DeviceCounts) {
         record.device = self.engine.counts().since(before);
+        if let Some(m) = self.models.get(&record.obj_id) {
+            record.features = m.bank.extractor.clone();
+        }
         self.stats.device.add(&record.device);
         self.routes.push(record);
     }
