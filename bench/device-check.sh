@@ -17,6 +17,9 @@
 #   5. x0 bench onboard on CUDA                        (one object, GPU vs CPU)
 #   6. x0 localize on a synthetic 640x480 scene        (3 objects, 3 detections per image, CUDA;
 #      stats.json: seconds per image, stage times, renders/launches/reads per detection)
+#   7. x0 bench features: DINOv2 ViT-S/14 and ViT-L/14 (random weights of the released shapes)
+#      describing 48 crops on CUDA through burn, against the CPU reference and the built-in
+#      descriptor in the same run
 # BACKENDS (steps 3-4, default "cuda vulkan") and RUN_BACKEND (5-6, default cuda) change the
 # backends, ITERATIONS (1000) the onboarding's length: BACKENDS=vulkan RUN_BACKEND=cpu
 # ITERATIONS=100 X0_ALLOW_SOFTWARE_DEVICE=true is a dry run on a machine without a GPU.
@@ -97,6 +100,11 @@ step "localize-$RUN_BACKEND" 150 "$X0" localize --dataset "$work/data" --scene 1
 cp "$work/loc/stats.json" "$OUT/localize-stats.json" 2>/dev/null
 cp "$work/loc/routes.jsonl" "$OUT/localize-routes.jsonl" 2>/dev/null
 rm -rf "$work"
+# Last, so that it cannot take the main steps' time: the learned backbone on the GPU.
+step "bench-features-vits14-$RUN_BACKEND" 60 "$X0" bench features --random vits14 \
+  --backend "$RUN_BACKEND" --crops 48 --json
+step "bench-features-vitl14-$RUN_BACKEND" 60 "$X0" bench features --random vitl14 \
+  --backend "$RUN_BACKEND" --crops 48 --no-cpu --json
 
 {
   echo '{"steps": ['

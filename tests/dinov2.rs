@@ -131,7 +131,11 @@ fn a_dinov2_bank_is_built_searched_and_guarded() {
         "1",
     ]);
     assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
-    assert!(stdout(&o).contains("dinov2-custom/layer1"), "{}", stdout(&o));
+    assert!(
+        stdout(&o).contains("dinov2-custom/layer1"),
+        "{}",
+        stdout(&o)
+    );
     let o = localize(
         &ds,
         &onb,
@@ -179,5 +183,9 @@ fn a_plan_records_the_features_for_its_jobs() {
         "2",
     ]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("--layer is for --features dinov2"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("--layer is for --features dinov2"),
+        "{}",
+        stderr(&o)
+    );
 }

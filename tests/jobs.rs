@@ -537,6 +537,11 @@ fn a_new_run_at_an_old_path_starts_with_its_own_queue() {
     let dir = tempfile::tempdir().unwrap();
     let run = plan_compute(dir.path(), 5, 1);
     std::fs::remove_dir_all(&run).unwrap();
+    // A coordinator killed mid-run leaves its write-ahead log and shared-memory index beside
+    // the database: they go aside with it (a new queue must never replay the old log).
+    let db = dir.path().join("db/q.db");
+    std::fs::write(db.with_extension("db-wal"), b"the old run's log").unwrap();
+    std::fs::write(db.with_extension("db-shm"), b"the old run's index").unwrap();
     let run = plan_compute(dir.path(), 2, 1);
     let s = status(&run);
     let total: i64 = ["pending", "leased", "done", "failed", "cancelled"]
@@ -549,7 +554,12 @@ fn a_new_run_at_an_old_path_starts_with_its_own_queue() {
         .filter_map(|e| e.ok())
         .filter(|e| e.file_name().to_string_lossy().contains(".stale-"))
         .collect();
-    assert_eq!(aside.len(), 1, "the old queue is kept aside, not deleted");
+    let names: Vec<String> = aside
+        .iter()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(aside.len(), 3, "the old queue, its log and index are kept aside: {names:?}");
+    assert!(names.iter().any(|n| n.ends_with("-wal")), "{names:?}");
 }
 
 /// `x0 bench queue`: every no-op job runs exactly once through the real HTTP cycle (the bench

@@ -37,6 +37,29 @@ impl Variant {
         }
     }
 
+    /// The variant a short name (`vits14`, `vitb14`, `vitl14`, `vitg14`) names.
+    pub fn from_name(name: &str) -> Option<Variant> {
+        [
+            Variant::Small,
+            Variant::Base,
+            Variant::Large,
+            Variant::Giant,
+        ]
+        .into_iter()
+        .find(|v| v.as_str() == name)
+    }
+
+    /// Width, blocks, heads and feed-forward of a released variant.
+    pub fn released(self) -> Option<(usize, usize, usize, Ffn)> {
+        match self {
+            Variant::Small => Some((384, 12, 6, Ffn::Mlp)),
+            Variant::Base => Some((768, 12, 12, Ffn::Mlp)),
+            Variant::Large => Some((1024, 24, 16, Ffn::Mlp)),
+            Variant::Giant => Some((1536, 40, 24, Ffn::SwiGlu)),
+            Variant::Custom => None,
+        }
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             Variant::Small => "vits14",
@@ -96,6 +119,32 @@ pub struct VitConfig {
 }
 
 impl VitConfig {
+    /// The shape of a released variant (37 × 37 positions, as trained at 518 px).
+    pub fn released(variant: Variant, registers: bool) -> Option<VitConfig> {
+        let (dim, depth, heads, ffn) = variant.released()?;
+        let ffn_hidden = match ffn {
+            // The release's SwiGLU width: (int(4 · dim · 2/3) + 7) // 8 · 8.
+            Ffn::SwiGlu => (4 * dim * 2 / 3).div_ceil(8) * 8,
+            Ffn::Mlp => 4 * dim,
+        };
+        Some(VitConfig {
+            variant,
+            dim,
+            depth,
+            heads,
+            ffn_hidden,
+            ffn,
+            registers: if registers { 4 } else { 0 },
+            pos_grid: 37,
+            eps: 1e-6,
+            interp: if registers {
+                PosInterp::SizeAntialias
+            } else {
+                PosInterp::OffsetScale
+            },
+        })
+    }
+
     /// Tokens before the patches: the class token and the registers.
     pub fn prefix(&self) -> usize {
         1 + self.registers

@@ -38,7 +38,16 @@ pub struct Describer {
 impl Describer {
     /// Loads `path` onto `engine`'s device; `layer` defaults to the last block.
     pub fn open(path: &Path, layer: Option<usize>, engine: &Engine) -> Result<Self, DinoError> {
-        let w = weights::read(path)?;
+        Self::from_weights(weights::read(path)?, layer, engine)
+    }
+
+    /// [`Describer::open`] of weights already read (or [`weights::Weights::random`]).
+    pub fn from_weights(
+        w: weights::Weights,
+        layer: Option<usize>,
+        engine: &Engine,
+    ) -> Result<Self, DinoError> {
+        let path = w.path.clone();
         let (config, sha256) = (w.config.clone(), w.sha256.clone());
         let layer = layer.unwrap_or(config.depth);
         if layer == 0 || layer > config.depth {
@@ -101,58 +110,105 @@ impl Describer {
         width: u32,
         height: u32,
     ) -> Result<DenseDescriptors, DinoError> {
+        let mut all = self.describe_many(&[rgb], &[mask], width, height)?;
+        Ok(all.remove(0))
+    }
+
+    /// [`Describer::describe`] of several images of one size, [`BATCH`] per forward pass.
+    pub fn describe_many(
+        &self,
+        rgbs: &[&[f32]],
+        masks: &[&[bool]],
+        width: u32,
+        height: u32,
+    ) -> Result<Vec<DenseDescriptors>, DinoError> {
         let (w, h) = (width as usize, height as usize);
-        if rgb.len() != w * h * 3 || mask.len() != w * h {
-            return Err(DinoError::Input(format!(
-                "{} colour values and {} mask values for a {w} × {h} image",
-                rgb.len(),
-                mask.len()
-            )));
-        }
         let (cols, rows) = (w / PATCH, h / PATCH);
         if cols == 0 || rows == 0 {
             return Err(DinoError::Input(format!(
                 "a {w} × {h} image has no whole {PATCH} × {PATCH} patch"
             )));
         }
-        let (cw, ch) = (cols * PATCH, rows * PATCH);
-        let mut cut = Vec::with_capacity(cw * ch * 3);
-        for y in 0..ch {
-            for x in 0..cw {
-                let i = y * w + x;
-                let keep = if mask[i] { 1.0 } else { 0.0 };
-                cut.extend(rgb[i * 3..i * 3 + 3].iter().map(|v| v * keep));
+        if rgbs.len() != masks.len() {
+            return Err(DinoError::Input(format!(
+                "{} images and {} masks",
+                rgbs.len(),
+                masks.len()
+            )));
+        }
+        let mut out = Vec::with_capacity(rgbs.len());
+        for (rgb_chunk, mask_chunk) in rgbs.chunks(BATCH).zip(masks.chunks(BATCH)) {
+            let mut cut = Vec::with_capacity(rgb_chunk.len() * rows * cols * PATCH * PATCH * 3);
+            for (rgb, mask) in rgb_chunk.iter().zip(mask_chunk) {
+                cut_masked(rgb, mask, w, h, (cols * PATCH, rows * PATCH), &mut cut)?;
+            }
+            let (n, ch, cw) = (rgb_chunk.len(), rows * PATCH, cols * PATCH);
+            let tokens = match &self.runner {
+                Runner::Cpu(v) => tokens(v, &cut, n, ch, cw, self.layer)?,
+                #[cfg(feature = "wgpu")]
+                Runner::Wgpu(v) => tokens(v, &cut, n, ch, cw, self.layer)?,
+                #[cfg(feature = "cuda")]
+                Runner::Cuda(v) => tokens(v, &cut, n, ch, cw, self.layer)?,
+                #[cfg(feature = "hip")]
+                Runner::Hip(v) => tokens(v, &cut, n, ch, cw, self.layer)?,
+            };
+            let per = rows * cols * self.config.dim;
+            for (t, mask) in tokens.chunks_exact(per).zip(mask_chunk) {
+                out.push(unit_descriptors(
+                    t.to_vec(),
+                    mask,
+                    w,
+                    cols,
+                    rows,
+                    self.config.dim,
+                ));
             }
         }
-        let tokens = match &self.runner {
-            Runner::Cpu(v) => tokens(v, &cut, ch, cw, self.layer)?,
-            #[cfg(feature = "wgpu")]
-            Runner::Wgpu(v) => tokens(v, &cut, ch, cw, self.layer)?,
-            #[cfg(feature = "cuda")]
-            Runner::Cuda(v) => tokens(v, &cut, ch, cw, self.layer)?,
-            #[cfg(feature = "hip")]
-            Runner::Hip(v) => tokens(v, &cut, ch, cw, self.layer)?,
-        };
-        Ok(unit_descriptors(
-            tokens,
-            mask,
-            w,
-            cols,
-            rows,
-            self.config.dim,
-        ))
+        Ok(out)
     }
 }
 
-/// The patch tokens of one image, row-major, on the host.
+/// Images per forward pass: the templates of a bank and the in-plane crops of a detection go
+/// through the network this many at a time (memory grows with it; 16 crops of 224 px through
+/// ViT-L stay under 1 GB of activations).
+pub const BATCH: usize = 16;
+
+/// `rgb` cut to its top-left `cw × ch` and masked (black off the mask), appended to `out`.
+fn cut_masked(
+    rgb: &[f32],
+    mask: &[bool],
+    w: usize,
+    h: usize,
+    (cw, ch): (usize, usize),
+    out: &mut Vec<f32>,
+) -> Result<(), DinoError> {
+    if rgb.len() != w * h * 3 || mask.len() != w * h {
+        return Err(DinoError::Input(format!(
+            "{} colour values and {} mask values for a {w} × {h} image",
+            rgb.len(),
+            mask.len()
+        )));
+    }
+    for y in 0..ch {
+        for x in 0..cw {
+            let i = y * w + x;
+            let keep = if mask[i] { 1.0 } else { 0.0 };
+            out.extend(rgb[i * 3..i * 3 + 3].iter().map(|v| v * keep));
+        }
+    }
+    Ok(())
+}
+
+/// The patch tokens of `n` images, image by image and row-major, on the host.
 fn tokens<B: Backend>(
     vit: &Vit<B>,
     rgb: &[f32],
+    n: usize,
     h: usize,
     w: usize,
     layer: usize,
 ) -> Result<Vec<f32>, DinoError> {
-    let x = image::batch::<B>(rgb, 1, h, w, vit.device())?;
+    let x = image::batch::<B>(rgb, n, h, w, vit.device())?;
     let t = vit.forward(x, Some(layer))?;
     t.patches
         .into_data()

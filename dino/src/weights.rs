@@ -65,6 +65,86 @@ impl Weights {
     }
 }
 
+impl Weights {
+    /// Random weights of a released size, for timing where the real file is absent (the
+    /// device check): the shapes, and so the work per forward pass, of the release; the
+    /// features mean nothing. `sha256` is `random`.
+    pub fn random(variant: Variant, registers: bool) -> Option<Weights> {
+        let config = VitConfig::released(variant, registers)?;
+        let (dim, depth, ffn, hidden) = (config.dim, config.depth, config.ffn, config.ffn_hidden);
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut tensors = BTreeMap::new();
+        let mut put = |key: String, shape: Vec<usize>, scale: f32, offset: f32| {
+            let n = shape.iter().product();
+            let data = (0..n)
+                .map(|_| {
+                    state = state
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    offset + scale * ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5)
+                })
+                .collect();
+            tensors.insert(
+                key.clone(),
+                HostTensor {
+                    source: key,
+                    shape,
+                    data,
+                },
+            );
+        };
+        let d = dim;
+        let w = 1.0 / (d as f32).sqrt();
+        put("cls_token".into(), vec![1, 1, d], 0.1, 0.0);
+        put("pos_embed".into(), vec![1, 1 + 37 * 37, d], 0.1, 0.0);
+        if registers {
+            put("register_tokens".into(), vec![1, 4, d], 0.1, 0.0);
+        }
+        put(
+            "patch_embed.proj.weight".into(),
+            vec![d, 3, PATCH, PATCH],
+            0.05,
+            0.0,
+        );
+        put("patch_embed.proj.bias".into(), vec![d], 0.01, 0.0);
+        let (fin, fout, fin_rows) = match ffn {
+            Ffn::Mlp => ("mlp.fc1", "mlp.fc2", hidden),
+            Ffn::SwiGlu => ("mlp.w12", "mlp.w3", 2 * hidden),
+        };
+        for i in 0..depth {
+            let b = |k: &str| format!("blocks.{i}.{k}");
+            for n in ["norm1", "norm2"] {
+                put(b(&format!("{n}.weight")), vec![d], 0.1, 1.0);
+                put(b(&format!("{n}.bias")), vec![d], 0.01, 0.0);
+            }
+            put(b("attn.qkv.weight"), vec![3 * d, d], w, 0.0);
+            put(b("attn.qkv.bias"), vec![3 * d], 0.01, 0.0);
+            put(b("attn.proj.weight"), vec![d, d], w, 0.0);
+            put(b("attn.proj.bias"), vec![d], 0.01, 0.0);
+            put(b(&format!("{fin}.weight")), vec![fin_rows, d], w, 0.0);
+            put(b(&format!("{fin}.bias")), vec![fin_rows], 0.01, 0.0);
+            put(
+                b(&format!("{fout}.weight")),
+                vec![d, hidden],
+                1.0 / (hidden as f32).sqrt(),
+                0.0,
+            );
+            put(b(&format!("{fout}.bias")), vec![d], 0.01, 0.0);
+            put(b("ls1.gamma"), vec![d], 0.1, 0.5);
+            put(b("ls2.gamma"), vec![d], 0.1, 0.5);
+        }
+        put("norm.weight".into(), vec![d], 0.1, 1.0);
+        put("norm.bias".into(), vec![d], 0.01, 0.0);
+        Some(Weights {
+            path: PathBuf::from(format!("random-{}", config.name())),
+            layout: Layout::Official,
+            config,
+            sha256: "random".into(),
+            tensors,
+        })
+    }
+}
+
 /// The prefixes a Hugging Face checkpoint of a model with a head puts before the backbone.
 const HF_PREFIXES: [&str; 2] = ["dinov2.", "dinov2_with_registers."];
 

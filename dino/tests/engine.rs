@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use x0_dino::Describer;
-use x0_kernels::engine::{BackendChoice, Engine, EngineOptions};
+use x0_kernels::engine::Engine;
 
 fn fixture(rel: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -73,6 +73,7 @@ fn the_name_carries_the_model_layer_and_weights() {
 #[cfg(any(feature = "wgpu", feature = "cuda", feature = "hip"))]
 #[test]
 fn the_gpu_engine_describes_as_the_cpu_reference_does() {
+    use x0_kernels::engine::{BackendChoice, EngineOptions};
     let backend = match std::env::var("X0_TEST_BACKEND").as_deref() {
         Ok("cuda") => BackendChoice::Cuda,
         Ok("hip") => BackendChoice::Hip,

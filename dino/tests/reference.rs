@@ -192,3 +192,27 @@ fn a_bad_input_size_or_layer_is_an_error() {
     assert!(e.to_string().contains("blocks 1 to 2"), "{e}");
     assert!(vit.forward(x(56, 56), Some(0)).is_err());
 }
+
+#[test]
+fn random_weights_have_the_released_shapes() {
+    let w = x0_dino::Weights::random(Variant::Small, false).unwrap();
+    let c = w.config.clone();
+    assert_eq!(
+        (c.dim, c.depth, c.heads, c.ffn_hidden, c.pos_grid),
+        (384, 12, 6, 1536, 37)
+    );
+    assert_eq!(c.name(), "dinov2-vits14");
+    let dev = Default::default();
+    let vit = Vit::<Cpu>::load(w, &dev).unwrap();
+    let x = burn::tensor::Tensor::<Cpu, 4>::zeros([1, 3, 42, 28], &dev);
+    let t = vit.forward(x, Some(2)).unwrap();
+    assert_eq!(t.patches.dims(), [1, 6, 384]);
+    let g = x0_dino::Weights::random(Variant::Giant, true)
+        .unwrap()
+        .config;
+    assert_eq!(
+        (g.ffn_hidden, g.registers, g.ffn),
+        (4096, 4, x0_dino::Ffn::SwiGlu)
+    );
+    assert!(x0_dino::Weights::random(Variant::Custom, false).is_none());
+}

@@ -73,6 +73,19 @@ pub trait FeatureExtractor: Send + Sync {
     fn stride(&self) -> u32;
     /// Descriptors of the patches whose centre lies on `mask`; unit length where valid.
     fn describe(&self, image: &Image, mask: &[bool]) -> Result<DenseDescriptors, BankError>;
+    /// [`FeatureExtractor::describe`] of several images (a bank's templates, a detection's
+    /// in-plane crops), in order; an extractor that batches overrides it.
+    fn describe_many(
+        &self,
+        images: &[Image],
+        masks: &[&[bool]],
+    ) -> Result<Vec<DenseDescriptors>, BankError> {
+        images
+            .iter()
+            .zip(masks)
+            .map(|(i, m)| self.describe(i, m))
+            .collect()
+    }
 }
 
 /// The built-in descriptor ([`x0_kernels::features`]) on an [`Engine`].
@@ -475,6 +488,9 @@ pub fn build(
     let model = engine
         .load(std::borrow::Cow::Borrowed(g))
         .map_err(|e| BankError::Render(e.to_string()))?;
+    // Every template rendered first, then described together (a batching extractor sends
+    // them through its network a batch at a time).
+    let mut views = Vec::new();
     for dir in icosphere(cfg.icosphere_level) {
         let eye = c + dir * dist;
         let up = if dir.z.abs() > 0.95 {
@@ -488,14 +504,20 @@ pub fn build(
             .render(&model, &cam, &pose, [0.0; 3])
             .map_err(|e| BankError::Render(e.to_string()))?;
         let (mask, depth) = out.silhouette_and_depth();
-        let d = extractor.describe(
-            &Image {
-                width: size,
-                height: size,
-                rgb: &out.color,
-            },
-            &mask,
-        )?;
+        views.push((p, pose, out.color, mask, depth));
+    }
+    let images: Vec<Image> = views
+        .iter()
+        .map(|v| Image {
+            width: size,
+            height: size,
+            rgb: &v.2,
+        })
+        .collect();
+    let masks: Vec<&[bool]> = views.iter().map(|v| v.3.as_slice()).collect();
+    let described = extractor.describe_many(&images, &masks)?;
+    drop(images);
+    for ((p, pose, color, mask, depth), d) in views.into_iter().zip(described) {
         let t_idx = bank.templates.len() as u32;
         for (i, valid) in d.valid.iter().enumerate() {
             if !valid {
@@ -516,8 +538,7 @@ pub fn build(
         }
         bank.templates.push(Template {
             pose: pose_of(&pose),
-            rgb: out
-                .color
+            rgb: color
                 .iter()
                 .map(|&x| (x.clamp(0.0, 1.0) * 255.0).round() as u8)
                 .collect(),

@@ -90,6 +90,31 @@ impl FeatureExtractor for DinoV2 {
             .describe(image.rgb, mask, image.width, image.height)
             .map_err(|e| BankError::Extract(e.to_string()))
     }
+    /// Batched through the network ([`x0_dino::extractor::BATCH`] per pass) where the images
+    /// share a size, as a bank's templates and a detection's crops do.
+    fn describe_many(
+        &self,
+        images: &[Image],
+        masks: &[&[bool]],
+    ) -> Result<Vec<DenseDescriptors>, BankError> {
+        let Some(first) = images.first() else {
+            return Ok(vec![]);
+        };
+        if images
+            .iter()
+            .any(|i| (i.width, i.height) != (first.width, first.height))
+        {
+            return images
+                .iter()
+                .zip(masks)
+                .map(|(i, m)| self.describe(i, m))
+                .collect();
+        }
+        let rgbs: Vec<&[f32]> = images.iter().map(|i| i.rgb).collect();
+        self.0
+            .describe_many(&rgbs, masks, first.width, first.height)
+            .map_err(|e| BankError::Extract(e.to_string()))
+    }
 }
 
 /// The extractor of one bank's stride (the built-in one) or the loaded ViT.
@@ -110,6 +135,13 @@ impl FeatureExtractor for ExtractorRef<'_> {
     }
     fn describe(&self, image: &Image, mask: &[bool]) -> Result<DenseDescriptors, BankError> {
         self.inner().describe(image, mask)
+    }
+    fn describe_many(
+        &self,
+        images: &[Image],
+        masks: &[&[bool]],
+    ) -> Result<Vec<DenseDescriptors>, BankError> {
+        self.inner().describe_many(images, masks)
     }
 }
 

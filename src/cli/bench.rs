@@ -23,6 +23,10 @@ pub enum Bench {
     /// The RANSAC PnP solver alone: a problem file (JSONL in, JSONL out) or the synthetic
     /// success/time table, optionally against poselib in the same run.
     Pnp(super::bench_pnp::Args),
+    /// DINOv2 describing crops (batched) on the selected engine and on the CPU reference in
+    /// the same run, against the built-in descriptor on the same crops: ms per crop, per bank,
+    /// per image.
+    Features(super::bench_features::Args),
 }
 
 #[derive(clap::Args)]
@@ -84,6 +88,7 @@ pub fn run(b: Bench) -> anyhow::Result<u8> {
         Bench::Kernels(a) => super::bench_kernels::run(a),
         Bench::Onboard(a) => super::bench_onboard::run(a),
         Bench::Pnp(a) => super::bench_pnp::run(a),
+        Bench::Features(a) => super::bench_features::run(a),
     }
 }
 

@@ -2,6 +2,7 @@
 
 mod bank;
 mod bench;
+mod bench_features;
 mod bench_kernels;
 mod bench_onboard;
 mod bench_pnp;

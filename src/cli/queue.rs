@@ -189,6 +189,21 @@ pub async fn plan(a: &PlanArgs) -> anyhow::Result<RunConfig> {
                 std::fs::rename(&cfg.db_path, &aside).with_context(|| {
                     format!("moving the stale queue {} aside", cfg.db_path.display())
                 })?;
+                // Its write-ahead log and shared-memory index go with it: SQLite would
+                // otherwise replay the old log into the new database (a disk I/O error).
+                for suffix in ["-wal", "-shm"] {
+                    let side = |p: &Path| {
+                        let mut s = p.as_os_str().to_owned();
+                        s.push(suffix);
+                        PathBuf::from(s)
+                    };
+                    let from = side(&cfg.db_path);
+                    if from.exists() {
+                        std::fs::rename(&from, side(&aside)).with_context(|| {
+                            format!("moving the stale queue's {} aside", from.display())
+                        })?;
+                    }
+                }
                 eprintln!(
                     "warning: {} held the queue of an earlier run at this path; moved it to {}",
                     cfg.db_path.display(),

@@ -52,6 +52,9 @@ pub(super) fn retrieve(
     let mut crops = Vec::with_capacity(steps);
     let mut votes: Vec<Vote> = Vec::new();
     let mut novelty = f64::NAN;
+    // Every in-plane crop sampled first, then described together (a batching extractor
+    // sends them through its network in one pass).
+    let mut sampled = Vec::with_capacity(steps);
     for a in 0..steps {
         let frame = CropFrame::around(
             det.bbox,
@@ -64,16 +67,21 @@ pub(super) fn retrieve(
         } else {
             frame.sample(det.rgb, det.mask, det.width, det.height)
         };
-        let d = extractor
-            .describe(
-                &Image {
-                    width: bank.template_size,
-                    height: bank.template_size,
-                    rgb: &rgb_a,
-                },
-                &mask_a,
-            )
-            .map_err(|e| e.to_string())?;
+        sampled.push((frame, rgb_a, mask_a));
+    }
+    let images: Vec<Image> = sampled
+        .iter()
+        .map(|s| Image {
+            width: bank.template_size,
+            height: bank.template_size,
+            rgb: &s.1,
+        })
+        .collect();
+    let masks: Vec<&[bool]> = sampled.iter().map(|s| s.2.as_slice()).collect();
+    let described = extractor
+        .describe_many(&images, &masks)
+        .map_err(|e| e.to_string())?;
+    for (a, ((frame, _, _), d)) in sampled.iter().zip(described).enumerate() {
         let q_idx: Vec<usize> = (0..d.valid.len()).filter(|&i| d.valid[i]).collect();
         if q_idx.len() < 4 {
             crops.push(InPlaneCrop {
