@@ -558,7 +558,11 @@ fn a_new_run_at_an_old_path_starts_with_its_own_queue() {
         .iter()
         .map(|e| e.file_name().to_string_lossy().into_owned())
         .collect();
-    assert_eq!(aside.len(), 3, "the old queue, its log and index are kept aside: {names:?}");
+    assert_eq!(
+        aside.len(),
+        3,
+        "the old queue, its log and index are kept aside: {names:?}"
+    );
     assert!(names.iter().any(|n| n.ends_with("-wal")), "{names:?}");
 }
 
