@@ -97,6 +97,18 @@ pub enum PosInterp {
     SizeAntialias,
 }
 
+impl PosInterp {
+    /// How a model's source resizes its grid: the register models by size, antialiased (both
+    /// sources); otherwise the official release by its offset scale, `transformers` by size.
+    pub fn of_source(official: bool, registers: usize) -> PosInterp {
+        match (official, registers) {
+            (_, 1..) => PosInterp::SizeAntialias,
+            (true, 0) => PosInterp::OffsetScale,
+            (false, 0) => PosInterp::Size,
+        }
+    }
+}
+
 /// Everything the forward pass needs to know about a model's shape.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VitConfig {
@@ -137,11 +149,7 @@ impl VitConfig {
             registers: if registers { 4 } else { 0 },
             pos_grid: 37,
             eps: 1e-6,
-            interp: if registers {
-                PosInterp::SizeAntialias
-            } else {
-                PosInterp::OffsetScale
-            },
+            interp: PosInterp::of_source(true, usize::from(registers) * 4),
         })
     }
 

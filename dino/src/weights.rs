@@ -203,26 +203,26 @@ fn is_pytorch(path: &Path) -> Result<bool, DinoError> {
 }
 
 fn read_snapshots(path: &Path) -> Result<BTreeMap<String, HostTensor>, DinoError> {
-    let snapshots = if is_pytorch(path)? {
-        let mut store = PytorchStore::from_file(path);
-        store
-            .get_all_snapshots()
-            .map_err(|e| open_err(path, e))?
-            .iter()
-            .map(|(k, s)| (k.clone(), host(path, k, s)))
-            .collect::<Vec<_>>()
+    if is_pytorch(path)? {
+        host_tensors(path, &mut PytorchStore::from_file(path))
     } else {
-        let mut store = SafetensorsStore::from_file(path);
-        store
-            .get_all_snapshots()
-            .map_err(|e| open_err(path, e))?
-            .iter()
-            .map(|(k, s)| (k.clone(), host(path, k, s)))
-            .collect::<Vec<_>>()
-    };
-    snapshots
-        .into_iter()
-        .map(|(k, t)| t.map(|t| (k, t)))
+        host_tensors(path, &mut SafetensorsStore::from_file(path))
+    }
+}
+
+/// Every tensor of `store` (the file at `path`) on the host as f32.
+fn host_tensors<S: ModuleStore>(
+    path: &Path,
+    store: &mut S,
+) -> Result<BTreeMap<String, HostTensor>, DinoError>
+where
+    S::Error: std::fmt::Display,
+{
+    store
+        .get_all_snapshots()
+        .map_err(|e| open_err(path, e))?
+        .iter()
+        .map(|(k, s)| Ok((k.clone(), host(path, k, s)?)))
         .collect()
 }
 
@@ -577,10 +577,6 @@ fn infer_config(
         registers,
         pos_grid,
         eps: hf.and_then(|c| c.layer_norm_eps).unwrap_or(1e-6),
-        interp: match (layout, registers) {
-            (_, 1..) => PosInterp::SizeAntialias,
-            (Layout::Official, 0) => PosInterp::OffsetScale,
-            (Layout::HuggingFace, 0) => PosInterp::Size,
-        },
+        interp: PosInterp::of_source(layout == Layout::Official, registers),
     })
 }
