@@ -422,6 +422,16 @@ fn pose_of(p: &Pose) -> [f64; 12] {
     a
 }
 
+/// A template rendered, before it is described.
+struct TemplateView {
+    /// Camera from model (the look-at pose) and the kernels' form of it.
+    p: x0_core::geom::Pose,
+    pose: Pose,
+    color: Vec<f32>,
+    mask: Vec<bool>,
+    depth: Vec<f32>,
+}
+
 /// Renders the templates from `g` and describes them.
 pub fn build(
     engine: &Engine,
@@ -504,20 +514,33 @@ pub fn build(
             .render(&model, &cam, &pose, [0.0; 3])
             .map_err(|e| BankError::Render(e.to_string()))?;
         let (mask, depth) = out.silhouette_and_depth();
-        views.push((p, pose, out.color, mask, depth));
+        views.push(TemplateView {
+            p,
+            pose,
+            color: out.color,
+            mask,
+            depth,
+        });
     }
     let images: Vec<Image> = views
         .iter()
         .map(|v| Image {
             width: size,
             height: size,
-            rgb: &v.2,
+            rgb: &v.color,
         })
         .collect();
-    let masks: Vec<&[bool]> = views.iter().map(|v| v.3.as_slice()).collect();
+    let masks: Vec<&[bool]> = views.iter().map(|v| v.mask.as_slice()).collect();
     let described = extractor.describe_many(&images, &masks)?;
     drop(images);
-    for ((p, pose, color, mask, depth), d) in views.into_iter().zip(described) {
+    for (view, d) in views.into_iter().zip(described) {
+        let TemplateView {
+            p,
+            pose,
+            color,
+            mask,
+            depth,
+        } = view;
         let t_idx = bank.templates.len() as u32;
         for (i, valid) in d.valid.iter().enumerate() {
             if !valid {

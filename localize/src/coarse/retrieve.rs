@@ -38,6 +38,40 @@ pub(super) struct Retrieval {
     pub novelty: f64,
 }
 
+/// One in-plane crop of a detection, resampled to the template size.
+struct Sampled {
+    frame: CropFrame,
+    rgb: Vec<f32>,
+    mask: Vec<bool>,
+}
+
+/// The detection's crops at the coarse stage's in-plane angles (`upright`: the one at 0,
+/// already sampled).
+fn sample_crops(
+    det: &Detection,
+    size: u32,
+    cfg: &CoarseConfig,
+    upright: (&[f32], &[bool]),
+) -> Vec<Sampled> {
+    let steps = cfg.in_plane_steps.max(1);
+    (0..steps)
+        .map(|a| {
+            let frame = CropFrame::around(
+                det.bbox,
+                size,
+                cfg.crop_fill,
+                std::f64::consts::TAU * a as f64 / steps as f64,
+            );
+            let (rgb, mask) = if a == 0 {
+                (upright.0.to_vec(), upright.1.to_vec())
+            } else {
+                frame.sample(det.rgb, det.mask, det.width, det.height)
+            };
+            Sampled { frame, rgb, mask }
+        })
+        .collect()
+}
+
 /// The in-plane crops and the template votes; `None` when the upright crop has too few valid
 /// patches to say anything.
 pub(super) fn retrieve(
@@ -54,34 +88,20 @@ pub(super) fn retrieve(
     let mut novelty = f64::NAN;
     // Every in-plane crop sampled first, then described together (a batching extractor
     // sends them through its network in one pass).
-    let mut sampled = Vec::with_capacity(steps);
-    for a in 0..steps {
-        let frame = CropFrame::around(
-            det.bbox,
-            bank.template_size,
-            cfg.crop_fill,
-            std::f64::consts::TAU * a as f64 / steps as f64,
-        );
-        let (rgb_a, mask_a) = if a == 0 {
-            (upright.0.to_vec(), upright.1.to_vec())
-        } else {
-            frame.sample(det.rgb, det.mask, det.width, det.height)
-        };
-        sampled.push((frame, rgb_a, mask_a));
-    }
+    let sampled = sample_crops(det, bank.template_size, cfg, upright);
     let images: Vec<Image> = sampled
         .iter()
         .map(|s| Image {
             width: bank.template_size,
             height: bank.template_size,
-            rgb: &s.1,
+            rgb: &s.rgb,
         })
         .collect();
-    let masks: Vec<&[bool]> = sampled.iter().map(|s| s.2.as_slice()).collect();
+    let masks: Vec<&[bool]> = sampled.iter().map(|s| s.mask.as_slice()).collect();
     let described = extractor
         .describe_many(&images, &masks)
         .map_err(|e| e.to_string())?;
-    for (a, ((frame, _, _), d)) in sampled.iter().zip(described).enumerate() {
+    for (a, (Sampled { frame, .. }, d)) in sampled.iter().zip(described).enumerate() {
         let q_idx: Vec<usize> = (0..d.valid.len()).filter(|&i| d.valid[i]).collect();
         if q_idx.len() < 4 {
             crops.push(InPlaneCrop {
