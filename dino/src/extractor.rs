@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use burn::tensor::backend::Backend;
+use burn_tensor::backend::Backend;
 use x0_kernels::engine::Engine;
 use x0_kernels::features::DenseDescriptors;
 

@@ -1,7 +1,7 @@
 //! Crops to the network's input: RGB in 0..1, interleaved, to ImageNet-normalised planes.
 
-use burn::tensor::backend::Backend;
-use burn::tensor::{Tensor, TensorData};
+use burn_tensor::backend::Backend;
+use burn_tensor::{Tensor, TensorData};
 
 use crate::error::DinoError;
 

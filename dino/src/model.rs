@@ -6,9 +6,9 @@
 use std::collections::HashMap;
 use std::sync::Mutex;
 
-use burn::tensor::activation::{gelu, silu, softmax};
-use burn::tensor::backend::Backend;
-use burn::tensor::{Tensor, TensorData};
+use burn_tensor::activation::{gelu, silu, softmax};
+use burn_tensor::backend::Backend;
+use burn_tensor::{Tensor, TensorData};
 
 use crate::config::{Ffn, PATCH, VitConfig};
 use crate::error::DinoError;

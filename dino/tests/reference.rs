@@ -6,8 +6,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use burn::tensor::backend::Backend;
 use burn_store::{ModuleStore, SafetensorsStore};
+use burn_tensor::backend::Backend;
 use x0_dino::{Cpu, DinoError, Layout, PosInterp, Variant, Vit, image, weights};
 
 fn fixture(rel: &str) -> PathBuf {
@@ -75,8 +75,8 @@ fn check_model<B: Backend>(rel: &str, tag: &str, device: &B::Device) {
     for (k, (name, shape)) in INPUTS.iter().enumerate() {
         let [n, _, h, wd] = *shape;
         // The script's inputs are already planes; the test feeds them as such.
-        let x = burn::tensor::Tensor::<B, 4>::from_data(
-            burn::tensor::TensorData::new(input(k, *shape), *shape),
+        let x = burn_tensor::Tensor::<B, 4>::from_data(
+            burn_tensor::TensorData::new(input(k, *shape), *shape),
             device,
         );
         for (layer, layers) in [("last", None), ("1", Some(1))] {
@@ -185,7 +185,7 @@ fn a_bad_input_size_or_layer_is_an_error() {
     let w = weights::read(&fixture("tiny/hf/model.safetensors")).unwrap();
     let dev = Default::default();
     let vit = Vit::<Cpu>::load(w, &dev).unwrap();
-    let x = |h: usize, w: usize| burn::tensor::Tensor::<Cpu, 4>::zeros([1, 3, h, w], &dev);
+    let x = |h: usize, w: usize| burn_tensor::Tensor::<Cpu, 4>::zeros([1, 3, h, w], &dev);
     let e = vit.forward(x(50, 56), None).err().unwrap();
     assert!(e.to_string().contains("multiple of 14"), "{e}");
     let e = vit.forward(x(56, 56), Some(3)).err().unwrap();
@@ -204,7 +204,7 @@ fn random_weights_have_the_released_shapes() {
     assert_eq!(c.name(), "dinov2-vits14");
     let dev = Default::default();
     let vit = Vit::<Cpu>::load(w, &dev).unwrap();
-    let x = burn::tensor::Tensor::<Cpu, 4>::zeros([1, 3, 42, 28], &dev);
+    let x = burn_tensor::Tensor::<Cpu, 4>::zeros([1, 3, 42, 28], &dev);
     let t = vit.forward(x, Some(2)).unwrap();
     assert_eq!(t.patches.dims(), [1, 6, 384]);
     let g = x0_dino::Weights::random(Variant::Giant, true)
