@@ -26,27 +26,24 @@ pub enum Variant {
 }
 
 impl Variant {
-    /// The release whose width is `dim`, and the block count it has.
-    pub fn from_dim(dim: usize) -> (Variant, Option<usize>) {
-        match dim {
-            384 => (Variant::Small, Some(12)),
-            768 => (Variant::Base, Some(12)),
-            1024 => (Variant::Large, Some(24)),
-            1536 => (Variant::Giant, Some(40)),
-            _ => (Variant::Custom, None),
-        }
+    const RELEASED: [Variant; 4] = [
+        Variant::Small,
+        Variant::Base,
+        Variant::Large,
+        Variant::Giant,
+    ];
+
+    /// The release of this width and depth, else `Custom`.
+    pub fn of(dim: usize, depth: usize) -> Variant {
+        Self::RELEASED
+            .into_iter()
+            .find(|v| v.released().is_some_and(|r| (r.0, r.1) == (dim, depth)))
+            .unwrap_or(Variant::Custom)
     }
 
     /// The variant a short name (`vits14`, `vitb14`, `vitl14`, `vitg14`) names.
     pub fn from_name(name: &str) -> Option<Variant> {
-        [
-            Variant::Small,
-            Variant::Base,
-            Variant::Large,
-            Variant::Giant,
-        ]
-        .into_iter()
-        .find(|v| v.as_str() == name)
+        Self::RELEASED.into_iter().find(|v| v.as_str() == name)
     }
 
     /// Width, blocks, heads and feed-forward of a released variant.

@@ -226,23 +226,23 @@ fn unit_descriptors(
     rows: usize,
     dim: usize,
 ) -> DenseDescriptors {
-    let mut valid = vec![false; cols * rows];
+    let mut out = DenseDescriptors {
+        grid_w: cols as u32,
+        grid_h: rows as u32,
+        stride: PATCH as u32,
+        desc: Vec::new(),
+        valid: vec![false; cols * rows],
+    };
     for (p, d) in desc.chunks_exact_mut(dim).enumerate() {
-        let (gx, gy) = (p % cols, p / cols);
-        let (cx, cy) = (gx * PATCH + PATCH / 2, gy * PATCH + PATCH / 2);
+        let (cx, cy) = out.centre(p);
         let norm = d.iter().map(|v| v * v).sum::<f32>().sqrt();
-        if mask[cy * width + cx] && norm > 0.0 {
+        if mask[cy as usize * width + cx as usize] && norm > 0.0 {
             d.iter_mut().for_each(|v| *v /= norm);
-            valid[p] = true;
+            out.valid[p] = true;
         } else {
             d.iter_mut().for_each(|v| *v = 0.0);
         }
     }
-    DenseDescriptors {
-        grid_w: cols as u32,
-        grid_h: rows as u32,
-        stride: PATCH as u32,
-        desc,
-        valid,
-    }
+    out.desc = desc;
+    out
 }

@@ -10,7 +10,6 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use burn_store::{ModuleStore, PytorchStore, SafetensorsStore, TensorSnapshot};
-use sha2::{Digest, Sha256};
 
 use crate::config::{Ffn, HEAD_DIM, HfConfig, PATCH, PosInterp, Variant, VitConfig};
 use crate::error::{DinoError, path_str};
@@ -72,17 +71,12 @@ impl Weights {
     pub fn random(variant: Variant, registers: bool) -> Option<Weights> {
         let config = VitConfig::released(variant, registers)?;
         let (dim, depth, ffn, hidden) = (config.dim, config.depth, config.ffn, config.ffn_hidden);
-        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rng = x0_core::rng::Rng::new(0xd1a0);
         let mut tensors = BTreeMap::new();
         let mut put = |key: String, shape: Vec<usize>, scale: f32, offset: f32| {
             let n = shape.iter().product();
             let data = (0..n)
-                .map(|_| {
-                    state = state
-                        .wrapping_mul(6364136223846793005)
-                        .wrapping_add(1442695040888963407);
-                    offset + scale * ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5)
-                })
+                .map(|_| offset + scale * (rng.f64() as f32 - 0.5))
                 .collect();
             tensors.insert(
                 key.clone(),
@@ -150,11 +144,12 @@ const HF_PREFIXES: [&str; 2] = ["dinov2.", "dinov2_with_registers."];
 
 /// Reads `path` (a PyTorch checkpoint or a safetensors file, told apart by their first bytes).
 pub fn read(path: &Path) -> Result<Weights, DinoError> {
-    let sha256 = file_sha256(path)?;
+    let sha256 = x0_core::fsutil::sha256_file(path).map_err(|e| open_err(path, e))?;
     let raw = read_snapshots(path)?;
     let layout = detect_layout(path, &raw)?;
     let tensors = match layout {
-        Layout::Official => official_tensors(path, raw)?,
+        // Official names are the canonical ones; `mask_token` (training only) is never taken.
+        Layout::Official => raw,
         Layout::HuggingFace => hf_tensors(path, raw)?,
     };
     let hf = read_hf_config(path)?;
@@ -173,24 +168,6 @@ fn open_err(path: &Path, message: impl std::fmt::Display) -> DinoError {
         path: path_str(path),
         message: message.to_string(),
     }
-}
-
-fn file_sha256(path: &Path) -> Result<String, DinoError> {
-    let mut file = std::fs::File::open(path).map_err(|e| open_err(path, e))?;
-    let mut hasher = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = file.read(&mut buf).map_err(|e| open_err(path, e))?;
-        if n == 0 {
-            break;
-        }
-        hasher.update(&buf[..n]);
-    }
-    Ok(hasher
-        .finalize()
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect())
 }
 
 /// A zip archive (`torch.save` since 1.6) or a legacy pickle is PyTorch; anything else is tried
@@ -286,15 +263,6 @@ fn detect_layout(path: &Path, raw: &BTreeMap<String, HostTensor>) -> Result<Layo
     })
 }
 
-/// Official names are the canonical ones; `mask_token` (used only in training) is dropped.
-fn official_tensors(
-    _path: &Path,
-    mut raw: BTreeMap<String, HostTensor>,
-) -> Result<BTreeMap<String, HostTensor>, DinoError> {
-    raw.remove("mask_token");
-    Ok(raw)
-}
-
 /// Hugging Face names mapped onto the official ones, query, key and value stacked into `qkv`.
 fn hf_tensors(
     path: &Path,
@@ -350,7 +318,8 @@ const HF_TOP: [(&str, &str); 7] = [
     ("layernorm.bias", "norm.bias"),
 ];
 
-/// The same inside a block (`encoder.layer.N.…` and `blocks.N.…`), query/key/value aside.
+/// The same inside a block (`encoder.layer.N.…` and `blocks.N.…`); the query's names stand
+/// for the stacked `qkv` (key and value are stacked onto it before this table is read).
 const HF_BLOCK: [(&str, &str); 18] = [
     ("norm1.weight", "norm1.weight"),
     ("norm1.bias", "norm1.bias"),
@@ -380,7 +349,7 @@ fn hf_name(key: &str) -> Option<String> {
     }
     let rest = key.strip_prefix("encoder.layer.")?;
     let (block, rest) = rest.split_once('.')?;
-    let (_, off) = HF_BLOCK[..16].iter().find(|(hf, _)| *hf == rest)?;
+    let (_, off) = HF_BLOCK.iter().find(|(hf, _)| *hf == rest)?;
     Some(format!("blocks.{block}.{off}"))
 }
 
@@ -562,13 +531,8 @@ fn infer_config(
             message: format!("hidden_act `{act}`: only `gelu` (the released models') is built"),
         });
     }
-    let (variant, released_depth) = Variant::from_dim(dim);
-    let variant = match released_depth {
-        Some(d) if d == depth => variant,
-        _ => Variant::Custom,
-    };
     Ok(VitConfig {
-        variant,
+        variant: Variant::of(dim, depth),
         dim,
         depth,
         heads,

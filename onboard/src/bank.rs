@@ -80,12 +80,21 @@ pub trait FeatureExtractor: Send + Sync {
         images: &[Image],
         masks: &[&[bool]],
     ) -> Result<Vec<DenseDescriptors>, BankError> {
-        images
-            .iter()
-            .zip(masks)
-            .map(|(i, m)| self.describe(i, m))
-            .collect()
+        describe_each(self, images, masks)
     }
+}
+
+/// Each image described on its own, in order (what an extractor that does not batch does).
+pub fn describe_each<E: FeatureExtractor + ?Sized>(
+    extractor: &E,
+    images: &[Image],
+    masks: &[&[bool]],
+) -> Result<Vec<DenseDescriptors>, BankError> {
+    images
+        .iter()
+        .zip(masks)
+        .map(|(i, m)| extractor.describe(i, m))
+        .collect()
 }
 
 /// The built-in descriptor ([`x0_kernels::features`]) on an [`Engine`].
@@ -94,9 +103,14 @@ pub struct GradientColour<'e> {
     pub stride: u32,
 }
 
+impl GradientColour<'_> {
+    /// The name of its banks before the stride (`gradient-colour-v1/s4`).
+    pub const NAME: &'static str = "gradient-colour-v1";
+}
+
 impl FeatureExtractor for GradientColour<'_> {
     fn name(&self) -> String {
-        format!("gradient-colour-v1/s{}", self.stride)
+        format!("{}/s{}", GradientColour::NAME, self.stride)
     }
     fn dim(&self) -> usize {
         x0_kernels::features::DIM

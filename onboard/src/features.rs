@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use x0_kernels::engine::Engine;
 use x0_kernels::features::DenseDescriptors;
 
-use crate::bank::{BankError, FeatureBank, FeatureExtractor, GradientColour, Image};
+use crate::bank::{BankError, FeatureBank, FeatureExtractor, GradientColour, Image, describe_each};
 
 /// The descriptor families.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -104,11 +104,7 @@ impl FeatureExtractor for DinoV2 {
             .iter()
             .any(|i| (i.width, i.height) != (first.width, first.height))
         {
-            return images
-                .iter()
-                .zip(masks)
-                .map(|(i, m)| self.describe(i, m))
-                .collect();
+            return describe_each(self, images, masks);
         }
         let rgbs: Vec<&[f32]> = images.iter().map(|i| i.rgb).collect();
         self.0
@@ -154,9 +150,6 @@ impl ExtractorRef<'_> {
     }
 }
 
-/// The name prefix of every bank the built-in descriptor made (its stride follows).
-const GRADIENT_PREFIX: &str = "gradient-colour-v1/";
-
 impl<'e> Extractor<'e> {
     /// Opens the extractor `spec` names on `engine` (DINOv2: its weights loaded onto the
     /// engine's device).
@@ -187,7 +180,7 @@ impl<'e> Extractor<'e> {
     /// The name the banks of this extractor carry (the built-in one: without its stride).
     pub fn name(&self) -> String {
         match self {
-            Extractor::Gradient(_) => GRADIENT_PREFIX.trim_end_matches('/').to_string(),
+            Extractor::Gradient(_) => GradientColour::NAME.to_string(),
             Extractor::Dinov2(d) => d.name(),
         }
     }
@@ -196,7 +189,10 @@ impl<'e> Extractor<'e> {
     /// that says which extractor made it.
     pub fn check(&self, bank: &FeatureBank) -> Result<(), BankError> {
         let ok = match self {
-            Extractor::Gradient(_) => bank.extractor.starts_with(GRADIENT_PREFIX),
+            Extractor::Gradient(_) => bank
+                .extractor
+                .strip_prefix(GradientColour::NAME)
+                .is_some_and(|rest| rest.starts_with('/')),
             Extractor::Dinov2(d) => bank.extractor == d.name(),
         };
         if ok {

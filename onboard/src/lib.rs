@@ -197,6 +197,8 @@ fn fit_and_write(
 ) -> Result<(fit::FitReport, bank::BankReport), OnboardError> {
     let cfg = &all.fit;
     let (on_progress, resume) = (hooks.progress, hooks.resume.as_ref());
+    // Opened first: a wrong weight file fails the job at once, not after minutes of fitting.
+    let extractor = features::Extractor::open(&all.bank.features, engine)?;
     let t = std::time::Instant::now();
     let h = hull::carve(views, cfg.hull_resolution);
     if h.centers.is_empty() {
@@ -223,7 +225,6 @@ fn fit_and_write(
     report.stage_ms.insert("hull".into(), hull_ms);
     gsply::write(&out_dir.join("gaussians.ply"), &g)?;
     let t = std::time::Instant::now();
-    let extractor = features::Extractor::open(&all.bank.features, engine)?;
     let b = bank::build(
         engine,
         &g,

@@ -170,15 +170,16 @@ pub async fn plan(a: &PlanArgs) -> anyhow::Result<RunConfig> {
     let cfg = match run.read_config() {
         Ok(c) => c,
         Err(_) => {
+            let features = a.eval.features.spec()?;
             let cfg = RunConfig {
                 dataset: a.dataset.as_ref().map(|d| d.display().to_string()),
                 split: Some(a.split.clone()),
                 task: Some(a.task.to_string()),
                 db_path: a.db.clone().unwrap_or_else(|| run.default_db_path()),
                 created_at_ms: x0_coordinator::db::now_ms(),
-                features: Some(a.eval.features.features.as_str().to_string()),
-                weights: a.eval.features.spec()?.weights,
-                layer: a.eval.features.layer,
+                features: Some(features.features.as_str().to_string()),
+                weights: features.weights,
+                layer: features.layer,
             };
             // A new run whose queue path already holds a database: the leftover of an earlier
             // run at the same path (its folder deleted). Keep it aside, never extend it.

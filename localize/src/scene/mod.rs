@@ -215,7 +215,12 @@ pub(crate) struct ObjectModel {
     pub symmetry: Symmetry,
 }
 
-fn load_object(engine: &Engine, dir: &Path, obj_id: u32) -> Result<ObjectModel, EvalError> {
+fn load_object(
+    engine: &Engine,
+    dir: &Path,
+    obj_id: u32,
+    extractor: &Extractor,
+) -> Result<ObjectModel, EvalError> {
     let d = dir.join(format!("obj_{obj_id:06}"));
     let ply = d.join("gaussians.ply");
     let bank = d.join("bank.x0fb");
@@ -225,7 +230,6 @@ fn load_object(engine: &Engine, dir: &Path, obj_id: u32) -> Result<ObjectModel, 
             d.display()
         )));
     }
-    let gaussians = x0_onboard::gsply::read(&ply).map_err(|e| EvalError::Missing(e.to_string()))?;
     let bank = FeatureBank::read(&bank).map_err(|e| EvalError::Missing(e.to_string()))?;
     if bank.obj_id != obj_id {
         return Err(EvalError::Missing(format!(
@@ -234,6 +238,11 @@ fn load_object(engine: &Engine, dir: &Path, obj_id: u32) -> Result<ObjectModel, 
             bank.obj_id
         )));
     }
+    // Before any work on it: a bank of another extractor is refused.
+    extractor
+        .check(&bank)
+        .map_err(|e| EvalError::BadInput(e.to_string()))?;
+    let gaussians = x0_onboard::gsply::read(&ply).map_err(|e| EvalError::Missing(e.to_string()))?;
     let model = engine
         .load(std::borrow::Cow::Owned(gaussians))
         .map_err(|e| EvalError::Compute(format!("object {obj_id}: loading its model: {e}")))?;
@@ -421,10 +430,7 @@ fn load_models(
 ) -> Result<BTreeMap<u32, ObjectModel>, EvalError> {
     let mut models = BTreeMap::new();
     for &o in objects {
-        let mut m = load_object(engine, onboarding_dir, o)?;
-        extractor
-            .check(&m.bank)
-            .map_err(|e| EvalError::BadInput(e.to_string()))?;
+        let mut m = load_object(engine, onboarding_dir, o, extractor)?;
         m.symmetry = Symmetry::of_model(engine, &m.model, &m.bank, &cfg.coarse);
         tracing::info!(
             obj = o,
