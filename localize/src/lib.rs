@@ -8,6 +8,7 @@ pub mod coarse;
 pub mod compare;
 pub mod icp;
 pub mod pnp;
+pub mod recentre;
 pub mod refine;
 pub mod relight;
 pub mod scene;

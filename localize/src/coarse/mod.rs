@@ -64,6 +64,19 @@ pub struct CoarseConfig {
     /// the scene has depth; 0 = none.
     pub icp_candidates: usize,
     pub icp: crate::icp::IcpConfig,
+    /// Each turned candidate is also tried shifted in the image plane by up to this fraction
+    /// of the crop's side, where its silhouette lies best on the mask ([`crate::recentre`]),
+    /// and kept where it then verifies better: a turn keeps its seed's offset, and depth and
+    /// ICP leave a long box's slide along its axis free. The proposals are left as they are
+    /// (the fast path's confidence is theirs). 0 = no shift.
+    pub recentre_range: f64,
+    /// ... the best this many distinct candidates of each set of turns (those of the
+    /// seeds, the chosen one's own).
+    pub recentre_candidates: usize,
+    /// ... and only where the shift raises the silhouette IoU by at least this much: the
+    /// shift is for a pose misplaced by a good part of its size, not for the few pixels a
+    /// detector's ragged mask is off (the polish and the refinement fit those).
+    pub recentre_min_gain: f64,
     /// The best this many distinct candidates are also tried turned by the shape's
     /// self-similar turns ([`shape_turns`]), which a silhouette and depth cannot tell apart.
     pub turn_seeds: usize,
@@ -115,6 +128,9 @@ impl Default for CoarseConfig {
             relight: true,
             icp_candidates: 8,
             icp: crate::icp::IcpConfig::default(),
+            recentre_range: 0.25,
+            recentre_candidates: 8,
+            recentre_min_gain: 0.05,
             turn_seeds: 3,
             polish_seeds: 2,
             polish_iterations: 10,
@@ -356,6 +372,7 @@ pub fn coarse_pose(
         target: &target,
         cfg,
         diameter,
+        centre,
     };
     verifier.align_all(&mut cands);
     let mut scored = verifier.score_all(&cands);
@@ -483,6 +500,8 @@ struct Verifier<'a> {
     cfg: &'a CoarseConfig,
     /// The model's diameter (mm), what depth ICP scales its thresholds by.
     diameter: f64,
+    /// The model's centre (object frame), the point a shift in the image moves by as much.
+    centre: Vector3<f64>,
 }
 
 impl Verifier<'_> {
@@ -502,6 +521,53 @@ impl Verifier<'_> {
         for (c, a) in cands.iter_mut().zip(aligned) {
             if let Some(p) = a {
                 c.pose = p;
+            }
+        }
+    }
+
+    /// The best `cfg.recentre_candidates` distinct candidates shifted in the image plane
+    /// where their silhouettes lie best on the crop's mask (and moved along their rays to the
+    /// observed depth there, [`crate::recentre`]), each kept where it then verifies better
+    /// than its `scored`. Two batches of renders: one to find the shifts, one to score the
+    /// shifted poses.
+    fn recentre(&self, cands: &mut [Candidate], scored: &mut [(f64, f64)]) {
+        let side = self.target.cam.width as usize;
+        let range = (self.cfg.recentre_range * side as f64).round() as i32;
+        if range < 1 || cands.is_empty() {
+            return;
+        }
+        let all: Vec<Pose> = cands.iter().map(|c| c.pose).collect();
+        let chosen = verify::distinct_best(&all, scored, self.cfg.recentre_candidates);
+        let poses: Vec<Pose> = chosen.iter().map(|&i| all[i]).collect();
+        let Ok(outs) =
+            self.engine
+                .render_views(self.object.model, &self.target.cam, &poses, [0.0; 3])
+        else {
+            return;
+        };
+        let moved: Vec<(usize, Pose)> = outs
+            .iter()
+            .zip(&poses)
+            .zip(&chosen)
+            .filter_map(|((out, pose), &i)| {
+                let shift = crate::recentre::best_shift(&out.alpha, self.target.mask, side, range)?;
+                (shift.iou >= scored[i].1 + self.cfg.recentre_min_gain).then_some(())?;
+                let p = crate::recentre::shifted(out, self.target, pose, &self.centre, shift)?;
+                Some((i, p))
+            })
+            .collect();
+        let moved_poses: Vec<Pose> = moved.iter().map(|(_, p)| *p).collect();
+        let moved_scores = render_scores(
+            self.engine,
+            self.object.model,
+            self.target,
+            &moved_poses,
+            &self.cfg.score_weights(),
+        );
+        for ((i, p), s) in moved.into_iter().zip(moved_scores) {
+            if s.0 < scored[i].0 {
+                cands[i].pose = p;
+                scored[i] = s;
             }
         }
     }
@@ -559,7 +625,9 @@ impl Verifier<'_> {
             turned.extend(self.turned(&cands[i], &self.asymmetric_turns()));
         }
         self.align_all(&mut turned);
-        scored.extend(self.score_all(&turned));
+        let mut turned_scores = self.score_all(&turned);
+        self.recentre(&mut turned, &mut turned_scores);
+        scored.extend(turned_scores);
         cands.extend(turned);
     }
 
@@ -627,8 +695,9 @@ impl Verifier<'_> {
         scored: &mut Vec<(f64, f64)>,
     ) -> Result<(), String> {
         let first = cands.len();
-        let turned = self.aligned_turns(&cands[best_scored(scored)]);
-        let turned_scores = self.score_all(&turned);
+        let mut turned = self.aligned_turns(&cands[best_scored(scored)]);
+        let mut turned_scores = self.score_all(&turned);
+        self.recentre(&mut turned, &mut turned_scores);
         for (mut c, mut s) in turned.into_iter().zip(turned_scores) {
             self.icp_one(&mut c, &mut s);
             cands.push(c);
@@ -1092,6 +1161,7 @@ mod tests {
                 target: &target,
                 cfg: &cfg,
                 diameter: 80.0,
+                centre,
             };
             let start = candidates::turned(&centre, &cand, &[turn]).remove(0);
             // The ringed disc's sweep turns verify within a hair of it (here: when its own score
@@ -1256,5 +1326,88 @@ mod tests {
         let err = x0_core::geom::rotation_angle_between(&rb, r.matrix()).to_degrees();
         // 100° off, in 15° steps: the nearest turn is 5° from the truth.
         assert!(err < 6.0, "{err}");
+    }
+
+    #[test]
+    fn a_box_slid_along_its_long_axis_is_shifted_back_onto_its_silhouette() {
+        let engine = Engine::cpu("test");
+        let model = crate::testutil::textured_box();
+        let gt = crate::testutil::gt_pose();
+        let seen = Observed::of(&model, &gt);
+        let target = seen.target();
+        let bank = empty_bank();
+        let cfg = CoarseConfig::default();
+        let centre = crate::refine::model_centre(&model);
+        let symmetry = Symmetry {
+            turns: Vec::new(),
+            axes: Vec::new(),
+            centre,
+            shape_turns: Vec::new(),
+        };
+        let object = CoarseObject {
+            model: &Model::on_host(&model),
+            bank: &bank,
+            index: &engine.index(&bank.desc, bank.dim).unwrap(),
+            symmetry: &symmetry,
+        };
+        let verifier = Verifier {
+            engine: &engine,
+            object: &object,
+            target: &target,
+            cfg: &cfg,
+            diameter: 80.0,
+            centre,
+        };
+        // The right rotation, 14 mm along the box's 60 mm axis: depth alignment keeps it
+        // there (its faces slide along themselves).
+        let (r, t) = to_na(&gt);
+        let slid = kpose(&r, &(t + r * Vector3::new(14.0, 0.0, 0.0)));
+        let mut cands = vec![Candidate {
+            pose: slid,
+            evidence: PnpEvidence::NONE,
+            source: Source::Pnp,
+        }];
+        verifier.align_all(&mut cands);
+        let mut scored = verifier.score_all(&cands);
+        let before = scored[0];
+        verifier.recentre(&mut cands, &mut scored);
+        let off = |p: &Pose| (to_na(p).1 - t).norm();
+        assert!(off(&slid) > 13.0);
+        assert!(
+            off(&cands[0].pose) < 3.0,
+            "{} mm off after the shift",
+            off(&cands[0].pose)
+        );
+        assert!(
+            scored[0].0 < before.0 && scored[0].1 > before.1 + 0.1,
+            "{before:?} → {:?}",
+            scored[0]
+        );
+        // Where the silhouette already lies on the mask, nothing moves.
+        let mut at_gt = vec![Candidate {
+            pose: gt,
+            evidence: PnpEvidence::NONE,
+            source: Source::Pnp,
+        }];
+        let mut s = verifier.score_all(&at_gt);
+        verifier.recentre(&mut at_gt, &mut s);
+        assert_eq!(at_gt[0].pose.t, gt.t);
+        // Off: no shift.
+        let off_cfg = CoarseConfig {
+            recentre_range: 0.0,
+            ..CoarseConfig::default()
+        };
+        let verifier = Verifier {
+            cfg: &off_cfg,
+            ..verifier
+        };
+        let mut c = vec![Candidate {
+            pose: slid,
+            evidence: PnpEvidence::NONE,
+            source: Source::Pnp,
+        }];
+        let mut s = verifier.score_all(&c);
+        verifier.recentre(&mut c, &mut s);
+        assert_eq!(c[0].pose.t, slid.t);
     }
 }
