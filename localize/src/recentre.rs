@@ -6,7 +6,7 @@
 //! the foreign data: right rotations 15–37 mm off along the axis verified worse than a wrong
 //! half-turn fitted exactly).
 
-use x0_kernels::splat::{Camera, Pose, RenderOutput};
+use x0_kernels::splat::{Pose, RenderOutput};
 
 use crate::refine::Target;
 
@@ -74,7 +74,7 @@ pub fn best_shift(alpha: &[f32], mask: &[bool], side: usize, range: i32) -> Opti
 /// `centre` (object frame) keeps its depth and moves by the shift in the image. With depth,
 /// the shifted pose is then moved along its ray so that the render's depth meets the
 /// observed one under the shifted silhouette (the median difference, as
-/// [`crate::refine::align_depth`] does).
+/// [`crate::refine::align_depth`] does, [`crate::refine::moved_to_depth`]).
 pub fn shifted(
     out: &RenderOutput,
     t: &Target,
@@ -82,7 +82,7 @@ pub fn shifted(
     centre: &nalgebra::Vector3<f64>,
     shift: Shift,
 ) -> Option<Pose> {
-    let cam: &Camera = &t.cam;
+    let cam = &t.cam;
     let (r, tr) = crate::coarse::to_na(pose);
     let z = (r * centre + tr).z;
     if z <= 0.0 {
@@ -95,7 +95,7 @@ pub fn shifted(
         return Some(p);
     };
     let side = cam.width as i32;
-    let mut diff: Vec<f32> = (0..side * side)
+    let diff: Vec<f32> = (0..side * side)
         .filter_map(|i| {
             let (x, y) = (i % side + shift.dx, i / side + shift.dy);
             let j = (y >= 0 && x >= 0 && x < side && y < side).then(|| (y * side + x) as usize)?;
@@ -104,18 +104,7 @@ pub fn shifted(
                 .then(|| td.mm[j] - out.depth[i as usize] / al)
         })
         .collect();
-    if diff.len() < 16 || p.t[2] <= 0.0 {
-        return Some(p);
-    }
-    let mid = diff.len() / 2;
-    let (_, d, _) = diff.select_nth_unstable_by(mid, f32::total_cmp);
-    let s = (p.t[2] + *d as f64) / p.t[2];
-    if s.is_finite() && s > 0.2 && s < 5.0 {
-        for v in &mut p.t {
-            *v *= s;
-        }
-    }
-    Some(p)
+    Some(crate::refine::moved_to_depth(&p, diff).unwrap_or(p))
 }
 
 #[cfg(test)]

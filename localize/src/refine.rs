@@ -372,10 +372,16 @@ pub fn align_depths(engine: &Engine, g: &Model, t: &Target, poses: &[Pose]) -> V
 /// depth ([`align_depth`]).
 fn depth_aligned(out: &RenderOutput, t: &Target, pose: &Pose) -> Option<Pose> {
     let td = t.depth.as_ref()?;
-    let mut diff: Vec<f32> = (0..t.mask.len())
+    let diff: Vec<f32> = (0..t.mask.len())
         .filter(|&i| t.mask[i] && td.mm[i] > 0.0 && out.alpha[i] >= DEPTH_MIN_ALPHA)
         .map(|i| td.mm[i] - out.depth[i] / out.alpha[i])
         .collect();
+    moved_to_depth(pose, diff)
+}
+
+/// `pose` moved along its ray by the median of `diff` (observed minus rendered depth, mm,
+/// one per pixel both cover); `None` with fewer than 16 pixels or an implausible move.
+pub(crate) fn moved_to_depth(pose: &Pose, mut diff: Vec<f32>) -> Option<Pose> {
     if diff.len() < 16 || pose.t[2] <= 0.0 {
         return None;
     }

@@ -1362,11 +1362,7 @@ mod tests {
         // there (its faces slide along themselves).
         let (r, t) = to_na(&gt);
         let slid = kpose(&r, &(t + r * Vector3::new(14.0, 0.0, 0.0)));
-        let mut cands = vec![Candidate {
-            pose: slid,
-            evidence: PnpEvidence::NONE,
-            source: Source::Pnp,
-        }];
+        let mut cands = vec![pnp_candidate(slid)];
         verifier.align_all(&mut cands);
         let mut scored = verifier.score_all(&cands);
         let before = scored[0];
@@ -1384,11 +1380,7 @@ mod tests {
             scored[0]
         );
         // Where the silhouette already lies on the mask, nothing moves.
-        let mut at_gt = vec![Candidate {
-            pose: gt,
-            evidence: PnpEvidence::NONE,
-            source: Source::Pnp,
-        }];
+        let mut at_gt = vec![pnp_candidate(gt)];
         let mut s = verifier.score_all(&at_gt);
         verifier.recentre(&mut at_gt, &mut s);
         assert_eq!(at_gt[0].pose.t, gt.t);
@@ -1401,13 +1393,18 @@ mod tests {
             cfg: &off_cfg,
             ..verifier
         };
-        let mut c = vec![Candidate {
-            pose: slid,
-            evidence: PnpEvidence::NONE,
-            source: Source::Pnp,
-        }];
+        let mut c = vec![pnp_candidate(slid)];
         let mut s = verifier.score_all(&c);
         verifier.recentre(&mut c, &mut s);
         assert_eq!(c[0].pose.t, slid.t);
+    }
+
+    /// A candidate at `pose` with no PnP evidence.
+    fn pnp_candidate(pose: Pose) -> Candidate {
+        Candidate {
+            pose,
+            evidence: PnpEvidence::NONE,
+            source: Source::Pnp,
+        }
     }
 }
