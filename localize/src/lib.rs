@@ -1,13 +1,12 @@
 //! Localisation, the `eval` job: per-scene model-free 6D pose estimation. [`scene`] is the `eval` job (detections
 //! → [`coarse`] pose (Agent A) → route → [`refine`] (Agent B) → the scene's BOP CSV);
-//! [`pnp`] is its RANSAC PnP solver.
+//! its RANSAC PnP solver is the `x0-pnp` crate.
 
 #![forbid(unsafe_code)]
 
 pub mod coarse;
 pub mod compare;
 pub mod icp;
-pub mod pnp;
 pub mod recentre;
 pub mod refine;
 pub mod relight;

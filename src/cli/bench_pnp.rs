@@ -14,7 +14,7 @@ use std::time::Instant;
 use anyhow::Context;
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
-use x0_localize::pnp::{RansacConfig, SyntheticProblem, solve_ransac, success, synthetic_problem};
+use x0_pnp::{RansacConfig, SyntheticProblem, solve_ransac, success, synthetic_problem};
 
 #[derive(clap::Args)]
 pub struct Args {

@@ -5,10 +5,10 @@
 use super::correspond::Correspondence;
 use super::retrieve::Retrieval;
 use super::{Detection, bbox_of, kpose, template_pose};
-use crate::pnp::{RansacConfig, solve_ransac};
 use nalgebra::{Matrix3, Vector3};
 use x0_kernels::splat::{Gaussians, Pose};
 use x0_onboard::bank::FeatureBank;
+use x0_pnp::{RansacConfig, solve_ransac};
 
 /// Where a candidate came from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
