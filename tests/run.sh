@@ -5,7 +5,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-log() { printf '\n== %s\n' "$*"; }
+# Each phase is stamped with the seconds since the start, so a slow CI says where it went.
+log() { printf '\n== [%ds] %s\n' "$SECONDS" "$*"; }
 
 # System packages the tests need (Debian names). Installed with apt-get when missing and we
 # are root; otherwise we say what to install. mesa-vulkan-drivers + libvulkan1: the kernels run
@@ -75,7 +76,7 @@ cargo clippy --workspace --all-targets --locked -- -D warnings
 log "cargo check --features cuda,hip"
 cargo check --workspace --all-targets --locked --features cuda,hip
 log "kernels: a missing CUDA or HIP library is an error"
-cargo test -p x0-kernels --locked --features cuda,hip --test vendor_libraries
+cargo test -p x0-kernels --locked --features cuda,hip --test vendor_libraries --profile vendor-check
 
 log "tests"
 if cargo nextest --version >/dev/null 2>&1; then
@@ -83,3 +84,4 @@ if cargo nextest --version >/dev/null 2>&1; then
 else
   cargo test --workspace --locked --no-fail-fast
 fi
+log "done"
