@@ -1,73 +1,63 @@
 //! EPnP on n ≥ 4 correspondences, the non-minimal solver.
 
-use nalgebra::{Matrix3, SymmetricEigen, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix3, SymmetricEigen, Vector3};
 
-/// EPnP on n ≥ 4 correspondences (bearing vectors need not be unit: `y = K⁻¹ [u v 1]`).
+/// Below this share of the largest spread, the points' smallest spread is none: they lie on a
+/// plane, which fixes only three control points.
+const PLANAR: f64 = 1e-10;
+
+/// EPnP on n ≥ 4 correspondences (bearing vectors need not be unit: `y = K⁻¹ [u v 1]`). Four
+/// control points (the centroid and the principal axes) in general; three (the centroid and the
+/// two in-plane axes) for points on a plane, whose fourth control point nothing would fix.
+/// `None` for collinear points.
 pub fn epnp(y: &[Vector3<f64>], x: &[Vector3<f64>]) -> Option<(Matrix3<f64>, Vector3<f64>)> {
     let n = x.len();
     if n < 4 || y.len() != n {
         return None;
     }
-    // Control points: centroid + principal axes.
-    let c0 = x.iter().sum::<Vector3<f64>>() / n as f64;
-    let mut cov = Matrix3::zeros();
-    for p in x {
-        let d = p - c0;
-        cov += d * d.transpose();
-    }
-    let eig = SymmetricEigen::new(cov / n as f64);
-    let mut ctrl = [c0; 4];
-    for k in 0..3 {
-        let s = eig.eigenvalues[k].max(0.0).sqrt().max(1e-9);
-        ctrl[k + 1] = c0 + eig.eigenvectors.column(k).into_owned() * s;
-    }
-    // Barycentric coordinates of every point.
-    let basis = Matrix3::from_columns(&[ctrl[1] - c0, ctrl[2] - c0, ctrl[3] - c0]);
-    let inv = basis.try_inverse()?;
-    let alphas: Vec<[f64; 4]> = x
-        .iter()
-        .map(|p| {
-            let a = inv * (p - c0);
-            [1.0 - a[0] - a[1] - a[2], a[0], a[1], a[2]]
-        })
-        .collect();
-    // M v = 0 with v the 12 camera-frame control point coordinates; MᵀM accumulated directly.
-    let mut mtm = nalgebra::SMatrix::<f64, 12, 12>::zeros();
+    let frame = ControlFrame::new(x)?;
+    let nc = frame.ctrl.len();
+    // Barycentric coordinates of every point: along each axis, in units of its control point.
+    let alphas: Vec<Vec<f64>> = x.iter().map(|p| frame.alphas(p)).collect();
+    // M v = 0 with v the 3·nc camera-frame control point coordinates; MᵀM accumulated directly.
+    let mut mtm = DMatrix::<f64>::zeros(3 * nc, 3 * nc);
     for (i, a) in alphas.iter().enumerate() {
         let (u, v) = (y[i][0] / y[i][2], y[i][1] / y[i][2]);
-        let mut r1 = nalgebra::SVector::<f64, 12>::zeros();
-        let mut r2 = nalgebra::SVector::<f64, 12>::zeros();
-        for j in 0..4 {
+        let mut r1 = DVector::<f64>::zeros(3 * nc);
+        let mut r2 = DVector::<f64>::zeros(3 * nc);
+        for j in 0..nc {
             r1[3 * j] = a[j];
             r1[3 * j + 2] = -a[j] * u;
             r2[3 * j + 1] = a[j];
             r2[3 * j + 2] = -a[j] * v;
         }
-        mtm += r1 * r1.transpose() + r2 * r2.transpose();
+        mtm += &r1 * r1.transpose() + &r2 * r2.transpose();
     }
     let e = SymmetricEigen::new(mtm);
-    let mut order: Vec<usize> = (0..12).collect();
+    let mut order: Vec<usize> = (0..3 * nc).collect();
     order.sort_by(|&a, &b| e.eigenvalues[a].total_cmp(&e.eigenvalues[b]));
-    let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
-    // N = 1 (the smallest eigenvector, scaled to the control-point distances) and N = 2..4
+    // N = 1 (the smallest eigenvector, scaled to the control-point distances) and N = 2..nc
     // through Gauss–Newton on the betas from the N = 1 start, keeping the best by residual.
-    let vk: Vec<nalgebra::SVector<f64, 12>> = order
+    let vk: Vec<DVector<f64>> = order
         .iter()
-        .take(4)
+        .take(nc)
         .map(|&k| e.eigenvectors.column(k).into_owned())
         .collect();
-    let pairs = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)];
+    let pairs: Vec<(usize, usize)> = (0..nc)
+        .flat_map(|a| (a + 1..nc).map(move |b| (a, b)))
+        .collect();
     let dist_w: Vec<f64> = pairs
         .iter()
-        .map(|&(a, b)| (ctrl[a] - ctrl[b]).norm_squared())
+        .map(|&(a, b)| (frame.ctrl[a] - frame.ctrl[b]).norm_squared())
         .collect();
-    for nb in 1..=4usize {
+    let mut best: Option<(f64, Matrix3<f64>, Vector3<f64>)> = None;
+    for nb in 1..=nc {
         // Initial betas: N = 1 closed form; others start from it.
-        let ctrl_of = |betas: &[f64]| -> [Vector3<f64>; 4] {
-            let mut c = [Vector3::zeros(); 4];
+        let ctrl_of = |betas: &[f64]| -> Vec<Vector3<f64>> {
+            let mut c = vec![Vector3::zeros(); nc];
             for (b, v) in betas.iter().zip(&vk) {
-                for j in 0..4 {
-                    c[j] += Vector3::new(v[3 * j], v[3 * j + 1], v[3 * j + 2]) * *b;
+                for (j, cj) in c.iter_mut().enumerate() {
+                    *cj += Vector3::new(v[3 * j], v[3 * j + 1], v[3 * j + 2]) * *b;
                 }
             }
             c
@@ -86,8 +76,8 @@ pub fn epnp(y: &[Vector3<f64>], x: &[Vector3<f64>]) -> Option<(Matrix3<f64>, Vec
         // Gauss–Newton on Σ (|c_a − c_b|² − d_ab²)².
         for _ in 0..if nb == 1 { 0 } else { 10 } {
             let c = ctrl_of(&betas);
-            let mut jtj = nalgebra::DMatrix::<f64>::zeros(nb, nb);
-            let mut jtr = nalgebra::DVector::<f64>::zeros(nb);
+            let mut jtj = DMatrix::<f64>::zeros(nb, nb);
+            let mut jtr = DVector::<f64>::zeros(nb);
             for (k, &(a, b)) in pairs.iter().enumerate() {
                 let dc = c[a] - c[b];
                 let r = dc.norm_squared() - dist_w[k];
@@ -117,20 +107,19 @@ pub fn epnp(y: &[Vector3<f64>], x: &[Vector3<f64>]) -> Option<(Matrix3<f64>, Vec
             }
         }
         let mut c = ctrl_of(&betas);
+        let cam_of = |c: &[Vector3<f64>]| -> Vec<Vector3<f64>> {
+            alphas
+                .iter()
+                .map(|a| c.iter().zip(a).map(|(cj, aj)| cj * *aj).sum())
+                .collect()
+        };
         // Points in front: flip the sign if most depths are negative.
-        let cam: Vec<Vector3<f64>> = alphas
-            .iter()
-            .map(|a| c[0] * a[0] + c[1] * a[1] + c[2] * a[2] + c[3] * a[3])
-            .collect();
-        if cam.iter().filter(|p| p.z < 0.0).count() * 2 > n {
+        if cam_of(&c).iter().filter(|p| p.z < 0.0).count() * 2 > n {
             for v in &mut c {
                 *v = -*v;
             }
         }
-        let cam: Vec<Vector3<f64>> = alphas
-            .iter()
-            .map(|a| c[0] * a[0] + c[1] * a[1] + c[2] * a[2] + c[3] * a[3])
-            .collect();
+        let cam = cam_of(&c);
         let Some((r, t)) = absolute_orientation(x, &cam) else {
             continue;
         };
@@ -150,6 +139,63 @@ pub fn epnp(y: &[Vector3<f64>], x: &[Vector3<f64>]) -> Option<(Matrix3<f64>, Vec
         }
     }
     best.map(|(_, r, t)| (r, t))
+}
+
+/// The control points in the object frame: the centroid, then one along each principal axis
+/// the points spread over, at one standard deviation.
+struct ControlFrame {
+    ctrl: Vec<Vector3<f64>>,
+    /// Unit principal axes, one per control point after the centroid.
+    axes: Vec<Vector3<f64>>,
+    /// Standard deviation along each axis.
+    scales: Vec<f64>,
+}
+
+impl ControlFrame {
+    /// `None` when the points spread along fewer than two axes (collinear or all equal).
+    fn new(x: &[Vector3<f64>]) -> Option<Self> {
+        let n = x.len() as f64;
+        let c0 = x.iter().sum::<Vector3<f64>>() / n;
+        let mut cov = Matrix3::zeros();
+        for p in x {
+            let d = p - c0;
+            cov += d * d.transpose();
+        }
+        let eig = SymmetricEigen::new(cov / n);
+        let mut order = [0usize, 1, 2];
+        order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+        let largest = eig.eigenvalues[order[0]];
+        if !largest.is_finite() || largest <= 0.0 || eig.eigenvalues[order[1]] <= PLANAR * largest {
+            return None;
+        }
+        let kept: Vec<usize> = order
+            .into_iter()
+            .filter(|&k| eig.eigenvalues[k] > PLANAR * largest)
+            .collect();
+        let axes: Vec<Vector3<f64>> = kept
+            .iter()
+            .map(|&k| eig.eigenvectors.column(k).into_owned())
+            .collect();
+        let scales: Vec<f64> = kept.iter().map(|&k| eig.eigenvalues[k].sqrt()).collect();
+        let mut ctrl = vec![c0];
+        ctrl.extend(axes.iter().zip(&scales).map(|(a, s)| c0 + a * *s));
+        Some(ControlFrame { ctrl, axes, scales })
+    }
+
+    /// Weights of the control points that sum to one and give `p` (its part off the kept axes,
+    /// none for points on the plane, dropped).
+    fn alphas(&self, p: &Vector3<f64>) -> Vec<f64> {
+        let d = p - self.ctrl[0];
+        let along: Vec<f64> = self
+            .axes
+            .iter()
+            .zip(&self.scales)
+            .map(|(a, s)| a.dot(&d) / s)
+            .collect();
+        let mut w = vec![1.0 - along.iter().sum::<f64>()];
+        w.extend(along);
+        w
+    }
 }
 
 /// Horn/Umeyama rotation + translation (no scale) with `cam ≈ R·obj + t`.

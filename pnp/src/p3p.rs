@@ -205,3 +205,155 @@ fn cubic_real_roots(c3: f64, c2: f64, c1: f64, c0: f64) -> Vec<f64> {
     roots.retain(|x| x.is_finite());
     roots
 }
+
+#[cfg(test)]
+mod tests {
+    //! The polynomial roots and the depth and pose steps of P3P, each on its own; the solver as
+    //! a whole is tested in `pnp/tests/solvers.rs`.
+    use super::*;
+    use x0_core::geom::{axis_angle, rotation_angle_between};
+
+    fn sorted(mut v: Vec<f64>) -> Vec<f64> {
+        v.sort_by(f64::total_cmp);
+        v
+    }
+
+    fn assert_roots(got: Vec<f64>, want: &[f64]) {
+        let got = sorted(got);
+        assert_eq!(got.len(), want.len(), "{got:?} against {want:?}");
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-9, "{got:?} against {want:?}");
+        }
+    }
+
+    #[test]
+    fn quadratic_roots_of_each_kind() {
+        assert_roots(quadratic_real_roots(1.0, -3.0, 2.0), &[1.0, 2.0]);
+        assert_roots(quadratic_real_roots(-2.0, 2.0, 4.0), &[-1.0, 2.0]);
+        assert_roots(quadratic_real_roots(1.0, 2.0, 1.0), &[-1.0, -1.0]);
+        assert_roots(quadratic_real_roots(1.0, -3.0, 0.0), &[0.0, 3.0]);
+        assert_roots(quadratic_real_roots(1.0, 0.0, -4.0), &[-2.0, 2.0]);
+        assert_roots(quadratic_real_roots(1.0, 0.0, 1.0), &[]);
+        // Degree one, and nothing at all.
+        assert_roots(quadratic_real_roots(0.0, 2.0, -4.0), &[2.0]);
+        assert_roots(quadratic_real_roots(1e-20, 2.0, -4.0), &[2.0]);
+        assert_roots(quadratic_real_roots(0.0, 0.0, 3.0), &[]);
+    }
+
+    #[test]
+    fn cubic_roots_three_real_one_real_and_lower_degree() {
+        // 2 (x − 1)(x − 2)(x − 3).
+        assert_roots(cubic_real_roots(2.0, -12.0, 22.0, -12.0), &[1.0, 2.0, 3.0]);
+        // (x + 2)(x² − 2x + 5): one real root.
+        assert_roots(cubic_real_roots(1.0, 0.0, 1.0, 10.0), &[-2.0]);
+        // −(x − 4)(x² + 1), the other sign of r.
+        assert_roots(cubic_real_roots(-1.0, 4.0, -1.0, 4.0), &[4.0]);
+        // x³ − 8 = 0 with b = c = 0 beside a nonzero constant.
+        assert_roots(cubic_real_roots(1.0, 0.0, 0.0, -8.0), &[2.0]);
+        // Wide-spread roots, polished: (x − 0.001)(x − 1)(x − 1000).
+        let (a, b, c) = (0.001, 1.0, 1000.0);
+        let got = cubic_real_roots(1.0, -(a + b + c), a * b + a * c + b * c, -a * b * c);
+        let got = sorted(got);
+        assert_eq!(got.len(), 3);
+        for (g, w) in got.iter().zip([a, b, c]) {
+            assert!((g - w).abs() < 1e-9 * w.max(1.0), "{got:?}");
+        }
+        // A vanishing cubic term falls back to the quadratic; all-zero has no roots.
+        assert_roots(cubic_real_roots(1e-20, 1.0, -3.0, 2.0), &[1.0, 2.0]);
+        assert_roots(cubic_real_roots(0.0, 0.0, 0.0, 0.0), &[]);
+    }
+
+    /// A triangle seen from the camera: object points, unit bearings, true depths and pose.
+    struct Triangle {
+        x: [Vector3<f64>; 3],
+        y: [Vector3<f64>; 3],
+        depths: [f64; 3],
+        r: Matrix3<f64>,
+        t: Vector3<f64>,
+    }
+
+    fn triangle() -> Triangle {
+        let x = [
+            Vector3::new(0.05, -0.02, 0.01),
+            Vector3::new(-0.04, 0.06, -0.03),
+            Vector3::new(0.01, 0.03, 0.07),
+        ];
+        let r = axis_angle(Vector3::new(0.3, -0.5, 0.8).normalize(), 0.9);
+        let t = Vector3::new(0.05, -0.03, 0.8);
+        let c = x.map(|p| r * p + t);
+        Triangle {
+            x,
+            y: c.map(|p| p.normalize()),
+            depths: c.map(|p| p.norm()),
+            r,
+            t,
+        }
+    }
+
+    fn distance_terms(x: &[Vector3<f64>; 3], y: &[Vector3<f64>; 3]) -> ([f64; 3], [f64; 3]) {
+        let a = [
+            (x[0] - x[1]).norm_squared(),
+            (x[0] - x[2]).norm_squared(),
+            (x[1] - x[2]).norm_squared(),
+        ];
+        let b = [
+            -2.0 * y[0].dot(&y[1]),
+            -2.0 * y[0].dot(&y[2]),
+            -2.0 * y[1].dot(&y[2]),
+        ];
+        (a, b)
+    }
+
+    #[test]
+    fn depth_refinement_converges_to_the_distances_and_keeps_exact_depths() {
+        let Triangle {
+            x, y, depths: l, ..
+        } = triangle();
+        let (a, b) = distance_terms(&x, &y);
+        let exact = refine_depths(l, a, b);
+        for k in 0..3 {
+            assert!((exact[k] - l[k]).abs() < 1e-12, "{exact:?} against {l:?}");
+        }
+        let start = [l[0] * 1.02, l[1] * 0.98, l[2] * 1.01];
+        let got = refine_depths(start, a, b);
+        for k in 0..3 {
+            assert!((got[k] - l[k]).abs() < 1e-9, "{got:?} against {l:?}");
+        }
+    }
+
+    #[test]
+    fn the_pose_from_exact_depths_is_the_true_pose() {
+        let Triangle {
+            x,
+            y,
+            depths: l,
+            r,
+            t,
+        } = triangle();
+        let (re, te) = pose_from_depths(&y, &x, l).expect("a pose");
+        assert!(rotation_angle_between(&re, &r) < 1e-9);
+        assert!((te - t).norm() < 1e-9);
+        // Depths that no rigid motion explains are pulled onto a rotation, not returned raw.
+        let (rw, _) = pose_from_depths(&y, &x, [l[0], l[1] * 1.3, l[2]]).expect("a pose");
+        assert!((rw.determinant() - 1.0).abs() < 1e-9);
+        assert!((rw.transpose() * rw - Matrix3::identity()).norm() < 1e-9);
+    }
+
+    #[test]
+    fn p3p_finds_the_true_pose_of_the_triangle() {
+        let Triangle { x, y, r, t, .. } = triangle();
+        let sols = p3p(&y, &x);
+        assert!(
+            !sols.is_empty() && sols.len() <= 4,
+            "{} solutions",
+            sols.len()
+        );
+        let best = sols
+            .iter()
+            .map(|(rs, ts)| rotation_angle_between(rs, &r) + (ts - t).norm())
+            .fold(f64::MAX, f64::min);
+        assert!(best < 1e-9, "best {best}");
+        // Repeated points have no pose.
+        assert!(p3p(&[y[0], y[0], y[2]], &[x[0], x[0], x[2]]).is_empty());
+    }
+}

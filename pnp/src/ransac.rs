@@ -296,3 +296,135 @@ pub fn solve_ransac(
         iterations: it,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    //! The pieces of RANSAC on their own: the rotation update, the reprojection error and its
+    //! MSAC score, and the Levenberg–Marquardt refinement with and without the Cauchy loss.
+    use super::*;
+    use x0_core::geom::{axis_angle, rotation_angle_between};
+
+    #[test]
+    fn skew_is_the_cross_product_and_exp_the_rotation_about_the_axis() {
+        let (v, u) = (Vector3::new(0.3, -1.2, 2.0), Vector3::new(-0.7, 0.4, 1.1));
+        assert!((skew(&v) * u - v.cross(&u)).norm() < 1e-15);
+        let axis = Vector3::new(1.0, 2.0, -2.0).normalize();
+        for angle in [0.3, 1.2, 3.0] {
+            let got = exp_so3(&(axis * angle));
+            assert!(
+                (got - axis_angle(axis, angle)).norm() < 1e-12,
+                "angle {angle}"
+            );
+        }
+        // Below 1e-10 rad, the first-order update.
+        let w = Vector3::new(1e-12, -2e-12, 3e-12);
+        assert_eq!(exp_so3(&w), Matrix3::identity() + skew(&w));
+    }
+
+    /// Eight points, a pose, and their exact normalised projections at f = 600.
+    struct Fixture {
+        x: Vec<Vector3<f64>>,
+        r: Matrix3<f64>,
+        t: Vector3<f64>,
+        m: Vec<[f64; 2]>,
+    }
+
+    fn fixture() -> Fixture {
+        let x: Vec<Vector3<f64>> = (0..8)
+            .map(|i| {
+                let a = i as f64;
+                Vector3::new(
+                    0.08 * (1.3 * a).sin(),
+                    0.06 * (0.7 * a + 1.0).cos(),
+                    0.05 * (2.1 * a).sin(),
+                )
+            })
+            .collect();
+        let r = axis_angle(Vector3::new(0.2, 1.0, -0.4), 0.7);
+        let t = Vector3::new(0.04, -0.02, 0.9);
+        let m = x
+            .iter()
+            .map(|p| {
+                let c = r * p + t;
+                [c.x / c.z, c.y / c.z]
+            })
+            .collect();
+        Fixture { x, r, t, m }
+    }
+
+    fn problem(f: &Fixture) -> Problem<'_> {
+        Problem {
+            x: &f.x,
+            m: f.m.clone(),
+            f: 600.0,
+        }
+    }
+
+    #[test]
+    fn the_reprojection_error_is_in_squared_pixels_and_infinite_behind_the_camera() {
+        let fx = fixture();
+        let p = problem(&fx);
+        for i in 0..8 {
+            assert!(p.sq_err(&fx.r, &fx.t, i) < 1e-20);
+            // A sideways shift δ moves point i by δ f / z pixels.
+            let (dx, dy) = (0.002, -0.001);
+            let z = (fx.r * fx.x[i] + fx.t).z;
+            let want = (dx * dx + dy * dy) * 600.0 * 600.0 / (z * z);
+            let got = p.sq_err(&fx.r, &(fx.t + Vector3::new(dx, 0.0, 0.0)), i)
+                + p.sq_err(&fx.r, &(fx.t + Vector3::new(0.0, dy, 0.0)), i);
+            assert!(
+                (got - want).abs() < 1e-9 * want,
+                "point {i}: {got} against {want}"
+            );
+        }
+        let behind = Vector3::new(0.0, 0.0, -2.0);
+        assert_eq!(p.sq_err(&fx.r, &behind, 0), f64::INFINITY);
+    }
+
+    #[test]
+    fn the_msac_score_truncates_at_the_threshold() {
+        let fx = fixture();
+        let mut p = problem(&fx);
+        // Points 0, 1, 2 off by 1, 3 and 5 px; the threshold 4 px (16 px²).
+        for (i, px) in [(0, 1.0), (1, 3.0), (2, 5.0)] {
+            p.m[i][0] += px / 600.0;
+        }
+        let (s, n) = p.score(&fx.r, &fx.t, 16.0);
+        assert!((s - (1.0 + 9.0 + 16.0)).abs() < 1e-6, "score {s}");
+        assert_eq!(n, 7);
+        // An error just past the threshold is not an inlier.
+        let (_, n9) = p.score(&fx.r, &fx.t, 9.0 - 1e-9);
+        assert_eq!(n9, 6);
+    }
+
+    #[test]
+    fn refinement_reaches_the_pose_and_the_cauchy_loss_resists_an_outlier() {
+        let fx = fixture();
+        let start_r = axis_angle(Vector3::new(1.0, 0.0, 1.0), 0.05) * fx.r;
+        let start_t = fx.t + Vector3::new(0.01, -0.008, 0.03);
+        let all: Vec<usize> = (0..8).collect();
+        let p = problem(&fx);
+        for cauchy in [None, Some(2.0)] {
+            let (r, t) = p.refine(start_r, start_t, &all, 25, cauchy);
+            assert!(rotation_angle_between(&r, &fx.r) < 1e-7, "{cauchy:?}");
+            assert!((t - fx.t).norm() < 1e-7, "{cauchy:?}");
+        }
+        // No iterations: the start comes back.
+        assert_eq!(
+            p.refine(start_r, start_t, &all, 0, None),
+            (start_r, start_t)
+        );
+        // Point 3 moved 30 px: least squares spreads it over the pose, the Cauchy loss hardly.
+        let mut q = problem(&fx);
+        q.m[3][0] += 30.0 / 600.0;
+        let err = |(r, t): (Matrix3<f64>, Vector3<f64>)| {
+            rotation_angle_between(&r, &fx.r).to_degrees() + (t - fx.t).norm() * 1e3
+        };
+        let ls = err(q.refine(start_r, start_t, &all, 25, None));
+        let cauchy = err(q.refine(start_r, start_t, &all, 25, Some(2.0)));
+        assert!(
+            cauchy < 0.2 * ls,
+            "Cauchy {cauchy} against least squares {ls}"
+        );
+    }
+}
