@@ -18,7 +18,7 @@ pub fn epnp(y: &[Vector3<f64>], x: &[Vector3<f64>]) -> Option<(Matrix3<f64>, Vec
     let frame = ControlFrame::new(x)?;
     // Barycentric coordinates of every point: along each axis, in units of its control point.
     let alphas: Vec<Vec<f64>> = x.iter().map(|p| frame.alphas(p)).collect();
-    let space = NullSpace::new(&normal_matrix(&alphas, y), &frame.ctrl);
+    let space = NullSpace::new(normal_matrix(&alphas, y), &frame.ctrl);
     // N = 1 (the smallest eigenvector, scaled to the control-point distances) and N = 2..nc
     // through Gauss–Newton on the betas from the N = 1 start, keeping the best by residual.
     let mut best: Option<Fit> = None;
@@ -65,9 +65,9 @@ struct NullSpace {
 }
 
 impl NullSpace {
-    fn new(mtm: &DMatrix<f64>, ctrl: &[Vector3<f64>]) -> Self {
+    fn new(mtm: DMatrix<f64>, ctrl: &[Vector3<f64>]) -> Self {
         let nc = ctrl.len();
-        let e = SymmetricEigen::new(mtm.clone());
+        let e = SymmetricEigen::new(mtm);
         let mut order: Vec<usize> = (0..3 * nc).collect();
         order.sort_by(|&a, &b| e.eigenvalues[a].total_cmp(&e.eigenvalues[b]));
         let vk = order

@@ -70,12 +70,16 @@ fn epnp_is_exact_on_noise_free_data() {
     }
 }
 
-fn run(p: &SyntheticProblem) -> Option<(Matrix3<f64>, Vector3<f64>, usize)> {
-    let x: Vec<Vector3<f64>> = p
-        .points3d
+/// A synthetic problem's object points as vectors.
+fn object_points(p: &SyntheticProblem) -> Vec<Vector3<f64>> {
+    p.points3d
         .iter()
         .map(|q| Vector3::from_row_slice(q))
-        .collect();
+        .collect()
+}
+
+fn run(p: &SyntheticProblem) -> Option<(Matrix3<f64>, Vector3<f64>, usize)> {
+    let x = object_points(p);
     solve_ransac(&p.k, &x, &p.points2d, &RansacConfig::default()).map(|s| (s.r, s.t, s.num_inliers))
 }
 
@@ -197,11 +201,7 @@ fn ransac_reads_every_entry_of_the_camera_matrix_and_refuses_a_bad_one() {
 fn the_result_reports_its_inliers_rms_and_iterations_as_the_rules_say() {
     let mut rng = Rng::new(5);
     let p = synthetic_problem(&mut rng, 200, 0.5);
-    let x: Vec<Vector3<f64>> = p
-        .points3d
-        .iter()
-        .map(|q| Vector3::from_row_slice(q))
-        .collect();
+    let x = object_points(&p);
     let cfg = RansacConfig::default();
     let s = solve_ransac(&p.k, &x, &p.points2d, &cfg).expect("a pose");
     assert!(success(&p, &s.r, &s.t));
@@ -241,11 +241,7 @@ fn the_result_reports_its_inliers_rms_and_iterations_as_the_rules_say() {
     );
     // All inliers: no more than the minimum; a lower maximum caps it.
     let clean = synthetic_problem(&mut rng, 50, 0.0);
-    let xc: Vec<Vector3<f64>> = clean
-        .points3d
-        .iter()
-        .map(|q| Vector3::from_row_slice(q))
-        .collect();
+    let xc = object_points(&clean);
     let run = |cfg: &RansacConfig| solve_ransac(&clean.k, &xc, &clean.points2d, cfg).unwrap();
     let min = RansacConfig {
         min_iterations: 37,
