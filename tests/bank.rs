@@ -1,9 +1,12 @@
-//! The feature bank: viewpoints, templates and their 3D points, the density model, and the
-//! file format's refusals.
+//! The feature bank: viewpoints, templates and their 3D points, the density model, the PCA it
+//! may carry, and the file format's refusals (and its older version, still read).
 
 use x0_kernels::engine::Engine;
 use x0_kernels::splat::random_scene;
-use x0_onboard::bank::{BankConfig, FeatureBank, Gmm, GradientColour, build, icosphere};
+use x0_onboard::bank::{
+    BankConfig, FeatureBank, FeatureExtractor, Gmm, GradientColour, Image, build, icosphere,
+};
+use x0_onboard::features::{Extractor, FeatureSpec};
 
 #[test]
 fn icosphere_covers_both_hemispheres_evenly() {
@@ -28,20 +31,25 @@ fn icosphere_covers_both_hemispheres_evenly() {
 }
 
 fn small_bank() -> FeatureBank {
-    let engine = Engine::cpu("test");
+    bank_with(&Engine::cpu("test"), None)
+}
+
+/// The small bank, its descriptors reduced to `pca` components where given.
+fn bank_with(engine: &Engine, pca: Option<usize>) -> FeatureBank {
     let (g, _) = random_scene(3, 600, 1);
     let cfg = BankConfig {
         icosphere_level: 0,
         template_size: 64,
         gmm_components: 4,
         gmm_iterations: 10,
+        features: FeatureSpec {
+            pca,
+            ..Default::default()
+        },
         ..Default::default()
     };
-    let ex = GradientColour {
-        engine: &engine,
-        stride: 8,
-    };
-    build(&engine, &g, 7, &cfg, &ex).unwrap()
+    let ex = GradientColour { engine, stride: 8 };
+    build(engine, &g, 7, &cfg, &ex).unwrap()
 }
 
 #[test]
@@ -110,6 +118,70 @@ fn bank_files_round_trip_and_refuse_truncated_foreign_corrupt_and_newer_files() 
     longer.splice(bytes.len() - 32..bytes.len() - 32, [0u8; 8]);
     let e = err(&longer);
     assert!(e.contains("do not match"), "{e}");
+}
+
+/// A bank fitted with a PCA holds reduced unit descriptors, its mixture in that width, and the
+/// projection; crops described against it (`Extractor::for_bank`) go through the same one.
+#[test]
+fn a_pca_bank_is_reduced_stored_and_applied_to_crops() {
+    let engine = Engine::cpu("test");
+    let b = bank_with(&engine, Some(6));
+    let pca = b.pca.clone().expect("the bank carries its PCA");
+    assert_eq!((b.dim, b.gmm.dim, pca.k(), pca.dim), (6, 6, 6, 76));
+    for d in b.desc.chunks_exact(6) {
+        let n = d.iter().map(|x| x * x).sum::<f32>().sqrt();
+        assert!((n - 1.0).abs() < 1e-4, "{n}");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("bank.x0fb");
+    b.write(&p).unwrap();
+    assert_eq!(FeatureBank::read(&p).unwrap(), b);
+
+    let ex = Extractor::Gradient(&engine);
+    let t = &b.templates[0];
+    let rgb: Vec<f32> = t.rgb.iter().map(|&v| v as f32 / 255.0).collect();
+    let mask: Vec<bool> = t.mask.iter().map(|&m| m == 1).collect();
+    let image = Image {
+        width: b.template_size,
+        height: b.template_size,
+        rgb: &rgb,
+    };
+    let crop = ex.for_bank(&b);
+    assert_eq!((crop.dim(), crop.stride()), (6, 8));
+    let got = crop.describe(&image, &mask).unwrap();
+    let full = ex.at_stride(8).describe(&image, &mask).unwrap();
+    assert_eq!(full.desc.len(), full.valid.len() * 76);
+    assert_eq!(got, pca.project(&full));
+    assert!(got.valid.iter().any(|v| *v));
+
+    // A PCA section whose width is not the descriptors' is refused.
+    let mut bad = b.clone();
+    bad.pca.as_mut().unwrap().basis.truncate(5 * 76);
+    let q = dir.path().join("bad.x0fb");
+    bad.write(&q).unwrap();
+    let e = FeatureBank::read(&q).unwrap_err().to_string();
+    assert!(
+        e.contains("bad.x0fb") && e.contains("maps 76 values to 5"),
+        "{e}"
+    );
+}
+
+/// A version 1 bank (before the PCA section) still reads, as a bank without a PCA.
+#[test]
+fn a_version_one_bank_still_reads() {
+    use sha2::{Digest, Sha256};
+    let b = small_bank();
+    let bytes = b.to_bytes();
+    let body = &bytes[..bytes.len() - 32];
+    assert_eq!(&body[body.len() - 4..], &[0u8; 4], "no PCA: a zero width");
+    let mut v1 = body[..body.len() - 4].to_vec();
+    v1[8..12].copy_from_slice(&1u32.to_le_bytes());
+    let sum = Sha256::digest(&v1);
+    v1.extend(sum);
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("v1.x0fb");
+    std::fs::write(&p, &v1).unwrap();
+    assert_eq!(FeatureBank::read(&p).unwrap(), b);
 }
 
 #[test]

@@ -143,6 +143,59 @@ fn a_dinov2_bank_is_built_searched_and_guarded() {
         &["--features", "dinov2", "--weights", w, "--layer", "1"],
     );
     assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+
+    // Larger templates, the shifted grid and a PCA: the bank carries all three, localisation
+    // with the same flags projects its crops with the bank's PCA; without them it is refused.
+    let dense = [
+        "--features",
+        "dinov2",
+        "--weights",
+        w,
+        "--grid",
+        "shifted",
+        "--pca",
+        "8",
+    ];
+    let bank = onb.join("obj_000001/bank.x0fb");
+    let ply = onb.join("obj_000001/gaussians.ply");
+    let mut args = vec![
+        "bank",
+        "--model",
+        ply.to_str().unwrap(),
+        "--obj",
+        "1",
+        "--out",
+        bank.to_str().unwrap(),
+        "--backend",
+        "cpu",
+        "--size",
+        "112",
+    ];
+    args.extend(dense);
+    let o = run(&args);
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    assert!(
+        stdout(&o).contains("dinov2-custom/layer2/grid7/pca8/sha256:"),
+        "{}",
+        stdout(&o)
+    );
+    let b = x0_onboard::bank::FeatureBank::read(&bank).unwrap();
+    let pca = b.pca.as_ref().expect("a PCA");
+    assert_eq!((b.dim, b.stride, b.template_size), (8, 7, 112));
+    assert_eq!((pca.k(), pca.dim), (8, 32));
+    let o = localize(&ds, &onb, &tmp.path().join("dense"), &dense);
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    assert!(read(&tmp.path().join("dense/results.csv")).lines().count() >= 1);
+    let o = localize(&ds, &onb, &tmp.path().join("refused"), &dense[..4]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("/grid7/pca8/"), "{}", stderr(&o));
+    let o = localize(&ds, &onb, &tmp.path().join("refused"), &["--pca", "8"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("--pca is for --features dinov2"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
@@ -165,12 +218,21 @@ fn a_plan_records_the_features_for_its_jobs() {
         w.to_str().unwrap(),
         "--layer",
         "2",
+        "--grid",
+        "shifted",
+        "--pca",
+        "16",
+        "--template-size",
+        "224",
     ]);
     assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
     let toml = read(&runp.join("run.toml"));
     assert!(toml.contains("features = \"dinov2\""), "{toml}");
     assert!(toml.contains("layer = 2"), "{toml}");
     assert!(toml.contains("model.pth"), "{toml}");
+    for line in ["grid = \"shifted\"", "pca = 16", "template_size = 224"] {
+        assert!(toml.contains(line), "{line}: {toml}");
+    }
     let o = run(&[
         "plan",
         "--run",

@@ -5,6 +5,49 @@ use serde::{Deserialize, Serialize};
 
 /// The patch size of every DINOv2 release (`…/14`).
 pub const PATCH: usize = 14;
+
+/// Where the patch descriptors sit on an image.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "lowercase")]
+pub enum Grid {
+    /// One token per 14 × 14 patch (stride 14), one pass through the network.
+    #[default]
+    Patch,
+    /// Stride 7: four passes with the image shifted by half a patch across and down,
+    /// interleaved, so four times the correspondences for four times the work.
+    Shifted,
+}
+
+impl Grid {
+    /// The name flags and configs use.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Grid::Patch => "patch",
+            Grid::Shifted => "shifted",
+        }
+    }
+
+    /// The descriptor stride in pixels.
+    pub fn stride(self) -> usize {
+        match self {
+            Grid::Patch => PATCH,
+            Grid::Shifted => PATCH / 2,
+        }
+    }
+
+    /// The offsets (pixels, on one axis) of the passes: the token `i` of pass `k` sits at
+    /// grid index `passes · i + k`, its patch starting at `offset + PATCH · i`, so that its centre
+    /// lies where [`x0_kernels::features::DenseDescriptors::centre`] puts that grid index.
+    pub fn offsets(self) -> &'static [isize] {
+        match self {
+            Grid::Patch => &[0],
+            // Centre of grid index g at stride 7: 7g + 3 (+½); pass 0 has g = 2i, centre
+            // −4 + 14i + 7 = 14i + 3; pass 1 has g = 2i + 1, centre 3 + 14i + 7 = 14i + 10.
+            Grid::Shifted => &[-4, 3],
+        }
+    }
+}
 /// The width of one attention head in every DINOv2 release; a file without a `config.json`
 /// beside it has `dim / HEAD_DIM` heads.
 pub const HEAD_DIM: usize = 64;

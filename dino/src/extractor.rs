@@ -9,7 +9,7 @@ use burn_tensor::backend::Backend;
 use x0_kernels::engine::Engine;
 use x0_kernels::features::DenseDescriptors;
 
-use crate::config::{PATCH, VitConfig};
+use crate::config::{Grid, PATCH, VitConfig};
 use crate::error::DinoError;
 use crate::model::Vit;
 use crate::{Cpu, image, weights};
@@ -25,12 +25,15 @@ enum Runner {
     Hip(Box<Vit<burn_rocm::Rocm<f32, i32>>>),
 }
 
-/// DINOv2 patch tokens of a chosen layer as unit descriptors on a stride-14 grid.
+/// DINOv2 patch tokens of a chosen layer as unit descriptors on a stride-14 grid (or, shifted,
+/// stride 7).
 pub struct Describer {
     runner: Runner,
     pub config: VitConfig,
     /// Blocks run (1..=depth).
     pub layer: usize,
+    /// Where the descriptors sit (set with [`Describer::with_grid`]; default: one per patch).
+    pub grid: Grid,
     /// SHA-256 of the weight file.
     pub sha256: String,
 }
@@ -81,15 +84,26 @@ impl Describer {
             runner,
             config,
             layer,
+            grid: Grid::Patch,
             sha256,
         })
     }
 
-    /// The name banks record: model, layer and the weights' SHA-256, so that a bank made with
-    /// other weights or another layer is told apart.
+    /// The describer with its descriptors on `grid`.
+    pub fn with_grid(mut self, grid: Grid) -> Self {
+        self.grid = grid;
+        self
+    }
+
+    /// The name banks record: model, layer, grid (where not one per patch) and the weights'
+    /// SHA-256, so that a bank made with other weights, another layer or grid is told apart.
     pub fn name(&self) -> String {
+        let grid = match self.grid {
+            Grid::Patch => String::new(),
+            Grid::Shifted => format!("/grid{}", self.grid.stride()),
+        };
         format!(
-            "{}/layer{}/sha256:{}",
+            "{}/layer{}{grid}/sha256:{}",
             self.config.name(),
             self.layer,
             self.sha256
@@ -100,9 +114,15 @@ impl Describer {
         self.config.dim
     }
 
-    /// Unit descriptors of the stride-14 patches of `rgb` (`width × height`, interleaved,
-    /// 0..1) whose centre lies on `mask`. The image is cut to whole patches from its top-left
-    /// corner and pixels off the mask are set to black first (templates and crops alike).
+    /// The descriptor stride, pixels.
+    pub fn stride(&self) -> u32 {
+        self.grid.stride() as u32
+    }
+
+    /// Unit descriptors of `rgb` (`width × height`, interleaved, 0..1) on the grid's patches
+    /// whose centre lies on `mask`. The image is cut to whole patches from its top-left corner
+    /// (the shifted passes: from half a patch either side, black beyond the image) and pixels
+    /// off the mask are set to black first (templates and crops alike).
     pub fn describe(
         &self,
         rgb: &[f32],
@@ -114,7 +134,8 @@ impl Describer {
         Ok(all.remove(0))
     }
 
-    /// [`Describer::describe`] of several images of one size, [`BATCH`] per forward pass.
+    /// [`Describer::describe`] of several images of one size, [`BATCH`] per forward pass (and,
+    /// on the shifted grid, one pass per shift).
     pub fn describe_many(
         &self,
         rgbs: &[&[f32]],
@@ -123,8 +144,7 @@ impl Describer {
         height: u32,
     ) -> Result<Vec<DenseDescriptors>, DinoError> {
         let (w, h) = (width as usize, height as usize);
-        let (cols, rows) = (w / PATCH, h / PATCH);
-        if cols == 0 || rows == 0 {
+        if w < PATCH || h < PATCH {
             return Err(DinoError::Input(format!(
                 "a {w} × {h} image has no whole {PATCH} × {PATCH} patch"
             )));
@@ -136,13 +156,55 @@ impl Describer {
                 masks.len()
             )));
         }
+        let stride = self.grid.stride();
+        let (cols, rows) = (w / stride, h / stride);
+        let dim = self.config.dim;
+        let mut grids = vec![vec![0f32; rows * cols * dim]; rgbs.len()];
+        let offsets = self.grid.offsets();
+        let k = offsets.len();
+        for (py, &oy) in offsets.iter().enumerate() {
+            for (px, &ox) in offsets.iter().enumerate() {
+                // This pass's tokens land on grid indices k·i + p.
+                let pass = Pass {
+                    origin: (ox, oy),
+                    cols: (cols + k - 1 - px) / k,
+                    rows: (rows + k - 1 - py) / k,
+                };
+                let tokens = self.pass(rgbs, masks, (w, h), &pass)?;
+                for (grid, t) in grids.iter_mut().zip(tokens) {
+                    for (j, i) in (0..pass.rows).flat_map(|j| (0..pass.cols).map(move |i| (j, i))) {
+                        let g = (k * j + py) * cols + k * i + px;
+                        let src = (j * pass.cols + i) * dim;
+                        grid[g * dim..(g + 1) * dim].copy_from_slice(&t[src..src + dim]);
+                    }
+                }
+            }
+        }
+        Ok(grids
+            .into_iter()
+            .zip(masks)
+            .map(|(t, mask)| unit_descriptors(t, mask, w, (cols, rows, stride), dim))
+            .collect())
+    }
+
+    /// The patch tokens (row-major, per image) of one pass over every image, [`BATCH`] at a
+    /// time.
+    fn pass(
+        &self,
+        rgbs: &[&[f32]],
+        masks: &[&[bool]],
+        size: (usize, usize),
+        pass: &Pass,
+    ) -> Result<Vec<Vec<f32>>, DinoError> {
+        let (cw, ch) = (pass.cols * PATCH, pass.rows * PATCH);
+        let per = pass.rows * pass.cols * self.config.dim;
         let mut out = Vec::with_capacity(rgbs.len());
         for (rgb_chunk, mask_chunk) in rgbs.chunks(BATCH).zip(masks.chunks(BATCH)) {
-            let mut cut = Vec::with_capacity(rgb_chunk.len() * rows * cols * PATCH * PATCH * 3);
+            let mut cut = Vec::with_capacity(rgb_chunk.len() * ch * cw * 3);
             for (rgb, mask) in rgb_chunk.iter().zip(mask_chunk) {
-                cut_masked(rgb, mask, w, h, (cols * PATCH, rows * PATCH), &mut cut)?;
+                cut_masked(rgb, mask, size, pass.origin, (cw, ch), &mut cut)?;
             }
-            let (n, ch, cw) = (rgb_chunk.len(), rows * PATCH, cols * PATCH);
+            let n = rgb_chunk.len();
             let tokens = match &self.runner {
                 Runner::Cpu(v) => tokens(v, &cut, n, ch, cw, self.layer)?,
                 #[cfg(feature = "wgpu")]
@@ -152,20 +214,18 @@ impl Describer {
                 #[cfg(feature = "hip")]
                 Runner::Hip(v) => tokens(v, &cut, n, ch, cw, self.layer)?,
             };
-            let per = rows * cols * self.config.dim;
-            for (t, mask) in tokens.chunks_exact(per).zip(mask_chunk) {
-                out.push(unit_descriptors(
-                    t.to_vec(),
-                    mask,
-                    w,
-                    cols,
-                    rows,
-                    self.config.dim,
-                ));
-            }
+            out.extend(tokens.chunks_exact(per).map(<[f32]>::to_vec));
         }
         Ok(out)
     }
+}
+
+/// One pass through the network: the window of the image it sees (from `origin`, whole
+/// patches, black where it leaves the image) in patches.
+struct Pass {
+    origin: (isize, isize),
+    cols: usize,
+    rows: usize,
 }
 
 /// Images per forward pass: the templates of a bank and the in-plane crops of a detection go
@@ -173,12 +233,13 @@ impl Describer {
 /// ViT-L stay under 1 GB of activations).
 pub const BATCH: usize = 16;
 
-/// `rgb` cut to its top-left `cw × ch` and masked (black off the mask), appended to `out`.
+/// The `cw × ch` window of `rgb` from `origin` (which may lie off the image), masked: black off
+/// the mask and off the image, appended to `out`.
 fn cut_masked(
     rgb: &[f32],
     mask: &[bool],
-    w: usize,
-    h: usize,
+    (w, h): (usize, usize),
+    (ox, oy): (isize, isize),
     (cw, ch): (usize, usize),
     out: &mut Vec<f32>,
 ) -> Result<(), DinoError> {
@@ -189,11 +250,20 @@ fn cut_masked(
             mask.len()
         )));
     }
-    for y in 0..ch {
-        for x in 0..cw {
-            let i = y * w + x;
-            let keep = if mask[i] { 1.0 } else { 0.0 };
-            out.extend(rgb[i * 3..i * 3 + 3].iter().map(|v| v * keep));
+    for y in 0..ch as isize {
+        for x in 0..cw as isize {
+            let (sx, sy) = (x + ox, y + oy);
+            let inside = (0..w as isize).contains(&sx) && (0..h as isize).contains(&sy);
+            let i = if inside {
+                sy as usize * w + sx as usize
+            } else {
+                0
+            };
+            if inside && mask[i] {
+                out.extend_from_slice(&rgb[i * 3..i * 3 + 3]);
+            } else {
+                out.extend([0.0; 3]);
+            }
         }
     }
     Ok(())
@@ -217,19 +287,19 @@ fn tokens<B: Backend>(
         .map_err(|e| DinoError::Input(format!("reading the patch tokens back: {e:?}")))
 }
 
-/// Tokens normalised to unit length; a patch is valid where the mask holds at its centre.
+/// Tokens on a `cols × rows` grid at `stride` normalised to unit length; a patch is valid where
+/// the mask holds at its centre.
 fn unit_descriptors(
     mut desc: Vec<f32>,
     mask: &[bool],
     width: usize,
-    cols: usize,
-    rows: usize,
+    (cols, rows, stride): (usize, usize, usize),
     dim: usize,
 ) -> DenseDescriptors {
     let mut out = DenseDescriptors {
         grid_w: cols as u32,
         grid_h: rows as u32,
-        stride: PATCH as u32,
+        stride: stride as u32,
         desc: Vec::new(),
         valid: vec![false; cols * rows],
     };

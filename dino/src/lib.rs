@@ -19,7 +19,7 @@ pub mod interp;
 pub mod model;
 pub mod weights;
 
-pub use config::{Ffn, PosInterp, Variant, VitConfig};
+pub use config::{Ffn, Grid, PosInterp, Variant, VitConfig};
 pub use error::DinoError;
 pub use extractor::Describer;
 pub use model::{Tokens, Vit};

@@ -51,6 +51,70 @@ fn descriptors_are_unit_on_the_mask_and_zero_off_it() {
     assert!(d.valid.iter().any(|v| *v) && !d.valid.iter().all(|v| *v));
 }
 
+/// The shifted grid's token at (2i + p, 2j + q) is the patch token (i, j) of the image seen from
+/// that pass's offset (−4 for p = 0, +3 for p = 1; black beyond the image): every pass lands
+/// where its centre is, and the mask is read there.
+#[test]
+fn the_shifted_grid_interleaves_four_passes_at_stride_seven() {
+    use x0_dino::Grid;
+    let e = Engine::cpu("test");
+    let path = fixture("tiny/hf/model.safetensors");
+    let patch = Describer::open(&path, None, &e).unwrap();
+    let shifted = Describer::open(&path, None, &e)
+        .unwrap()
+        .with_grid(Grid::Shifted);
+    assert_eq!((patch.stride(), shifted.stride()), (14, 7));
+    assert!(
+        shifted.name().contains("/layer2/grid7/sha256:"),
+        "{}",
+        shifted.name()
+    );
+    let (rgb, mask, w, h) = scene();
+    let s = shifted.describe(&rgb, &mask, w, h).unwrap();
+    // 73 × 60 at stride 7: 10 × 8.
+    assert_eq!((s.grid_w, s.grid_h, s.stride), (10, 8, 7));
+    let (w, h) = (w as isize, h as isize);
+    for (q, oy) in [(0, -4isize), (1, 3)] {
+        for (p, ox) in [(0, -4isize), (1, 3)] {
+            let (cols, rows) = ((10 - p + 1) / 2, (8 - q + 1) / 2);
+            let (jw, jh) = (cols * 14, rows * 14);
+            let mut jrgb = vec![0f32; (jw * jh * 3) as usize];
+            let mut jmask = vec![false; (jw * jh) as usize];
+            for y in 0..jh {
+                for x in 0..jw {
+                    let (sx, sy) = (x + ox, y + oy);
+                    if (0..w).contains(&sx) && (0..h).contains(&sy) {
+                        let (i, o) = ((sy * w + sx) as usize, (y * jw + x) as usize);
+                        jrgb[o * 3..o * 3 + 3].copy_from_slice(&rgb[i * 3..i * 3 + 3]);
+                        jmask[o] = mask[i];
+                    }
+                }
+            }
+            let d = patch.describe(&jrgb, &jmask, jw as u32, jh as u32).unwrap();
+            assert_eq!((d.grid_w, d.grid_h), (cols as u32, rows as u32));
+            for j in 0..rows as usize {
+                for i in 0..cols as usize {
+                    let g = (2 * j + q as usize) * 10 + 2 * i + p as usize;
+                    let t = j * cols as usize + i;
+                    assert_eq!(s.valid[g], d.valid[t], "pass ({p}, {q}) patch ({i}, {j})");
+                    let (a, b) = (&s.desc[g * 32..(g + 1) * 32], &d.desc[t * 32..(t + 1) * 32]);
+                    let diff = a
+                        .iter()
+                        .zip(b)
+                        .map(|(a, b)| (a - b).abs())
+                        .fold(0f32, f32::max);
+                    assert!(diff < 1e-5, "pass ({p}, {q}) patch ({i}, {j}): {diff}");
+                }
+            }
+        }
+    }
+    assert!(
+        s.valid.iter().filter(|v| **v).count() > 4 * 6,
+        "{:?}",
+        s.valid
+    );
+}
+
 #[test]
 fn the_name_carries_the_model_layer_and_weights() {
     let e = Engine::cpu("test");

@@ -54,6 +54,8 @@ pub struct PlanRequest {
     pub onboard_iterations: usize,
     /// Onboarding images are downscaled by this factor for training.
     pub onboard_downscale: u32,
+    /// The banks' template edge, pixels (`None`: the bank's default).
+    pub template_size: Option<u32>,
     /// Eval jobs use the GT visible masks as detections (diagnostics).
     pub oracle_masks: bool,
     /// This many `compute` jobs besides (or instead of) the dataset.
@@ -189,11 +191,15 @@ fn onboard_job(
             ..Default::default()
         }),
         sfm: None,
-        // Planned as before (no `bank` key) for the built-in descriptor, so that a re-plan of
-        // an older run changes nothing.
-        bank: (req.features != FeatureSpec::default()).then(|| BankConfig {
-            features: req.features.clone(),
-            ..Default::default()
+        // Planned as before (no `bank` key) for the built-in descriptor at the default size,
+        // so that a re-plan of an older run changes nothing.
+        bank: (req.features != FeatureSpec::default() || req.template_size.is_some()).then(|| {
+            let d = BankConfig::default();
+            BankConfig {
+                features: req.features.clone(),
+                template_size: req.template_size.unwrap_or(d.template_size),
+                ..d
+            }
         }),
     };
     let key = JobKind::onboard_key(obj_id);
@@ -260,4 +266,55 @@ fn to_json<T: serde::Serialize>(key: &str, params: &T) -> Result<serde_json::Val
         key: key.to_string(),
         source,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    fn request(features: FeatureSpec, template_size: Option<u32>) -> PlanRequest {
+        PlanRequest {
+            dataset: None,
+            split: "test".into(),
+            task: Task::Bop19,
+            onboarding: OnboardingChoice::Static,
+            onboard_iterations: 100,
+            onboard_downscale: 2,
+            template_size,
+            oracle_masks: false,
+            compute: None,
+            compute_ms: 0,
+            compute_fail: 0,
+            compute_sleep: false,
+            max_attempts: 3,
+            detections: None,
+            eval_config: None,
+            features,
+        }
+    }
+
+    fn bank_of(req: &PlanRequest) -> serde_json::Value {
+        let job = onboard_job(req, Path::new("ds"), 3, OnboardSource::Static).unwrap();
+        job.params["bank"].clone()
+    }
+
+    #[test]
+    fn an_onboard_job_carries_a_bank_only_where_one_was_asked_for() {
+        assert!(bank_of(&request(FeatureSpec::default(), None)).is_null());
+        let b = bank_of(&request(FeatureSpec::default(), Some(224)));
+        assert_eq!(b["template_size"], 224);
+        assert_eq!(b["features"]["features"], "gradient");
+        let spec = FeatureSpec {
+            features: x0_onboard::features::Features::Dinov2,
+            weights: Some("w.pth".into()),
+            grid: x0_onboard::features::Grid::Shifted,
+            pca: Some(16),
+            ..Default::default()
+        };
+        let b = bank_of(&request(spec, None));
+        assert_eq!(b["template_size"], BankConfig::default().template_size);
+        assert_eq!(b["features"]["grid"], "shifted");
+        assert_eq!(b["features"]["pca"], 16);
+    }
 }

@@ -22,7 +22,8 @@ use x0_kernels::splat::{Camera, Gaussians, Pose};
 use x0_core::geom::look_at;
 
 pub const MAGIC: &[u8; 8] = b"X0FBANK\n";
-pub const VERSION: u32 = 1;
+/// Version 2 added the PCA section; version 1 banks (without it) are still read.
+pub const VERSION: u32 = 2;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BankError {
@@ -423,6 +424,9 @@ pub struct FeatureBank {
     /// The bank's own descriptors' NLL at the 50th, 90th and 99th percentile (a scale for the
     /// novelty threshold τ_s).
     pub nll_quantiles: [f32; 3],
+    /// The projection `desc` was reduced with (fitted on these templates), which crops
+    /// described against this bank go through too; `None`: the extractor's full width.
+    pub pca: Option<crate::pca::Pca>,
 }
 
 fn pose_of(p: &Pose) -> [f64; 12] {
@@ -488,7 +492,8 @@ pub fn build(
         near: 1e-3 * dist,
         far: 1e3 * dist,
     };
-    let dim = extractor.dim();
+    let pca_k = cfg.features.pca;
+    let dim = pca_k.unwrap_or(extractor.dim());
     let mut bank = FeatureBank {
         obj_id,
         extractor: extractor.name(),
@@ -508,6 +513,7 @@ pub fn build(
             vars: vec![],
         },
         nll_quantiles: [0.0; 3],
+        pca: None,
     };
     let model = engine
         .load(std::borrow::Cow::Borrowed(g))
@@ -545,8 +551,13 @@ pub fn build(
         })
         .collect();
     let masks: Vec<&[bool]> = views.iter().map(|v| v.mask.as_slice()).collect();
-    let described = extractor.describe_many(&images, &masks)?;
+    let mut described = extractor.describe_many(&images, &masks)?;
     drop(images);
+    if let Some(k) = pca_k {
+        let pca = fit_pca(&described, extractor.dim(), k, cfg)?;
+        described = described.iter().map(|d| pca.project(d)).collect();
+        bank.pca = Some(pca);
+    }
     for (view, d) in views.into_iter().zip(described) {
         let TemplateView {
             p,
@@ -613,6 +624,29 @@ pub fn build(
     Ok(bank)
 }
 
+/// The PCA of the templates' valid descriptors (at most `gmm_max_samples` of them, a seeded
+/// subsample).
+fn fit_pca(
+    described: &[DenseDescriptors],
+    dim: usize,
+    k: usize,
+    cfg: &BankConfig,
+) -> Result<crate::pca::Pca, BankError> {
+    let mut rows: Vec<&[f32]> = described
+        .iter()
+        .flat_map(|d| {
+            d.desc
+                .chunks_exact(dim)
+                .zip(&d.valid)
+                .filter_map(|(r, v)| v.then_some(r))
+        })
+        .collect();
+    let mut rng = x0_core::rng::Rng::new(cfg.seed ^ 0x9ca);
+    rng.shuffle(&mut rows);
+    rows.truncate(cfg.gmm_max_samples.max(2));
+    crate::pca::Pca::fit(&rows.concat(), dim, k)
+}
+
 struct Writer(Vec<u8>);
 
 impl Writer {
@@ -674,6 +708,30 @@ impl Reader<'_> {
             .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
             .collect())
     }
+
+    /// The PCA section (version 2): its width must be the bank's descriptor width.
+    fn pca(&mut self, dim: usize) -> Result<Option<crate::pca::Pca>, BankError> {
+        let k = self.u32("the PCA width")? as usize;
+        if k == 0 {
+            return Ok(None);
+        }
+        let from = self.u32("the PCA input width")? as usize;
+        if k != dim || from < k {
+            return Err(file_err(
+                self.path,
+                format!(
+                    "the PCA maps {from} values to {k}, but the descriptors are {dim} wide (corrupt file)"
+                ),
+            ));
+        }
+        let mean = self.f32s(from, "the PCA mean")?;
+        let basis = self.f32s(k.saturating_mul(from), "the PCA directions")?;
+        Ok(Some(crate::pca::Pca {
+            dim: from,
+            mean,
+            basis,
+        }))
+    }
 }
 
 impl FeatureBank {
@@ -717,6 +775,15 @@ impl FeatureBank {
         w.f32s(&self.gmm.means);
         w.f32s(&self.gmm.vars);
         w.f32s(&self.nll_quantiles);
+        match &self.pca {
+            Some(p) => {
+                w.u32(p.k() as u32);
+                w.u32(p.dim as u32);
+                w.f32s(&p.mean);
+                w.f32s(&p.basis);
+            }
+            None => w.u32(0),
+        }
         let sum = Sha256::digest(&w.0);
         w.0.extend(sum);
         w.0
@@ -751,11 +818,11 @@ impl FeatureBank {
             ));
         }
         let version = u32::from_le_bytes(bytes[8..12].try_into().unwrap());
-        if version != VERSION {
+        if !(1..=VERSION).contains(&version) {
             return Err(file_err(
                 path,
                 format!(
-                    "format version {version}; this x0 reads version {VERSION} (rebuild the bank with this x0's `x0 onboard`)"
+                    "format version {version}; this x0 reads versions 1 to {VERSION} (rebuild the bank with this x0's `x0 onboard`)"
                 ),
             ));
         }
@@ -809,6 +876,7 @@ impl FeatureBank {
         let means = r.f32s(k.saturating_mul(dim), "the mixture means")?;
         let vars = r.f32s(k.saturating_mul(dim), "the mixture variances")?;
         let q = r.f32s(3, "the NLL quantiles")?;
+        let pca = if version >= 2 { r.pca(dim)? } else { None };
         if r.at != body.len() {
             return Err(file_err(
                 path,
@@ -849,6 +917,7 @@ impl FeatureBank {
                 vars,
             },
             nll_quantiles: q.try_into().unwrap(),
+            pca,
         })
     }
 }

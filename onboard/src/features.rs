@@ -1,7 +1,8 @@
 //! Which dense descriptor a bank is made with and crops are described by: the built-in
 //! weight-free one, or DINOv2 from the user's weight file. [`Extractor::open`] reads the choice
 //! once per job (a ViT's weights load once, not per crop); [`Extractor::check`] refuses a bank
-//! made by another extractor, other weights or another layer.
+//! made by another extractor, other weights, layer, grid or PCA width. A bank fitted with a
+//! PCA ([`crate::pca`]) carries it, and [`Extractor::for_bank`] projects crops with it.
 
 use std::path::PathBuf;
 
@@ -9,7 +10,10 @@ use serde::{Deserialize, Serialize};
 use x0_kernels::engine::Engine;
 use x0_kernels::features::DenseDescriptors;
 
+pub use x0_dino::Grid;
+
 use crate::bank::{BankError, FeatureBank, FeatureExtractor, GradientColour, Image, describe_each};
+use crate::pca::Pca;
 
 /// The descriptor families.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -44,12 +48,32 @@ pub struct FeatureSpec {
     /// The DINOv2 block whose tokens are used (1-based; default: the last).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub layer: Option<usize>,
+    /// Where DINOv2's descriptors sit: one per patch (stride 14) or on the shifted grid
+    /// (stride 7, four passes).
+    #[serde(skip_serializing_if = "is_default")]
+    pub grid: Grid,
+    /// DINOv2's tokens reduced to this many principal components, fitted on each object's
+    /// templates and stored in its bank (default: the full width).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pca: Option<usize>,
+}
+
+fn is_default<T: Default + PartialEq>(v: &T) -> bool {
+    *v == T::default()
 }
 
 impl FeatureSpec {
     /// The choice checked for consistency: DINOv2 needs weights, the built-in descriptor takes
-    /// neither weights nor a layer.
+    /// neither weights, a layer, a grid nor a PCA.
     pub fn validate(&self) -> Result<(), String> {
+        if self.features == Features::Gradient && self.grid != Grid::Patch {
+            return Err("--grid is for --features dinov2".into());
+        }
+        match (self.features, self.pca) {
+            (Features::Gradient, Some(_)) => return Err("--pca is for --features dinov2".into()),
+            (_, Some(0)) => return Err("--pca 0: expected a width of at least 1".into()),
+            _ => {}
+        }
         match (self.features, &self.weights, self.layer) {
             (Features::Dinov2, None, _) => Err(
                 "--features dinov2 needs --weights FILE (dinov2_vits14_pretrain.pth or a \
@@ -72,21 +96,30 @@ pub enum Extractor<'e> {
     Dinov2(DinoV2),
 }
 
-/// DINOv2 as a [`FeatureExtractor`].
-pub struct DinoV2(pub x0_dino::Describer);
+/// DINOv2 as a [`FeatureExtractor`] (the network's full width; a bank's PCA is applied by
+/// [`bank::build`](crate::bank::build) and [`Extractor::for_bank`]).
+pub struct DinoV2 {
+    pub describer: x0_dino::Describer,
+    /// The PCA width its banks are fitted with, part of their name.
+    pub pca: Option<usize>,
+}
 
 impl FeatureExtractor for DinoV2 {
+    /// `dinov2-vits14/layer12[/grid7][/pca64]/sha256:…`.
     fn name(&self) -> String {
-        self.0.name()
+        let pca = self.pca.map(|k| format!("/pca{k}")).unwrap_or_default();
+        self.describer
+            .name()
+            .replacen("/sha256:", &format!("{pca}/sha256:"), 1)
     }
     fn dim(&self) -> usize {
-        self.0.dim()
+        self.describer.dim()
     }
     fn stride(&self) -> u32 {
-        x0_dino::config::PATCH as u32
+        self.describer.stride()
     }
     fn describe(&self, image: &Image, mask: &[bool]) -> Result<DenseDescriptors, BankError> {
-        self.0
+        self.describer
             .describe(image.rgb, mask, image.width, image.height)
             .map_err(|e| BankError::Extract(e.to_string()))
     }
@@ -107,14 +140,20 @@ impl FeatureExtractor for DinoV2 {
             return describe_each(self, images, masks);
         }
         let rgbs: Vec<&[f32]> = images.iter().map(|i| i.rgb).collect();
-        self.0
+        self.describer
             .describe_many(&rgbs, masks, first.width, first.height)
             .map_err(|e| BankError::Extract(e.to_string()))
     }
 }
 
-/// The extractor of one bank's stride (the built-in one) or the loaded ViT.
-pub enum ExtractorRef<'a> {
+/// The extractor of one bank's stride (the built-in one) or the loaded ViT, with the bank's
+/// PCA where it has one.
+pub struct ExtractorRef<'a> {
+    inner: Inner<'a>,
+    pca: Option<&'a Pca>,
+}
+
+enum Inner<'a> {
     Gradient(GradientColour<'a>),
     Dinov2(&'a DinoV2),
 }
@@ -124,28 +163,37 @@ impl FeatureExtractor for ExtractorRef<'_> {
         self.inner().name()
     }
     fn dim(&self) -> usize {
-        self.inner().dim()
+        self.pca.map_or_else(|| self.inner().dim(), Pca::k)
     }
     fn stride(&self) -> u32 {
         self.inner().stride()
     }
     fn describe(&self, image: &Image, mask: &[bool]) -> Result<DenseDescriptors, BankError> {
-        self.inner().describe(image, mask)
+        Ok(self
+            .projected(vec![self.inner().describe(image, mask)?])
+            .remove(0))
     }
     fn describe_many(
         &self,
         images: &[Image],
         masks: &[&[bool]],
     ) -> Result<Vec<DenseDescriptors>, BankError> {
-        self.inner().describe_many(images, masks)
+        Ok(self.projected(self.inner().describe_many(images, masks)?))
     }
 }
 
 impl ExtractorRef<'_> {
     fn inner(&self) -> &dyn FeatureExtractor {
-        match self {
-            ExtractorRef::Gradient(g) => g,
-            ExtractorRef::Dinov2(d) => *d,
+        match &self.inner {
+            Inner::Gradient(g) => g,
+            Inner::Dinov2(d) => *d,
+        }
+    }
+
+    fn projected(&self, d: Vec<DenseDescriptors>) -> Vec<DenseDescriptors> {
+        match self.pca {
+            Some(p) => d.iter().map(|d| p.project(d)).collect(),
+            None => d,
         }
     }
 }
@@ -158,22 +206,42 @@ impl<'e> Extractor<'e> {
         match (&spec.features, &spec.weights) {
             (Features::Dinov2, Some(w)) => {
                 let d = x0_dino::Describer::open(w, spec.layer, engine)
-                    .map_err(|e| BankError::Extract(e.to_string()))?;
-                tracing::info!(model = %d.config.name(), layer = d.layer, dim = d.dim(), "DINOv2 loaded");
-                Ok(Extractor::Dinov2(DinoV2(d)))
+                    .map_err(|e| BankError::Extract(e.to_string()))?
+                    .with_grid(spec.grid);
+                if let Some(k) = spec.pca.filter(|&k| k > d.dim()) {
+                    return Err(BankError::Extract(format!(
+                        "--pca {k}: this {} is {} wide; expected 1 to {}",
+                        d.config.name(),
+                        d.dim(),
+                        d.dim()
+                    )));
+                }
+                tracing::info!(model = %d.config.name(), layer = d.layer, dim = d.dim(), grid = ?d.grid, pca = ?spec.pca, "DINOv2 loaded");
+                Ok(Extractor::Dinov2(DinoV2 {
+                    describer: d,
+                    pca: spec.pca,
+                }))
             }
             _ => Ok(Extractor::Gradient(engine)),
         }
     }
 
-    /// The extractor to build or search a bank with: the built-in one at `stride`, or the
-    /// ViT (whose stride is its patch).
+    /// The extractor to build a bank with: the built-in one at `stride`, or the ViT (whose
+    /// stride is its grid's), at its full width.
     pub fn at_stride(&self, stride: u32) -> ExtractorRef<'_> {
-        match self {
-            Extractor::Gradient(engine) => {
-                ExtractorRef::Gradient(GradientColour { engine, stride })
-            }
-            Extractor::Dinov2(d) => ExtractorRef::Dinov2(d),
+        let inner = match self {
+            Extractor::Gradient(engine) => Inner::Gradient(GradientColour { engine, stride }),
+            Extractor::Dinov2(d) => Inner::Dinov2(d),
+        };
+        ExtractorRef { inner, pca: None }
+    }
+
+    /// The extractor to describe crops against `bank` with: at its stride, projected with its
+    /// PCA where it has one.
+    pub fn for_bank<'a>(&'a self, bank: &'a FeatureBank) -> ExtractorRef<'a> {
+        ExtractorRef {
+            pca: bank.pca.as_ref(),
+            ..self.at_stride(bank.stride)
         }
     }
 
@@ -216,6 +284,7 @@ mod tests {
             features,
             weights: weights.map(PathBuf::from),
             layer,
+            ..Default::default()
         };
         assert!(spec(Features::Gradient, None, None).validate().is_ok());
         assert!(
@@ -230,6 +299,22 @@ mod tests {
             .unwrap_err();
         assert!(e.contains("w.pth"), "{e}");
         assert!(spec(Features::Gradient, None, Some(3)).validate().is_err());
+        let with = |grid, pca| FeatureSpec {
+            grid,
+            pca,
+            ..spec(Features::Gradient, None, None)
+        };
+        let e = with(Grid::Shifted, None).validate().unwrap_err();
+        assert!(e.contains("--grid"), "{e}");
+        let e = with(Grid::Patch, Some(64)).validate().unwrap_err();
+        assert!(e.contains("--pca"), "{e}");
+        let dino = |pca| FeatureSpec {
+            pca,
+            grid: Grid::Shifted,
+            ..spec(Features::Dinov2, Some("w.pth"), None)
+        };
+        assert!(dino(Some(64)).validate().is_ok());
+        assert!(dino(Some(0)).validate().is_err());
     }
 
     #[test]
@@ -240,5 +325,16 @@ mod tests {
         let s: FeatureSpec =
             serde_json::from_str(r#"{"features":"dinov2","weights":"w"}"#).unwrap();
         assert_eq!(s.features, Features::Dinov2);
+        assert_eq!((s.grid, s.pca), (Grid::Patch, None));
+        // The defaults are left out, so a spec of before the grid and PCA reads the same.
+        assert_eq!(
+            serde_json::to_string(&s).unwrap(),
+            r#"{"features":"dinov2","weights":"w"}"#
+        );
+        let s: FeatureSpec = serde_json::from_str(
+            r#"{"features":"dinov2","weights":"w","grid":"shifted","pca":32}"#,
+        )
+        .unwrap();
+        assert_eq!((s.grid, s.pca), (Grid::Shifted, Some(32)));
     }
 }

@@ -15,6 +15,7 @@ pub mod fit;
 pub mod gsply;
 pub mod hull;
 pub mod loss;
+pub mod pca;
 pub mod sfm;
 
 use std::path::Path;

@@ -44,6 +44,15 @@ pub struct RunConfig {
     /// The DINOv2 block used (default: the last).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub layer: Option<usize>,
+    /// DINOv2's descriptor grid (`shifted`; absent: one per patch).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grid: Option<String>,
+    /// The banks' PCA width (absent: the full width).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pca: Option<usize>,
+    /// The banks' template edge, pixels (absent: the default).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub template_size: Option<u32>,
 }
 
 /// `coordinator.json`: how workers find the coordinator.

@@ -302,6 +302,9 @@ mod tests {
             features: None,
             weights: None,
             layer: None,
+            grid: None,
+            pca: None,
+            template_size: None,
         })
         .unwrap();
         let e = database_path(dir.path()).await.unwrap_err().to_string();

@@ -212,6 +212,9 @@ async fn bench_coordinator(
         features: None,
         weights: None,
         layer: None,
+        grid: None,
+        pca: None,
+        template_size: None,
     })?;
     let db = Db::open(&db_path, true, QueueConfig::default()).await?;
     let jobs: Vec<NewJob> = (0..n)

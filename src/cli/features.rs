@@ -1,10 +1,11 @@
-//! `--features gradient|dinov2 --weights FILE --layer N`: the descriptor of templates and crops,
-//! shared by `x0 plan`, `x0 onboard`, `x0 bank` and `x0 localize`.
+//! `--features gradient|dinov2 --weights FILE --layer N --grid patch|shifted --pca K`: the
+//! descriptor of templates and crops, shared by `x0 plan`, `x0 onboard`, `x0 bank` and
+//! `x0 localize`.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
-use x0_onboard::features::{FeatureSpec, Features};
+use x0_onboard::features::{FeatureSpec, Features, Grid};
 
 #[derive(clap::Args, Clone, Debug, Default)]
 pub struct FeatureArgs {
@@ -19,6 +20,14 @@ pub struct FeatureArgs {
     /// DINOv2 block whose patch tokens are used (1-based; default: the last).
     #[arg(long, value_name = "N")]
     pub layer: Option<usize>,
+    /// Where DINOv2's descriptors sit: patch (one per 14 × 14 patch) or shifted (stride 7 from
+    /// four passes shifted by half a patch: 4× the correspondences, 4× the network's work).
+    #[arg(long, value_enum, default_value_t = Grid::Patch)]
+    pub grid: Grid,
+    /// Reduce DINOv2's tokens to K principal components, fitted on each object's templates and
+    /// stored in its bank (crops are projected with the bank's own); default: the full width.
+    #[arg(long, value_name = "K")]
+    pub pca: Option<usize>,
 }
 
 impl FeatureArgs {
@@ -37,6 +46,8 @@ impl FeatureArgs {
             features: self.features,
             weights,
             layer: self.layer,
+            grid: self.grid,
+            pca: self.pca,
         };
         spec.validate().map_err(anyhow::Error::msg)?;
         Ok(spec)

@@ -53,6 +53,10 @@ pub struct Args {
     /// gains also take up its shading).
     #[arg(long, value_enum, default_value_t = x0_onboard::fit::ExposureMode::default())]
     pub exposure: x0_onboard::fit::ExposureMode,
+    /// The feature bank's template edge, pixels (a DINOv2 bank wants 224 or more: 16 × 16
+    /// patches).
+    #[arg(long, value_name = "PX", default_value_t = x0_onboard::bank::BankConfig::default().template_size)]
+    pub template_size: u32,
     #[command(flatten)]
     pub features: super::features::FeatureArgs,
     #[command(flatten)]
@@ -79,6 +83,7 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
         },
         bank: x0_onboard::bank::BankConfig {
             features: a.features.spec()?,
+            template_size: a.template_size,
             ..Default::default()
         },
     };

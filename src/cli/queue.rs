@@ -49,6 +49,10 @@ pub struct PlanArgs {
     /// Onboarding images are downscaled by this factor for training.
     #[arg(long, default_value_t = 1)]
     pub onboard_downscale: u32,
+    /// The feature banks' template edge, pixels (default 128; a DINOv2 bank wants 224 or more:
+    /// 16 × 16 patches).
+    #[arg(long, value_name = "PX")]
+    pub template_size: Option<u32>,
     /// Attempts per job before it is failed.
     #[arg(long, default_value_t = 3)]
     pub max_attempts: i64,
@@ -90,6 +94,7 @@ fn plan_request(a: &PlanArgs) -> anyhow::Result<x0_jobs::plan::PlanRequest> {
         onboarding: a.onboarding,
         onboard_iterations: a.onboard_iterations,
         onboard_downscale: a.onboard_downscale,
+        template_size: a.template_size,
         oracle_masks: a.oracle_masks,
         compute: a.compute,
         compute_ms: a.compute_ms,
@@ -180,6 +185,10 @@ pub async fn plan(a: &PlanArgs) -> anyhow::Result<RunConfig> {
                 features: Some(features.features.as_str().to_string()),
                 weights: features.weights,
                 layer: features.layer,
+                grid: (features.grid != Default::default())
+                    .then(|| features.grid.as_str().to_string()),
+                pca: features.pca,
+                template_size: a.template_size,
             };
             // A new run whose queue path already holds a database: the leftover of an earlier
             // run at the same path (its folder deleted). Keep it aside, never extend it.

@@ -61,6 +61,9 @@ async fn plan(run: &RunDir, db_path: &std::path::Path) {
         features: None,
         weights: None,
         layer: None,
+        grid: None,
+        pca: None,
+        template_size: None,
     })
     .unwrap();
 }

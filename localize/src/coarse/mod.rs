@@ -1110,6 +1110,7 @@ mod tests {
                 vars: Vec::new(),
             },
             nll_quantiles: [0.0; 3],
+            pca: None,
         }
     }
 

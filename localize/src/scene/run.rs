@@ -151,7 +151,7 @@ impl<'a> SceneRun<'a> {
         eps: f64,
     ) -> Result<CoarseAnswer, EvalError> {
         let (cfg, model) = (self.cfg, &self.models[&d.obj_id]);
-        let extractor = self.extractor.at_stride(model.bank.stride);
+        let extractor = self.extractor.for_bank(&model.bank);
         let run_coarse = |exit: Option<(f64, f64)>| {
             coarse_pose(
                 self.engine,
