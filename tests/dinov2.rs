@@ -75,8 +75,12 @@ fn a_dinov2_bank_is_built_searched_and_guarded() {
         "dinov2",
         "--weights",
         w,
+        "--template-size",
+        "98",
     ]);
     assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    let b = x0_onboard::bank::FeatureBank::read(&onb.join("obj_000001/bank.x0fb")).unwrap();
+    assert_eq!((b.template_size, b.stride, b.pca.is_none()), (98, 14, true));
     let bank: serde_json::Value =
         serde_json::from_str(&read(&onb.join("obj_000001/bank.json"))).unwrap();
     let name = bank["extractor"].as_str().unwrap().to_string();

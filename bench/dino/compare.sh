@@ -8,10 +8,11 @@
 #          --onboard-iterations 1000 --onboard-downscale 2 --workers 1
 #
 # X0 names the binary (default: x0 on PATH); X0_BACKEND (the workers' backend) and the plan
-# options pass through.
+# options pass through. DINO_ARGS adds options to the DINOv2 run alone, e.g.
+#   DINO_ARGS="--grid shifted --pca 64 --template-size 224" bash bench/dino/compare.sh ...
 set -euo pipefail
 if [[ $# -lt 3 ]]; then
-  sed -n '2,11p' "$0"
+  sed -n '2,13p' "$0"
   exit 2
 fi
 DATASET=$1
@@ -25,7 +26,8 @@ for features in gradient dinov2; do
   run="$OUT/$features"
   args=()
   if [[ $features == dinov2 ]]; then
-    args=(--features dinov2 --weights "$WEIGHTS")
+    # shellcheck disable=SC2206 # DINO_ARGS is a list of options, split on purpose.
+    args=(--features dinov2 --weights "$WEIGHTS" ${DINO_ARGS:-})
   fi
   echo "== $features" >&2
   "$X0" run --run "$run" --dataset "$DATASET" "${args[@]}" "$@"

@@ -44,16 +44,9 @@ impl Pca {
             mean.iter_mut().zip(r).for_each(|(m, &v)| *m += v as f64);
         }
         mean.iter_mut().for_each(|m| *m /= n as f64);
-        let mut cov = DMatrix::<f64>::zeros(dim, dim);
-        let mut centred = vec![0f64; dim];
-        for r in rows.chunks_exact(dim) {
-            centred
-                .iter_mut()
-                .zip(r.iter().zip(&mean))
-                .for_each(|(c, (&v, m))| *c = v as f64 - m);
-            let c = nalgebra::DVectorView::from_slice(&centred, dim);
-            cov.ger(1.0 / (n - 1) as f64, &c, &c, 1.0);
-        }
+        // The centred rows as one matrix, so the covariance is one blocked product.
+        let x = DMatrix::<f64>::from_fn(n, dim, |i, j| rows[i * dim + j] as f64 - mean[j]);
+        let cov = x.tr_mul(&x) / (n - 1) as f64;
         let eig = SymmetricEigen::new(cov);
         let mut order: Vec<usize> = (0..dim).collect();
         order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));

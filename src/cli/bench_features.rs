@@ -25,6 +25,9 @@ pub struct Args {
     /// DINOv2 block whose tokens are used (default: the last).
     #[arg(long)]
     pub layer: Option<usize>,
+    /// Where the descriptors sit: patch (stride 14) or shifted (stride 7, four passes).
+    #[arg(long, value_enum, default_value_t = x0_dino::Grid::Patch)]
+    pub grid: x0_dino::Grid,
     /// Crop edge, pixels (the bank's template size; crops are resampled to it).
     #[arg(long, default_value_t = x0_onboard::bank::BankConfig::default().template_size)]
     pub size: u32,
@@ -54,6 +57,7 @@ struct Row {
     device: String,
     model: String,
     dim: usize,
+    grid: &'static str,
     size: u32,
     batch: usize,
     crops: usize,
@@ -96,7 +100,7 @@ fn measure(engine: &Engine, a: &Args) -> anyhow::Result<Row> {
         (None, Some(v)) => x0_dino::Weights::random(v, false).expect("a released variant"),
         (None, None) => anyhow::bail!("give --weights FILE or --random VARIANT"),
     };
-    let d = x0_dino::Describer::from_weights(w, a.layer, engine)?;
+    let d = x0_dino::Describer::from_weights(w, a.layer, engine)?.with_grid(a.grid);
     let data = crops(a.crops.max(1), a.size);
     let rgbs: Vec<&[f32]> = data.iter().map(|c| c.0.as_slice()).collect();
     let masks: Vec<&[bool]> = data.iter().map(|c| c.1.as_slice()).collect();
@@ -123,6 +127,7 @@ fn measure(engine: &Engine, a: &Args) -> anyhow::Result<Row> {
         device: engine.info().device.clone(),
         model: d.config.name(),
         dim: d.dim(),
+        grid: a.grid.as_str(),
         size: a.size,
         batch: x0_dino::extractor::BATCH,
         crops: rgbs.len(),
@@ -152,13 +157,14 @@ pub fn run(a: Args) -> anyhow::Result<u8> {
     }
     for r in &rows {
         println!(
-            "{} ({}): {} (dim {}) on {} crops of {} px, batch {}: {:.1} ms/crop, built-in \
+            "{} ({}): {} (dim {}, {} grid) on {} crops of {} px, batch {}: {:.1} ms/crop, built-in \
              descriptor {:.1} ms/crop ({:.1}x); a bank of {} templates {:.0} ms, an image of {} \
              crops {:.0} ms",
             r.backend,
             r.device,
             r.model,
             r.dim,
+            r.grid,
             r.crops,
             r.size,
             r.batch,
