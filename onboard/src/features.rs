@@ -190,7 +190,8 @@ impl ExtractorRef<'_> {
         }
     }
 
-    fn projected(&self, d: Vec<DenseDescriptors>) -> Vec<DenseDescriptors> {
+    /// Descriptors of the full width, projected with the bank's PCA where it has one.
+    pub fn projected(&self, d: Vec<DenseDescriptors>) -> Vec<DenseDescriptors> {
         match self.pca {
             Some(p) => d.iter().map(|d| p.project(d)).collect(),
             None => d,
@@ -242,6 +243,15 @@ impl<'e> Extractor<'e> {
         ExtractorRef {
             pca: bank.pca.as_ref(),
             ..self.at_stride(bank.stride)
+        }
+    }
+
+    /// Images per call that fill its work: DINOv2's forward pass; the built-in descriptor
+    /// describes one image at a time.
+    pub fn batch(&self) -> usize {
+        match self {
+            Extractor::Gradient(_) => 1,
+            Extractor::Dinov2(_) => x0_dino::extractor::BATCH,
         }
     }
 

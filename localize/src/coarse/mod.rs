@@ -17,7 +17,7 @@ use x0_kernels::engine::{Engine, Model, SearchIndex};
 use x0_kernels::splat::{Camera, Pose};
 
 use crate::refine::{Target, TargetDepth, align_depth, align_depths, render_score, render_scores};
-use x0_onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, crop_square};
+use x0_onboard::bank::{CropFrame, FeatureBank, crop_square};
 
 mod candidates;
 mod correspond;
@@ -27,6 +27,7 @@ mod verify;
 pub use crate::symmetry::{Symmetry, shape_turns, symmetry_turns, turn_differences};
 use candidates::PnpSetup;
 pub use candidates::{Candidate, PnpEvidence, Source};
+pub use retrieve::{DescribedCrops, describe_crops};
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -293,7 +294,7 @@ pub struct CoarseObject<'a> {
 pub fn coarse_pose(
     engine: &Engine,
     object: &CoarseObject,
-    extractor: &dyn FeatureExtractor,
+    crops: &retrieve::DescribedCrops,
     det: &Detection,
     cfg: &CoarseConfig,
     seed: u64,
@@ -323,15 +324,7 @@ pub fn coarse_pose(
     if bank.is_empty() {
         return Ok(None);
     }
-    let Some(retrieval) = retrieve::retrieve(
-        engine,
-        (bank, object.index),
-        extractor,
-        det,
-        cfg,
-        (&crop, &cmask),
-    )?
-    else {
+    let Some(retrieval) = retrieve::retrieve(engine, (bank, object.index), crops, cfg)? else {
         return Ok(None);
     };
     let per_template = correspond::correspondences(bank, &retrieval, cfg);

@@ -2,9 +2,13 @@
 //! z up, test views do not) is described, and the engine's cosine top-k over the bank votes for
 //! the templates whose patches it matches best.
 
+use std::collections::BTreeMap;
+
 use super::{CoarseConfig, Detection};
 use x0_kernels::engine::{Engine, SearchIndex};
-use x0_onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, Image};
+use x0_kernels::features::DenseDescriptors;
+use x0_onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, Image, crop_square};
+use x0_onboard::features::Extractor;
 
 /// The crop at one in-plane angle: its valid patches' descriptors and the image pixel of each
 /// patch centre.
@@ -45,14 +49,16 @@ struct Sampled {
     mask: Vec<bool>,
 }
 
-/// The detection's crops at the coarse stage's in-plane angles (`upright`: the one at 0,
-/// already sampled).
-fn sample_crops(
-    det: &Detection,
-    size: u32,
-    cfg: &CoarseConfig,
-    upright: (&[f32], &[bool]),
-) -> Vec<Sampled> {
+/// A detection's crops at the coarse stage's in-plane angles, described as its bank's crops
+/// are (at its stride, through its PCA).
+pub struct DescribedCrops {
+    frames: Vec<CropFrame>,
+    desc: Vec<DenseDescriptors>,
+}
+
+/// The detection's crops at the coarse stage's in-plane angles, at the templates' `size` (the
+/// one at 0 is the upright square crop).
+fn sample_crops(det: &Detection, size: u32, cfg: &CoarseConfig) -> Vec<Sampled> {
     let steps = cfg.in_plane_steps.max(1);
     (0..steps)
         .map(|a| {
@@ -63,7 +69,16 @@ fn sample_crops(
                 std::f64::consts::TAU * a as f64 / steps as f64,
             );
             let (rgb, mask) = if a == 0 {
-                (upright.0.to_vec(), upright.1.to_vec())
+                let (rgb, mask, _) = crop_square(
+                    det.rgb,
+                    det.mask,
+                    det.width,
+                    det.height,
+                    det.bbox,
+                    size,
+                    cfg.crop_fill,
+                );
+                (rgb, mask)
             } else {
                 frame.sample(det.rgb, det.mask, det.width, det.height)
             };
@@ -72,36 +87,70 @@ fn sample_crops(
         .collect()
 }
 
+/// The in-plane crops of several detections, each against its object's bank, described
+/// together: those of one template size and stride go through the extractor in one call (a
+/// batching extractor fills its forward passes across detections), then each is projected
+/// with its own bank's PCA.
+pub fn describe_crops(
+    extractor: &Extractor,
+    items: &[(Detection, &FeatureBank)],
+    cfg: &CoarseConfig,
+) -> Result<Vec<DescribedCrops>, String> {
+    let sampled: Vec<Vec<Sampled>> = items
+        .iter()
+        .map(|(det, bank)| sample_crops(det, bank.template_size, cfg))
+        .collect();
+    let mut groups: BTreeMap<(u32, u32), Vec<usize>> = BTreeMap::new();
+    for (i, (_, bank)) in items.iter().enumerate() {
+        groups
+            .entry((bank.template_size, bank.stride))
+            .or_default()
+            .push(i);
+    }
+    let mut described: Vec<Option<Vec<DenseDescriptors>>> = items.iter().map(|_| None).collect();
+    for ((size, stride), members) in groups {
+        let crops: Vec<&Sampled> = members.iter().flat_map(|&i| &sampled[i]).collect();
+        let images: Vec<Image> = crops
+            .iter()
+            .map(|s| Image {
+                width: size,
+                height: size,
+                rgb: &s.rgb,
+            })
+            .collect();
+        let masks: Vec<&[bool]> = crops.iter().map(|s| s.mask.as_slice()).collect();
+        let mut all = extractor
+            .at_stride(stride)
+            .describe_many(&images, &masks)
+            .map_err(|e| e.to_string())?
+            .into_iter();
+        for i in members {
+            let own: Vec<DenseDescriptors> = all.by_ref().take(sampled[i].len()).collect();
+            described[i] = Some(extractor.for_bank(items[i].1).projected(own));
+        }
+    }
+    Ok(sampled
+        .into_iter()
+        .zip(described)
+        .map(|(s, d)| DescribedCrops {
+            frames: s.into_iter().map(|s| s.frame).collect(),
+            desc: d.expect("every detection is in one group"),
+        })
+        .collect())
+}
+
 /// The in-plane crops and the template votes; `None` when the upright crop has too few valid
 /// patches to say anything.
 pub(super) fn retrieve(
     engine: &Engine,
     (bank, index): (&FeatureBank, &SearchIndex),
-    extractor: &dyn FeatureExtractor,
-    det: &Detection,
+    described: &DescribedCrops,
     cfg: &CoarseConfig,
-    upright: (&[f32], &[bool]),
 ) -> Result<Option<Retrieval>, String> {
-    let steps = cfg.in_plane_steps.max(1);
-    let mut crops = Vec::with_capacity(steps);
+    let mut crops = Vec::with_capacity(described.desc.len());
     let mut votes: Vec<Vote> = Vec::new();
     let mut novelty = f64::NAN;
-    // Every in-plane crop sampled first, then described together (a batching extractor
-    // sends them through its network in one pass).
-    let sampled = sample_crops(det, bank.template_size, cfg, upright);
-    let images: Vec<Image> = sampled
-        .iter()
-        .map(|s| Image {
-            width: bank.template_size,
-            height: bank.template_size,
-            rgb: &s.rgb,
-        })
-        .collect();
-    let masks: Vec<&[bool]> = sampled.iter().map(|s| s.mask.as_slice()).collect();
-    let described = extractor
-        .describe_many(&images, &masks)
-        .map_err(|e| e.to_string())?;
-    for (a, (Sampled { frame, .. }, d)) in sampled.iter().zip(described).enumerate() {
+    for (a, (frame, d)) in described.frames.iter().zip(&described.desc).enumerate() {
         let q_idx: Vec<usize> = (0..d.valid.len()).filter(|&i| d.valid[i]).collect();
         if q_idx.len() < 4 {
             crops.push(InPlaneCrop {
@@ -185,4 +234,105 @@ fn template_votes(
         }
     }
     Ok(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use x0_onboard::features::{FeatureSpec, Features};
+    use x0_onboard::pca::Pca;
+
+    fn bank(template_size: u32, pca: Option<Pca>) -> FeatureBank {
+        FeatureBank {
+            obj_id: 1,
+            extractor: "test".into(),
+            dim: pca.as_ref().map_or(32, Pca::k),
+            stride: 14,
+            template_size,
+            template_k: [0.0; 4],
+            templates: Vec::new(),
+            desc: Vec::new(),
+            points: Vec::new(),
+            template_of: Vec::new(),
+            pixel: Vec::new(),
+            gmm: x0_onboard::bank::Gmm {
+                dim: 1,
+                weights: Vec::new(),
+                means: Vec::new(),
+                vars: Vec::new(),
+            },
+            nll_quantiles: [0.0; 3],
+            pca,
+        }
+    }
+
+    /// A textured 160 × 120 image with two objects' masks (boxes).
+    fn image() -> (Vec<u8>, [Vec<bool>; 2]) {
+        let (w, h) = (160usize, 120usize);
+        let rgb = (0..w * h * 3)
+            .map(|i| (128.0 + 100.0 * ((i % 977) as f32 * 0.37).sin()) as u8)
+            .collect();
+        let boxed = |x0: usize, y0: usize, s: usize| {
+            (0..w * h)
+                .map(|i| (x0..x0 + s).contains(&(i % w)) && (y0..y0 + s).contains(&(i / w)))
+                .collect()
+        };
+        (rgb, [boxed(20, 30, 50), boxed(90, 40, 40)])
+    }
+
+    /// The crops of an image's detections described in one call are those each gets alone
+    /// (batching changes no descriptor), at each bank's size, through each bank's own PCA.
+    #[test]
+    fn crops_described_together_are_those_described_one_by_one() {
+        let engine = Engine::cpu("test");
+        let weights = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../dino/tests/fixtures/tiny/hf/model.safetensors"
+        );
+        let spec = FeatureSpec {
+            features: Features::Dinov2,
+            weights: Some(weights.into()),
+            ..Default::default()
+        };
+        let ex = Extractor::open(&spec, &engine).unwrap();
+        let mut rng = x0_core::rng::Rng::new(3);
+        let rows: Vec<f32> = (0..64 * 32).map(|_| rng.normal() as f32).collect();
+        let pca = Pca::fit(&rows, 32, 6).unwrap();
+        let (rgb, masks) = image();
+        let det = |m: usize, bbox| Detection {
+            rgb: &rgb,
+            width: 160,
+            height: 120,
+            k: [200.0, 0.0, 80.0, 0.0, 200.0, 60.0, 0.0, 0.0, 1.0],
+            mask: &masks[m],
+            bbox,
+            depth: None,
+        };
+        let banks = [bank(56, None), bank(56, Some(pca.clone())), bank(70, None)];
+        let items = [
+            (det(0, [20.0, 30.0, 50.0, 50.0]), &banks[0]),
+            (det(0, [20.0, 30.0, 50.0, 50.0]), &banks[1]),
+            (det(1, [90.0, 40.0, 40.0, 40.0]), &banks[2]),
+        ];
+        let cfg = CoarseConfig::default();
+        let together = describe_crops(&ex, &items, &cfg).unwrap();
+        assert_eq!(together.len(), 3);
+        for (i, t) in together.iter().enumerate() {
+            let alone = describe_crops(&ex, &items[i..=i], &cfg).unwrap().remove(0);
+            assert_eq!(t.desc.len(), cfg.in_plane_steps);
+            for (a, b) in t.desc.iter().zip(&alone.desc) {
+                assert_eq!((a.grid_w, a.valid.clone()), (b.grid_w, b.valid.clone()));
+                let diff = a.desc.iter().zip(&b.desc).map(|(x, y)| (x - y).abs());
+                assert!(diff.fold(0f32, f32::max) < 1e-5, "detection {i}");
+            }
+        }
+        // 56 px: 4 × 4 patches, 32 wide, or 6 through the PCA; 70 px: 5 × 5.
+        assert_eq!(together[0].desc[0].desc.len(), 16 * 32);
+        assert_eq!(together[1].desc[0].desc.len(), 16 * 6);
+        assert_eq!(together[2].desc[0].desc.len(), 25 * 32);
+        for (full, reduced) in together[0].desc.iter().zip(&together[1].desc) {
+            assert_eq!(&pca.project(full), reduced);
+        }
+        assert!(together[0].desc[0].valid.iter().any(|v| *v));
+    }
 }

@@ -6,7 +6,9 @@ use super::detections::{Det, read_depth};
 use super::route::{Route, RouteRecord, calibrated_eps};
 use super::{EvalConfig, EvalError, EvalParams, ObjectModel, RoutePolicy};
 use crate::coarse::to_na;
-use crate::coarse::{Coarse, CoarseConfig, CoarseObject, Detection, coarse_pose};
+use crate::coarse::{
+    Coarse, CoarseConfig, CoarseObject, DescribedCrops, Detection, coarse_pose, describe_crops,
+};
 use crate::refine::{refine, render_score};
 use crate::temporal::{Temporal, TrackFrame};
 use nalgebra::{Matrix3, Vector3};
@@ -57,10 +59,30 @@ struct Frame<'i> {
     img: &'i RgbImage,
     k: [f64; 9],
     depth: Option<&'i [f32]>,
+    /// The image's detections, in the order they are localised.
+    dets: &'i [Det],
+    /// In-plane crops described ahead, by detection index (a batching extractor describes
+    /// the next detections' with the current one's; dropped once a detection is done).
+    crops: BTreeMap<usize, DescribedCrops>,
     /// Tracks already given a detection in this image.
     taken: Vec<usize>,
     /// This image's estimates (their time is set when the image is done).
     estimates: Vec<Estimate>,
+}
+
+impl Frame<'_> {
+    /// Detection `d` of this image, as the coarse stage takes it.
+    fn detection<'d>(&'d self, d: &'d Det) -> Detection<'d> {
+        Detection {
+            rgb: &self.img.data,
+            width: self.img.width,
+            height: self.img.height,
+            k: self.k,
+            mask: &d.mask,
+            bbox: d.bbox,
+            depth: self.depth,
+        }
+    }
 }
 
 /// What the refinement route made of a coarse pose.
@@ -114,25 +136,32 @@ impl<'a> SceneRun<'a> {
         } else {
             None
         };
+        // Every mask checked first: detections are described ahead of their turn.
+        if let Some(d) = list
+            .iter()
+            .find(|d| d.mask.len() != (img.width * img.height) as usize)
+        {
+            return Err(EvalError::BadInput(format!(
+                "scene {} image {im_id}: a detection mask of {} pixels for a {}x{} image",
+                self.p.scene_id,
+                d.mask.len(),
+                img.width,
+                img.height
+            )));
+        }
         let mut frame = Frame {
             im_id,
             img: &img,
             k,
             depth: depth.as_deref(),
+            dets: &list,
+            crops: BTreeMap::new(),
             taken: Vec::new(),
             estimates: Vec::new(),
         };
         for (di, d) in list.iter().enumerate() {
-            if d.mask.len() != (img.width * img.height) as usize {
-                return Err(EvalError::BadInput(format!(
-                    "scene {} image {im_id}: a detection mask of {} pixels for a {}x{} image",
-                    self.p.scene_id,
-                    d.mask.len(),
-                    img.width,
-                    img.height
-                )));
-            }
             self.detection(&mut frame, di, d)?;
+            frame.crops.remove(&di);
         }
         let secs = t_img.elapsed().as_secs_f64();
         for e in &mut frame.estimates {
@@ -142,16 +171,35 @@ impl<'a> SceneRun<'a> {
         Ok(())
     }
 
+    /// The in-plane crops of detection `from` described, with those of the next detections
+    /// where the extractor batches (enough of them to fill one batch).
+    fn describe_ahead(&self, frame: &mut Frame, from: usize) -> Result<(), EvalError> {
+        let steps = self.cfg.coarse.in_plane_steps.max(1);
+        let upto = (from + self.extractor.batch().div_ceil(steps).max(1)).min(frame.dets.len());
+        let items: Vec<_> = frame.dets[from..upto]
+            .iter()
+            .map(|d| (frame.detection(d), &self.models[&d.obj_id].bank))
+            .collect();
+        let described =
+            describe_crops(self.extractor, &items, &self.cfg.coarse).map_err(EvalError::Compute)?;
+        drop(items);
+        frame.crops.extend((from..upto).zip(described));
+        Ok(())
+    }
+
     /// The coarse pose of detection `di`, under the fast path where routing allows it.
     fn coarse(
         &mut self,
-        frame: &Frame,
+        frame: &mut Frame,
         di: usize,
         d: &Det,
         eps: f64,
     ) -> Result<CoarseAnswer, EvalError> {
+        if !frame.crops.contains_key(&di) {
+            self.describe_ahead(frame, di)?;
+        }
+        let frame: &Frame = frame;
         let (cfg, model) = (self.cfg, &self.models[&d.obj_id]);
-        let extractor = self.extractor.for_bank(&model.bank);
         let run_coarse = |exit: Option<(f64, f64)>| {
             coarse_pose(
                 self.engine,
@@ -161,16 +209,8 @@ impl<'a> SceneRun<'a> {
                     index: &model.index,
                     symmetry: &model.symmetry,
                 },
-                &extractor,
-                &Detection {
-                    rgb: &frame.img.data,
-                    width: frame.img.width,
-                    height: frame.img.height,
-                    k: frame.k,
-                    mask: &d.mask,
-                    bbox: d.bbox,
-                    depth: frame.depth,
-                },
+                &frame.crops[&di],
+                &frame.detection(d),
                 &CoarseConfig {
                     early_exit: exit,
                     ..cfg.coarse.clone()
