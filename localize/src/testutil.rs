@@ -92,3 +92,34 @@ pub fn observe(g: &Gaussians, pose: &Pose) -> (Vec<f32>, Vec<bool>, Vec<f32>) {
     let (mask, depth) = out.silhouette_and_depth();
     (out.color, mask, depth)
 }
+
+/// A bank with no templates or patches, of `dim`-wide descriptors at stride 14 on
+/// `template_size` templates (through `pca` where given): what tests of the stages around a
+/// bank need of one.
+pub fn bare_bank(
+    template_size: u32,
+    dim: usize,
+    pca: Option<x0_onboard::pca::Pca>,
+) -> x0_onboard::bank::FeatureBank {
+    x0_onboard::bank::FeatureBank {
+        obj_id: 1,
+        extractor: "none".into(),
+        dim,
+        stride: 14,
+        template_size,
+        template_k: [0.0; 4],
+        templates: Vec::new(),
+        desc: Vec::new(),
+        points: Vec::new(),
+        template_of: Vec::new(),
+        pixel: Vec::new(),
+        gmm: x0_onboard::bank::Gmm {
+            dim,
+            weights: Vec::new(),
+            means: Vec::new(),
+            vars: Vec::new(),
+        },
+        nll_quantiles: [0.0; 3],
+        pca,
+    }
+}

@@ -172,6 +172,23 @@ pub struct Detection<'a> {
     pub depth: Option<&'a [f32]>,
 }
 
+impl Detection<'_> {
+    /// The upright square crop around the box at `size`² (the box's longer side filling
+    /// `fill` of it, as the object fills the templates), its mask, and (scale, x0, y0) from
+    /// image to crop pixels.
+    pub fn square_crop(&self, size: u32, fill: f64) -> (Vec<f32>, Vec<bool>, (f64, f64, f64)) {
+        crop_square(
+            self.rgb,
+            self.mask,
+            self.width,
+            self.height,
+            self.bbox,
+            size,
+            fill,
+        )
+    }
+}
+
 /// The coarse estimate with what the router needs.
 #[derive(Clone, Debug)]
 pub struct Coarse {
@@ -302,15 +319,7 @@ pub fn coarse_pose(
     let (model, bank) = (object.model, object.bank);
     let mut laps = Laps::start();
     let size = bank.template_size;
-    let (crop, cmask, (scale, x0, y0)) = crop_square(
-        det.rgb,
-        det.mask,
-        det.width,
-        det.height,
-        det.bbox,
-        size,
-        cfg.crop_fill,
-    );
+    let (crop, cmask, (scale, x0, y0)) = det.square_crop(size, cfg.crop_fill);
     let crop_cam = Camera {
         fx: det.k[0] * scale,
         fy: det.k[4] * scale,
@@ -1082,31 +1091,6 @@ mod tests {
         }
     }
 
-    /// A bank with no templates: what the verifier's tests need of a [`CoarseObject`].
-    fn empty_bank() -> FeatureBank {
-        FeatureBank {
-            obj_id: 1,
-            extractor: "none".into(),
-            dim: 1,
-            stride: 8,
-            template_size: 128,
-            template_k: [0.0; 4],
-            templates: Vec::new(),
-            desc: Vec::new(),
-            points: Vec::new(),
-            template_of: Vec::new(),
-            pixel: Vec::new(),
-            gmm: x0_onboard::bank::Gmm {
-                dim: 1,
-                weights: Vec::new(),
-                means: Vec::new(),
-                vars: Vec::new(),
-            },
-            nll_quantiles: [0.0; 3],
-            pca: None,
-        }
-    }
-
     #[test]
     fn the_fast_path_takes_no_sweep_turn_within_a_hair_for_a_rival() {
         use std::f64::consts::PI;
@@ -1119,7 +1103,7 @@ mod tests {
             evidence: PnpEvidence::NONE,
             source: Source::Pnp,
         };
-        let bank = empty_bank();
+        let bank = crate::testutil::bare_bank(128, 1, None);
         let cfg = CoarseConfig::default();
         // The disc's flips declared, so that only the sweep about z can offer a rival.
         let half = |a: Vector3<f64>| {
@@ -1177,7 +1161,7 @@ mod tests {
         let gt = kpose(r.matrix(), &Vector3::new(0.0, 0.0, 400.0));
         let seen = Observed::of(&g, &gt);
         let target = seen.target();
-        let bank = empty_bank();
+        let bank = crate::testutil::bare_bank(128, 1, None);
         let symmetry = Symmetry::default();
         let object = CoarseObject {
             model: &Model::on_host(&g),
@@ -1329,7 +1313,7 @@ mod tests {
         let gt = crate::testutil::gt_pose();
         let seen = Observed::of(&model, &gt);
         let target = seen.target();
-        let bank = empty_bank();
+        let bank = crate::testutil::bare_bank(128, 1, None);
         let cfg = CoarseConfig::default();
         let centre = crate::refine::model_centre(&model);
         let symmetry = Symmetry {

@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use super::{CoarseConfig, Detection};
 use x0_kernels::engine::{Engine, SearchIndex};
 use x0_kernels::features::DenseDescriptors;
-use x0_onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, Image, crop_square};
+use x0_onboard::bank::{CropFrame, FeatureBank, FeatureExtractor, Image};
 use x0_onboard::features::Extractor;
 
 /// The crop at one in-plane angle: its valid patches' descriptors and the image pixel of each
@@ -69,15 +69,7 @@ fn sample_crops(det: &Detection, size: u32, cfg: &CoarseConfig) -> Vec<Sampled> 
                 std::f64::consts::TAU * a as f64 / steps as f64,
             );
             let (rgb, mask) = if a == 0 {
-                let (rgb, mask, _) = crop_square(
-                    det.rgb,
-                    det.mask,
-                    det.width,
-                    det.height,
-                    det.bbox,
-                    size,
-                    cfg.crop_fill,
-                );
+                let (rgb, mask, _) = det.square_crop(size, cfg.crop_fill);
                 (rgb, mask)
             } else {
                 frame.sample(det.rgb, det.mask, det.width, det.height)
@@ -243,27 +235,8 @@ mod tests {
     use x0_onboard::pca::Pca;
 
     fn bank(template_size: u32, pca: Option<Pca>) -> FeatureBank {
-        FeatureBank {
-            obj_id: 1,
-            extractor: "test".into(),
-            dim: pca.as_ref().map_or(32, Pca::k),
-            stride: 14,
-            template_size,
-            template_k: [0.0; 4],
-            templates: Vec::new(),
-            desc: Vec::new(),
-            points: Vec::new(),
-            template_of: Vec::new(),
-            pixel: Vec::new(),
-            gmm: x0_onboard::bank::Gmm {
-                dim: 1,
-                weights: Vec::new(),
-                means: Vec::new(),
-                vars: Vec::new(),
-            },
-            nll_quantiles: [0.0; 3],
-            pca,
-        }
+        let dim = pca.as_ref().map_or(32, Pca::k);
+        crate::testutil::bare_bank(template_size, dim, pca)
     }
 
     /// A textured 160 × 120 image with two objects' masks (boxes).
