@@ -48,6 +48,7 @@ impl Grid {
         }
     }
 }
+
 /// The width of one attention head in every DINOv2 release; a file without a `config.json`
 /// beside it has `dim / HEAD_DIM` heads.
 pub const HEAD_DIM: usize = 64;

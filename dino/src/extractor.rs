@@ -228,8 +228,8 @@ struct Pass {
     rows: usize,
 }
 
-/// Images per forward pass: the templates of a bank and the in-plane crops of a detection go
-/// through the network this many at a time (memory grows with it; 16 crops of 224 px through
+/// Images per forward pass: the templates of a bank and the in-plane crops of an image's
+/// detections (two detections' eight each) go through the network this many at a time (memory grows with it; 16 crops of 224 px through
 /// ViT-L stay under 1 GB of activations).
 pub const BATCH: usize = 16;
 
