@@ -184,12 +184,13 @@ impl Symmetry {
         let fs: Vec<Matrix3<f64>> = turns.iter().map(|(_, f)| *f).collect();
         let comparisons = turn_comparisons(engine, model, &centre, &cam, &views, &fs);
         tracing::debug!(?comparisons, "turn comparisons");
-        // A turn whose texture does not correlate with itself unturned is no symmetry, however
-        // small its mean colour difference.
+        // A turn whose texture does not correlate with itself unturned, or whose outline
+        // changes from some view, is no symmetry, however small its mean colour difference.
         let diffs: Vec<f64> = comparisons
             .iter()
             .map(|c| match c.structure {
                 Some(s) if s < cfg.symmetry_structure => c.colour.max(1.0),
+                _ if c.outline > cfg.symmetry_outline => c.colour.max(1.0),
                 _ => c.colour,
             })
             .collect();
@@ -302,6 +303,8 @@ pub struct TurnComparison {
     /// ([`crate::compare::renders_structure`]) over the views that have texture; `None` where
     /// none has (an untextured model).
     pub structure: Option<f64>,
+    /// The most pixels by which the outline moved in one view ([`outline_moved`]).
+    pub outline: usize,
 }
 
 /// [`turn_differences`] with the texture's structure: a small print, or wood grain, turned
@@ -324,10 +327,12 @@ pub fn turn_comparisons(
         .map(|f| {
             let (mut sum, mut k) = (0.0, 0usize);
             let (mut s_sum, mut s_k) = (0.0, 0usize);
+            let mut outline = 0usize;
             for ((r, t), base) in views.iter().zip(&renders) {
                 let turned = kpose(&(r * f), &(t + r * (centre - f * centre)));
                 if let (Some(a), Ok(b)) = (base, engine.render(model, cam, &turned, [0.0; 3])) {
                     sum += render_difference(a, &b);
+                    outline = outline.max(outline_moved(a, &b, side));
                     k += 1;
                     if let Some(st) =
                         crate::compare::renders_structure(a, &b, side, STRUCTURE_RADIUS)
@@ -340,6 +345,7 @@ pub fn turn_comparisons(
             TurnComparison {
                 colour: if k == 0 { 1.0 } else { sum / k as f64 },
                 structure: (s_k > 0).then(|| s_sum / s_k as f64),
+                outline,
             }
         })
         .collect()
@@ -347,6 +353,35 @@ pub fn turn_comparisons(
 
 /// Half-width (template pixels) of the symmetry test's structure windows.
 const STRUCTURE_RADIUS: usize = 4;
+
+/// How far two renders' outlines are apart: the pixels covered by one render and not the
+/// other (alpha > 0.5) whose whole (2·[`OUTLINE_RADIUS`] + 1)² window is such a pixel too. A
+/// fitted model's fuzzy edge moves an outline by a pixel or two, which leaves none; a corner or
+/// a gable moved by a few pixels leaves a patch of them.
+fn outline_moved(
+    a: &x0_kernels::splat::RenderOutput,
+    b: &x0_kernels::splat::RenderOutput,
+    side: usize,
+) -> usize {
+    let xor: Vec<bool> = a
+        .alpha
+        .iter()
+        .zip(&b.alpha)
+        .map(|(&x, &y)| (x > 0.5) != (y > 0.5))
+        .collect();
+    let r = OUTLINE_RADIUS;
+    let mut moved = 0;
+    for y in r..side.saturating_sub(r) {
+        for x in r..side.saturating_sub(r) {
+            let full = (y - r..=y + r).all(|v| (x - r..=x + r).all(|u| xor[v * side + u]));
+            moved += full as usize;
+        }
+    }
+    moved
+}
+
+/// Half-width (template pixels) of [`outline_moved`]'s window.
+const OUTLINE_RADIUS: usize = 2;
 
 /// Mean absolute colour difference (premultiplied, per channel) of two renders over the
 /// pixels either covers (alpha > 0.5); 1 where neither covers any.

@@ -106,6 +106,11 @@ pub struct CoarseConfig {
     /// ... and whose renders' local texture structure correlates at least this much
     /// ([`crate::compare`]; models without texture skip this test).
     pub symmetry_structure: f64,
+    /// ... and whose outline moves by no more than this many pixels in any template view
+    /// ([`crate::symmetry::TurnComparison::outline`]): a symmetry keeps the outline from all
+    /// sides, where a near-miss (a carton's gable turned a quarter, a block turned end over
+    /// end) moves it from some.
+    pub symmetry_outline: usize,
     /// Adaptive routing's fast path (ε, η), set by the eval job: see [`coarse_pose`].
     #[serde(skip)]
     pub early_exit: Option<(f64, f64)>,
@@ -141,6 +146,7 @@ impl Default for CoarseConfig {
             twin_difference: 0.04,
             symmetry_difference: 0.09,
             symmetry_structure: 0.5,
+            symmetry_outline: 2,
             early_exit: None,
         }
     }
@@ -940,6 +946,73 @@ mod tests {
             assert!(cmp[i].colour < cfg.symmetry_difference, "{cmp:?}");
             let s = cmp[i].structure.expect("textured");
             assert!(s < cfg.symmetry_structure, "{cmp:?}");
+        }
+    }
+
+    /// A plain grey square prism (40 × 40 mm, 95 mm tall) under a gable roof 25 mm high whose
+    /// ridge runs along x, of small Gaussians on its surface: a milk carton without print.
+    fn gable_carton() -> Gaussians {
+        let step = 2.5f64;
+        let (h, top, roof) = (20.0f64, 40.0f64, 25.0f64);
+        let grid = |n: f64| (0..=((2.0 * n / step) as usize)).map(move |i| i as f64 * step - n);
+        let ridge = |y: f64| top + roof * (1.0 - y.abs() / h);
+        let mut means = Vec::new();
+        for a in grid(h) {
+            for z in (0..=(95.0 / step) as usize).map(|k| k as f64 * step - 55.0) {
+                for p in [[h, a, z], [-h, a, z], [a, h, z], [a, -h, z]] {
+                    means.push(p);
+                }
+            }
+            for b in grid(h) {
+                means.push([a, b, -55.0]);
+                means.push([a, b, ridge(b)]);
+            }
+            // The gable ends: triangles at x = ±20.
+            for z in (0..=(roof / step) as usize).map(|k| top + k as f64 * step) {
+                if z <= ridge(a) {
+                    means.push([h, a, z]);
+                    means.push([-h, a, z]);
+                }
+            }
+        }
+        let means: Vec<[f32; 3]> = means.iter().map(|p| p.map(|v| v as f32)).collect();
+        let colours = vec![[0.6; 3]; means.len()];
+        crate::testutil::dots(means, &colours)
+    }
+
+    #[test]
+    fn a_turn_that_moves_the_outline_from_some_view_is_no_symmetry() {
+        let engine = Engine::cpu("test");
+        let g = gable_carton();
+        let centre = super::super::refine::model_centre(&g);
+        let turns = shape_turns(&g, &centre);
+        let cfg = CoarseConfig::default();
+        let cmp = crate::symmetry::turn_comparisons(
+            &engine,
+            &Model::on_host(&g),
+            &centre,
+            &crate::testutil::camera(),
+            &views_at(450.0),
+            &turns,
+        );
+        let about_z = |f: &Matrix3<f64>, angle: f64| {
+            let w = x0_core::geom::so3_log(f);
+            w.normalize().z.abs() > 0.99 && (w.norm() - angle).abs() < 1e-3
+        };
+        let half = turns.iter().position(|f| about_z(f, std::f64::consts::PI));
+        let quarters: Vec<usize> = (0..turns.len())
+            .filter(|&i| about_z(&turns[i], std::f64::consts::FRAC_PI_2))
+            .collect();
+        assert_eq!(quarters.len(), 2, "{turns:?}");
+        // Untextured: no structure to look at. The half-turn about the carton's axis keeps
+        // its outline from every view; the quarter-turns swing the gable round.
+        let half = half.expect("the half-turn about z");
+        assert!(cmp[half].structure.is_none(), "{cmp:?}");
+        assert!(cmp[half].outline <= cfg.symmetry_outline, "{cmp:?}");
+        // The colour alone would take the quarter-turns for symmetries.
+        for i in quarters {
+            assert!(cmp[i].colour < cfg.symmetry_difference, "{cmp:?}");
+            assert!(cmp[i].outline > cfg.symmetry_outline, "{cmp:?}");
         }
     }
 
