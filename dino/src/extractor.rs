@@ -95,19 +95,19 @@ impl Describer {
         self
     }
 
-    /// The name banks record: model, layer, grid (where not one per patch) and the weights'
-    /// SHA-256, so that a bank made with other weights, another layer or grid is told apart.
+    /// The name banks record: [`Describer::label`] and the weights' SHA-256, so that a bank
+    /// made with other weights, another layer or grid is told apart.
     pub fn name(&self) -> String {
+        format!("{}/sha256:{}", self.label(), self.sha256)
+    }
+
+    /// Model, layer and grid (where not one per patch): `dinov2-vits14/layer12[/grid7]`.
+    pub fn label(&self) -> String {
         let grid = match self.grid {
             Grid::Patch => String::new(),
             Grid::Shifted => format!("/grid{}", self.grid.stride()),
         };
-        format!(
-            "{}/layer{}{grid}/sha256:{}",
-            self.config.name(),
-            self.layer,
-            self.sha256
-        )
+        format!("{}/layer{}{grid}", self.config.name(), self.layer)
     }
 
     pub fn dim(&self) -> usize {

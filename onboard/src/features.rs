@@ -108,9 +108,8 @@ impl FeatureExtractor for DinoV2 {
     /// `dinov2-vits14/layer12[/grid7][/pca64]/sha256:…`.
     fn name(&self) -> String {
         let pca = self.pca.map(|k| format!("/pca{k}")).unwrap_or_default();
-        self.describer
-            .name()
-            .replacen("/sha256:", &format!("{pca}/sha256:"), 1)
+        let d = &self.describer;
+        format!("{}{pca}/sha256:{}", d.label(), d.sha256)
     }
     fn dim(&self) -> usize {
         self.describer.dim()
