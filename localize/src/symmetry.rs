@@ -149,6 +149,13 @@ pub struct Symmetry {
     /// Object-frame axes whose half- and quarter-turns are all symmetries: every turn about
     /// them is taken for one (a solid of revolution).
     pub axes: Vec<Vector3<f64>>,
+    /// Of `axes`, those whose turns lose the print's structure from some template view (a
+    /// disc printed on one face: from its bare side every turn looks the same, from the
+    /// printed face none does). The turn search and the sweep treat them as `axes`; the spread
+    /// U counts a candidate turned about one ([`Self::is_sure_twin`]), since from a view that
+    /// cannot tell the turns apart the angle about it is in doubt, and BOP's metrics, which
+    /// declare no symmetry for such an object, count it.
+    pub near_axes: Vec<Vector3<f64>>,
     /// The model centre the turns are about (object frame, mm).
     pub centre: Vector3<f64>,
     /// The shape's self-similar turns ([`shape_turns`]), symmetries or not: what the coarse
@@ -158,6 +165,8 @@ pub struct Symmetry {
 }
 
 impl Symmetry {
+    /// The model's symmetries, tried on its shape's turns ([`symmetry_turns`]) from up to 8 of
+    /// the bank's template views ([`Self::from_comparisons`]).
     pub fn of_model(
         engine: &Engine,
         model: &Model,
@@ -184,8 +193,23 @@ impl Symmetry {
         let fs: Vec<Matrix3<f64>> = turns.iter().map(|(_, f)| *f).collect();
         let comparisons = turn_comparisons(engine, model, &centre, &cam, &views, &fs);
         tracing::debug!(?comparisons, "turn comparisons");
-        // A turn whose texture does not correlate with itself unturned, or whose outline
-        // changes from some view, is no symmetry, however small its mean colour difference.
+        Symmetry {
+            shape_turns: trial.shape(),
+            ..Symmetry::from_comparisons(&turns, &comparisons, cfg, centre)
+        }
+    }
+
+    /// The symmetries among `turns` (each with its axis index) from their renders'
+    /// comparisons: a turn whose texture does not correlate with itself unturned, or whose
+    /// outline changes from some view, is no symmetry, however small its mean colour
+    /// difference ([`Self::from_differences`]). Of the axes of revolution, those one of whose
+    /// turns loses the print's structure from some view are near axes.
+    pub fn from_comparisons(
+        turns: &[(usize, Matrix3<f64>)],
+        comparisons: &[TurnComparison],
+        cfg: &CoarseConfig,
+        centre: Vector3<f64>,
+    ) -> Symmetry {
         let diffs: Vec<f64> = comparisons
             .iter()
             .map(|c| match c.structure {
@@ -194,9 +218,20 @@ impl Symmetry {
                 _ => c.colour,
             })
             .collect();
+        let found = Symmetry::from_differences(turns, &diffs, cfg.symmetry_difference, centre);
+        let loses_print = |ax: &Vector3<f64>| {
+            turns.iter().zip(comparisons).any(|((_, f), c)| {
+                fixes(f, ax) && c.structure_min.is_some_and(|m| m < cfg.symmetry_structure)
+            })
+        };
         Symmetry {
-            shape_turns: trial.shape(),
-            ..Symmetry::from_differences(&turns, &diffs, cfg.symmetry_difference, centre)
+            near_axes: found
+                .axes
+                .iter()
+                .filter(|ax| loses_print(ax))
+                .copied()
+                .collect(),
+            ..found
         }
     }
 
@@ -231,6 +266,7 @@ impl Symmetry {
                 .filter_map(|((_, f), s)| s.then_some(*f))
                 .collect(),
             axes,
+            near_axes: Vec::new(),
             centre,
             shape_turns: Vec::new(),
         }
@@ -239,13 +275,30 @@ impl Symmetry {
     /// Whether rotation `b` is rotation `a` followed by one of the symmetries (within `tol`
     /// rad): the two poses render the same.
     pub fn is_twin(&self, a: &Matrix3<f64>, b: &Matrix3<f64>, tol: f64) -> bool {
-        let rel = a.transpose() * b;
+        self.twin_by(&(a.transpose() * b), tol, true)
+    }
+
+    /// [`Self::is_twin`] by a symmetry that every template view keeps: the turns about
+    /// [`Self::near_axes`] left out.
+    pub fn is_sure_twin(&self, a: &Matrix3<f64>, b: &Matrix3<f64>, tol: f64) -> bool {
+        self.twin_by(&(a.transpose() * b), tol, false)
+    }
+
+    /// Whether the object-frame turn `rel` is one of the symmetries (within `tol` rad), those
+    /// about the near axes only `with_near`.
+    fn twin_by(&self, rel: &Matrix3<f64>, tol: f64, with_near: bool) -> bool {
+        let near = |ax: &Vector3<f64>| self.near_axes.iter().any(|n| n.cross(ax).norm() < 1e-6);
+        let counted = |ax: &Vector3<f64>| with_near || !near(ax);
+        let turn_counted =
+            |f: &Matrix3<f64>| with_near || !self.near_axes.iter().any(|n| fixes(f, n));
         self.turns
             .iter()
-            .any(|f| x0_core::geom::rotation_angle_between(&rel, f) < tol)
+            .filter(|f| turn_counted(f))
+            .any(|f| x0_core::geom::rotation_angle_between(rel, f) < tol)
             || self
                 .axes
                 .iter()
+                .filter(|ax| counted(ax))
                 .any(|ax| (rel * ax).dot(ax).clamp(-1.0, 1.0).acos() < tol)
     }
 
@@ -273,6 +326,11 @@ impl Symmetry {
     pub fn nearest(&self, r: &Matrix3<f64>, anchor: &Matrix3<f64>) -> Matrix3<f64> {
         self.nearest_pose(r, &Vector3::zeros(), anchor).0
     }
+}
+
+/// Whether the turn `f` keeps the direction `axis` (a turn about it, or none).
+fn fixes(f: &Matrix3<f64>, axis: &Vector3<f64>) -> bool {
+    (f * axis - axis).norm() < 1e-6 * axis.norm().max(1.0)
 }
 
 /// How far each of `turns` (object frame, about `centre`) is from being a symmetry of
@@ -303,6 +361,9 @@ pub struct TurnComparison {
     /// ([`crate::compare::renders_structure`]) over the views that have texture; `None` where
     /// none has (an untextured model).
     pub structure: Option<f64>,
+    /// The lowest local structure of one view with texture: a print that the turn keeps from
+    /// most views (a printed disc's bare side) but not from all (its printed face).
+    pub structure_min: Option<f64>,
     /// The most pixels by which the outline moved in one view ([`outline_moved`]).
     pub outline: usize,
 }
@@ -327,6 +388,7 @@ pub fn turn_comparisons(
         .map(|f| {
             let (mut sum, mut k) = (0.0, 0usize);
             let (mut s_sum, mut s_k) = (0.0, 0usize);
+            let mut s_min: Option<f64> = None;
             let mut outline = 0usize;
             for ((r, t), base) in views.iter().zip(&renders) {
                 let turned = kpose(&(r * f), &(t + r * (centre - f * centre)));
@@ -339,12 +401,14 @@ pub fn turn_comparisons(
                     {
                         s_sum += st;
                         s_k += 1;
+                        s_min = Some(s_min.map_or(st, |m| m.min(st)));
                     }
                 }
             }
             TurnComparison {
                 colour: if k == 0 { 1.0 } else { sum / k as f64 },
                 structure: (s_k > 0).then(|| s_sum / s_k as f64),
+                structure_min: s_min,
                 outline,
             }
         })

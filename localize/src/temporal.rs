@@ -764,6 +764,7 @@ mod tests {
         let half = Symmetry {
             turns: vec![flip],
             axes: vec![],
+            near_axes: Vec::new(),
             centre: Vector3::zeros(),
             shape_turns: Vec::new(),
         };

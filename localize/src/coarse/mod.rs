@@ -1114,6 +1114,7 @@ mod tests {
         let s = Symmetry {
             turns: vec![half_z],
             axes: vec![],
+            near_axes: Vec::new(),
             centre: Vector3::new(0.0, 0.0, 10.0),
             shape_turns: Vec::new(),
         };
@@ -1129,6 +1130,7 @@ mod tests {
         let rev = Symmetry {
             turns: vec![],
             axes: vec![Vector3::y()],
+            near_axes: Vec::new(),
             centre: Vector3::zeros(),
             shape_turns: Vec::new(),
         };
@@ -1186,6 +1188,7 @@ mod tests {
         let symmetry = Symmetry {
             turns: vec![half(Vector3::x()), half(Vector3::y())],
             axes: vec![Vector3::z()],
+            near_axes: Vec::new(),
             centre,
             shape_turns: shape_turns(&rings, &centre),
         };
@@ -1379,6 +1382,95 @@ mod tests {
         assert!(err < 6.0, "{err}");
     }
 
+    /// [`printed_disc`] with rings on its bottom face (`bottom_rings`) or its bottom left
+    /// plain, and with rings on its top instead of the print where `top_rings`.
+    fn disc_faces(bottom_rings: bool, top_rings: bool) -> Gaussians {
+        let mut g = printed_disc();
+        let rings = ringed_disc();
+        for (i, m) in g.means.iter().enumerate() {
+            let ringed = (m[2] < -4.0 && bottom_rings) || (m[2] > 4.0 && top_rings);
+            if ringed {
+                // The ringed disc's top colour at the mirrored point.
+                let mirrored = rings
+                    .means
+                    .iter()
+                    .position(|q| q[0] == m[0] && q[1] == m[1] && q[2] > 4.0);
+                let j = mirrored.expect("the ringed disc has the same points");
+                g.sh[3 * i..3 * i + 3].copy_from_slice(&rings.sh[3 * j..3 * j + 3]);
+            }
+        }
+        g
+    }
+
+    #[test]
+    fn a_disc_printed_on_one_face_has_a_near_axis_whose_turns_count_towards_the_spread() {
+        use std::f64::consts::PI;
+        let engine = Engine::cpu("test");
+        let cfg = CoarseConfig::default();
+        let centre = Vector3::zeros();
+        // Three views of the ringed bottom face, one of the printed top.
+        let view = |a: f64, b: f64, c: f64| {
+            let r = *nalgebra::Rotation3::from_euler_angles(a, b, c).matrix();
+            (r, Vector3::new(0.0, 0.0, 400.0))
+        };
+        let views = [
+            view(0.5, 0.3, 0.0),
+            view(-0.4, 0.2, 1.0),
+            view(0.2, -0.5, 2.0),
+            view(PI - 0.4, 0.3, 0.5),
+        ];
+        let symmetry_of = |g: &Gaussians| {
+            let turns = symmetry_turns(g, &centre);
+            let fs: Vec<Matrix3<f64>> = turns.iter().map(|(_, f)| *f).collect();
+            let cam = crate::testutil::camera();
+            let model = Model::on_host(g);
+            let cmp =
+                crate::symmetry::turn_comparisons(&engine, &model, &centre, &cam, &views, &fs);
+            (Symmetry::from_comparisons(&turns, &cmp, &cfg, centre), cmp)
+        };
+        // Printed on top, ringed below: taken for a solid of revolution (three views of four
+        // cannot tell its turns apart), but a near one (the fourth can).
+        let one_sided = disc_faces(true, false);
+        let (near, cmp) = symmetry_of(&one_sided);
+        assert_eq!(near.axes.len(), 1, "{cmp:?}");
+        assert!(near.axes[0].z.abs() > 0.999);
+        assert_eq!(near.near_axes, near.axes, "{cmp:?}");
+        // Ringed on both faces: a sure one.
+        let (sure, cmp) = symmetry_of(&disc_faces(true, true));
+        assert_eq!(sure.axes.len(), 1, "{cmp:?}");
+        assert!(sure.near_axes.is_empty(), "{cmp:?}");
+        // Seen from below, the disc and its turn by 120° about its axis verify as well: a
+        // near axis's turn counts towards U, a sure axis's does not.
+        let (gt, _) = views[0];
+        let gt = kpose(&gt, &views[0].1);
+        let seen = Observed::of(&one_sided, &gt);
+        let target = seen.target();
+        let bank = crate::testutil::bare_bank(128, 1, None);
+        let index = engine.index(&bank.desc, bank.dim).unwrap();
+        let start = Candidate {
+            pose: gt,
+            evidence: PnpEvidence::NONE,
+            source: Source::Pnp,
+        };
+        let third = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), 2.0 * PI / 3.0);
+        let poses = [
+            gt,
+            candidates::turned(&centre, &start, &[*third.matrix()])[0].pose,
+        ];
+        let scored = [(1.0, 0.9), (1.01, 0.9)];
+        let model = Model::on_host(&one_sided);
+        for (symmetry, rad) in [(&near, 2.0 * PI / 3.0), (&sure, 0.0)] {
+            let object = CoarseObject {
+                model: &model,
+                bank: &bank,
+                index: &index,
+                symmetry,
+            };
+            let spread = verify::spread_around(&engine, &object, &target, &poses, &scored, 0, &cfg);
+            assert!((spread.rad - rad).abs() < 1e-6, "{} {rad}", spread.rad);
+        }
+    }
+
     #[test]
     fn a_box_slid_along_its_long_axis_is_shifted_back_onto_its_silhouette() {
         let engine = Engine::cpu("test");
@@ -1392,6 +1484,7 @@ mod tests {
         let symmetry = Symmetry {
             turns: Vec::new(),
             axes: Vec::new(),
+            near_axes: Vec::new(),
             centre,
             shape_turns: Vec::new(),
         };

@@ -57,7 +57,9 @@ pub(super) struct Spread {
 /// The spread of the candidates around `best`: the largest rotation (rad) to a candidate whose
 /// verification score is within `spread_margin` of the best's, a candidate that renders the
 /// same as the best (a symmetry of the object: no metric or refinement tells the two apart)
-/// excepted; with the best's colour NCC against the target and the rival.
+/// excepted; with the best's colour NCC against the target and the rival. A candidate turned
+/// from the best about one of the model's near axes ([`crate::symmetry::Symmetry::near_axes`]) counts however
+/// it renders: it verifies as well only where this view cannot tell the angle.
 pub(super) fn spread_around(
     engine: &Engine,
     object: &CoarseObject,
@@ -71,6 +73,8 @@ pub(super) fn spread_around(
     let close = scored[best].0 + cfg.spread_margin * scored[best].0.abs();
     let rot = |p: &Pose| Matrix3::from_fn(|a, b| p.r[a][b]);
     let twin = |i: usize| symmetry.is_twin(&rot(&poses[best]), &rot(&poses[i]), 0.35);
+    let near_twin =
+        |i: usize| twin(i) && !symmetry.is_sure_twin(&rot(&poses[best]), &rot(&poses[i]), 0.35);
     let near: Vec<(usize, f64)> = (0..poses.len())
         .filter(|&i| i != best && scored[i].0 <= close)
         .map(|i| (i, rot_angle(&poses[i], &poses[best])))
@@ -98,7 +102,7 @@ pub(super) fn spread_around(
     };
     let counted: Vec<(usize, f64)> = near
         .into_iter()
-        .filter(|&(i, angle)| angle < DISTINCT_RAD || (!twin(i) && differs(i)))
+        .filter(|&(i, angle)| angle < DISTINCT_RAD || near_twin(i) || (!twin(i) && differs(i)))
         .collect();
     let rival = counted
         .iter()

@@ -436,6 +436,7 @@ fn load_models(
             obj = o,
             turns = m.symmetry.turns.len(),
             axes = m.symmetry.axes.len(),
+            near_axes = m.symmetry.near_axes.len(),
             shape_turns = m.symmetry.shape_turns.len(),
             "symmetries of the model"
         );
