@@ -328,7 +328,7 @@ impl Symmetry {
     }
 }
 
-/// Whether the turn `f` keeps the direction `axis` (a turn about it, or none).
+/// Whether the turn `f` keeps the direction `axis` (a turn about it, or the identity).
 fn fixes(f: &Matrix3<f64>, axis: &Vector3<f64>) -> bool {
     (f * axis - axis).norm() < 1e-6 * axis.norm().max(1.0)
 }

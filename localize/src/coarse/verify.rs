@@ -58,8 +58,9 @@ pub(super) struct Spread {
 /// verification score is within `spread_margin` of the best's, a candidate that renders the
 /// same as the best (a symmetry of the object: no metric or refinement tells the two apart)
 /// excepted; with the best's colour NCC against the target and the rival. A candidate turned
-/// from the best about one of the model's near axes ([`crate::symmetry::Symmetry::near_axes`]) counts however
-/// it renders: it verifies as well only where this view cannot tell the angle.
+/// from the best about one of the model's near axes
+/// ([`crate::symmetry::Symmetry::near_axes`]) counts however it renders: it verifies as well
+/// only where this view cannot tell the angle.
 pub(super) fn spread_around(
     engine: &Engine,
     object: &CoarseObject,
