@@ -14,6 +14,7 @@ use crate::temporal::{Temporal, TrackFrame};
 use nalgebra::{Matrix3, Vector3};
 use std::collections::BTreeMap;
 use std::time::Instant;
+use x0_bop::Task;
 use x0_bop::image::RgbImage;
 use x0_bop::layout::SceneLayout;
 use x0_bop::results::Estimate;
@@ -339,7 +340,7 @@ impl<'a> SceneRun<'a> {
             pose = fused;
             temporal_action = Some(action.to_string());
         }
-        let score = estimate_score(d.score, iou_final, uncertainty);
+        let score = estimate_score(self.p.task, d.score, iou_final, uncertainty);
         self.emit(frame, d, &c, pose, score, tracked);
         *self
             .stats
@@ -485,27 +486,47 @@ impl<'a> SceneRun<'a> {
 }
 
 /// An estimate's score in the results file: the detection's score, lowered where the pose's
-/// silhouette does not fill the mask and where other hypotheses about as good as it are far
-/// from it (U, radians): `det · (0.25 + 0.75 IoU) / (1 + U)`. bop24's AP ranks every estimate
-/// of an object by it, so a pose in doubt (an unresolved half-turn) should rank below a sure
-/// one of a weaker detection. On the foreign development data's default detections the
-/// ranking's AUC for telling right poses from wrong ones (within 15° and a tenth of the
-/// diameter) rose from 0.61–0.76 to 0.76–0.79 with the U factor (`docs/results.md`).
-pub(crate) fn estimate_score(det_score: f64, iou: f64, uncertainty: f64) -> f64 {
-    det_score * (0.25 + 0.75 * iou.clamp(0.0, 1.0)) / (1.0 + uncertainty.max(0.0))
+/// silhouette does not fill the mask, `det · (0.25 + 0.75 IoU)`; for bop24 also where other
+/// hypotheses about as good as it are far from it (U, radians), `/ (1 + U)`. bop24's AP ranks
+/// every estimate of an object by it, so a pose in doubt (an unresolved half-turn, an angle
+/// about a near axis that the view cannot tell) should rank below a sure one of a weaker
+/// detection; on the foreign development data the ranking's AUC for telling right poses from
+/// wrong ones rose from 0.61–0.76 to 0.76–0.79 with the U factor (`docs/results.md`). bop19
+/// keeps, per image and object, only the `inst_count` best-scored estimates: there the score
+/// chooses which detection is the object, which U does not speak to (an estimate of the object
+/// whose angle is in doubt is still a better choice than one of a false detection).
+pub(crate) fn estimate_score(task: Task, det_score: f64, iou: f64, uncertainty: f64) -> f64 {
+    let fill = det_score * (0.25 + 0.75 * iou.clamp(0.0, 1.0));
+    match task {
+        Task::Bop19 => fill,
+        Task::Bop24 => fill / (1.0 + uncertainty.max(0.0)),
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::estimate_score;
+    use x0_bop::Task;
 
     #[test]
-    fn a_pose_in_doubt_ranks_below_a_sure_one_of_a_weaker_detection() {
-        let sure = estimate_score(0.7, 0.9, 0.0);
-        let in_doubt = estimate_score(0.9, 0.9, std::f64::consts::PI);
+    fn for_bop24_a_pose_in_doubt_ranks_below_a_sure_one_of_a_weaker_detection() {
+        let score = |det, iou, u| estimate_score(Task::Bop24, det, iou, u);
+        let sure = score(0.7, 0.9, 0.0);
+        let in_doubt = score(0.9, 0.9, std::f64::consts::PI);
         assert!(in_doubt < sure, "{in_doubt} {sure}");
-        assert!((estimate_score(1.0, 1.0, 0.0) - 1.0).abs() < 1e-12);
-        assert!((estimate_score(0.8, 0.0, 0.0) - 0.2).abs() < 1e-12);
-        assert!((estimate_score(0.8, 1.0, 1.0) - 0.4).abs() < 1e-12);
+        assert!((score(1.0, 1.0, 0.0) - 1.0).abs() < 1e-12);
+        assert!((score(0.8, 0.0, 0.0) - 0.2).abs() < 1e-12);
+        assert!((score(0.8, 1.0, 1.0) - 0.4).abs() < 1e-12);
+    }
+
+    #[test]
+    fn for_bop19_the_detection_that_fits_its_mask_best_ranks_first_whatever_its_doubt() {
+        let score = |det, iou, u| estimate_score(Task::Bop19, det, iou, u);
+        // The object seen from where its angle is in doubt, and a false detection beside it.
+        let object = score(0.75, 0.95, 2.9);
+        let false_positive = score(0.72, 0.8, 1.5);
+        assert!(object > false_positive, "{object} {false_positive}");
+        assert!((score(0.8, 1.0, 1.0) - 0.8).abs() < 1e-12);
+        assert!((score(0.8, 0.0, 0.0) - 0.2).abs() < 1e-12);
     }
 }
