@@ -74,8 +74,7 @@ pub(super) fn spread_around(
     let close = scored[best].0 + cfg.spread_margin * scored[best].0.abs();
     let rot = |p: &Pose| Matrix3::from_fn(|a, b| p.r[a][b]);
     let twin = |i: usize| symmetry.is_twin(&rot(&poses[best]), &rot(&poses[i]), 0.35);
-    let near_twin =
-        |i: usize| twin(i) && !symmetry.is_sure_twin(&rot(&poses[best]), &rot(&poses[i]), 0.35);
+    let sure_twin = |i: usize| symmetry.is_sure_twin(&rot(&poses[best]), &rot(&poses[i]), 0.35);
     let near: Vec<(usize, f64)> = (0..poses.len())
         .filter(|&i| i != best && scored[i].0 <= close)
         .map(|i| (i, rot_angle(&poses[i], &poses[best])))
@@ -103,7 +102,8 @@ pub(super) fn spread_around(
     };
     let counted: Vec<(usize, f64)> = near
         .into_iter()
-        .filter(|&(i, angle)| angle < DISTINCT_RAD || near_twin(i) || (!twin(i) && differs(i)))
+        // A twin only by a turn about a near axis counts however it renders.
+        .filter(|&(i, angle)| angle < DISTINCT_RAD || (!sure_twin(i) && (twin(i) || differs(i))))
         .collect();
     let rival = counted
         .iter()
