@@ -93,29 +93,88 @@ fn render_grey(out: &x0_kernels::splat::RenderOutput, n: usize) -> Vec<f32> {
 }
 
 /// [`local_structure`] of a render (premultiplied colour, un-premultiplied here) against a
-/// crop (RGB 0..1) over the pixels of `mask` the render covers.
+/// crop (RGB 0..1) over the pixels of `mask` the render covers, at the best of the render's
+/// shifts by up to `shift` crop pixels in x and y. A detector's mask is off by a pixel or two,
+/// and a candidate placed on it is off by as much, which the crop's upsampling of a small
+/// object makes several crop pixels: enough for a print's edges to miss each other in every
+/// window, so that the right pose's texture no longer tells it from its turns. The shift
+/// only aligns; it cannot draw a print where the render has none.
 pub fn render_structure(
     out: &x0_kernels::splat::RenderOutput,
     crop_rgb: &[f32],
     mask: &[bool],
     side: usize,
     radius: usize,
+    shift: usize,
 ) -> Option<f64> {
     let n = side * side;
-    let valid: Vec<bool> = (0..n)
-        .map(|i| mask[i] && out.alpha[i] >= MIN_ALPHA)
-        .collect();
     let a: Vec<f32> = (0..n).map(|i| grey(&crop_rgb[i * 3..i * 3 + 3])).collect();
     let b = render_grey(out, n);
-    local_structure(
-        &GreyPair {
-            side,
-            a: &a,
-            b: &b,
-            valid: &valid,
-        },
-        radius,
-    )
+    let at = |(dx, dy): (i64, i64)| -> Option<f64> {
+        let (moved, valid) = shifted(&b, &out.alpha, mask, side, dx, dy);
+        local_structure(
+            &GreyPair {
+                side,
+                a: &a,
+                b: &moved,
+                valid: &valid,
+            },
+            radius,
+        )
+    };
+    let best = |shifts: Vec<(i64, i64)>| -> Option<((i64, i64), f64)> {
+        shifts
+            .into_iter()
+            .filter_map(|d| at(d).map(|s| (d, s)))
+            .max_by(|p, q| p.1.total_cmp(&q.1))
+    };
+    let (centre, score) = best(shift_grid(shift, 2.min(shift.max(1)), (0, 0)))?;
+    if shift < 2 {
+        return Some(score);
+    }
+    // Then the grid's step of 2 halved around its best.
+    let near = shift_grid(1, 1, centre)
+        .into_iter()
+        .filter(|&d| d != centre)
+        .filter(|&(x, y)| x.unsigned_abs() as usize <= shift && y.unsigned_abs() as usize <= shift)
+        .collect();
+    Some(best(near).map_or(score, |(_, s)| s.max(score)))
+}
+
+/// The shifts (dx, dy) of `step` pixels within `reach` of `centre` in x and y, `centre`
+/// included.
+fn shift_grid(reach: usize, step: usize, centre: (i64, i64)) -> Vec<(i64, i64)> {
+    let k = (reach / step) as i64;
+    let s = step as i64;
+    (-k..=k)
+        .flat_map(|i| (-k..=k).map(move |j| (centre.0 + i * s, centre.1 + j * s)))
+        .collect()
+}
+
+/// A render's grey levels moved by (dx, dy) pixels (pixel (x, y) takes the render's
+/// (x − dx, y − dy)), and the pixels of `mask` it then covers.
+fn shifted(
+    grey: &[f32],
+    alpha: &[f32],
+    mask: &[bool],
+    side: usize,
+    dx: i64,
+    dy: i64,
+) -> (Vec<f32>, Vec<bool>) {
+    let n = side * side;
+    let (mut moved, mut valid) = (vec![0.0f32; n], vec![false; n]);
+    for y in 0..side {
+        for x in 0..side {
+            let (sx, sy) = (x as i64 - dx, y as i64 - dy);
+            if sx < 0 || sy < 0 || sx >= side as i64 || sy >= side as i64 {
+                continue;
+            }
+            let (i, j) = (y * side + x, sy as usize * side + sx as usize);
+            moved[i] = grey[j];
+            valid[i] = mask[i] && alpha[j] >= MIN_ALPHA;
+        }
+    }
+    (moved, valid)
 }
 
 /// [`local_structure`] of two renders over the pixels both cover: how alike their textures
@@ -189,5 +248,69 @@ mod tests {
         assert_eq!(score(&flat, &flat), None);
         let s = score(&flat, &stripes(false, 1.0, 0.0)).unwrap();
         assert!(s.abs() < 1e-9, "{s}");
+    }
+
+    /// A 48² render of a print (four blobs in one quadrant) on a disc, the print turned by a
+    /// half-turn about the image centre where `turned`.
+    fn print_render(turned: bool) -> x0_kernels::splat::RenderOutput {
+        let side = 48usize;
+        let print = print_grey(side, (0.0, 0.0), turned);
+        let alpha: Vec<f32> = (0..side * side)
+            .map(|i| {
+                let (x, y) = ((i % side) as f32 - 23.5, (i / side) as f32 - 23.5);
+                ((x * x + y * y).sqrt() < 20.0) as u8 as f32
+            })
+            .collect();
+        let color = (0..side * side * 3)
+            .map(|k| print[k / 3] * alpha[k / 3])
+            .collect();
+        x0_kernels::splat::RenderOutput {
+            width: side as u32,
+            height: side as u32,
+            color,
+            alpha,
+            depth: vec![0.0; side * side],
+            visible: 0,
+            intersections: 0,
+        }
+    }
+
+    /// Grey levels of the print, moved by `by` pixels.
+    fn print_grey(side: usize, by: (f32, f32), turned: bool) -> Vec<f32> {
+        const BLOBS: [(f32, f32); 4] = [(12.0, 13.0), (19.0, 9.0), (9.0, 21.0), (17.0, 18.0)];
+        (0..side * side)
+            .map(|i| {
+                let (mut x, mut y) = ((i % side) as f32 - by.0, (i / side) as f32 - by.1);
+                if turned {
+                    (x, y) = (side as f32 - 1.0 - x, side as f32 - 1.0 - y);
+                }
+                let ink: f32 = BLOBS
+                    .iter()
+                    .map(|&(bx, by)| (-((x - bx).powi(2) + (y - by).powi(2)) / 8.0).exp())
+                    .sum();
+                0.2 + 0.6 * ink.min(1.0)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_print_placed_three_pixels_off_is_compared_where_it_lies_and_its_half_turn_is_not() {
+        let side = 48;
+        let crop_grey = print_grey(side, (3.0, -2.0), false);
+        let crop: Vec<f32> = crop_grey.iter().flat_map(|&g| [g; 3]).collect();
+        let mask = vec![true; side * side];
+        let structure = |turned: bool, shift: usize| {
+            render_structure(&print_render(turned), &crop, &mask, side, 4, shift).unwrap()
+        };
+        let (off, aligned) = (structure(false, 0), structure(false, 3));
+        let (turn_off, turn_aligned) = (structure(true, 0), structure(true, 3));
+        assert!(aligned > 0.95, "{aligned}");
+        assert!(off < 0.6, "{off}");
+        assert!(turn_aligned < 0.6, "{turn_aligned}");
+        // Without the shift the right pose barely beats its half-turn; with it, by far.
+        assert!(
+            aligned - turn_aligned > 2.0 * (off - turn_off).max(0.1),
+            "{aligned} {turn_aligned} {off} {turn_off}"
+        );
     }
 }

@@ -235,6 +235,8 @@ pub struct ScoreWeights {
     pub structure: f64,
     /// Half-width (crop pixels) of the structure's windows.
     pub structure_radius: usize,
+    /// The structure is taken at the best shift of the render by up to this many crop pixels.
+    pub structure_shift: usize,
     /// Relight the render to the crop ([`crate::relight`]) before its colour is compared.
     pub relight: bool,
 }
@@ -291,8 +293,15 @@ fn score_render(out: RenderOutput, t: &Target, w: &ScoreWeights) -> (f64, f64) {
     let structure = if w.structure > 0.0 {
         let side = t.cam.width as usize;
         // Nothing to compare (an untextured object): no term.
-        crate::compare::render_structure(&out, t.rgb, t.mask, side, w.structure_radius)
-            .unwrap_or(1.0)
+        crate::compare::render_structure(
+            &out,
+            t.rgb,
+            t.mask,
+            side,
+            w.structure_radius,
+            w.structure_shift,
+        )
+        .unwrap_or(1.0)
     } else {
         1.0
     };
@@ -647,6 +656,7 @@ mod tests {
             ncc: 0.0,
             structure: 0.0,
             structure_radius: 4,
+            structure_shift: 0,
             relight: false,
         };
         let score = |m: &[bool], d: &[f32]| {

@@ -58,6 +58,11 @@ pub struct CoarseConfig {
     pub structure_weight: f64,
     /// Half-width (crop pixels) of the local structure's windows.
     pub structure_radius: usize,
+    /// The local structure is taken at the best shift of the render against the crop by up
+    /// to this many crop pixels ([`crate::compare::render_structure`]): a candidate placed on
+    /// a detector's mask that is off by a pixel or two still has its print compared where it
+    /// lies. 0 = as placed.
+    pub structure_shift: usize,
     /// Relight each render to the crop before comparing colours ([`crate::relight`]): the
     /// test light's shading of each face is not taken for the object's print.
     pub relight: bool,
@@ -131,6 +136,7 @@ impl Default for CoarseConfig {
             ncc_weight: 0.2,
             structure_weight: 0.5,
             structure_radius: 4,
+            structure_shift: 3,
             relight: true,
             icp_candidates: 8,
             icp: crate::icp::IcpConfig::default(),
@@ -160,6 +166,7 @@ impl CoarseConfig {
             ncc: self.ncc_weight,
             structure: self.structure_weight,
             structure_radius: self.structure_radius,
+            structure_shift: self.structure_shift,
             relight: self.relight,
         }
     }
