@@ -110,7 +110,7 @@ pub fn render_structure(
     let n = side * side;
     let a: Vec<f32> = (0..n).map(|i| grey(&crop_rgb[i * 3..i * 3 + 3])).collect();
     let b = render_grey(out, n);
-    let at = |(dx, dy): (i64, i64)| -> Option<f64> {
+    let at = |dx: i32, dy: i32| -> Option<f64> {
         let (moved, valid) = shifted(&b, &out.alpha, mask, side, dx, dy);
         local_structure(
             &GreyPair {
@@ -122,33 +122,12 @@ pub fn render_structure(
             radius,
         )
     };
-    let best = |shifts: Vec<(i64, i64)>| -> Option<((i64, i64), f64)> {
-        shifts
-            .into_iter()
-            .filter_map(|d| at(d).map(|s| (d, s)))
-            .max_by(|p, q| p.1.total_cmp(&q.1))
-    };
-    let (centre, score) = best(shift_grid(shift, 2.min(shift.max(1)), (0, 0)))?;
-    if shift < 2 {
-        return Some(score);
-    }
-    // Then the grid's step of 2 halved around its best.
-    let near = shift_grid(1, 1, centre)
-        .into_iter()
-        .filter(|&d| d != centre)
-        .filter(|&(x, y)| x.unsigned_abs() as usize <= shift && y.unsigned_abs() as usize <= shift)
-        .collect();
-    Some(best(near).map_or(score, |(_, s)| s.max(score)))
-}
-
-/// The shifts (dx, dy) of `step` pixels within `reach` of `centre` in x and y, `centre`
-/// included.
-fn shift_grid(reach: usize, step: usize, centre: (i64, i64)) -> Vec<(i64, i64)> {
-    let k = (reach / step) as i64;
-    let s = step as i64;
-    (-k..=k)
-        .flat_map(|i| (-k..=k).map(move |j| (centre.0 + i * s, centre.1 + j * s)))
-        .collect()
+    // Every 2 pixels, then the best's neighbours (every pixel where `shift` is under 2).
+    let shift = shift as i32;
+    let step = if shift >= 2 { 2 } else { 1 };
+    let k = shift / step;
+    let grid = (-k..=k).flat_map(|i| (-k..=k).map(move |j| (i * step, j * step)));
+    crate::recentre::search(grid, step, shift, at).map(|s| s.iou)
 }
 
 /// A render's grey levels moved by (dx, dy) pixels (pixel (x, y) takes the render's
@@ -158,15 +137,15 @@ fn shifted(
     alpha: &[f32],
     mask: &[bool],
     side: usize,
-    dx: i64,
-    dy: i64,
+    dx: i32,
+    dy: i32,
 ) -> (Vec<f32>, Vec<bool>) {
     let n = side * side;
     let (mut moved, mut valid) = (vec![0.0f32; n], vec![false; n]);
     for y in 0..side {
         for x in 0..side {
-            let (sx, sy) = (x as i64 - dx, y as i64 - dy);
-            if sx < 0 || sy < 0 || sx >= side as i64 || sy >= side as i64 {
+            let (sx, sy) = (x as i32 - dx, y as i32 - dy);
+            if sx < 0 || sy < 0 || sx >= side as i32 || sy >= side as i32 {
                 continue;
             }
             let (i, j) = (y * side + x, sy as usize * side + sx as usize);

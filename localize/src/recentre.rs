@@ -13,7 +13,8 @@ use crate::refine::Target;
 /// A render's alpha from which a pixel counts as covered.
 const COVERED: f32 = 0.5;
 
-/// The best shift found (pixels; the render moved by +dx, +dy) and its silhouette IoU.
+/// The best shift found (pixels; the render moved by +dx, +dy) and its score: the silhouette
+/// IoU for [`best_shift`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Shift {
     pub dx: i32,
@@ -45,29 +46,49 @@ pub fn best_shift(alpha: &[f32], mask: &[bool], side: usize, range: i32) -> Opti
         hits as f64 / (inside + in_mask - hits).max(1) as f64
     };
     let step = (range / 8).max(1);
-    let mut best = Shift {
-        dx: 0,
-        dy: 0,
-        iou: iou(0, 0),
-    };
-    let consider = |dx: i32, dy: i32, best: &mut Shift| {
-        let s = iou(dx, dy);
-        if s > best.iou {
-            *best = Shift { dx, dy, iou: s };
+    let grid = (-range..=range).step_by(step as usize).flat_map(|dy| {
+        (-range..=range)
+            .step_by(step as usize)
+            .map(move |dx| (dx, dy))
+    });
+    search(
+        std::iter::once((0, 0)).chain(grid),
+        step,
+        i32::MAX,
+        |dx, dy| Some(iou(dx, dy)),
+    )
+}
+
+/// The best of `score` over the shifts of `grid`, then over every shift within `step − 1`
+/// pixels of that best in x and y and within `limit` of no shift: a grid every `step` pixels,
+/// then every pixel around its best. The first of equal scores wins; `None` where nothing
+/// scores.
+pub(crate) fn search(
+    grid: impl IntoIterator<Item = (i32, i32)>,
+    step: i32,
+    limit: i32,
+    mut score: impl FnMut(i32, i32) -> Option<f64>,
+) -> Option<Shift> {
+    let mut best: Option<Shift> = None;
+    let mut consider = |dx: i32, dy: i32, best: &mut Option<Shift>| {
+        if let Some(s) = score(dx, dy)
+            && best.is_none_or(|b| s > b.iou)
+        {
+            *best = Some(Shift { dx, dy, iou: s });
         }
     };
-    for dy in (-range..=range).step_by(step as usize) {
-        for dx in (-range..=range).step_by(step as usize) {
-            consider(dx, dy, &mut best);
-        }
+    for (dx, dy) in grid {
+        consider(dx, dy, &mut best);
     }
-    let (cx, cy) = (best.dx, best.dy);
+    let (cx, cy) = best.map(|b| (b.dx, b.dy))?;
     for dy in cy - step + 1..cy + step {
         for dx in cx - step + 1..cx + step {
-            consider(dx, dy, &mut best);
+            if (dx, dy) != (cx, cy) && dx.abs() <= limit && dy.abs() <= limit {
+                consider(dx, dy, &mut best);
+            }
         }
     }
-    Some(best)
+    best
 }
 
 /// `pose` moved so that its render `out` (at `cam`) is shifted by `shift`: the point
