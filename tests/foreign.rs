@@ -113,3 +113,93 @@ fn a_foreign_scene_is_localised_above_the_floor() {
         "AR {ar} below the floor {AR_FLOOR}: {scores}"
     );
 }
+
+/// One GT pose of object `obj` at 600 mm in front of the camera whose object z axis is
+/// along `z_cam` (camera frame): R = [x | y | z] built about it.
+fn gt_facing(obj: u32, z_cam: [f64; 3]) -> serde_json::Value {
+    let n = (z_cam[0] * z_cam[0] + z_cam[1] * z_cam[1] + z_cam[2] * z_cam[2]).sqrt();
+    let z = [z_cam[0] / n, z_cam[1] / n, z_cam[2] / n];
+    // Any unit x perpendicular to z; y = z × x.
+    let a = if z[0].abs() < 0.9 {
+        [1.0, 0.0, 0.0]
+    } else {
+        [0.0, 1.0, 0.0]
+    };
+    let d = a[0] * z[0] + a[1] * z[1] + a[2] * z[2];
+    let x = [a[0] - d * z[0], a[1] - d * z[1], a[2] - d * z[2]];
+    let n = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
+    let x = [x[0] / n, x[1] / n, x[2] / n];
+    let y = [
+        z[1] * x[2] - z[2] * x[1],
+        z[2] * x[0] - z[0] * x[2],
+        z[0] * x[1] - z[1] * x[0],
+    ];
+    let r: Vec<f64> = (0..3).flat_map(|row| [x[row], y[row], z[row]]).collect();
+    serde_json::json!({"obj_id": obj, "cam_R_m2c": r, "cam_t_m2c": [0.0, 0.0, 600.0]})
+}
+
+/// `bench/foreign/observable.py` drops exactly the targets of a one-face-printed object whose
+/// printed face is turned away from the camera or seen edge-on, keeps every other target,
+/// and refuses a malformed `--printed` with exit code 2.
+#[test]
+fn the_observable_shadow_drops_only_the_views_that_hide_the_print() {
+    let py = std::env::var("X0_FOREIGN_PYTHON").unwrap_or_else(|_| "python3".into());
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("lm");
+    let scene = data.join("test/000001");
+    std::fs::create_dir_all(&scene).unwrap();
+    std::fs::write(data.join("camera.json"), "{}").unwrap();
+    // The camera looks along +z: the face with normal +z faces it when z_cam points to −z.
+    let gt = serde_json::json!({
+        "0": [gt_facing(2, [0.0, 0.0, -1.0]), gt_facing(1, [0.0, 0.0, 1.0])],
+        "1": [gt_facing(2, [0.0, 0.0, 1.0])],
+        "2": [gt_facing(2, [1.0, 0.0, -0.1])],
+        "3": [gt_facing(2, [0.0, 0.6, -0.8])],
+    });
+    std::fs::write(scene.join("scene_gt.json"), gt.to_string()).unwrap();
+    let target = |im: u32, obj: u32| serde_json::json!({"scene_id": 1, "im_id": im, "obj_id": obj, "inst_count": 1});
+    let targets = serde_json::json!([
+        target(0, 2),
+        target(0, 1),
+        target(1, 2),
+        target(2, 2),
+        target(3, 2)
+    ]);
+    std::fs::write(data.join("test_targets_bop19.json"), targets.to_string()).unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/foreign/observable.py");
+    let out = tmp.path().join("shadow/lm");
+    let o = Command::new(&py)
+        .arg(&script)
+        .args([
+            data.to_str().unwrap(),
+            out.to_str().unwrap(),
+            "--printed",
+            "2:+z",
+        ])
+        .output()
+        .expect("run observable.py");
+    assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
+    let kept: Vec<serde_json::Value> = serde_json::from_str(
+        &std::fs::read_to_string(out.join("test_targets_bop19.json")).unwrap(),
+    )
+    .unwrap();
+    let kept: Vec<(u64, u64)> = kept
+        .iter()
+        .map(|t| (t["im_id"].as_u64().unwrap(), t["obj_id"].as_u64().unwrap()))
+        .collect();
+    // Image 1: the print turned away; image 2: edge-on (cosine 0.1 < 0.2).
+    assert_eq!(kept, vec![(0, 2), (0, 1), (3, 2)], "{}", stdout(&o));
+    assert!(out.join("camera.json").exists() && out.join("test/000001/scene_gt.json").exists());
+    let o = Command::new(&py)
+        .arg(&script)
+        .args([
+            data.to_str().unwrap(),
+            out.to_str().unwrap(),
+            "--printed",
+            "2:z",
+        ])
+        .output()
+        .expect("run observable.py");
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("OBJ:AXIS"), "{}", stderr(&o));
+}
