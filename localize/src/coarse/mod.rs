@@ -88,7 +88,9 @@ pub struct CoarseConfig {
     pub turn_seeds: usize,
     /// The best this many distinct candidates (turned ones included) are polished by this
     /// many refinement iterations before the final comparison: a correct pose 15° off scores
-    /// about as well as an exactly fitted wrong half-turn, a polished one clearly better.
+    /// about as well as an exactly fitted wrong half-turn, a polished one clearly better. The
+    /// chosen candidate's own turns and the axis sweep's turns are polished likewise, the best
+    /// this many distinct ones of each (at least one).
     pub polish_seeds: usize,
     /// Refinement iterations of that polish.
     pub polish_iterations: usize,
@@ -701,7 +703,8 @@ impl Verifier<'_> {
     }
 
     /// The chosen candidate's own turns (symmetries excepted), each aligned, moved by depth
-    /// ICP where the scene has depth, and scored; the best of them polished. The turn search
+    /// ICP where the scene has depth, and scored; the best distinct ones polished
+    /// ([`Self::polish_best_since`]). The turn search
     /// turned the proposals; after ICP and the polish the best can be a wrong turn of a
     /// rotation that none of them had.
     fn turn_best(
@@ -718,13 +721,13 @@ impl Verifier<'_> {
             cands.push(c);
             scored.push(s);
         }
-        // The best turned one gets the polish too: ICP leaves a right rotation 10° off (a
+        // The best turned ones get the polish too: ICP leaves a right rotation 10° off (a
         // face sliding along its own plane), and a wrong pose fitted exactly beats it there.
         self.polish_best_since(first, cands, scored)
     }
 
     /// The chosen candidate turned about each of the model's axes of revolution by every
-    /// 360°/`cfg.axis_steps`, each scored, the best of them polished. A shape round about an
+    /// 360°/`cfg.axis_steps`, each scored, the best distinct ones polished. A shape round about an
     /// axis is taken for a solid of revolution when its print is nearly round too (a printed
     /// disc), and then no other search tries the angle about that axis: the correspondences
     /// alone would decide it. The turns keep the silhouette and the depth, so the texture
@@ -754,15 +757,20 @@ impl Verifier<'_> {
         }
     }
 
-    /// Polishes the best of the candidates added since `first`, if any.
+    /// Polishes the best `cfg.polish_seeds` distinct candidates of those added since `first`
+    /// ([`verify::distinct_best`]), as [`Self::polish`] does the proposals: of a seed's turns,
+    /// the right one can be 8° off and verify worse than a wrong one that happens to lie
+    /// closer to its own fit, until both are polished.
     fn polish_best_since(
         &self,
         first: usize,
         cands: &mut [Candidate],
         scored: &mut [(f64, f64)],
     ) -> Result<(), String> {
-        if let Some(i) = (first..cands.len()).min_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0)) {
-            self.polish_one(&mut cands[i], &mut scored[i])?;
+        let poses: Vec<Pose> = cands[first..].iter().map(|c| c.pose).collect();
+        let seeds = verify::distinct_best(&poses, &scored[first..], self.cfg.polish_seeds.max(1));
+        for i in seeds {
+            self.polish_one(&mut cands[first + i], &mut scored[first + i])?;
         }
         Ok(())
     }
@@ -1548,6 +1556,68 @@ mod tests {
         let mut s = verifier.score_all(&c);
         verifier.recentre(&mut c, &mut s);
         assert_eq!(c[0].pose.t, slid.t);
+    }
+
+    #[test]
+    fn the_best_distinct_turned_candidates_are_each_polished() {
+        let engine = Engine::cpu("test");
+        let model = crate::testutil::textured_box();
+        let gt = crate::testutil::gt_pose();
+        let seen = Observed::of(&model, &gt);
+        let target = seen.target();
+        let bank = crate::testutil::bare_bank(128, 1, None);
+        let centre = crate::refine::model_centre(&model);
+        let symmetry = Symmetry {
+            turns: Vec::new(),
+            axes: Vec::new(),
+            near_axes: Vec::new(),
+            centre,
+            shape_turns: Vec::new(),
+        };
+        let object = CoarseObject {
+            model: &Model::on_host(&model),
+            bank: &bank,
+            index: &engine.index(&bank.desc, bank.dim).unwrap(),
+            symmetry: &symmetry,
+        };
+        // The right rotation 6° off, and its half-turn about the box's z axis 6° off: two
+        // distinct turns of one seed, neither fitted.
+        let (r, t) = to_na(&gt);
+        let tilt = *nalgebra::Rotation3::from_euler_angles(6f64.to_radians(), 0.0, 0.0).matrix();
+        let half = *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI)
+            .matrix();
+        let turns = [tilt * r, tilt * r * half];
+        let polished = |seeds: usize| {
+            let cfg = CoarseConfig {
+                polish_seeds: seeds,
+                ..CoarseConfig::default()
+            };
+            let verifier = Verifier {
+                engine: &engine,
+                object: &object,
+                target: &target,
+                cfg: &cfg,
+                diameter: 80.0,
+                centre,
+            };
+            let mut cands: Vec<Candidate> =
+                turns.iter().map(|r| pnp_candidate(kpose(r, &t))).collect();
+            let mut scored = verifier.score_all(&cands);
+            let before = scored.clone();
+            verifier
+                .polish_best_since(0, &mut cands, &mut scored)
+                .unwrap();
+            let improved: Vec<bool> = (0..2).map(|i| scored[i].0 < before[i].0).collect();
+            (improved, before)
+        };
+        // Both polished (the default two seeds), each kept because it verifies better.
+        let (improved, before) = polished(2);
+        assert_eq!(improved, [true, true], "{before:?}");
+        // One seed: only the better of the two.
+        let best = usize::from(before[1].0 < before[0].0);
+        let (improved, _) = polished(1);
+        assert_eq!(improved.iter().filter(|&&b| b).count(), 1);
+        assert!(improved[best]);
     }
 
     /// A candidate at `pose` with no PnP evidence.
