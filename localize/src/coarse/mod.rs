@@ -1493,22 +1493,10 @@ mod tests {
         let gt = crate::testutil::gt_pose();
         let seen = Observed::of(&model, &gt);
         let target = seen.target();
-        let bank = crate::testutil::bare_bank(128, 1, None);
         let cfg = CoarseConfig::default();
         let centre = crate::refine::model_centre(&model);
-        let symmetry = Symmetry {
-            turns: Vec::new(),
-            axes: Vec::new(),
-            near_axes: Vec::new(),
-            centre,
-            shape_turns: Vec::new(),
-        };
-        let object = CoarseObject {
-            model: &Model::on_host(&model),
-            bank: &bank,
-            index: &engine.index(&bank.desc, bank.dim).unwrap(),
-            symmetry: &symmetry,
-        };
+        let plain = Asymmetric::new(&engine, &model, centre);
+        let object = plain.object();
         let verifier = Verifier {
             engine: &engine,
             object: &object,
@@ -1565,21 +1553,9 @@ mod tests {
         let gt = crate::testutil::gt_pose();
         let seen = Observed::of(&model, &gt);
         let target = seen.target();
-        let bank = crate::testutil::bare_bank(128, 1, None);
         let centre = crate::refine::model_centre(&model);
-        let symmetry = Symmetry {
-            turns: Vec::new(),
-            axes: Vec::new(),
-            near_axes: Vec::new(),
-            centre,
-            shape_turns: Vec::new(),
-        };
-        let object = CoarseObject {
-            model: &Model::on_host(&model),
-            bank: &bank,
-            index: &engine.index(&bank.desc, bank.dim).unwrap(),
-            symmetry: &symmetry,
-        };
+        let plain = Asymmetric::new(&engine, &model, centre);
+        let object = plain.object();
         // The right rotation 6° off, and its half-turn about the box's z axis 6° off: two
         // distinct turns of one seed, neither fitted.
         let (r, t) = to_na(&gt);
@@ -1618,6 +1594,44 @@ mod tests {
         let (improved, _) = polished(1);
         assert_eq!(improved.iter().filter(|&&b| b).count(), 1);
         assert!(improved[best]);
+    }
+
+    /// A model with no symmetry declared and a bare bank: what a [`CoarseObject`] of it
+    /// borrows, owned in one place.
+    struct Asymmetric<'g> {
+        model: Model<'g>,
+        bank: FeatureBank,
+        index: SearchIndex,
+        symmetry: Symmetry,
+    }
+
+    impl<'g> Asymmetric<'g> {
+        fn new(engine: &Engine, gaussians: &'g Gaussians, centre: Vector3<f64>) -> Self {
+            let bank = crate::testutil::bare_bank(128, 1, None);
+            let index = engine.index(&bank.desc, bank.dim).unwrap();
+            let symmetry = Symmetry {
+                turns: Vec::new(),
+                axes: Vec::new(),
+                near_axes: Vec::new(),
+                centre,
+                shape_turns: Vec::new(),
+            };
+            Asymmetric {
+                model: Model::on_host(gaussians),
+                bank,
+                index,
+                symmetry,
+            }
+        }
+
+        fn object(&self) -> CoarseObject<'_> {
+            CoarseObject {
+                model: &self.model,
+                bank: &self.bank,
+                index: &self.index,
+                symmetry: &self.symmetry,
+            }
+        }
     }
 
     /// A candidate at `pose` with no PnP evidence.
