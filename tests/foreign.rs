@@ -117,23 +117,15 @@ fn a_foreign_scene_is_localised_above_the_floor() {
 /// One GT pose of object `obj` at 600 mm in front of the camera whose object z axis is
 /// along `z_cam` (camera frame): R = [x | y | z] built about it.
 fn gt_facing(obj: u32, z_cam: [f64; 3]) -> serde_json::Value {
-    let n = (z_cam[0] * z_cam[0] + z_cam[1] * z_cam[1] + z_cam[2] * z_cam[2]).sqrt();
-    let z = [z_cam[0] / n, z_cam[1] / n, z_cam[2] / n];
+    let z = nalgebra::Vector3::from(z_cam).normalize();
     // Any unit x perpendicular to z; y = z × x.
-    let a = if z[0].abs() < 0.9 {
-        [1.0, 0.0, 0.0]
+    let a = if z.x.abs() < 0.9 {
+        nalgebra::Vector3::x()
     } else {
-        [0.0, 1.0, 0.0]
+        nalgebra::Vector3::y()
     };
-    let d = a[0] * z[0] + a[1] * z[1] + a[2] * z[2];
-    let x = [a[0] - d * z[0], a[1] - d * z[1], a[2] - d * z[2]];
-    let n = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt();
-    let x = [x[0] / n, x[1] / n, x[2] / n];
-    let y = [
-        z[1] * x[2] - z[2] * x[1],
-        z[2] * x[0] - z[0] * x[2],
-        z[0] * x[1] - z[1] * x[0],
-    ];
+    let x = (a - z * a.dot(&z)).normalize();
+    let y = z.cross(&x);
     let r: Vec<f64> = (0..3).flat_map(|row| [x[row], y[row], z[row]]).collect();
     serde_json::json!({"obj_id": obj, "cam_R_m2c": r, "cam_t_m2c": [0.0, 0.0, 600.0]})
 }
@@ -168,16 +160,19 @@ fn the_observable_shadow_drops_only_the_views_that_hide_the_print() {
     std::fs::write(data.join("test_targets_bop19.json"), targets.to_string()).unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/foreign/observable.py");
     let out = tmp.path().join("shadow/lm");
-    let o = Command::new(&py)
-        .arg(&script)
-        .args([
-            data.to_str().unwrap(),
-            out.to_str().unwrap(),
-            "--printed",
-            "2:+z",
-        ])
-        .output()
-        .expect("run observable.py");
+    let shadow = |printed: &str| {
+        Command::new(&py)
+            .arg(&script)
+            .args([
+                data.to_str().unwrap(),
+                out.to_str().unwrap(),
+                "--printed",
+                printed,
+            ])
+            .output()
+            .expect("run observable.py")
+    };
+    let o = shadow("2:+z");
     assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
     let kept: Vec<serde_json::Value> = serde_json::from_str(
         &std::fs::read_to_string(out.join("test_targets_bop19.json")).unwrap(),
@@ -190,16 +185,7 @@ fn the_observable_shadow_drops_only_the_views_that_hide_the_print() {
     // Image 1: the print turned away; image 2: edge-on (cosine 0.1 < 0.2).
     assert_eq!(kept, vec![(0, 2), (0, 1), (3, 2)], "{}", stdout(&o));
     assert!(out.join("camera.json").exists() && out.join("test/000001/scene_gt.json").exists());
-    let o = Command::new(&py)
-        .arg(&script)
-        .args([
-            data.to_str().unwrap(),
-            out.to_str().unwrap(),
-            "--printed",
-            "2:z",
-        ])
-        .output()
-        .expect("run observable.py");
+    let o = shadow("2:z");
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("OBJ:AXIS"), "{}", stderr(&o));
 }

@@ -43,13 +43,17 @@ def facing_cosine(gt: dict, axis: int, sign: float) -> float:
     return -sum(n * v for n, v in zip(normal, t)) / norm
 
 
+def fail(message: str) -> None:
+    print(f"observable.py: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
 def load_json(path: str):
     try:
         with open(path) as f:
             return json.load(f)
     except (OSError, ValueError) as e:
-        print(f"observable.py: cannot read {path}: {e}", file=sys.stderr)
-        sys.exit(2)
+        fail(f"cannot read {path}: {e}")
 
 
 def link_dataset(src: str, dst: str, scenes: set[int]) -> None:
@@ -79,13 +83,21 @@ def main() -> None:
     gts: dict[int, dict] = {}
     kept, dropped = [], []
     for tg in targets:
-        scene, im, obj = tg["scene_id"], tg["im_id"], tg["obj_id"]
+        try:
+            scene, im, obj = int(tg["scene_id"]), int(tg["im_id"]), int(tg["obj_id"])
+        except (KeyError, TypeError, ValueError) as e:
+            fail(f"test_targets_bop19.json: target {tg!r} needs integer scene_id, im_id and obj_id ({e})")
         if obj not in printed:
             kept.append(tg)
             continue
+        gt_path = os.path.join(args.dataset, "test", f"{scene:06d}", "scene_gt.json")
         if scene not in gts:
-            gts[scene] = load_json(os.path.join(args.dataset, "test", f"{scene:06d}", "scene_gt.json"))
-        cosines = [facing_cosine(g, *printed[obj]) for g in gts[scene][str(im)] if g["obj_id"] == obj]
+            gts[scene] = load_json(gt_path)
+        try:
+            insts = gts[scene][str(im)]
+            cosines = [facing_cosine(g, *printed[obj]) for g in insts if g["obj_id"] == obj]
+        except (KeyError, TypeError, IndexError) as e:
+            fail(f"{gt_path}: image {im}: expected poses with obj_id, cam_R_m2c (9) and cam_t_m2c (3): {e!r}")
         if cosines and max(cosines) >= args.min_cos:
             kept.append(tg)
         else:
