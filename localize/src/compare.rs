@@ -38,12 +38,20 @@ fn window_sum(s: &[f64], side: usize, x0: usize, y0: usize, x1: usize, y1: usize
     s[y1 * w + x1] - s[y0 * w + x1] - s[y1 * w + x0] + s[y0 * w + x0]
 }
 
-/// The pooled local correlation of `p.a` and `p.b` over windows of `2 radius + 1` pixels:
-/// Σ cov / Σ (var_a + var_b)/2 over the valid windows (at least half their pixels valid), in
-/// [−1, 1]. 1 when the two agree in every window up to a gain and offset per window; 0 when
-/// their textures are unrelated, or one is flat where the other is textured. `None` when
-/// neither image has texture there (nothing to compare) or fewer than 16 pixels are valid.
-pub fn local_structure(p: &GreyPair, radius: usize) -> Option<f64> {
+/// Below this mean window variance (grey levels 0..1) an image is flat there: sensor noise,
+/// not texture.
+const FLAT: f64 = 2e-4;
+
+/// The sums a pooled local correlation is made of: over the valid pixels whose window is at
+/// least half valid, the windows' covariance and mean variance, and the count of valid pixels.
+struct Pooled {
+    cov: f64,
+    var: f64,
+    count: usize,
+}
+
+/// [`Pooled`] sums of `p.a` and `p.b` over windows of `2 radius + 1` pixels.
+fn pooled(p: &GreyPair, radius: usize) -> Pooled {
     let side = p.side;
     let on = |i: usize| p.valid[i] as u8 as f64;
     let n = integral(side, on);
@@ -53,13 +61,17 @@ pub fn local_structure(p: &GreyPair, radius: usize) -> Option<f64> {
     let sbb = integral(side, |i| on(i) * (p.b[i] as f64).powi(2));
     let sab = integral(side, |i| on(i) * p.a[i] as f64 * p.b[i] as f64);
     let full = ((2 * radius + 1) * (2 * radius + 1)) as f64;
-    let (mut cov_sum, mut var_sum, mut count) = (0.0, 0.0, 0usize);
+    let mut sum = Pooled {
+        cov: 0.0,
+        var: 0.0,
+        count: 0,
+    };
     for y in 0..side {
         for x in 0..side {
             if !p.valid[y * side + x] {
                 continue;
             }
-            count += 1;
+            sum.count += 1;
             let (x0, y0) = (x.saturating_sub(radius), y.saturating_sub(radius));
             let (x1, y1) = ((x + radius + 1).min(side), (y + radius + 1).min(side));
             let k = window_sum(&n, side, x0, y0, x1, y1);
@@ -70,14 +82,48 @@ pub fn local_structure(p: &GreyPair, radius: usize) -> Option<f64> {
             let (ma, mb) = (mean(&sa), mean(&sb));
             let va = (mean(&saa) - ma * ma).max(0.0);
             let vb = (mean(&sbb) - mb * mb).max(0.0);
-            cov_sum += mean(&sab) - ma * mb;
-            var_sum += (va + vb) / 2.0;
+            sum.cov += mean(&sab) - ma * mb;
+            sum.var += (va + vb) / 2.0;
         }
     }
-    // Below this mean window variance (grey levels 0..1) both images are flat there: sensor
-    // noise, not texture.
-    const FLAT: f64 = 2e-4;
-    (count >= 16 && var_sum > FLAT * count as f64).then(|| cov_sum / var_sum)
+    sum
+}
+
+/// The pooled local correlation of `p.a` and `p.b` over windows of `2 radius + 1` pixels:
+/// Σ cov / Σ (var_a + var_b)/2 over the valid windows (at least half their pixels valid), in
+/// [−1, 1]. 1 when the two agree in every window up to a gain and offset per window; 0 when
+/// their textures are unrelated, or one is flat where the other is textured. `None` when
+/// neither image has texture there (nothing to compare) or fewer than 16 pixels are valid.
+pub fn local_structure(p: &GreyPair, radius: usize) -> Option<f64> {
+    let s = pooled(p, radius);
+    (s.count >= 16 && s.var > FLAT * s.count as f64).then(|| s.cov / s.var)
+}
+
+/// [`local_structure`] as evidence for one image against a textured other: where both are
+/// flat, or fewer than 16 pixels are valid, the images show nothing alike, so it is 0 (as
+/// for unrelated textures) rather than undefined, and the denominator never falls below
+/// flatness. It is continuous, and a candidate cannot score better by covering less texture.
+fn local_evidence(p: &GreyPair, radius: usize) -> f64 {
+    let s = pooled(p, radius);
+    if s.count < 16 {
+        return 0.0;
+    }
+    s.cov / s.var.max(FLAT * s.count as f64)
+}
+
+/// Whether `grey` has texture on `mask`: its mean window variance over the mask's pixels
+/// (windows at least half in the mask) is above flatness.
+fn has_texture(grey: &[f32], mask: &[bool], side: usize, radius: usize) -> bool {
+    let s = pooled(
+        &GreyPair {
+            side,
+            a: grey,
+            b: grey,
+            valid: mask,
+        },
+        radius,
+    );
+    s.count >= 16 && s.var > FLAT * s.count as f64
 }
 
 fn grey(rgb: &[f32]) -> f32 {
@@ -99,6 +145,12 @@ fn render_grey(out: &x0_kernels::splat::RenderOutput, n: usize) -> Vec<f32> {
 /// object makes several crop pixels: enough for a print's edges to miss each other in every
 /// window, so that the right pose's texture no longer tells it from its turns. The shift
 /// only aligns; it cannot draw a print where the render has none.
+///
+/// `None` when the crop has no texture on `mask` (nothing to compare, whatever the pose),
+/// so that the term is given or left out for every candidate of a crop alike; otherwise a
+/// flat render, or one that covers too little of the mask, scores 0 ([`local_evidence`]):
+/// a wrong pose that shows only a blank face must not pass as a perfect match while the
+/// right one, whose shading the crop shows, pays for an imperfect one.
 pub fn render_structure(
     out: &x0_kernels::splat::RenderOutput,
     crop_rgb: &[f32],
@@ -109,10 +161,13 @@ pub fn render_structure(
 ) -> Option<f64> {
     let n = side * side;
     let a: Vec<f32> = (0..n).map(|i| grey(&crop_rgb[i * 3..i * 3 + 3])).collect();
+    if !has_texture(&a, mask, side, radius) {
+        return None;
+    }
     let b = render_grey(out, n);
     let at = |dx: i32, dy: i32| -> Option<f64> {
         let (moved, valid) = shifted(&b, &out.alpha, mask, side, dx, dy);
-        local_structure(
+        Some(local_evidence(
             &GreyPair {
                 side,
                 a: &a,
@@ -120,7 +175,7 @@ pub fn render_structure(
                 valid: &valid,
             },
             radius,
-        )
+        ))
     };
     // Every 2 pixels, then the best's neighbours (every pixel where `shift` is under 2).
     let shift = shift as i32;
@@ -270,6 +325,46 @@ mod tests {
                 0.2 + 0.6 * ink.min(1.0)
             })
             .collect()
+    }
+
+    /// A render that covers the whole 32² crop with the grey levels `grey`.
+    fn covering(grey: &[f32]) -> x0_kernels::splat::RenderOutput {
+        x0_kernels::splat::RenderOutput {
+            width: 32,
+            height: 32,
+            color: grey.iter().flat_map(|&g| [g; 3]).collect(),
+            alpha: vec![1.0; grey.len()],
+            depth: vec![0.0; grey.len()],
+            visible: 0,
+            intersections: 0,
+        }
+    }
+
+    #[test]
+    fn a_blank_render_does_not_pass_for_a_match_against_a_faintly_shaded_crop() {
+        // The crop's faces are shaded faintly (window variance about 1.5 × flatness); the
+        // right pose's render shows that shading strongly, a wrong one shows a blank face.
+        // Pooled, the blank render and the faint crop are below flatness together, which
+        // once made the structure term undefined for it alone and so cost it nothing.
+        let crop: Vec<f32> = stripes(false, 0.05, 0.475)
+            .iter()
+            .flat_map(|&g| [g; 3])
+            .collect();
+        let mask = vec![true; 32 * 32];
+        let structure =
+            |render: &[f32]| render_structure(&covering(render), &crop, &mask, 32, 3, 0);
+        let right = structure(&stripes(false, 0.4, 0.3)).unwrap();
+        let blank = structure(&[0.5; 32 * 32]).unwrap();
+        assert!(blank.abs() < 1e-6, "{blank}");
+        assert!(right > 0.1 + blank, "{right} {blank}");
+        // A crop without texture leaves the term out for every render alike.
+        let flat = vec![0.5f32; 32 * 32 * 3];
+        for render in [stripes(false, 0.4, 0.3), vec![0.5; 32 * 32]] {
+            assert_eq!(
+                render_structure(&covering(&render), &flat, &mask, 32, 3, 0),
+                None
+            );
+        }
     }
 
     #[test]
