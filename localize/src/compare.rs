@@ -50,6 +50,13 @@ struct Pooled {
     count: usize,
 }
 
+impl Pooled {
+    /// Enough valid pixels (16), and a mean window variance above flatness.
+    fn textured(&self) -> bool {
+        self.count >= 16 && self.var > FLAT * self.count as f64
+    }
+}
+
 /// [`Pooled`] sums of `p.a` and `p.b` over windows of `2 radius + 1` pixels.
 fn pooled(p: &GreyPair, radius: usize) -> Pooled {
     let side = p.side;
@@ -96,7 +103,7 @@ fn pooled(p: &GreyPair, radius: usize) -> Pooled {
 /// neither image has texture there (nothing to compare) or fewer than 16 pixels are valid.
 pub fn local_structure(p: &GreyPair, radius: usize) -> Option<f64> {
     let s = pooled(p, radius);
-    (s.count >= 16 && s.var > FLAT * s.count as f64).then(|| s.cov / s.var)
+    s.textured().then(|| s.cov / s.var)
 }
 
 /// [`local_structure`] as evidence for one image against a textured other: where both are
@@ -114,7 +121,7 @@ fn local_evidence(p: &GreyPair, radius: usize) -> f64 {
 /// Whether `grey` has texture on `mask`: its mean window variance over the mask's pixels
 /// (windows at least half in the mask) is above flatness.
 fn has_texture(grey: &[f32], mask: &[bool], side: usize, radius: usize) -> bool {
-    let s = pooled(
+    pooled(
         &GreyPair {
             side,
             a: grey,
@@ -122,8 +129,8 @@ fn has_texture(grey: &[f32], mask: &[bool], side: usize, radius: usize) -> bool 
             valid: mask,
         },
         radius,
-    );
-    s.count >= 16 && s.var > FLAT * s.count as f64
+    )
+    .textured()
 }
 
 fn grey(rgb: &[f32]) -> f32 {
