@@ -94,6 +94,11 @@ pub struct CoarseConfig {
     pub polish_seeds: usize,
     /// Refinement iterations of that polish.
     pub polish_iterations: usize,
+    /// The chosen candidate's own turns are tried (and the best of them polished) again for
+    /// as long as that makes a turned one the best, at most this many rounds in all: a
+    /// polished turn can win and be a wrong half-turn of a rotation whose own turns, the
+    /// right one among them, were never tried. 1 = the first chosen candidate's turns only.
+    pub turn_rounds: usize,
     /// About an axis the model's shape is round about ([`Symmetry::axes`]), the chosen
     /// candidate is also tried turned by every 360°/`axis_steps`: the shape cannot tell that
     /// angle, a print can. 0 = no sweep.
@@ -148,6 +153,7 @@ impl Default for CoarseConfig {
             turn_seeds: 3,
             polish_seeds: 2,
             polish_iterations: 10,
+            turn_rounds: 3,
             axis_steps: 24,
             sweep_margin: 0.02,
             spread_margin: 0.15,
@@ -702,18 +708,38 @@ impl Verifier<'_> {
         }
     }
 
-    /// The chosen candidate's own turns (symmetries excepted), each aligned, moved by depth
-    /// ICP where the scene has depth, and scored; the best distinct ones polished
-    /// ([`Self::polish_best_since`]). The turn search
-    /// turned the proposals; after ICP and the polish the best can be a wrong turn of a
-    /// rotation that none of them had.
+    /// The chosen candidate's own turns ([`Self::turn_one`]), then the new best's where one
+    /// of those turns won, until the best is a candidate whose turns were tried or
+    /// `cfg.turn_rounds` rounds are done. The turn search turned the proposals; after ICP and
+    /// the polish the best can be a wrong turn of a rotation that none of them had.
     fn turn_best(
         &self,
         cands: &mut Vec<Candidate>,
         scored: &mut Vec<(f64, f64)>,
     ) -> Result<(), String> {
+        let mut tried = Vec::new();
+        for _ in 0..self.cfg.turn_rounds.max(1) {
+            let best = best_scored(scored);
+            if tried.contains(&best) {
+                break;
+            }
+            tried.push(best);
+            self.turn_one(best, cands, scored)?;
+        }
+        Ok(())
+    }
+
+    /// Candidate `seed` turned by the shape's turns (symmetries excepted), each aligned,
+    /// moved by depth ICP where the scene has depth, and scored; the best distinct ones
+    /// polished ([`Self::polish_best_since`]).
+    fn turn_one(
+        &self,
+        seed: usize,
+        cands: &mut Vec<Candidate>,
+        scored: &mut Vec<(f64, f64)>,
+    ) -> Result<(), String> {
         let first = cands.len();
-        let mut turned = self.aligned_turns(&cands[best_scored(scored)]);
+        let mut turned = self.aligned_turns(&cands[seed]);
         let mut turned_scores = self.score_all(&turned);
         self.recentre(&mut turned, &mut turned_scores);
         for (mut c, mut s) in turned.into_iter().zip(turned_scores) {
@@ -1594,6 +1620,75 @@ mod tests {
         let (improved, _) = polished(1);
         assert_eq!(improved.iter().filter(|&&b| b).count(), 1);
         assert!(improved[best]);
+    }
+
+    #[test]
+    fn a_turn_that_wins_has_its_own_turns_tried() {
+        use std::f64::consts::PI;
+        let engine = Engine::cpu("test");
+        let model = crate::testutil::textured_box();
+        let gt = crate::testutil::gt_pose();
+        let seen = Observed::of(&model, &gt);
+        let target = seen.target();
+        let centre = crate::refine::model_centre(&model);
+        let mut plain = Asymmetric::new(&engine, &model, centre);
+        let (r, t) = to_na(&gt);
+        let half = |a: Vector3<f64>| {
+            *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(a), PI).matrix()
+        };
+        let halves = [half(Vector3::x()), half(Vector3::y()), half(Vector3::z())];
+        let wrong = |h: &Matrix3<f64>| pnp_candidate(kpose(&(r * h), &t));
+        // The box's three half-turns keep its outline; the worst-verifying one is the seed,
+        // and the shape's turns are the other two, so that none of the seed's own turns is
+        // right (each is another wrong half-turn, which verifies better) and a turn of the
+        // better of those is.
+        let cfg = CoarseConfig::default();
+        let worst = {
+            let object = plain.object();
+            let verifier = Verifier {
+                engine: &engine,
+                object: &object,
+                target: &target,
+                cfg: &cfg,
+                diameter: 80.0,
+                centre,
+            };
+            let cands: Vec<Candidate> = halves.iter().map(wrong).collect();
+            best_scored(
+                &verifier
+                    .score_all(&cands)
+                    .iter()
+                    .map(|s| (-s.0, s.1))
+                    .collect::<Vec<_>>(),
+            )
+        };
+        plain.symmetry.shape_turns = (0..3).filter(|&i| i != worst).map(|i| halves[i]).collect();
+        let chosen_error = |rounds: usize| {
+            let cfg = CoarseConfig {
+                turn_rounds: rounds,
+                ..CoarseConfig::default()
+            };
+            let object = plain.object();
+            let verifier = Verifier {
+                engine: &engine,
+                object: &object,
+                target: &target,
+                cfg: &cfg,
+                diameter: 80.0,
+                centre,
+            };
+            let mut cands = vec![wrong(&halves[worst])];
+            let mut scored = verifier.score_all(&cands);
+            verifier.turn_best(&mut cands, &mut scored).unwrap();
+            let chosen = to_na(&cands[best_scored(&scored)].pose).0;
+            x0_core::geom::rotation_angle_between(&chosen, &r).to_degrees()
+        };
+        // One round: the seed's turns only, a wrong half-turn wins.
+        let once = chosen_error(1);
+        assert!(once > 170.0, "{once}° off after one round");
+        // The default rounds: the winner's own turns are tried, the right pose among them.
+        let rounds = chosen_error(CoarseConfig::default().turn_rounds);
+        assert!(rounds < 3.0, "{rounds}° off after the default rounds");
     }
 
     /// A model with no symmetry declared and a bare bank: what a [`CoarseObject`] of it
