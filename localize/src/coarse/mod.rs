@@ -1250,14 +1250,7 @@ mod tests {
                 index: &engine.index(&bank.desc, bank.dim).unwrap(),
                 symmetry: &symmetry,
             };
-            let verifier = Verifier {
-                engine: &engine,
-                object: &object,
-                target: &target,
-                cfg: &cfg,
-                diameter: 80.0,
-                centre,
-            };
+            let verifier = test_verifier(&engine, &object, &target, &cfg, centre);
             let start = candidates::turned(&centre, &cand, &[turn]).remove(0);
             // The ringed disc's sweep turns verify within a hair of it (here: when its own score
             // is taken 0.5% worse, as noise can make it): no rival. The printed disc's right
@@ -1514,23 +1507,13 @@ mod tests {
 
     #[test]
     fn a_box_slid_along_its_long_axis_is_shifted_back_onto_its_silhouette() {
-        let engine = Engine::cpu("test");
-        let model = crate::testutil::textured_box();
-        let gt = crate::testutil::gt_pose();
-        let seen = Observed::of(&model, &gt);
-        let target = seen.target();
+        let scene = BoxAtGt::new();
+        let (engine, gt, centre) = (&scene.engine, scene.gt, scene.centre);
+        let target = scene.seen.target();
         let cfg = CoarseConfig::default();
-        let centre = crate::refine::model_centre(&model);
-        let plain = Asymmetric::new(&engine, &model, centre);
+        let plain = Asymmetric::new(engine, &scene.model, centre);
         let object = plain.object();
-        let verifier = Verifier {
-            engine: &engine,
-            object: &object,
-            target: &target,
-            cfg: &cfg,
-            diameter: 80.0,
-            centre,
-        };
+        let verifier = test_verifier(engine, &object, &target, &cfg, centre);
         // The right rotation, 14 mm along the box's 60 mm axis: depth alignment keeps it
         // there (its faces slide along themselves).
         let (r, t) = to_na(&gt);
@@ -1574,13 +1557,10 @@ mod tests {
 
     #[test]
     fn the_best_distinct_turned_candidates_are_each_polished() {
-        let engine = Engine::cpu("test");
-        let model = crate::testutil::textured_box();
-        let gt = crate::testutil::gt_pose();
-        let seen = Observed::of(&model, &gt);
-        let target = seen.target();
-        let centre = crate::refine::model_centre(&model);
-        let plain = Asymmetric::new(&engine, &model, centre);
+        let scene = BoxAtGt::new();
+        let (engine, gt, centre) = (&scene.engine, scene.gt, scene.centre);
+        let target = scene.seen.target();
+        let plain = Asymmetric::new(engine, &scene.model, centre);
         let object = plain.object();
         // The right rotation 6° off, and its half-turn about the box's z axis 6° off: two
         // distinct turns of one seed, neither fitted.
@@ -1594,14 +1574,7 @@ mod tests {
                 polish_seeds: seeds,
                 ..CoarseConfig::default()
             };
-            let verifier = Verifier {
-                engine: &engine,
-                object: &object,
-                target: &target,
-                cfg: &cfg,
-                diameter: 80.0,
-                centre,
-            };
+            let verifier = test_verifier(engine, &object, &target, &cfg, centre);
             let mut cands: Vec<Candidate> =
                 turns.iter().map(|r| pnp_candidate(kpose(r, &t))).collect();
             let mut scored = verifier.score_all(&cands);
@@ -1625,13 +1598,10 @@ mod tests {
     #[test]
     fn a_turn_that_wins_has_its_own_turns_tried() {
         use std::f64::consts::PI;
-        let engine = Engine::cpu("test");
-        let model = crate::testutil::textured_box();
-        let gt = crate::testutil::gt_pose();
-        let seen = Observed::of(&model, &gt);
-        let target = seen.target();
-        let centre = crate::refine::model_centre(&model);
-        let mut plain = Asymmetric::new(&engine, &model, centre);
+        let scene = BoxAtGt::new();
+        let (engine, gt, centre) = (&scene.engine, scene.gt, scene.centre);
+        let target = scene.seen.target();
+        let mut plain = Asymmetric::new(engine, &scene.model, centre);
         let (r, t) = to_na(&gt);
         let half = |a: Vector3<f64>| {
             *nalgebra::Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(a), PI).matrix()
@@ -1645,14 +1615,7 @@ mod tests {
         let cfg = CoarseConfig::default();
         let worst = {
             let object = plain.object();
-            let verifier = Verifier {
-                engine: &engine,
-                object: &object,
-                target: &target,
-                cfg: &cfg,
-                diameter: 80.0,
-                centre,
-            };
+            let verifier = test_verifier(engine, &object, &target, &cfg, centre);
             let cands: Vec<Candidate> = halves.iter().map(wrong).collect();
             best_scored(
                 &verifier
@@ -1669,14 +1632,7 @@ mod tests {
                 ..CoarseConfig::default()
             };
             let object = plain.object();
-            let verifier = Verifier {
-                engine: &engine,
-                object: &object,
-                target: &target,
-                cfg: &cfg,
-                diameter: 80.0,
-                centre,
-            };
+            let verifier = test_verifier(engine, &object, &target, &cfg, centre);
             let mut cands = vec![wrong(&halves[worst])];
             let mut scored = verifier.score_all(&cands);
             verifier.turn_best(&mut cands, &mut scored).unwrap();
@@ -1726,6 +1682,48 @@ mod tests {
                 index: &self.index,
                 symmetry: &self.symmetry,
             }
+        }
+    }
+
+    /// The textured box observed at its test pose: the scene of the verifier's tests.
+    struct BoxAtGt {
+        engine: Engine,
+        model: Gaussians,
+        gt: Pose,
+        seen: Observed,
+        /// The model's centre.
+        centre: Vector3<f64>,
+    }
+
+    impl BoxAtGt {
+        fn new() -> Self {
+            let model = crate::testutil::textured_box();
+            let gt = crate::testutil::gt_pose();
+            BoxAtGt {
+                engine: Engine::cpu("test"),
+                seen: Observed::of(&model, &gt),
+                centre: crate::refine::model_centre(&model),
+                model,
+                gt,
+            }
+        }
+    }
+
+    /// A verifier of `object` against `target` under `cfg`, for a test model 80 mm across.
+    fn test_verifier<'a>(
+        engine: &'a Engine,
+        object: &'a CoarseObject<'a>,
+        target: &'a Target<'a>,
+        cfg: &'a CoarseConfig,
+        centre: Vector3<f64>,
+    ) -> Verifier<'a> {
+        Verifier {
+            engine,
+            object,
+            target,
+            cfg,
+            diameter: 80.0,
+            centre,
         }
     }
 
