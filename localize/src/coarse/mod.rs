@@ -97,7 +97,8 @@ pub struct CoarseConfig {
     /// The chosen candidate's own turns are tried (and the best of them polished) again for
     /// as long as that makes a turned one the best, at most this many rounds in all: a
     /// polished turn can win and be a wrong half-turn of a rotation whose own turns, the
-    /// right one among them, were never tried. 1 = the first chosen candidate's turns only.
+    /// right one among them, were never tried. 1 (or 0) = the first chosen candidate's turns
+    /// only.
     pub turn_rounds: usize,
     /// About an axis the model's shape is round about ([`Symmetry::axes`]), the chosen
     /// candidate is also tried turned by every 360°/`axis_steps`: the shape cannot tell that
