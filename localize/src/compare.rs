@@ -42,6 +42,9 @@ fn window_sum(s: &[f64], side: usize, x0: usize, y0: usize, x1: usize, y1: usize
 /// not texture.
 const FLAT: f64 = 2e-4;
 
+/// Fewer valid pixels than this leave nothing to compare.
+const MIN_PIXELS: usize = 16;
+
 /// The sums a pooled local correlation is made of: over the valid pixels whose window is at
 /// least half valid, the windows' covariance and mean variance, and the count of valid pixels.
 struct Pooled {
@@ -51,9 +54,9 @@ struct Pooled {
 }
 
 impl Pooled {
-    /// Enough valid pixels (16), and a mean window variance above flatness.
+    /// Enough valid pixels ([`MIN_PIXELS`]), and a mean window variance above flatness.
     fn textured(&self) -> bool {
-        self.count >= 16 && self.var > FLAT * self.count as f64
+        self.count >= MIN_PIXELS && self.var > FLAT * self.count as f64
     }
 }
 
@@ -112,7 +115,7 @@ pub fn local_structure(p: &GreyPair, radius: usize) -> Option<f64> {
 /// flatness. It is continuous, and a candidate cannot score better by covering less texture.
 fn local_evidence(p: &GreyPair, radius: usize) -> f64 {
     let s = pooled(p, radius);
-    if s.count < 16 {
+    if s.count < MIN_PIXELS {
         return 0.0;
     }
     s.cov / s.var.max(FLAT * s.count as f64)

@@ -1618,13 +1618,10 @@ mod tests {
             let object = plain.object();
             let verifier = test_verifier(engine, &object, &target, &cfg, centre);
             let cands: Vec<Candidate> = halves.iter().map(wrong).collect();
-            best_scored(
-                &verifier
-                    .score_all(&cands)
-                    .iter()
-                    .map(|s| (-s.0, s.1))
-                    .collect::<Vec<_>>(),
-            )
+            let scored = verifier.score_all(&cands);
+            (0..3)
+                .max_by(|&a, &b| scored[a].0.total_cmp(&scored[b].0))
+                .unwrap()
         };
         plain.symmetry.shape_turns = (0..3).filter(|&i| i != worst).map(|i| halves[i]).collect();
         let chosen_error = |rounds: usize| {
